@@ -1,0 +1,46 @@
+"""Exceptions of the ``mpc`` package: one root, specific subclasses (also builtin subclasses)."""
+
+from __future__ import annotations
+
+__all__ = [
+    "GridStructureError",
+    "InvalidDiscretizationError",
+    "InvalidProblemError",
+    "MpcError",
+    "SolveFailedError",
+    "StructureMismatchError",
+    "UnknownMethodError",
+    "UnknownSolverError",
+]
+
+
+class MpcError(Exception):
+    """Root of every error raised by ``mpc``."""
+
+
+class InvalidProblemError(MpcError, ValueError):
+    """An :class:`~mpc.OcpProblem` is inconsistent (shapes, bounds, weights)."""
+
+
+class InvalidDiscretizationError(MpcError, ValueError):
+    """A :class:`~mpc.Discretization` does not fit its method (nodes, borders, periods)."""
+
+
+class UnknownMethodError(MpcError, ValueError):
+    """A transcription name is not in :data:`~mpc.TRANSCRIPTIONS`."""
+
+
+class UnknownSolverError(MpcError, ValueError):
+    """A solver name is not in :data:`~mpc.SOLVERS`."""
+
+
+class GridStructureError(MpcError, ValueError):
+    """New interval borders would change the structure of an already built NLP."""
+
+
+class StructureMismatchError(MpcError, RuntimeError):
+    """FATROP detected another stage structure than the transcription declares."""
+
+
+class SolveFailedError(MpcError, RuntimeError):
+    """Raised by :meth:`~mpc.SolveResult.raise_for_status` for an unsuccessful solve."""

@@ -1,0 +1,175 @@
+"""Solve results: status as data, and the continuous predicted trajectory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpc.collocation import interpolation_matrix
+from mpc.errors import SolveFailedError
+from mpc.nlp import Nlp, StageStructure
+
+__all__ = ["Solution", "SolveResult"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Solution:
+    """The primal solution of one solve, with the continuous predicted state.
+
+    Attributes
+    ----------
+    borders : ndarray, shape (N_int + 1,)
+        Interval borders of this solve [s], relative to the horizon start.
+    point_times : ndarray, shape (n_points,)
+        Times of every state point [s].
+    states : ndarray, shape (n_points, nx)
+        State at every point.
+    controls : ndarray, shape (n_points, nu)
+        Input active at every point (zeros where a point has none, e.g. the final one).
+    derivatives : ndarray, shape (n_points, nx)
+        ``f(x, u)`` at every point.
+    control_times, control_values : ndarray, shapes (n_ctrl,), (n_ctrl, nu)
+        The input parametrisation.
+    """
+
+    nlp: Nlp = field(repr=False)
+    borders: np.ndarray
+    point_times: np.ndarray
+    states: np.ndarray
+    controls: np.ndarray
+    derivatives: np.ndarray
+    control_times: np.ndarray
+    control_values: np.ndarray
+
+    @property
+    def u0(self) -> np.ndarray:
+        """First input, the one an MPC applies, shape (nu,)."""
+        return self.control_values[0].copy()
+
+    @property
+    def final_state(self) -> np.ndarray:
+        return self.states[self.nlp.ref_points[-1]].copy()
+
+    def state_at(self, t: Any) -> np.ndarray:
+        """Continuous predicted state at times ``t`` [s] (shape (n,) -> (n, nx)).
+
+        Linear between shooting nodes, the Lagrange polynomial inside collocation intervals,
+        the quadratic (eq. 2.25) / cubic (eq. 2.35) for trapezoidal / Hermite-Simpson.
+        """
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        b = self.borders
+        out = np.empty((t.size, self.states.shape[1]))
+        seg_of = {s.interval: s for s in self.nlp.segments}
+        idx = np.clip(np.searchsorted(b, t, side="right") - 1, 0, b.size - 2)
+        for l in np.unique(idx):
+            seg = seg_of[int(l)]
+            mask = idx == l
+            h = b[l + 1] - b[l]
+            tau = 2.0 * (t[mask] - b[l]) / h - 1.0
+            X = self.states[list(seg.points)]
+            if seg.kind == "lagrange":
+                out[mask] = interpolation_matrix(np.asarray(seg.tau), tau) @ X
+                continue
+            s = (tau + 1.0) / 2.0 * h  # time since the interval start
+            x0, x1 = X[0], X[-1]
+            f0, f1 = self.derivatives[seg.points[0]], self.derivatives[seg.points[-1]]
+            if seg.kind == "linear":
+                out[mask] = x0 + np.outer(s / h, x1 - x0)
+            elif seg.kind == "trapezoidal":
+                out[mask] = x0 + np.outer(s, f0) + np.outer(s**2 / (2 * h), f1 - f0)
+            else:  # cubic Hermite through (x0, f0), (x1, f1): seed eq. 2.35
+                r = s / h
+                h00 = 2 * r**3 - 3 * r**2 + 1
+                h10 = r**3 - 2 * r**2 + r
+                h01 = -2 * r**3 + 3 * r**2
+                h11 = r**3 - r**2
+                out[mask] = (
+                    np.outer(h00, x0) + np.outer(h10 * h, f0) + np.outer(h01, x1)
+                    + np.outer(h11 * h, f1)
+                )
+        return out
+
+    def control_at(self, t: Any) -> np.ndarray:
+        """Input at times ``t`` [s], held or linear as the method parametrises it."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        ct, cv = self.control_times, self.control_values
+        if self.nlp.control_hold:
+            k = np.clip(np.searchsorted(ct, t + 1e-12, side="right") - 1, 0, ct.size - 1)
+            return cv[k]
+        return np.stack([np.interp(t, ct, cv[:, j]) for j in range(cv.shape[1])], axis=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolveResult:
+    """Outcome of one solve. Non-convergence is a result, not an exception.
+
+    Attributes
+    ----------
+    success : bool
+        The solver reports convergence.
+    status : str
+        The solver's return status.
+    message : str
+        A sentence for logs and users.
+    iterations : int
+        Solver iterations.
+    wall_time, cpu_time : float
+        Wall-clock and process CPU time of the call [s], Python call included.
+    objective : float
+        Objective value at the returned point.
+    max_constraint_violation : float
+        Largest violation of constraints and bounds at the returned point.
+    x, lam_g, lam_x : ndarray
+        Primal and dual values, for warm starts.
+    structure : StageStructure or None
+        FATROP's detected structure (``None`` for other solvers or unstructured runs).
+    structured : bool
+        Whether the solver exploited a stage structure.
+    solution : Solution
+        The trajectory at ``x``.
+    """
+
+    success: bool
+    status: str
+    message: str
+    iterations: int
+    wall_time: float
+    cpu_time: float
+    objective: float
+    max_constraint_violation: float
+    x: np.ndarray = field(repr=False)
+    lam_g: np.ndarray = field(repr=False)
+    lam_x: np.ndarray = field(repr=False)
+    p: np.ndarray = field(repr=False)
+    structure: StageStructure | None
+    structured: bool
+    solver: str
+    solution: Solution = field(repr=False)
+
+    @property
+    def u0(self) -> np.ndarray:
+        return self.solution.u0
+
+    def raise_for_status(self) -> SolveResult:
+        """Return ``self`` if successful, else raise :class:`~mpc.errors.SolveFailedError`."""
+        if not self.success:
+            raise SolveFailedError(f"{self.solver} failed: {self.status}. {self.message}")
+        return self
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {
+            "success": self.success,
+            "status": self.status,
+            "message": self.message,
+            "objective": self.objective,
+            "iterations": self.iterations,
+            "solve_time_s": self.wall_time,
+            "cpu_time_s": self.cpu_time,
+            "max_constraint_violation": self.max_constraint_violation,
+            "u0": self.u0.tolist(),
+            "structured": self.structured,
+            "structure": None if self.structure is None else self.structure.as_dict(),
+        }

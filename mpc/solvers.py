@@ -1,0 +1,360 @@
+"""Solver adapters: FATROP, IPOPT and CasADi's sqpmethod behind one result type.
+
+A :class:`Solver` is built once per NLP (building costs milliseconds to seconds) and then
+solves many times; only numbers change between solves. Everything per-solve is returned in
+a :class:`~mpc.solution.SolveResult`; nothing is stored on the adapter except caches of
+matrices that depend on the grid.
+
+Measured facts this module relies on (CasADi 3.8.2):
+
+* FATROP detects the stage structure only with ``structure_detection="auto"`` plus the
+  per-row ``equality`` flags; without it FATROP silently runs unstructured and is ~200×
+  slower. So the adapter compares the detected ``N, nx, nu, ng`` with the structure the
+  transcription declares and raises :class:`~mpc.errors.StructureMismatchError` on a
+  mismatch.
+* Converting a numpy array costs ~25 µs per argument and call, so bounds are converted to
+  ``casadi.DM`` once, and the hot path passes one parameter vector and one guess.
+* With an exact, indefinite Hessian OSQP fails in ``osqp_update_P_A``; sqpmethod with
+  ``qpsol="osqp"`` therefore convexifies (``convexify_strategy="regularize"``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import subprocess
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolverError
+from mpc.nlp import Nlp, StageStructure
+from mpc.solution import Solution, SolveResult
+
+__all__ = ["SOLVERS", "Solver", "SolverOptions", "make_solver"]
+
+SOLVERS: dict[str, str] = {
+    "fatrop": "FATROP interior point, exploits the OCP stage structure when the NLP has one.",
+    "ipopt": "IPOPT interior point with MUMPS (general sparse NLP).",
+    "sqp": "CasADi sqpmethod, exact Hessian; QP by qrqp (default) or OSQP (convexified).",
+}
+_QPSOLS = ("qrqp", "osqp")
+
+
+@dataclass(frozen=True, kw_only=True)
+class SolverOptions:
+    """Options shared by all adapters.
+
+    Parameters
+    ----------
+    max_iter : int
+        Iteration limit (MPC default 15, as in the seed's OOS controllers).
+    tol : float
+        Convergence tolerance (IPOPT/FATROP ``tol``, sqpmethod primal and dual tolerance).
+    qpsol : str
+        QP solver of ``sqp``: ``"qrqp"`` or ``"osqp"``.
+    jit : bool
+        Generate C code for the NLP functions, compile it with gcc and load it (cached on
+        disk under ``cache_dir`` by the hash of the generated code).
+    cache_dir : str or None
+        Where compiled NLPs live; default ``$OCPTUNE_CACHE`` or ``~/.cache/ocptune``.
+    plugin_options : mapping
+        Extra options for the CasADi plugin (merged last).
+    """
+
+    max_iter: int = 15
+    tol: float = 1e-6
+    qpsol: str = "qrqp"
+    jit: bool = False
+    cache_dir: str | None = None
+    plugin_options: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+            raise InvalidProblemError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
+        if not self.tol > 0:
+            raise InvalidProblemError(f"`tol > 0` must hold, but got {self.tol=}.")
+        if self.qpsol not in _QPSOLS:
+            raise InvalidProblemError(
+                f"`qpsol` must be one of {_QPSOLS}, but got {self.qpsol!r}."
+            )
+
+
+def _plugin_options(name: str, nlp: Nlp, opts: SolverOptions) -> tuple[str, dict[str, Any]]:
+    if name == "fatrop":
+        structured = nlp.structure is not None
+        o: dict[str, Any] = {
+            "structure_detection": "auto" if structured else "none",
+            "equality": list(nlp.equality),
+            "print_time": False,
+            "fatrop": {"print_level": 0, "max_iter": opts.max_iter, "tol": opts.tol},
+        }
+        return "fatrop", o
+    if name == "ipopt":
+        return "ipopt", {
+            "print_time": False,
+            "ipopt": {
+                "print_level": 0,
+                "sb": "yes",
+                "max_iter": opts.max_iter,
+                "tol": opts.tol,
+                "linear_solver": "mumps",
+            },
+        }
+    if name == "sqp":
+        qp_opts: dict[str, Any] = {"error_on_fail": False}
+        o = {
+            "qpsol": opts.qpsol,
+            "max_iter": opts.max_iter,
+            "tol_pr": opts.tol,
+            "tol_du": opts.tol,
+            "print_header": False,
+            "print_iteration": False,
+            "print_status": False,
+            "print_time": False,
+            "error_on_fail": False,
+        }
+        if opts.qpsol == "qrqp":
+            qp_opts.update({"print_iter": False, "print_header": False, "print_info": False})
+        else:
+            o["convexify_strategy"] = "regularize"
+            qp_opts["osqp"] = {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9}
+        o["qpsol_options"] = qp_opts
+        return "sqpmethod", o
+    raise UnknownSolverError(
+        f"Unknown solver {name!r}. Valid solvers: {', '.join(sorted(SOLVERS))}."
+    )
+
+
+def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
+    out = dict(a)
+    for k, v in b.items():
+        out[k] = _merge(out[k], v) if isinstance(v, Mapping) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def _cache_dir(opts: SolverOptions) -> Path:
+    base = opts.cache_dir or os.environ.get("OCPTUNE_CACHE") or Path.home() / ".cache" / "ocptune"
+    path = Path(base) / "nlp"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _compiled_nlp(nlp_fun: dict[str, Any], plugin: str, options: dict[str, Any],
+                  opts: SolverOptions) -> str:
+    """C code of the NLP's functions, compiled once per code hash; returns the .so path.
+
+    Compilation writes to a temporary file and renames it into place, so concurrent
+    processes never load a half-written library.
+    """
+    proto = ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options)
+    with tempfile.TemporaryDirectory() as tmp:
+        cwd = os.getcwd()
+        try:
+            os.chdir(tmp)
+            proto.generate_dependencies("ocptune_nlp.c")
+        finally:
+            os.chdir(cwd)
+        code = Path(tmp, "ocptune_nlp.c").read_bytes()
+    digest = hashlib.sha256(code).hexdigest()[:24]
+    target = _cache_dir(opts) / f"nlp_{digest}.so"
+    if not target.exists():
+        src = target.with_suffix(f".{os.getpid()}.c")
+        src.write_bytes(code)
+        tmp_so = target.with_suffix(f".{os.getpid()}.so")
+        subprocess.run(
+            ["gcc", "-O2", "-shared", "-fPIC", "-o", str(tmp_so), str(src)],
+            check=True, capture_output=True,
+        )
+        os.replace(tmp_so, target)
+        src.unlink(missing_ok=True)
+    return str(target)
+
+
+class Solver:
+    """A built solver for one :class:`~mpc.nlp.Nlp`.
+
+    Parameters
+    ----------
+    nlp : Nlp
+        The transcription.
+    name : str
+        ``"fatrop"``, ``"ipopt"`` or ``"sqp"``.
+    options : SolverOptions, optional
+    """
+
+    def __init__(self, nlp: Nlp, name: str, options: SolverOptions | None = None) -> None:
+        self.nlp = nlp
+        self.name = name
+        self.options = options or SolverOptions()
+        plugin, o = _plugin_options(name, nlp, self.options)
+        o = _merge(o, self.options.plugin_options)
+        nlp_fun = {"x": nlp.x, "p": nlp.p, "f": nlp.f, "g": nlp.g}
+        if self.options.jit:
+            source: Any = _compiled_nlp(nlp_fun, plugin, o, self.options)
+        else:
+            source = nlp_fun
+        self._fn = ca.nlpsol(f"ocptune_{name}", plugin, source, o)
+        self.structured = name == "fatrop" and nlp.structure is not None
+        self._lbx = ca.DM(nlp.lbx)
+        self._ubx = ca.DM(nlp.ubx)
+        self._lbg = ca.DM(nlp.lbg)
+        self._ubg = ca.DM(nlp.ubg)
+        self._shift_cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
+        self._checked = False
+        self._eval = nlp.eval_points
+
+    # -------------------------------------------------------------------------------------
+    def initial_guess(self, x0: Any) -> np.ndarray:
+        """Cold start: every state at ``x0``, inputs at zero (clipped to the bounds)."""
+        nlp = self.nlp
+        nx, nu = nlp.problem.nx, nlp.problem.nu
+        guess = np.zeros(nlp.n_x)
+        x0 = np.asarray(x0, dtype=float).reshape(nx)
+        for var in nlp.point_var:
+            if var >= 0:
+                guess[var : var + nx] = x0
+        u0 = np.clip(np.zeros(nu), nlp.problem.u_min, nlp.problem.u_max)
+        for var in set(int(v) for v in nlp.control_var):
+            guess[var : var + nu] = u0
+        return np.clip(guess, nlp.lbx, nlp.ubx)
+
+    def shifted_guess(self, previous: SolveResult, shift: float, borders: Any = None) -> np.ndarray:
+        """``previous`` solution moved ``shift`` seconds ahead (warm start)."""
+        b = tuple(np.asarray(
+            self.nlp.discretization.borders if borders is None else borders, float
+        ))
+        key = (float(shift), b)
+        S = self._shift_cache.get(key)
+        if S is None:
+            S = self.nlp.shift_matrix(shift, b)
+            self._shift_cache[key] = S
+        return S @ previous.x
+
+    def solve(
+        self,
+        x0: Any,
+        reference: Any,
+        *,
+        stage_params: Any = None,
+        borders: Any = None,
+        t0: float = 0.0,
+        warm_start: SolveResult | np.ndarray | None = None,
+        shift: float | None = None,
+    ) -> SolveResult:
+        """Solve once.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (nx,)
+            Measured state [SI].
+        reference, stage_params : see :meth:`mpc.nlp.Nlp.parameters`.
+        borders : array_like, optional
+            Interval borders of this solve (same structure as built).
+        t0 : float
+            Absolute time of the horizon start [s] (for callable references).
+        warm_start : SolveResult or ndarray, optional
+            A previous result (shifted by ``shift``, default the control period) or a
+            primal guess; ``None`` is a cold start.
+        """
+        nlp = self.nlp
+        p = nlp.parameters(x0, reference, borders=borders, stage_params=stage_params, t0=t0)
+        if warm_start is None:
+            guess = self.initial_guess(x0)
+        elif isinstance(warm_start, SolveResult):
+            dt = nlp.discretization.control_period if shift is None else shift
+            guess = self.shifted_guess(warm_start, dt, borders)
+        else:
+            guess = np.asarray(warm_start, dtype=float).reshape(nlp.n_x)
+        return self._call(guess, p, borders)
+
+    def _call(self, guess: np.ndarray, p: np.ndarray, borders: Any) -> SolveResult:
+        nlp = self.nlp
+        w0, c0 = time.perf_counter(), time.process_time()
+        out = self._fn(x0=ca.DM(guess), p=ca.DM(p), lbx=self._lbx, ubx=self._ubx,
+                       lbg=self._lbg, ubg=self._ubg)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        stats = self._fn.stats()
+        structure = None
+        if self.name == "fatrop" and "N" in stats:
+            structure = StageStructure(
+                N=int(stats["N"]),
+                nx=tuple(int(v) for v in stats["nx"]),
+                nu=tuple(int(v) for v in stats["nu"]),
+                ng=tuple(int(v) for v in stats["ng"]),
+            )
+            if self.structured and not self._checked:
+                if structure != nlp.structure:
+                    raise StructureMismatchError(
+                        f"FATROP detected {structure.as_dict()} but {nlp.method} declares "
+                        f"{nlp.structure.as_dict() if nlp.structure else None}. The variable or "
+                        "constraint ordering is broken; FATROP would run without exploiting "
+                        "the stage structure."
+                    )
+                self._checked = True
+        x = np.asarray(out["x"]).ravel()
+        g = np.asarray(out["g"]).ravel()
+        viol = 0.0
+        if g.size:
+            viol = max(viol, float(np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0)))
+            viol = max(viol, float(np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0)))
+        viol = max(viol, float(np.max(np.maximum(nlp.lbx - x, 0.0), initial=0.0)))
+        viol = max(viol, float(np.max(np.maximum(x - nlp.ubx, 0.0), initial=0.0)))
+        success = bool(stats.get("success", False))
+        status = str(stats.get("return_status", "unknown"))
+        iters = int(stats.get("iter_count", -1))
+        if success:
+            message = f"converged in {iters} iterations"
+        elif iters >= self.options.max_iter:
+            message = f"iteration limit {self.options.max_iter} reached (violation {viol:.2e})"
+        else:
+            message = f"solver stopped after {iters} iterations with status {status}"
+        objective = float(out["f"])
+        if not np.isfinite(objective) or not np.all(np.isfinite(x)):
+            success = False
+            message = "solver returned non-finite values"
+        b = np.asarray(nlp.discretization.borders if borders is None else borders, float)
+        X, U, F = self._eval(out["x"], ca.DM(p))
+        solution = Solution(
+            nlp=nlp,
+            borders=b,
+            point_times=nlp.point_times(b),
+            states=np.asarray(X).T,
+            controls=np.asarray(U).T,
+            derivatives=np.asarray(F).T,
+            control_times=nlp.control_times(b),
+            control_values=np.stack([x[v : v + nlp.problem.nu] for v in nlp.control_var]),
+        )
+        return SolveResult(
+            success=success,
+            status=status,
+            message=message,
+            iterations=iters,
+            wall_time=wall,
+            cpu_time=cpu,
+            objective=objective,
+            max_constraint_violation=viol,
+            x=x,
+            lam_g=np.asarray(out["lam_g"]).ravel(),
+            lam_x=np.asarray(out["lam_x"]).ravel(),
+            p=p,
+            structure=structure,
+            structured=self.structured,
+            solver=self.name,
+            solution=solution,
+        )
+
+
+def make_solver(nlp: Nlp, name: str, options: SolverOptions | None = None) -> Solver:
+    """Build the adapter ``name`` for ``nlp``; unknown names raise with the valid ones."""
+    if name not in SOLVERS:
+        raise UnknownSolverError(
+            f"Unknown solver {name!r}. Valid solvers: {', '.join(sorted(SOLVERS))}."
+        )
+    return Solver(nlp, name, options)

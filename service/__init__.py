@@ -1,0 +1,1 @@
+"""ocptune service layer: CLI (and later the HTTP API)."""

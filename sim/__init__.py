@@ -1,0 +1,1 @@
+"""ocptune.sim — see ARCHITECTURE.md."""

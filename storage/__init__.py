@@ -1,0 +1,1 @@
+"""ocptune.storage — see ARCHITECTURE.md."""

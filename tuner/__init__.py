@@ -1,0 +1,1 @@
+"""ocptune.tuner — see ARCHITECTURE.md."""
