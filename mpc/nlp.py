@@ -111,6 +111,7 @@ class Nlp:
     segments: tuple[Segment, ...]
     tied: tuple[bool, ...]
     slack_var: int | None
+    terminal_point: int
     eval_points: ca.Function  # (x, p) -> (X (nx, n_points), U (nu, n_points), F (nx, n_points))
 
     # ---- sizes -------------------------------------------------------------------------

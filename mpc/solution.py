@@ -50,7 +50,7 @@ class Solution:
 
     @property
     def final_state(self) -> np.ndarray:
-        return self.states[self.nlp.ref_points[-1]].copy()
+        return self.states[self.nlp.terminal_point].copy()
 
     def state_at(self, t: Any) -> np.ndarray:
         """Continuous predicted state at times ``t`` [s] (shape (n,) -> (n, nx)).

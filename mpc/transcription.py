@@ -285,6 +285,7 @@ class _Builder:
             segments=tuple(self.segments),
             tied=tuple(self.tied),
             slack_var=self.slack_var,
+            terminal_point=int(self.terminal_point if self.terminal_point is not None else -1),
             eval_points=eval_points,
         )
 

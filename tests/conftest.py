@@ -1,0 +1,45 @@
+"""Shared problem factories for the mpc test suites."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+import scipy.linalg
+
+from mpc import OcpProblem
+
+
+def smooth_ode_problem(u_fixed: float = 0.5) -> OcpProblem:
+    """ẋ = (x2, −sin x1 + u), input fixed by its bounds, zero cost: a pure integration."""
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    f = ca.Function("f", [x, u], [ca.vertcat(x[1], -ca.sin(x[0]) + u)], ["x", "u"], ["xdot"])
+    return OcpProblem(
+        dynamics=f, Q=np.zeros((2, 2)), R=np.zeros((1, 1)), P=np.zeros((2, 2)),
+        u_min=u_fixed, u_max=u_fixed,
+    )
+
+
+LQ_A = np.array([[0.0, 1.0], [2.0, -0.5]])  # unstable: eigenvalues 1.19 and −1.69
+LQ_B = np.array([[0.0], [1.0]])
+LQ_Q = np.diag([1.0, 0.5])
+LQ_R = np.array([[0.2]])
+
+
+def lq_problem() -> tuple[OcpProblem, np.ndarray]:
+    """Linear-quadratic problem with terminal weight P = CARE solution.
+
+    With ``V_f = xᵀPx`` the finite-horizon optimal cost from ``x0`` equals the infinite-
+    horizon one, ``x0ᵀ P x0``, for every horizon (P is the value function).
+    """
+    P = scipy.linalg.solve_continuous_are(LQ_A, LQ_B, LQ_Q, LQ_R)
+    x = ca.SX.sym("x", 2)
+    u = ca.SX.sym("u", 1)
+    f = ca.Function("f", [x, u], [ca.DM(LQ_A) @ x + ca.DM(LQ_B) @ u], ["x", "u"], ["xdot"])
+    return OcpProblem(dynamics=f, Q=LQ_Q, R=LQ_R, P=P), P
+
+
+@pytest.fixture
+def lq() -> tuple[OcpProblem, np.ndarray]:
+    return lq_problem()
