@@ -234,10 +234,12 @@ class Nlp:
         nx, nu = self.problem.nx, self.problem.nu
         T = b[-1]
         pts_t = self.point_times(b)
-        # state rows
+        # state rows (a variable may back several points: fill its row once)
+        filled: set[int] = set()
         for j, var in enumerate(self.point_var):
-            if var < 0:
+            if var < 0 or var in filled:
                 continue
+            filled.add(int(var))
             t = min(pts_t[j] + shift, T)
             seg = self._segment_at(t, b)
             tau = 2.0 * (t - b[seg.interval]) / (b[seg.interval + 1] - b[seg.interval]) - 1.0

@@ -367,15 +367,19 @@ def _shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretiz
 def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
     """Trapezoidal (NLP 2.3) or compressed Hermite-Simpson (NLP 2.4, eq. 2.37) collocation.
 
-    Inputs are node values, linearly interpolated; the last node reuses the last input
-    (``u_N = u_{N−1}``, as the seed assumes). The Hermite-Simpson midpoint input is the mean
-    of its neighbours, which keeps the rule's fourth order for smooth inputs.
+    Trapezoidal: inputs are node values, linearly interpolated, the last node reuses the last
+    input (``u_N = u_{N−1}``), as in the seed. Hermite-Simpson: inputs are piecewise
+    constant per interval (seed 2.3.3), so ``f_i``, ``f_{i+½}`` and ``f_{i+1}`` of interval
+    ``i`` all use ``u_i``. Measured: with linearly interpolated inputs instead, the
+    pendulum MPC exploits zig-zag inputs whose midpoint mean is small and does not
+    stabilise the plant that holds ``u_0`` (tests/test_contract.py).
     """
 
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
         _no_nodes(disc)
         b = _Builder(problem, disc, structured=False)
-        b.control_hold = False
+        hs = rule == "hermite_simpson"
+        b.control_hold = hs
         N = disc.n_intervals
         X, Xoff, U = [], [], []
         for k in range(N + 1):
@@ -385,12 +389,13 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
             if k < N:
                 U.append(b.control(k, -1.0, 0))
         U.append(U[-1])
-        # the last node's input is the previous one; record it as a (tied) control node
-        b.c_interval.append(N - 1)
-        b.c_tau.append(1.0)
-        b.c_var.append(b.c_var[-1])
-        b.c_sym.append(b.c_sym[-1])
-        b.tied.append(False)
+        if not hs:
+            # the last node's input is the previous one; record it as a control node
+            b.c_interval.append(N - 1)
+            b.c_tau.append(1.0)
+            b.c_var.append(b.c_var[-1])
+            b.c_sym.append(b.c_sym[-1])
+            b.tied.append(False)
         b.initial(X[0])
         pts = []
         for k in range(N + 1):
@@ -398,21 +403,28 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
             pts.append(
                 b.point(interval, tau, X[k], U[k], var=Xoff[k], stage=0, eligible=k < N)
             )
-        Fk = [b.f(X[k], U[k]) for k in range(N + 1)]
         for k in range(N):
             h = b.h[k]
-            if rule == "trapezoidal":
-                b.eq(X[k + 1] - X[k] - h / 2 * (Fk[k] + Fk[k + 1]), stage=0)
+            if not hs:
+                fk, fk1 = b.f(X[k], U[k]), b.f(X[k + 1], U[k + 1])
+                b.eq(X[k + 1] - X[k] - h / 2 * (fk + fk1), stage=0)
                 b.cost += h / 2 * (b.L(pts[k]) + b.L(pts[k + 1]))
                 b.segments.append(Segment(k, "trapezoidal", (pts[k], pts[k + 1]), (-1.0, 1.0)))
-            else:
-                xm = (X[k] + X[k + 1]) / 2 + h / 8 * (Fk[k] - Fk[k + 1])
-                um = (U[k] + U[k + 1]) / 2
-                m = b.point(k, 0.0, xm, um, var=-1, stage=0, eligible=False)
-                fm = b.f(xm, um)
-                b.eq(X[k + 1] - X[k] - h / 6 * (Fk[k] + 4 * fm + Fk[k + 1]), stage=0)
-                b.cost += h / 6 * (b.L(pts[k]) + 4 * b.L(m) + b.L(pts[k + 1]))
-                b.segments.append(Segment(k, "hermite", (pts[k], pts[k + 1]), (-1.0, 1.0)))
+                continue
+            # interval end seen from inside interval k (input u_k): a point without reference
+            end = b.point(k, 1.0, X[k + 1], U[k], var=Xoff[k + 1], stage=0, eligible=False,
+                          reference=False)
+            fk, fk1 = b.f(X[k], U[k]), b.f(X[k + 1], U[k])
+            xm = (X[k] + X[k + 1]) / 2 + h / 8 * (fk - fk1)
+            m = b.point(k, 0.0, xm, U[k], var=-1, stage=0, eligible=False)
+            fm = b.f(xm, U[k])
+            b.eq(X[k + 1] - X[k] - h / 6 * (fk + 4 * fm + fk1), stage=0)
+            ref_end = b.pt_ref[pts[k + 1]]
+            assert ref_end is not None
+            e1 = problem.tracking_error(X[k + 1], ref_end)
+            L1 = ca.bilin(ca.DM(problem.Q), e1, e1) + ca.bilin(ca.DM(problem.R), U[k], U[k])
+            b.cost += h / 6 * (b.L(pts[k]) + 4 * b.L(m) + L1)
+            b.segments.append(Segment(k, "hermite", (pts[k], end), (-1.0, 1.0)))
         b.terminal(pts[N], stage=0)
         return b.finish()
 

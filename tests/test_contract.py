@@ -1,0 +1,105 @@
+"""Contract suite: every registered transcription × every solver.
+
+1. A linear-quadratic problem whose optimal cost is known from the Riccati equation: with
+   the terminal weight P of the continuous algebraic Riccati equation the optimal cost from
+   x0 is x0ᵀPx0 for any horizon, so each transcription's optimal cost must converge to it
+   as its grid is refined.
+2. The MPC built on it stabilises the 1-joint inverted pendulum in closed loop (the plant is
+   the model integrated by RK4 at a ten times finer step, seed 3.2.2).
+"""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from mpc import SOLVERS, TRANSCRIPTIONS, Discretization, SolverOptions, make_solver, transcribe
+from mpc.models.registry import get_model
+from tests.conftest import lq_problem
+
+T = 1.0
+DT = 0.02
+#               coarse grid               fine grid        (n_intervals, n_nodes)
+GRIDS = {
+    "ms_euler": ((10, None), (50, None)),
+    "ms_rk4": ((5, None), (20, None)),
+    "trapezoidal": ((5, None), (20, None)),
+    "hermite_simpson": ((3, None), (10, None)),
+    "lgl": ((1, 4), (1, 10)),
+    "lgr": ((1, 4), (1, 10)),
+    "lgl_loc": ((2, 3), (4, 5)),
+    "lgr_loc": ((2, 2), (4, 4)),
+    "lgr_loc_star": ((2, 2), (5, 3)),
+}
+X0 = np.array([0.6, -0.4])
+
+
+def test_every_method_has_a_grid() -> None:
+    assert set(GRIDS) == set(TRANSCRIPTIONS)
+
+
+def _cost(method: str, solver: str, n_int: int, n_nodes: int | None) -> float:
+    problem, _ = lq_problem()
+    disc = Discretization.uniform(
+        method, horizon=T, n_intervals=n_int, control_period=DT, n_nodes=n_nodes
+    )
+    res = make_solver(transcribe(problem, disc), solver, SolverOptions(max_iter=100, tol=1e-10))
+    out = res.solve(X0, np.zeros(2))
+    assert out.success, out.message
+    return out.objective
+
+
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
+@pytest.mark.parametrize("method", sorted(TRANSCRIPTIONS))
+def test_lq_cost_converges_to_riccati_value(method: str, solver: str) -> None:
+    _, P = lq_problem()
+    exact = float(X0 @ P @ X0)
+    (nc, kc), (nf, kf) = GRIDS[method]
+    err_coarse = abs(_cost(method, solver, nc, kc) - exact) / exact
+    err_fine = abs(_cost(method, solver, nf, kf) - exact) / exact
+    assert err_fine < err_coarse or err_fine < 1e-6, (err_coarse, err_fine)
+    assert err_fine < 0.03, (err_coarse, err_fine)
+
+
+def _rk4_plant(model_fn: ca.Function, dt: float, substeps: int = 10) -> ca.Function:
+    x = ca.SX.sym("x", model_fn.size1_in(0))
+    u = ca.SX.sym("u", model_fn.size1_in(1))
+    h = dt / substeps
+    xs = x
+    for _ in range(substeps):
+        k1 = model_fn(xs, u)
+        k2 = model_fn(xs + h / 2 * k1, u)
+        k3 = model_fn(xs + h / 2 * k2, u)
+        k4 = model_fn(xs + h * k3, u)
+        xs = xs + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("plant", [x, u], [xs])
+
+
+@pytest.fixture(scope="module")
+def pendulum():
+    setup = get_model("pendulum1")
+    return setup, _rk4_plant(setup.model.dynamics, setup.control_period)
+
+
+@pytest.mark.parametrize("solver", sorted(SOLVERS))
+@pytest.mark.parametrize("method", sorted(TRANSCRIPTIONS))
+def test_closed_loop_stabilises_pendulum1(pendulum, method: str, solver: str) -> None:
+    setup, plant = pendulum
+    nlp = transcribe(setup.problem, setup.discretization(method))
+    mpc = make_solver(nlp, solver, SolverOptions(max_iter=30))
+    x = setup.x0.copy()
+    x[1] = 0.05  # moving away from upright
+    e0 = abs(x[0] - np.pi)
+    previous = None
+    failures = 0
+    steps = 91  # 1 s at 0.011 s
+    for _ in range(steps):
+        res = mpc.solve(x, setup.reference, warm_start=previous)
+        failures += not res.success
+        u = np.clip(res.u0, setup.problem.u_min, setup.problem.u_max)
+        x = np.asarray(plant(x, u)).ravel()
+        previous = res
+    assert failures <= steps // 10, failures
+    assert abs(x[0] - np.pi) < 0.2 * e0 + 1e-4
+    assert abs(x[1]) < 0.05
