@@ -20,12 +20,14 @@ from mpc.errors import (
     SolveFailedError,
     StructureMismatchError,
     UnknownMethodError,
+    UnknownModelError,
     UnknownSolverError,
 )
 from mpc.nlp import Nlp, StageStructure
 from mpc.problem import Discretization, OcpProblem, PathConstraint
 from mpc.solution import Solution, SolveResult
-from mpc.solvers import SOLVERS, Solver, SolverOptions, make_solver
+from mpc.solvers import SOLVERS, Solver, SolverOptions, check_solver, make_solver
+from mpc.sparsity import jacobian_pattern, plot_jacobian_pattern, sparsity_summary
 from mpc.transcription import TRANSCRIPTIONS, MethodInfo, get_method, transcribe
 
 __all__ = [
@@ -40,16 +42,21 @@ __all__ = [
     "Nlp",
     "OcpProblem",
     "PathConstraint",
+    "Solution",
     "SolveFailedError",
     "SolveResult",
-    "Solution",
     "Solver",
     "SolverOptions",
     "StageStructure",
     "StructureMismatchError",
     "UnknownMethodError",
+    "UnknownModelError",
     "UnknownSolverError",
+    "check_solver",
     "get_method",
+    "jacobian_pattern",
     "make_solver",
+    "plot_jacobian_pattern",
+    "sparsity_summary",
     "transcribe",
 ]

@@ -10,6 +10,7 @@ __all__ = [
     "SolveFailedError",
     "StructureMismatchError",
     "UnknownMethodError",
+    "UnknownModelError",
     "UnknownSolverError",
 ]
 
@@ -28,6 +29,10 @@ class InvalidDiscretizationError(MpcError, ValueError):
 
 class UnknownMethodError(MpcError, ValueError):
     """A transcription name is not in :data:`~mpc.TRANSCRIPTIONS`."""
+
+
+class UnknownModelError(MpcError, ValueError):
+    """A model name is not in :data:`~mpc.models.registry.MODELS`."""
 
 
 class UnknownSolverError(MpcError, ValueError):

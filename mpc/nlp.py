@@ -207,17 +207,17 @@ class Nlp:
             Absolute time of the start of the horizon (passed to callables).
         """
         nx, npar = self.problem.nx, self.problem.n_stage_params
-        b = np.asarray(self.discretization.borders) if borders is None else self.check_borders(
-            borders
+        b = (
+            np.asarray(self.discretization.borders)
+            if borders is None
+            else self.check_borders(borders)
         )
         times = t0 + self.reference_times(b)
         ref = _per_node(reference, times, nx, "reference")
         parts = [np.asarray(x0, dtype=float).reshape(nx), np.diff(b), ref.ravel()]
         if npar:
             if stage_params is None:
-                raise ValueError(
-                    f"This problem has n_stage_params={npar}; pass `stage_params`."
-                )
+                raise ValueError(f"This problem has n_stage_params={npar}; pass `stage_params`.")
             parts.append(_per_node(stage_params, times, npar, "stage_params").ravel())
         return np.concatenate(parts)
 

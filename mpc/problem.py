@@ -291,8 +291,7 @@ class Discretization:
             not isinstance(self.n_nodes, int | np.integer) or self.n_nodes < 1
         ):
             raise InvalidDiscretizationError(
-                f"`n_nodes >= 1` must hold (N_l = 1 is explicit Euler), but got "
-                f"{self.n_nodes=}."
+                f"`n_nodes >= 1` must hold (N_l = 1 is explicit Euler), but got {self.n_nodes=}."
             )
 
     @classmethod
@@ -313,9 +312,7 @@ class Discretization:
         if not horizon > 0:
             raise InvalidDiscretizationError(f"`horizon > 0` must hold, but got {horizon=}.")
         borders = tuple(float(v) for v in np.linspace(0.0, horizon, n_intervals + 1))
-        return cls(
-            method=method, borders=borders, control_period=control_period, n_nodes=n_nodes
-        )
+        return cls(method=method, borders=borders, control_period=control_period, n_nodes=n_nodes)
 
     @property
     def n_intervals(self) -> int:

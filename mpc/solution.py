@@ -86,7 +86,9 @@ class Solution:
                 h01 = -2 * r**3 + 3 * r**2
                 h11 = r**3 - r**2
                 out[mask] = (
-                    np.outer(h00, x0) + np.outer(h10 * h, f0) + np.outer(h01, x1)
+                    np.outer(h00, x0)
+                    + np.outer(h10 * h, f0)
+                    + np.outer(h01, x1)
                     + np.outer(h11 * h, f1)
                 )
         return out

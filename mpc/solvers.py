@@ -37,7 +37,7 @@ from mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolve
 from mpc.nlp import Nlp, StageStructure
 from mpc.solution import Solution, SolveResult
 
-__all__ = ["SOLVERS", "Solver", "SolverOptions", "make_solver"]
+__all__ = ["SOLVERS", "Solver", "SolverOptions", "check_solver", "make_solver"]
 
 SOLVERS: dict[str, str] = {
     "fatrop": "FATROP interior point, exploits the OCP stage structure when the NLP has one.",
@@ -45,6 +45,15 @@ SOLVERS: dict[str, str] = {
     "sqp": "CasADi sqpmethod, exact Hessian; QP by qrqp (default) or OSQP (convexified).",
 }
 _QPSOLS = ("qrqp", "osqp")
+
+
+def check_solver(name: str) -> str:
+    """Return ``name`` if it is a registered solver, else raise with the valid names."""
+    if name not in SOLVERS:
+        raise UnknownSolverError(
+            f"Unknown solver {name!r}. Valid solvers: {', '.join(sorted(SOLVERS))}."
+        )
+    return name
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,9 +90,7 @@ class SolverOptions:
         if not self.tol > 0:
             raise InvalidProblemError(f"`tol > 0` must hold, but got {self.tol=}.")
         if self.qpsol not in _QPSOLS:
-            raise InvalidProblemError(
-                f"`qpsol` must be one of {_QPSOLS}, but got {self.qpsol!r}."
-            )
+            raise InvalidProblemError(f"`qpsol` must be one of {_QPSOLS}, but got {self.qpsol!r}.")
 
 
 def _plugin_options(name: str, nlp: Nlp, opts: SolverOptions) -> tuple[str, dict[str, Any]]:
@@ -127,9 +134,8 @@ def _plugin_options(name: str, nlp: Nlp, opts: SolverOptions) -> tuple[str, dict
             qp_opts["osqp"] = {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9}
         o["qpsol_options"] = qp_opts
         return "sqpmethod", o
-    raise UnknownSolverError(
-        f"Unknown solver {name!r}. Valid solvers: {', '.join(sorted(SOLVERS))}."
-    )
+    check_solver(name)
+    raise AssertionError("unreachable")  # pragma: no cover
 
 
 def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
@@ -146,8 +152,9 @@ def _cache_dir(opts: SolverOptions) -> Path:
     return path
 
 
-def _compiled_nlp(nlp_fun: dict[str, Any], plugin: str, options: dict[str, Any],
-                  opts: SolverOptions) -> str:
+def _compiled_nlp(
+    nlp_fun: dict[str, Any], plugin: str, options: dict[str, Any], opts: SolverOptions
+) -> str:
     """C code of the NLP's functions, compiled once per code hash; returns the .so path.
 
     Compilation writes to a temporary file and renames it into place, so concurrent
@@ -170,7 +177,8 @@ def _compiled_nlp(nlp_fun: dict[str, Any], plugin: str, options: dict[str, Any],
         tmp_so = target.with_suffix(f".{os.getpid()}.so")
         subprocess.run(
             ["gcc", "-O2", "-shared", "-fPIC", "-o", str(tmp_so), str(src)],
-            check=True, capture_output=True,
+            check=True,
+            capture_output=True,
         )
         os.replace(tmp_so, target)
         src.unlink(missing_ok=True)
@@ -207,8 +215,54 @@ class Solver:
         self._lbg = ca.DM(nlp.lbg)
         self._ubg = ca.DM(nlp.ubg)
         self._shift_cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
-        self._checked = False
         self._eval = nlp.eval_points
+        self.detected_structure: StageStructure | None = None
+        if self.structured:
+            self._check_structure()
+
+    def _check_structure(self) -> None:
+        """Probe solve: read the structure FATROP detected and compare with the declared one.
+
+        FATROP's stats exist only after an evaluation, so construction runs one solve from a
+        zero state and reference (its result is discarded).
+        """
+        nlp = self.nlp
+        zeros = np.zeros(nlp.problem.nx)
+        p = nlp.parameters(
+            zeros,
+            zeros,
+            stage_params=np.zeros(nlp.problem.n_stage_params)
+            if nlp.problem.n_stage_params
+            else None,
+        )
+        self._fn(
+            x0=ca.DM(self.initial_guess(zeros)),
+            p=ca.DM(p),
+            lbx=self._lbx,
+            ubx=self._ubx,
+            lbg=self._lbg,
+            ubg=self._ubg,
+        )
+        detected = self._detected()
+        if detected != nlp.structure:
+            raise StructureMismatchError(
+                f"FATROP detected {None if detected is None else detected.as_dict()} but "
+                f"{nlp.method} declares {nlp.structure.as_dict() if nlp.structure else None}. "
+                "The variable or constraint ordering is broken; FATROP would run without "
+                "exploiting the stage structure."
+            )
+        self.detected_structure = detected
+
+    def _detected(self) -> StageStructure | None:
+        stats = self._fn.stats()
+        if "N" not in stats:
+            return None
+        return StageStructure(
+            N=int(stats["N"]),
+            nx=tuple(int(v) for v in stats["nx"]),
+            nu=tuple(int(v) for v in stats["nu"]),
+            ng=tuple(int(v) for v in stats["ng"]),
+        )
 
     # -------------------------------------------------------------------------------------
     def initial_guess(self, x0: Any) -> np.ndarray:
@@ -227,9 +281,9 @@ class Solver:
 
     def shifted_guess(self, previous: SolveResult, shift: float, borders: Any = None) -> np.ndarray:
         """``previous`` solution moved ``shift`` seconds ahead (warm start)."""
-        b = tuple(np.asarray(
-            self.nlp.discretization.borders if borders is None else borders, float
-        ))
+        b = tuple(
+            np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
+        )
         key = (float(shift), b)
         S = self._shift_cache.get(key)
         if S is None:
@@ -277,27 +331,12 @@ class Solver:
     def _call(self, guess: np.ndarray, p: np.ndarray, borders: Any) -> SolveResult:
         nlp = self.nlp
         w0, c0 = time.perf_counter(), time.process_time()
-        out = self._fn(x0=ca.DM(guess), p=ca.DM(p), lbx=self._lbx, ubx=self._ubx,
-                       lbg=self._lbg, ubg=self._ubg)
+        out = self._fn(
+            x0=ca.DM(guess), p=ca.DM(p), lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg
+        )
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         stats = self._fn.stats()
-        structure = None
-        if self.name == "fatrop" and "N" in stats:
-            structure = StageStructure(
-                N=int(stats["N"]),
-                nx=tuple(int(v) for v in stats["nx"]),
-                nu=tuple(int(v) for v in stats["nu"]),
-                ng=tuple(int(v) for v in stats["ng"]),
-            )
-            if self.structured and not self._checked:
-                if structure != nlp.structure:
-                    raise StructureMismatchError(
-                        f"FATROP detected {structure.as_dict()} but {nlp.method} declares "
-                        f"{nlp.structure.as_dict() if nlp.structure else None}. The variable or "
-                        "constraint ordering is broken; FATROP would run without exploiting "
-                        "the stage structure."
-                    )
-                self._checked = True
+        structure = self._detected() if self.name == "fatrop" else None
         x = np.asarray(out["x"]).ravel()
         g = np.asarray(out["g"]).ravel()
         viol = 0.0
@@ -307,7 +346,9 @@ class Solver:
         viol = max(viol, float(np.max(np.maximum(nlp.lbx - x, 0.0), initial=0.0)))
         viol = max(viol, float(np.max(np.maximum(x - nlp.ubx, 0.0), initial=0.0)))
         success = bool(stats.get("success", False))
-        status = str(stats.get("return_status", "unknown"))
+        raw = stats.get("return_status", "unknown")
+        # FATROP returns an integer code; CasADi's unified status is the readable form
+        status = str(raw) if isinstance(raw, str) else str(stats.get("unified_return_status", raw))
         iters = int(stats.get("iter_count", -1))
         if success:
             message = f"converged in {iters} iterations"
@@ -353,8 +394,4 @@ class Solver:
 
 def make_solver(nlp: Nlp, name: str, options: SolverOptions | None = None) -> Solver:
     """Build the adapter ``name`` for ``nlp``; unknown names raise with the valid ones."""
-    if name not in SOLVERS:
-        raise UnknownSolverError(
-            f"Unknown solver {name!r}. Valid solvers: {', '.join(sorted(SOLVERS))}."
-        )
-    return Solver(nlp, name, options)
+    return Solver(nlp, check_solver(name), options)

@@ -45,6 +45,7 @@ class MethodInfo:
     default_nodes: int | None
     build: Callable[[OcpProblem, Discretization], Nlp]
     min_nodes: int = 1
+    is_global: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -53,6 +54,8 @@ class MethodInfo:
             "parameters": list(self.parameters),
             "fatrop_structure": self.structured,
             "default_nodes": self.default_nodes,
+            "min_nodes": self.min_nodes if "n_nodes" in self.parameters else None,
+            "global": self.is_global,
         }
 
 
@@ -114,11 +117,17 @@ class _Builder:
         self._last_offset = sym_offset
         return sym
 
-    def state_var(self, name: str, stage: int, role: str, bounded: bool = True) -> tuple[ca.SX, int]:
+    def state_var(
+        self, name: str, stage: int, role: str, bounded: bool = True
+    ) -> tuple[ca.SX, int]:
         p = self.problem
         sym = self.var(
-            name, self.nx, stage, role,
-            p.x_min if bounded else -np.inf, p.x_max if bounded else np.inf,
+            name,
+            self.nx,
+            stage,
+            role,
+            p.x_min if bounded else -np.inf,
+            p.x_max if bounded else np.inf,
         )
         return sym, self._last_offset
 
@@ -257,7 +266,9 @@ class _Builder:
         structure = self._structure(rows) if self.structured else None
         X = ca.horzcat(*self.pt_state)
         U = ca.horzcat(*self.pt_control)
-        F = ca.horzcat(*[self.f(self.pt_state[i], self.pt_control[i]) for i in range(len(self.pt_state))])
+        F = ca.horzcat(
+            *[self.f(self.pt_state[i], self.pt_control[i]) for i in range(len(self.pt_state))]
+        )
         eval_points = ca.Function("eval_points", [x, p], [X, U, F], ["x", "p"], ["X", "U", "F"])
         ref_points = np.array([i for i, r in enumerate(self.pt_ref) if r is not None], dtype=int)
         return Nlp(
@@ -325,7 +336,7 @@ def _rk4(f: Callable[[Any, Any], Any], x: Any, u: Any, h: Any) -> Any:
 
 
 def _no_nodes(disc: Discretization) -> None:
-    if disc.n_nodes not in (None, 1):
+    if disc.n_nodes is not None:
         raise InvalidDiscretizationError(
             f"{disc.method} has no collocation nodes, so `n_nodes` must be None, but got "
             f"{disc.n_nodes=}. Use lgr_loc_star for N_l > 1."
@@ -351,9 +362,7 @@ def _shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretiz
         b.initial(X[0])
         for k in range(N):
             b.eq(X[k + 1] - integrator(b.f, X[k], U[k], b.h[k]), stage=k, dyn=True)
-        pts = [
-            b.point(k, -1.0, X[k], U[k], var=Xoff[k], stage=k, eligible=True) for k in range(N)
-        ]
+        pts = [b.point(k, -1.0, X[k], U[k], var=Xoff[k], stage=k, eligible=True) for k in range(N)]
         pts.append(b.point(N - 1, 1.0, X[N], None, var=Xoff[N], stage=N, eligible=False))
         for k in range(N):
             b.cost += b.h[k] * b.L(pts[k])
@@ -400,9 +409,7 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
         pts = []
         for k in range(N + 1):
             interval, tau = (k, -1.0) if k < N else (N - 1, 1.0)
-            pts.append(
-                b.point(interval, tau, X[k], U[k], var=Xoff[k], stage=0, eligible=k < N)
-            )
+            pts.append(b.point(interval, tau, X[k], U[k], var=Xoff[k], stage=0, eligible=k < N))
         for k in range(N):
             h = b.h[k]
             if not hs:
@@ -412,8 +419,9 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
                 b.segments.append(Segment(k, "trapezoidal", (pts[k], pts[k + 1]), (-1.0, 1.0)))
                 continue
             # interval end seen from inside interval k (input u_k): a point without reference
-            end = b.point(k, 1.0, X[k + 1], U[k], var=Xoff[k + 1], stage=0, eligible=False,
-                          reference=False)
+            end = b.point(
+                k, 1.0, X[k + 1], U[k], var=Xoff[k + 1], stage=0, eligible=False, reference=False
+            )
             fk, fk1 = b.f(X[k], U[k]), b.f(X[k + 1], U[k])
             xm = (X[k] + X[k + 1]) / 2 + h / 8 * (fk - fk1)
             m = b.point(k, 0.0, xm, U[k], var=-1, stage=0, eligible=False)
@@ -447,7 +455,7 @@ def _pseudospectral(
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
         n = disc.n_nodes if disc.n_nodes is not None else TRANSCRIPTIONS[disc.method].default_nodes
         assert n is not None
-        minimum = 2 if family == "lgl" else 1
+        minimum = TRANSCRIPTIONS[disc.method].min_nodes
         if n < minimum:
             raise InvalidDiscretizationError(
                 f"{disc.method} needs `n_nodes >= {minimum}` (LGL nodes include both interval "
@@ -493,10 +501,10 @@ def _build_ps(b: _Builder, sch: Any, D: ca.DM, family: str) -> Nlp:
             Us.append(b.control(l, float(sch.tau_colloc[i]), 0))
         if family == "lgr":
             end, end_off = b.state_var(f"x_{l}_end", 0, "x")
-            interp_X, interp_off = [*Xs, end], [*offs, end_off]
+            interp_X = [*Xs, end]
         else:
             end, end_off = Xs[-1], offs[-1]
-            interp_X, interp_off = Xs, offs
+            interp_X = Xs
         # points
         if start_pt < 0:
             start_pt = b.point(l, -1.0, Xs[0], Us[0], var=offs[0], stage=0, eligible=True)
@@ -509,8 +517,9 @@ def _build_ps(b: _Builder, sch: Any, D: ca.DM, family: str) -> Nlp:
             if family == "lgl" and i == last:
                 break
             pts.append(
-                b.point(l, float(sch.tau_colloc[i]), Xs[i], Us[i], var=offs[i], stage=0,
-                        eligible=True)
+                b.point(
+                    l, float(sch.tau_colloc[i]), Xs[i], Us[i], var=offs[i], stage=0, eligible=True
+                )
             )
         end_u = Us[-1] if family == "lgl" else None
         end_pt = b.point(l, 1.0, end, end_u, var=end_off, stage=0, eligible=False)
@@ -562,12 +571,18 @@ def _build_star(b: _Builder, sch: Any, D: ca.DM) -> Nlp:
         F = ca.horzcat(*[b.f(Xs[i], U[l]) for i in range(n)]).T
         b.eq(ca.vec((2 / h * (D @ Xmat) - F).T), stage=l)
         pts = [
-            b.point(l, float(sch.tau_colloc[i]), Xs[i], U[l],
-                    var=stage_off[l] if i == 0 else inner[l][i - 1][1], stage=l, eligible=True)
+            b.point(
+                l,
+                float(sch.tau_colloc[i]),
+                Xs[i],
+                U[l],
+                var=stage_off[l] if i == 0 else inner[l][i - 1][1],
+                stage=l,
+                eligible=True,
+            )
             for i in range(n)
         ]
-        end_pt = b.point(l, 1.0, end, None, var=end_off, stage=l, eligible=False,
-                         reference=False)
+        end_pt = b.point(l, 1.0, end, None, var=end_off, stage=l, eligible=False, reference=False)
         b.cost += h / 2 * sum(float(sch.weights[i]) * b.L(pts[i]) for i in range(n))
         b.segments.append(
             Segment(l, "lagrange", (*pts, end_pt), tuple(float(t) for t in sch.tau_interp))
@@ -585,43 +600,84 @@ TRANSCRIPTIONS: dict[str, MethodInfo] = {
     info.name: info
     for info in [
         MethodInfo(
-            "ms_euler", "Multiple shooting, explicit Euler (seed NLP 2.20), one input per step.",
-            ("borders",), True, None, _shooting(_euler),
+            "ms_euler",
+            "Multiple shooting, explicit Euler (seed NLP 2.20), one input per step.",
+            ("borders",),
+            True,
+            None,
+            _shooting(_euler),
         ),
         MethodInfo(
-            "ms_rk4", "Multiple shooting, classic RK4 (seed eq. 2.8), one input per step.",
-            ("borders",), True, None, _shooting(_rk4),
+            "ms_rk4",
+            "Multiple shooting, classic RK4 (seed eq. 2.8), one input per step.",
+            ("borders",),
+            True,
+            None,
+            _shooting(_rk4),
         ),
         MethodInfo(
-            "trapezoidal", "Trapezoidal collocation (seed NLP 2.3), linear inputs.",
-            ("borders",), False, None, _newton_cotes("trapezoidal"),
+            "trapezoidal",
+            "Trapezoidal collocation (seed NLP 2.3), linearly interpolated inputs.",
+            ("borders",),
+            False,
+            None,
+            _newton_cotes("trapezoidal"),
         ),
         MethodInfo(
             "hermite_simpson",
-            "Hermite-Simpson collocation, compressed form (seed NLP 2.4, eq. 2.37).",
-            ("borders",), False, None, _newton_cotes("hermite_simpson"),
+            "Hermite-Simpson collocation, compressed form (seed NLP 2.4, eq. 2.37), "
+            "input held per step.",
+            ("borders",),
+            False,
+            None,
+            _newton_cotes("hermite_simpson"),
         ),
         MethodInfo(
-            "lgl", "Global Legendre-Gauss-Lobatto pseudospectral (seed NLP 2.5).",
-            ("n_nodes", "horizon"), False, 9, _pseudospectral("lgl", local=False), 2,
+            "lgl",
+            "Global Legendre-Gauss-Lobatto pseudospectral (seed NLP 2.5); borders = (0, T).",
+            ("n_nodes", "borders"),
+            False,
+            9,
+            _pseudospectral("lgl", local=False),
+            2,
+            True,
         ),
         MethodInfo(
-            "lgr", "Global Legendre-Gauss-Radau (incl. τ=−1) pseudospectral (seed NLP 2.6).",
-            ("n_nodes", "horizon"), False, 8, _pseudospectral("lgr", local=False),
+            "lgr",
+            "Global Legendre-Gauss-Radau (incl. τ=−1) pseudospectral (seed NLP 2.6); "
+            "borders = (0, T).",
+            ("n_nodes", "borders"),
+            False,
+            8,
+            _pseudospectral("lgr", local=False),
+            1,
+            True,
         ),
         MethodInfo(
-            "lgl_loc", "Local LGL pseudospectral on N_int intervals (seed NLP 2.7).",
-            ("n_nodes", "borders"), False, 7, _pseudospectral("lgl", local=True), 2,
+            "lgl_loc",
+            "Local LGL pseudospectral on N_int intervals (seed NLP 2.7).",
+            ("n_nodes", "borders"),
+            False,
+            7,
+            _pseudospectral("lgl", local=True),
+            2,
         ),
         MethodInfo(
-            "lgr_loc", "Local LGR pseudospectral on N_int intervals (seed NLP 2.8).",
-            ("n_nodes", "borders"), False, 6, _pseudospectral("lgr", local=True),
+            "lgr_loc",
+            "Local LGR pseudospectral on N_int intervals (seed NLP 2.8).",
+            ("n_nodes", "borders"),
+            False,
+            6,
+            _pseudospectral("lgr", local=True),
         ),
         MethodInfo(
             "lgr_loc_star",
             "LGR-LOC* (seed NLP 3.1): N_l LGR nodes per interval, constant input per interval, "
             "FATROP stage structure; N_l=1 is explicit Euler multiple shooting.",
-            ("n_nodes", "borders"), True, 2, _pseudospectral("lgr", local=True, star=True),
+            ("n_nodes", "borders"),
+            True,
+            2,
+            _pseudospectral("lgr", local=True, star=True),
         ),
     ]
 }

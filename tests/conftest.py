@@ -16,8 +16,12 @@ def smooth_ode_problem(u_fixed: float = 0.5) -> OcpProblem:
     u = ca.SX.sym("u", 1)
     f = ca.Function("f", [x, u], [ca.vertcat(x[1], -ca.sin(x[0]) + u)], ["x", "u"], ["xdot"])
     return OcpProblem(
-        dynamics=f, Q=np.zeros((2, 2)), R=np.zeros((1, 1)), P=np.zeros((2, 2)),
-        u_min=u_fixed, u_max=u_fixed,
+        dynamics=f,
+        Q=np.zeros((2, 2)),
+        R=np.zeros((1, 1)),
+        P=np.zeros((2, 2)),
+        u_min=u_fixed,
+        u_max=u_fixed,
     )
 
 

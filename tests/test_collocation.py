@@ -96,7 +96,8 @@ def test_interpolation_matrix_reproduces_polynomials() -> None:
     coef = RNG.standard_normal(6)
     t = np.linspace(-1, 1, 11)
     np.testing.assert_allclose(
-        interpolation_matrix(interp, t) @ P.polyval(interp, coef), P.polyval(t, coef),
+        interpolation_matrix(interp, t) @ P.polyval(interp, coef),
+        P.polyval(t, coef),
         atol=1e-11,
     )
 

@@ -44,38 +44,44 @@ def test_borders_must_start_at_zero_and_increase(borders) -> None:
 def test_structured_methods_refuse_a_first_interval_shorter_than_the_period(
     pendulum1, method: str
 ) -> None:
-    disc = Discretization(method=method, borders=(0, 0.005, 0.099), control_period=0.011,
-                          n_nodes=2 if method == "lgr_loc_star" else None)
+    disc = Discretization(
+        method=method,
+        borders=(0, 0.005, 0.099),
+        control_period=0.011,
+        n_nodes=2 if method == "lgr_loc_star" else None,
+    )
     with pytest.raises(InvalidDiscretizationError, match=r"shorter than the control period"):
         transcribe(pendulum1.problem, disc)
 
 
 def test_unstructured_methods_tie_inputs_instead(pendulum1) -> None:
-    disc = Discretization(method="trapezoidal", borders=(0, 0.005, 0.05, 0.099),
-                          control_period=0.011)
+    disc = Discretization(
+        method="trapezoidal", borders=(0, 0.005, 0.05, 0.099), control_period=0.011
+    )
     nlp = transcribe(pendulum1.problem, disc)
     assert nlp.tied[:3] == (False, True, False)
 
 
 def test_unknown_method_and_solver_list_the_valid_ones(pendulum1) -> None:
     with pytest.raises(UnknownMethodError, match=r"Valid methods: .*lgr_loc_star"):
-        transcribe(pendulum1.problem, Discretization(method="rk45", borders=(0, 1),
-                                                     control_period=0.1))
+        transcribe(
+            pendulum1.problem, Discretization(method="rk45", borders=(0, 1), control_period=0.1)
+        )
     nlp = transcribe(pendulum1.problem, pendulum1.discretization("ms_euler"))
     with pytest.raises(UnknownSolverError, match=r"Valid solvers: fatrop, ipopt, sqp"):
         make_solver(nlp, "snopt")
 
 
 def test_global_method_refuses_several_intervals(pendulum1) -> None:
-    disc = Discretization(method="lgr", borders=(0, 0.05, 0.099), control_period=0.011,
-                          n_nodes=5)
+    disc = Discretization(method="lgr", borders=(0, 0.05, 0.099), control_period=0.011, n_nodes=5)
     with pytest.raises(InvalidDiscretizationError, match="Use lgr_loc"):
         transcribe(pendulum1.problem, disc)
 
 
 def test_methods_without_nodes_refuse_n_nodes(pendulum1) -> None:
-    disc = Discretization(method="ms_euler", borders=(0, 0.05, 0.099), control_period=0.011,
-                          n_nodes=3)
+    disc = Discretization(
+        method="ms_euler", borders=(0, 0.05, 0.099), control_period=0.011, n_nodes=3
+    )
     with pytest.raises(InvalidDiscretizationError, match="n_nodes` must be None"):
         transcribe(pendulum1.problem, disc)
 
@@ -92,7 +98,7 @@ def test_problem_validation_messages() -> None:
         OcpProblem(dynamics=f, Q=np.eye(2), R=[1], P=np.eye(2), terminal_penalty=10.0)
     with pytest.raises(InvalidProblemError, match="positive semi-definite"):
         OcpProblem(dynamics=f, Q=-np.eye(2), R=[1], P=np.eye(2))
-    with pytest.raises(InvalidProblemError, match="casadi.Function"):
+    with pytest.raises(InvalidProblemError, match=r"casadi\.Function"):
         OcpProblem(dynamics=lambda x, u: x, Q=np.eye(2), R=[1], P=np.eye(2))
 
 
@@ -107,8 +113,9 @@ def _double_integrator(**kw) -> OcpProblem:
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u")
     f = ca.Function("f", [x, u], [ca.vertcat(x[1], u)], ["x", "u"], ["xdot"])
-    return OcpProblem(dynamics=f, Q=np.diag([1.0, 0.1]), R=[0.01], P=np.diag([10.0, 1.0]),
-                      u_min=-5, u_max=5, **kw)
+    return OcpProblem(
+        dynamics=f, Q=np.diag([1.0, 0.1]), R=[0.01], P=np.diag([10.0, 1.0]), u_min=-5, u_max=5, **kw
+    )
 
 
 @pytest.mark.parametrize("method", ["ms_euler", "lgr_loc_star", "hermite_simpson", "lgr_loc"])
@@ -122,16 +129,22 @@ def test_path_constraint_holds_on_the_chosen_nodes_only(method: str) -> None:
         path_constraints=(PathConstraint(name="ceiling", function=g, nodes=3),),
         n_stage_params=1,
     )
-    disc = Discretization.uniform(method, horizon=2.0, n_intervals=8, control_period=0.25,
-                                  n_nodes=2 if "lgr" in method else None)
+    disc = Discretization.uniform(
+        method,
+        horizon=2.0,
+        n_intervals=8,
+        control_period=0.25,
+        n_nodes=2 if "lgr" in method else None,
+    )
     nlp = transcribe(problem, disc)
     res = make_solver(nlp, "ipopt", OPTS).solve(
         np.zeros(2), np.array([1.0, 0.0]), stage_params=np.array([0.5])
     )
     assert res.success
     X = res.solution.states
-    eligible = [i for i in range(1, len(X))
-                if nlp.point_var[i] >= 0 and i != nlp.terminal_point][:3]
+    eligible = [i for i in range(1, len(X)) if nlp.point_var[i] >= 0 and i != nlp.terminal_point][
+        :3
+    ]
     assert np.all(X[eligible, 0] <= 0.5 + 1e-7)
     assert X[nlp.terminal_point, 0] > 0.5  # later nodes are free to pass the ceiling
 
@@ -152,8 +165,9 @@ def test_soft_terminal_region_penalises_instead_of_failing() -> None:
 
 def test_state_bounds_are_respected() -> None:
     problem = _double_integrator(x_max=[np.inf, 0.4])
-    disc = Discretization.uniform("lgr_loc_star", horizon=2.0, n_intervals=4,
-                                  control_period=0.25, n_nodes=3)
+    disc = Discretization.uniform(
+        "lgr_loc_star", horizon=2.0, n_intervals=4, control_period=0.25, n_nodes=3
+    )
     res = make_solver(transcribe(problem, disc), "fatrop", OPTS).solve(
         np.zeros(2), np.array([1.0, 0.0])
     )

@@ -99,21 +99,25 @@ def test_warm_start_shift_is_exact_on_uniform_grid(pendulum1) -> None:
     offs = nlp.point_var
     # node k of the guess is node k+1 of the previous solution; the last one is held
     for k in range(len(offs) - 1):
-        np.testing.assert_allclose(guess[offs[k] : offs[k] + nx],
-                                   first.x[offs[k + 1] : offs[k + 1] + nx])
+        np.testing.assert_allclose(
+            guess[offs[k] : offs[k] + nx], first.x[offs[k + 1] : offs[k + 1] + nx]
+        )
     warm = solver.solve(pendulum1.x0, pendulum1.reference, warm_start=first, shift=0.0)
     assert warm.success
 
 
 def test_new_borders_with_the_same_structure_reuse_the_nlp(pendulum1) -> None:
-    disc = Discretization(method="lgr_loc_star", borders=(0, 0.03, 0.099), control_period=0.011,
-                          n_nodes=2)
+    disc = Discretization(
+        method="lgr_loc_star", borders=(0, 0.03, 0.099), control_period=0.011, n_nodes=2
+    )
     nlp = transcribe(pendulum1.problem, disc)
     solver = make_solver(nlp, "fatrop", OPTS)
     new = (0.0, 0.05, 0.12)
     reused = solver.solve(pendulum1.x0, pendulum1.reference, borders=new)
-    fresh_nlp = transcribe(pendulum1.problem, Discretization(
-        method="lgr_loc_star", borders=new, control_period=0.011, n_nodes=2))
+    fresh_nlp = transcribe(
+        pendulum1.problem,
+        Discretization(method="lgr_loc_star", borders=new, control_period=0.011, n_nodes=2),
+    )
     fresh = make_solver(fresh_nlp, "fatrop", OPTS).solve(pendulum1.x0, pendulum1.reference)
     assert reused.objective == pytest.approx(fresh.objective, rel=1e-9)
     np.testing.assert_allclose(reused.solution.point_times, fresh.solution.point_times)

@@ -27,7 +27,11 @@ X0 = np.array([0.8, -0.3])
 
 def _exact_final(T: float, u: float = 0.5) -> np.ndarray:
     sol = solve_ivp(
-        lambda t, x: [x[1], -np.sin(x[0]) + u], (0.0, T), X0, rtol=1e-13, atol=1e-14,
+        lambda t, x: [x[1], -np.sin(x[0]) + u],
+        (0.0, T),
+        X0,
+        rtol=1e-13,
+        atol=1e-14,
         method="DOP853",
     )
     return sol.y[:, -1]
@@ -72,9 +76,7 @@ def test_lgr_loc_star_one_node_is_multiple_shooting_euler() -> None:
     borders = (0.0, 0.011, 0.03, 0.05, 0.08, 0.099)  # non-uniform on purpose
     results = {}
     for method, nodes in (("ms_euler", None), ("lgr_loc_star", 1)):
-        disc = Discretization(
-            method=method, borders=borders, control_period=0.011, n_nodes=nodes
-        )
+        disc = Discretization(method=method, borders=borders, control_period=0.011, n_nodes=nodes)
         res = make_solver(transcribe(setup.problem, disc), "ipopt", TIGHT).solve(
             setup.x0 + np.array([0.0, 0.01]), setup.reference
         )
@@ -90,8 +92,9 @@ def test_lgr_loc_star_one_node_is_multiple_shooting_euler() -> None:
 def _one_interval(n_nodes: int) -> tuple[np.ndarray, np.ndarray, float]:
     h = 0.7
     problem = smooth_ode_problem()
-    disc = Discretization(method="lgr_loc_star", borders=(0.0, h), control_period=h,
-                          n_nodes=n_nodes)
+    disc = Discretization(
+        method="lgr_loc_star", borders=(0.0, h), control_period=h, n_nodes=n_nodes
+    )
     res = make_solver(transcribe(problem, disc), "ipopt", TIGHT).solve(X0, np.zeros(2))
     assert res.success
     sol = res.solution
@@ -113,15 +116,23 @@ def test_three_nodes_reproduce_adapted_hermite_simpson_rule_b7() -> None:
 
 def test_predicted_trajectory_is_continuous_and_hits_nodes() -> None:
     setup = get_model("pendulum3")
-    for method, nodes, n_int in (("lgr_loc_star", 3, 3), ("hermite_simpson", None, 6),
-                                 ("trapezoidal", None, 6), ("lgr", 6, 1), ("lgl_loc", 4, 2)):
+    for method, nodes, n_int in (
+        ("lgr_loc_star", 3, 3),
+        ("hermite_simpson", None, 6),
+        ("trapezoidal", None, 6),
+        ("lgr", 6, 1),
+        ("lgl_loc", 4, 2),
+    ):
         disc = setup.discretization(method, n_nodes=nodes, n_intervals=n_int)
-        res = make_solver(transcribe(setup.problem, disc), "ipopt",
-                          SolverOptions(max_iter=200)).solve(setup.x0, setup.reference)
+        res = make_solver(
+            transcribe(setup.problem, disc), "ipopt", SolverOptions(max_iter=200)
+        ).solve(setup.x0, setup.reference)
         sol = res.solution
         vars_ = res.solution.nlp.point_var >= 0
         np.testing.assert_allclose(
-            sol.state_at(sol.point_times[vars_]), sol.states[vars_], atol=1e-7,
+            sol.state_at(sol.point_times[vars_]),
+            sol.states[vars_],
+            atol=1e-7,
             err_msg=method,
         )
         b = np.asarray(disc.borders)[1:-1]

@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc.errors import UnknownMethodError
+from mpc.errors import InvalidDiscretizationError, UnknownModelError
 from mpc.models._model import Model
 from mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
 from mpc.models.spacecraft import spacecraft
@@ -72,46 +72,72 @@ class ModelSetup:
         local collocation methods to 2 intervals (seed table 3.1); global methods to one.
         """
         info = get_method(method)
+        if borders is not None and n_intervals is not None:
+            raise InvalidDiscretizationError(
+                "Give either `borders` or `n_intervals`, not both: borders already fix the "
+                f"interval count ({len(tuple(borders)) - 1})."
+            )
         if borders is not None:
             return Discretization(
-                method=method, borders=tuple(borders), control_period=self.control_period,
+                method=method,
+                borders=tuple(borders),
+                control_period=self.control_period,
                 n_nodes=n_nodes,
             )
         if n_intervals is None:
             if "n_nodes" not in info.parameters:
                 n_intervals = self.n_intervals
-            elif "horizon" in info.parameters:
+            elif info.is_global:
                 n_intervals = 1
             else:
                 n_intervals = 2
         return Discretization.uniform(
-            method, horizon=self.horizon, n_intervals=n_intervals,
-            control_period=self.control_period, n_nodes=n_nodes,
+            method,
+            horizon=self.horizon,
+            n_intervals=n_intervals,
+            control_period=self.control_period,
+            n_nodes=n_nodes,
         )
 
 
-def _pendulum_setup(name: str, model: Model, n_joints: int, Q: Any, R: Any, u_max: float,
-                    notes: str) -> ModelSetup:
+def _pendulum_setup(
+    name: str, model: Model, n_joints: int, Q: Any, R: Any, u_max: float, notes: str
+) -> ModelSetup:
     x_eq, u_eq = upright_equilibrium(n_joints)
     term = lqr_terminal_ingredients(model, x_eq, u_eq, Q, R, u_max=u_max)
     problem = OcpProblem(
-        dynamics=model.dynamics, Q=Q, R=R, P=term.P, terminal_alpha=term.alpha,
-        u_min=-u_max, u_max=u_max,
+        dynamics=model.dynamics,
+        Q=Q,
+        R=R,
+        P=term.P,
+        terminal_alpha=term.alpha,
+        u_min=-u_max,
+        u_max=u_max,
     )
     # default start: 80 % of the terminal region's extent along the first angle
     direction = np.zeros(model.nx)
     direction[0] = 1.0
     scale = np.sqrt(0.8 * term.alpha / (direction @ term.P @ direction))
     return ModelSetup(
-        name=name, model=model, problem=problem, x0=x_eq + scale * direction,
-        reference=np.asarray(x_eq, dtype=float), control_period=0.011, n_intervals=9,
+        name=name,
+        model=model,
+        problem=problem,
+        x0=x_eq + scale * direction,
+        reference=np.asarray(x_eq, dtype=float),
+        control_period=0.011,
+        n_intervals=9,
         notes=notes,
     )
 
 
 def _pendulum1() -> ModelSetup:
     return _pendulum_setup(
-        "pendulum1", pendulum1(), 1, np.diag([10.0, 1.0]), np.array([[30.0 / 2500.0]]), 1.0,
+        "pendulum1",
+        pendulum1(),
+        1,
+        np.diag([10.0, 1.0]),
+        np.array([[30.0 / 2500.0]]),
+        1.0,
         "seed table 3.4 (config 0110: N = 10 nodes, Δt = 0.011 s, |u| <= 1 Nm)",
     )
 
@@ -120,8 +146,12 @@ def _pendulum3() -> ModelSetup:
     # Angles weighted 10, rates 1: the seed's stated intent ("greater emphasis on angular
     # positions"); its indices Q11 = Q33 = Q55 refer to an interleaved state order.
     return _pendulum_setup(
-        "pendulum3", pendulum3(), 3, np.diag([10.0, 10.0, 10.0, 1.0, 1.0, 1.0]),
-        np.eye(3) / 2500.0, 30.0,
+        "pendulum3",
+        pendulum3(),
+        3,
+        np.diag([10.0, 10.0, 10.0, 1.0, 1.0, 1.0]),
+        np.eye(3) / 2500.0,
+        30.0,
         "seed table 3.2 (config 0110: N = 10 nodes, Δt = 0.011 s, |u_i| <= 30 Nm)",
     )
 
@@ -164,12 +194,19 @@ def _spacecraft() -> ModelSetup:
         state_names=tuple(f"e{i}" for i in range(12)),
         input_names=model.input_names,
     )
-    term = lqr_terminal_ingredients(lin, np.zeros(12), np.zeros(6), Q, R,
-                                    u_max=np.array([f_max] * 3 + [tau_max] * 3))
+    term = lqr_terminal_ingredients(
+        lin, np.zeros(12), np.zeros(6), Q, R, u_max=np.array([f_max] * 3 + [tau_max] * 3)
+    )
     problem = OcpProblem(
-        dynamics=model.dynamics, Q=Q, R=R, P=term.P, terminal_alpha=term.alpha,
-        terminal_penalty=1e3, u_min=-np.array([f_max] * 3 + [tau_max] * 3),
-        u_max=np.array([f_max] * 3 + [tau_max] * 3), error=spacecraft_error(),
+        dynamics=model.dynamics,
+        Q=Q,
+        R=R,
+        P=term.P,
+        terminal_alpha=term.alpha,
+        terminal_penalty=1e3,
+        u_min=-np.array([f_max] * 3 + [tau_max] * 3),
+        u_max=np.array([f_max] * 3 + [tau_max] * 3),
+        error=spacecraft_error(),
     )
     angle = np.deg2rad(5.0)
     x0 = np.zeros(13)
@@ -178,8 +215,13 @@ def _spacecraft() -> ModelSetup:
     ref = np.zeros(13)
     ref[3] = 1.0
     return ModelSetup(
-        name="spacecraft", model=model, problem=problem, x0=x0, reference=ref,
-        control_period=0.1, n_intervals=10,
+        name="spacecraft",
+        model=model,
+        problem=problem,
+        x0=x0,
+        reference=ref,
+        control_period=0.1,
+        n_intervals=10,
         notes="seed 4.1.2 baseline: MS, N = 10, T = 1 s; soft terminal region (penalty 1e3)",
     )
 
@@ -203,7 +245,7 @@ def get_model(name: str) -> ModelSetup:
     try:
         factory = MODELS[name]
     except KeyError:
-        raise UnknownMethodError(
+        raise UnknownModelError(
             f"Unknown model {name!r}. Valid models: {', '.join(sorted(MODELS))}."
         ) from None
     return factory()
