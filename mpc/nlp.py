@@ -189,6 +189,7 @@ class Nlp:
         borders: Any = None,
         stage_params: Any = None,
         t0: float = 0.0,
+        _checked_times: np.ndarray | None = None,
     ) -> np.ndarray:
         """Assemble the parameter vector.
 

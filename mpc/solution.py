@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,10 @@ __all__ = ["Solution", "SolveResult"]
 
 @dataclass(frozen=True, kw_only=True)
 class Solution:
-    """The primal solution of one solve, with the continuous predicted state.
+    """The primal solution of one solve, with the continuous predicted trajectory.
+
+    Everything but the first input is computed on first access (an MPC step needs only
+    ``u0``; closed-loop bookkeeping must not pay for trajectories it does not read).
 
     Attributes
     ----------
@@ -35,18 +39,45 @@ class Solution:
     """
 
     nlp: Nlp = field(repr=False)
+    x: np.ndarray = field(repr=False)
+    p: np.ndarray = field(repr=False)
     borders: np.ndarray
-    point_times: np.ndarray
-    states: np.ndarray
-    controls: np.ndarray
-    derivatives: np.ndarray
-    control_times: np.ndarray
-    control_values: np.ndarray
+
+    @cached_property
+    def _evaluated(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X, U, F = self.nlp.eval_points(self.x, self.p)
+        return np.asarray(X).T, np.asarray(U).T, np.asarray(F).T
+
+    @property
+    def states(self) -> np.ndarray:
+        return self._evaluated[0]
+
+    @property
+    def controls(self) -> np.ndarray:
+        return self._evaluated[1]
+
+    @property
+    def derivatives(self) -> np.ndarray:
+        return self._evaluated[2]
+
+    @cached_property
+    def point_times(self) -> np.ndarray:
+        return self.nlp.point_times(self.borders)
+
+    @cached_property
+    def control_times(self) -> np.ndarray:
+        return self.nlp.control_times(self.borders)
+
+    @cached_property
+    def control_values(self) -> np.ndarray:
+        nu = self.nlp.problem.nu
+        return np.stack([self.x[v : v + nu] for v in self.nlp.control_var])
 
     @property
     def u0(self) -> np.ndarray:
         """First input, the one an MPC applies, shape (nu,)."""
-        return self.control_values[0].copy()
+        v = int(self.nlp.control_var[0])
+        return self.x[v : v + self.nlp.problem.nu].copy()
 
     @property
     def final_state(self) -> np.ndarray:
@@ -123,8 +154,10 @@ class SolveResult:
         Objective value at the returned point.
     max_constraint_violation : float
         Largest violation of constraints and bounds at the returned point.
-    x, lam_g, lam_x : ndarray
-        Primal and dual values, for warm starts.
+    x, p : ndarray
+        Primal values and the parameter vector of this solve.
+    lam_g, lam_x : ndarray
+        Multipliers (converted on access).
     structure : StageStructure or None
         FATROP's detected structure (``None`` for other solvers or unstructured runs).
     structured : bool
@@ -142,9 +175,9 @@ class SolveResult:
     objective: float
     max_constraint_violation: float
     x: np.ndarray = field(repr=False)
-    lam_g: np.ndarray = field(repr=False)
-    lam_x: np.ndarray = field(repr=False)
     p: np.ndarray = field(repr=False)
+    raw_lam_g: Any = field(repr=False, default=None)
+    raw_lam_x: Any = field(repr=False, default=None)
     structure: StageStructure | None
     structured: bool
     solver: str
@@ -153,6 +186,16 @@ class SolveResult:
     @property
     def u0(self) -> np.ndarray:
         return self.solution.u0
+
+    @property
+    def lam_g(self) -> np.ndarray:
+        """Constraint multipliers, shape (n_g,)."""
+        return np.asarray(self.raw_lam_g, dtype=float).ravel()
+
+    @property
+    def lam_x(self) -> np.ndarray:
+        """Bound multipliers, shape (n_x,)."""
+        return np.asarray(self.raw_lam_x, dtype=float).ravel()
 
     def raise_for_status(self) -> SolveResult:
         """Return ``self`` if successful, else raise :class:`~mpc.errors.SolveFailedError`."""

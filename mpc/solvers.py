@@ -215,7 +215,7 @@ class Solver:
         self._lbg = ca.DM(nlp.lbg)
         self._ubg = ca.DM(nlp.ubg)
         self._shift_cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
-        self._eval = nlp.eval_points
+        self._grid_cache: dict[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = {}
         self.detected_structure: StageStructure | None = None
         if self.structured:
             self._check_structure()
@@ -243,7 +243,7 @@ class Solver:
             lbg=self._lbg,
             ubg=self._ubg,
         )
-        detected = self._detected()
+        detected = self._detected(self._fn.stats())
         if detected != nlp.structure:
             raise StructureMismatchError(
                 f"FATROP detected {None if detected is None else detected.as_dict()} but "
@@ -253,8 +253,8 @@ class Solver:
             )
         self.detected_structure = detected
 
-    def _detected(self) -> StageStructure | None:
-        stats = self._fn.stats()
+    @staticmethod
+    def _detected(stats: dict[str, Any]) -> StageStructure | None:
         if "N" not in stats:
             return None
         return StageStructure(
@@ -318,7 +318,19 @@ class Solver:
             primal guess; ``None`` is a cold start.
         """
         nlp = self.nlp
-        p = nlp.parameters(x0, reference, borders=borders, stage_params=stage_params, t0=t0)
+        key = None if borders is None else tuple(float(v) for v in np.ravel(borders))
+        grid = self._grid_cache.get(key)
+        if grid is None:  # validated once per grid, then reused in the closed loop
+            b = (
+                np.asarray(nlp.discretization.borders)
+                if borders is None
+                else nlp.check_borders(borders)
+            )
+            grid = (b, nlp.reference_times(b))
+            self._grid_cache[key] = grid
+        p = nlp.parameters(
+            x0, reference, borders=grid[0], stage_params=stage_params, t0=t0, _checked_times=grid[1]
+        )
         if warm_start is None:
             guess = self.initial_guess(x0)
         elif isinstance(warm_start, SolveResult):
@@ -330,21 +342,19 @@ class Solver:
 
     def _call(self, guess: np.ndarray, p: np.ndarray, borders: Any) -> SolveResult:
         nlp = self.nlp
+        # lists convert to DM faster than arrays (measured: 34 µs vs 46 µs for n_x = 199)
+        x0_dm, p_dm = ca.DM(guess.tolist()), ca.DM(p.tolist())
         w0, c0 = time.perf_counter(), time.process_time()
-        out = self._fn(
-            x0=ca.DM(guess), p=ca.DM(p), lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg
-        )
+        out = self._fn(x0=x0_dm, p=p_dm, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         stats = self._fn.stats()
-        structure = self._detected() if self.name == "fatrop" else None
-        x = np.asarray(out["x"]).ravel()
-        g = np.asarray(out["g"]).ravel()
+        structure = self._detected(stats) if self.name == "fatrop" else None
+        x = np.array(out["x"].nonzeros())
+        g = np.array(out["g"].nonzeros())
         viol = 0.0
         if g.size:
-            viol = max(viol, float(np.max(np.maximum(nlp.lbg - g, 0.0), initial=0.0)))
-            viol = max(viol, float(np.max(np.maximum(g - nlp.ubg, 0.0), initial=0.0)))
-        viol = max(viol, float(np.max(np.maximum(nlp.lbx - x, 0.0), initial=0.0)))
-        viol = max(viol, float(np.max(np.maximum(x - nlp.ubx, 0.0), initial=0.0)))
+            viol = max(float(np.max(nlp.lbg - g)), float(np.max(g - nlp.ubg)), 0.0)
+        viol = max(viol, float(np.max(nlp.lbx - x)), float(np.max(x - nlp.ubx)))
         success = bool(stats.get("success", False))
         raw = stats.get("return_status", "unknown")
         # FATROP returns an integer code; CasADi's unified status is the readable form
@@ -361,17 +371,6 @@ class Solver:
             success = False
             message = "solver returned non-finite values"
         b = np.asarray(nlp.discretization.borders if borders is None else borders, float)
-        X, U, F = self._eval(out["x"], ca.DM(p))
-        solution = Solution(
-            nlp=nlp,
-            borders=b,
-            point_times=nlp.point_times(b),
-            states=np.asarray(X).T,
-            controls=np.asarray(U).T,
-            derivatives=np.asarray(F).T,
-            control_times=nlp.control_times(b),
-            control_values=np.stack([x[v : v + nlp.problem.nu] for v in nlp.control_var]),
-        )
         return SolveResult(
             success=success,
             status=status,
@@ -382,13 +381,13 @@ class Solver:
             objective=objective,
             max_constraint_violation=viol,
             x=x,
-            lam_g=np.asarray(out["lam_g"]).ravel(),
-            lam_x=np.asarray(out["lam_x"]).ravel(),
             p=p,
+            raw_lam_g=out["lam_g"],
+            raw_lam_x=out["lam_x"],
             structure=structure,
             structured=self.structured,
             solver=self.name,
-            solution=solution,
+            solution=Solution(nlp=nlp, x=x, p=p, borders=b),
         )
 
 
