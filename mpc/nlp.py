@@ -208,12 +208,15 @@ class Nlp:
             Absolute time of the start of the horizon (passed to callables).
         """
         nx, npar = self.problem.nx, self.problem.n_stage_params
-        b = (
-            np.asarray(self.discretization.borders)
-            if borders is None
-            else self.check_borders(borders)
-        )
-        times = t0 + self.reference_times(b)
+        if _checked_times is not None:  # the caller validated `borders` already
+            b, times = np.asarray(borders, dtype=float), t0 + _checked_times
+        else:
+            b = (
+                np.asarray(self.discretization.borders)
+                if borders is None
+                else self.check_borders(borders)
+            )
+            times = t0 + self.reference_times(b)
         ref = _per_node(reference, times, nx, "reference")
         parts = [np.asarray(x0, dtype=float).reshape(nx), np.diff(b), ref.ravel()]
         if npar:

@@ -148,6 +148,9 @@ class SolveResult:
         A sentence for logs and users.
     iterations : int
         Solver iterations.
+    iteration_limit : bool
+        The solver stopped at the iteration limit (not converged; the iterate may still be
+        usable, see ``max_constraint_violation``).
     wall_time, cpu_time : float
         Wall-clock and process CPU time of the call [s], Python call included.
     objective : float
@@ -170,6 +173,7 @@ class SolveResult:
     status: str
     message: str
     iterations: int
+    iteration_limit: bool
     wall_time: float
     cpu_time: float
     objective: float

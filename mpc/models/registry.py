@@ -18,11 +18,18 @@ from mpc.errors import InvalidDiscretizationError, UnknownModelError
 from mpc.models._model import Model
 from mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
 from mpc.models.spacecraft import spacecraft
-from mpc.problem import Discretization, OcpProblem
+from mpc.problem import Discretization, OcpProblem, PathConstraint
 from mpc.terminal import lqr_terminal_ingredients
 from mpc.transcription import get_method
 
-__all__ = ["MODELS", "ModelSetup", "get_model", "register_model"]
+__all__ = [
+    "MODELS",
+    "ModelSetup",
+    "get_model",
+    "register_model",
+    "spacecraft_error",
+    "spacecraft_ocp",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -175,39 +182,75 @@ def spacecraft_error() -> ca.Function:
     return ca.Function("spacecraft_error", [x, r], [e], ["x", "x_ref"], ["e"])
 
 
-def _spacecraft() -> ModelSetup:
-    model = spacecraft()
+SPACECRAFT_Q = np.diag([100.0] * 3 + [100.0] * 3 + [10.0] * 3 + [10.0] * 3)
+SPACECRAFT_R = np.diag([0.01] * 3 + [0.1] * 3)
+
+
+def spacecraft_ocp(
+    model: Model | None = None,
+    *,
+    f_max: float = 10.0,
+    tau_max: float = 1.0,
+    Q: Any = None,
+    R: Any = None,
+    terminal_penalty: float | None = 1e3,
+    path_constraints: tuple[PathConstraint, ...] = (),
+    n_stage_params: int = 0,
+) -> OcpProblem:
+    """The servicer's tracking OCP (seed 4.1.2): quadratic cost on the 12-dim error.
+
+    Terminal ingredients by the LQR construction on the linearised error dynamics
+    ``ė_p = e_v, ė_θ = ω, ė_v = f/m, ω̇ = J⁻¹τ`` (the 12-dimensional error is a minimal
+    coordinate set, so the Riccati equation is well posed where the 13-state model with a
+    unit quaternion is not): ``P`` from the CARE, ``α`` the largest level set on which the
+    LQR law respects the force/torque box. The region is softened by an exact penalty by
+    default: within a 1 s horizon the servicer moves centimetres, so a hard region around a
+    reference metres away is infeasible.
+    """
+    model = spacecraft() if model is None else model
+    Q = SPACECRAFT_Q if Q is None else np.asarray(Q, dtype=float)
+    R = SPACECRAFT_R if R is None else np.asarray(R, dtype=float)
     mass = float(model.parameters["mass"])
-    inertia = np.diag([float(model.parameters[k]) for k in ("Jxx", "Jyy", "Jzz")])
-    f_max, tau_max = 10.0, 1.0
-    Q = np.diag([10.0] * 3 + [10.0] * 3 + [1.0] * 3 + [1.0] * 3)
-    R = np.diag([0.1] * 3 + [1.0] * 3)
-    # Terminal ingredients from the linearised error dynamics ė_p = e_v, ė_v = f/m,
-    # ė_θ = ω, ω̇ = J⁻¹τ (the 12-dimensional error is a minimal coordinate set).
+    inertia = np.array(
+        [
+            [
+                model.parameters[f"J{a}{b}" if f"J{a}{b}" in model.parameters else f"J{b}{a}"]
+                for b in "xyz"
+            ]
+            for a in "xyz"
+        ],
+        dtype=float,
+    )
     e = ca.SX.sym("e", 12)
     u = ca.SX.sym("u", 6)
+    # e = (e_p, e_θ, e_v, e_ω): ė_p = e_v, ė_θ = e_ω, ė_v = f/m, ė_ω = J⁻¹τ
     de = ca.vertcat(e[6:9], e[9:12], u[0:3] / mass, ca.solve(ca.DM(inertia), u[3:6]))
-    de = ca.vertcat(de[0:3], de[6:9], de[3:6], de[9:12])  # order (p, θ, v, ω)
     lin = Model(
         name="spacecraft_error_linear",
         dynamics=ca.Function("f", [e, u], [de], ["x", "u"], ["xdot"]),
         state_names=tuple(f"e{i}" for i in range(12)),
         input_names=model.input_names,
     )
-    term = lqr_terminal_ingredients(
-        lin, np.zeros(12), np.zeros(6), Q, R, u_max=np.array([f_max] * 3 + [tau_max] * 3)
-    )
-    problem = OcpProblem(
+    u_max = np.array([f_max] * 3 + [tau_max] * 3)
+    term = lqr_terminal_ingredients(lin, np.zeros(12), np.zeros(6), Q, R, u_max=u_max)
+    return OcpProblem(
         dynamics=model.dynamics,
         Q=Q,
         R=R,
         P=term.P,
         terminal_alpha=term.alpha,
-        terminal_penalty=1e3,
-        u_min=-np.array([f_max] * 3 + [tau_max] * 3),
-        u_max=np.array([f_max] * 3 + [tau_max] * 3),
+        terminal_penalty=terminal_penalty,
+        u_min=-u_max,
+        u_max=u_max,
         error=spacecraft_error(),
+        path_constraints=path_constraints,
+        n_stage_params=n_stage_params,
     )
+
+
+def _spacecraft() -> ModelSetup:
+    model = spacecraft()
+    problem = spacecraft_ocp(model)
     angle = np.deg2rad(5.0)
     x0 = np.zeros(13)
     x0[0:3] = [0.05, -0.03, 0.02]

@@ -1,0 +1,100 @@
+"""Reference planners for the servicer (seed 4.1.1).
+
+* :class:`TrackingPlanner` — a trajectory planner: hold a constant distance on a
+  target-fixed axis and synchronise attitude, a time-varying reference over the whole horizon.
+* :class:`OperationalPointPlanner` — a constant pose per phase, switching at given times.
+
+Both return full 13-dimensional reference states ``(p, q, v, ω)`` in the prediction model's
+layout. The servicer's camera looks along its body +x axis.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from mpc.models.spacecraft import quat_multiply, quat_to_rotation_matrix
+from sim.errors import InvalidScenarioError
+from sim.target import TumblingTarget
+
+__all__ = ["OperationalPointPlanner", "Phase", "TrackingPlanner", "pointing_pose"]
+
+# body +x of the servicer opposite to the target's +x axis: a half turn about z
+Q_HALF_TURN_Z = np.array([0.0, 0.0, 0.0, 1.0])
+
+
+def pointing_pose(
+    target: TumblingTarget, t: float, distance: float, axis: Any = (1.0, 0.0, 0.0)
+) -> np.ndarray:
+    """Pose at rest ``distance`` m out on the target-fixed ``axis`` at time ``t``, camera on
+    the target, attitude the target's turned half about z. Returns a state (13,)."""
+    q_t, _ = target.state(t)
+    R = quat_to_rotation_matrix(q_t[0])
+    a = np.asarray(axis, dtype=float)
+    a = a / np.linalg.norm(a)
+    x = np.zeros(13)
+    x[0:3] = distance * R @ a
+    x[3:7] = quat_multiply(q_t[0], Q_HALF_TURN_Z)
+    return x
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrackingPlanner:
+    """Synchronise with the tumbling target at ``distance`` on its body +x axis (seed 4.2).
+
+    ``p_ref = d R_t e_x``, ``v_ref = R_t (ω_t × d e_x)``, ``q_ref = q_t ⊗ q_z(π)``,
+    ``ω_ref = R_z(π)ᵀ ω_t``.
+    """
+
+    target: TumblingTarget
+    distance: float = 1.5
+
+    def __post_init__(self) -> None:
+        if not self.distance > 0:
+            raise InvalidScenarioError(f"`distance > 0` must hold, but got {self.distance=}.")
+
+    def __call__(self, t: Any) -> np.ndarray:
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        q_t, w_t = self.target.state(t)
+        R = quat_to_rotation_matrix(q_t)
+        d = np.array([self.distance, 0.0, 0.0])
+        out = np.empty((t.size, 13))
+        out[:, 0:3] = R @ d
+        out[:, 3:7] = quat_multiply(q_t, np.broadcast_to(Q_HALF_TURN_Z, q_t.shape))
+        out[:, 7:10] = np.einsum("nij,nj->ni", R, np.cross(w_t, d))
+        out[:, 10:13] = w_t * np.array([-1.0, -1.0, 1.0])  # R_z(π)ᵀ ω
+        return out
+
+
+@dataclass(frozen=True)
+class Phase:
+    """A phase of an operational-point plan: from ``start`` [s] hold ``pose`` (13,)."""
+
+    name: str
+    start: float
+    pose: np.ndarray
+
+
+@dataclass(frozen=True, kw_only=True)
+class OperationalPointPlanner:
+    """A constant pose reference that switches by phase (seed 4.3)."""
+
+    phases: Sequence[Phase]
+
+    def __post_init__(self) -> None:
+        starts = [p.start for p in self.phases]
+        if not starts or starts[0] != 0.0 or np.any(np.diff(starts) <= 0):
+            raise InvalidScenarioError(
+                f"Phases must start at 0 and be in increasing order, but got starts {starts}."
+            )
+
+    def phase_index(self, t: Any) -> np.ndarray:
+        starts = np.array([p.start for p in self.phases])
+        return np.clip(np.searchsorted(starts, np.atleast_1d(t), side="right") - 1, 0, None)
+
+    def __call__(self, t: Any) -> np.ndarray:
+        poses = np.stack([p.pose for p in self.phases])
+        return poses[self.phase_index(t)]

@@ -1,0 +1,415 @@
+"""The closed-loop runner: scenario × controller configuration → metrics and trajectories.
+
+Every control period the MPC is solved from the measured state (warm-started from the
+previous solution shifted by one period), its first input is applied to the plant for one
+period, and everything is recorded. Times are ``t_k = k Δt``, never accumulated.
+
+Solves that do not converge are counted, never hidden, in two classes:
+
+* ``iteration_limit`` — the solver stopped at its iteration cap (15 by default, as in the
+  seed) with a usable iterate: finite and constraint violation ≤ ``USABLE_VIOLATION``. Its
+  first input is applied, as a real-time MPC with an iteration cap does.
+* ``failures`` — anything else. Fallback: the input of the last converged plan at the
+  current time (that plan shifted by the time since it was computed) while the current
+  time is inside its horizon; otherwise the iterate's first input if it is finite;
+  otherwise zero.
+
+Inputs sent to the plant are clipped to the problem's bounds; the MPC's unclipped request
+is what ``input_violation_max`` measures.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from mpc import Solver, SolveResult, make_solver, transcribe
+from sim.errors import InvalidScenarioError
+from sim.scenario import ControllerConfig, Scenario
+
+__all__ = ["ClosedLoopResult", "RunRecord", "simulate"]
+
+logger = logging.getLogger(__name__)
+
+USABLE_VIOLATION = (
+    1e-2  # [constraint units: m, rad, m/s]; a first input of such an iterate is sound
+)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunRecord:
+    """One run from one initial state. Arrays have one row per control step ``k``."""
+
+    t: np.ndarray  # (K,) [s]
+    x: np.ndarray  # (K + 1, nx) measured states, x[k] at t[k]
+    u: np.ndarray  # (K, nu) applied inputs
+    u_requested: np.ndarray  # (K, nu) the MPC's first input before clipping / fallback
+    reference: np.ndarray  # (K + 1, nx)
+    solve_wall: np.ndarray  # (K,) [s]
+    solve_cpu: np.ndarray  # (K,) [s]
+    iterations: np.ndarray  # (K,)
+    success: np.ndarray  # (K,) bool
+    status: tuple[str, ...]
+    fallback: tuple[str, ...]  # "", "previous_plan", "iterate", "zero"
+    stage_cost: np.ndarray  # (K,) e_kᵀ Q e_k + u_kᵀ R u_k
+    signals: dict[str, np.ndarray]
+    checks: dict[str, np.ndarray]
+    loop_time: float  # wall time of the whole loop [s]
+
+    @property
+    def closed_loop_cost(self) -> float:
+        """Π of seed eq. 3.10."""
+        return float(np.sum(self.stage_cost))
+
+
+def _quantiles(values: np.ndarray) -> dict[str, float | None]:
+    if values.size == 0:
+        return {"p05_s": None, "median_s": None, "q95_s": None, "max_s": None}
+    q = np.quantile(values, [0.05, 0.5, 0.95])
+    return {
+        "p05_s": float(q[0]),
+        "median_s": float(q[1]),
+        "q95_s": float(q[2]),
+        "max_s": float(values.max()),
+    }
+
+
+@dataclass(frozen=True, kw_only=True)
+class ClosedLoopResult:
+    """All runs of a scenario under one controller configuration."""
+
+    scenario: str
+    config: ControllerConfig
+    runs: tuple[RunRecord, ...]
+    n_x: int
+    n_g: int
+    build_time: float
+    checkpoints: tuple[tuple[str, float], ...] = ()
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    # ---- aggregates ---------------------------------------------------------------------
+    def _cat(self, name: str, skip_first: bool = True) -> np.ndarray:
+        parts = [getattr(r, name)[1:] if skip_first else getattr(r, name) for r in self.runs]
+        return np.concatenate(parts) if parts else np.zeros(0)
+
+    @property
+    def closed_loop_cost(self) -> float:
+        """Π (seed eq. 3.10); the mean over runs when there are several."""
+        return float(np.mean([r.closed_loop_cost for r in self.runs]))
+
+    @property
+    def not_converged(self) -> int:
+        """Solves that did not converge (iteration-limit hits and failures)."""
+        return int(sum(int(np.sum(~r.success)) for r in self.runs))
+
+    @property
+    def iteration_limit(self) -> int:
+        """Solves stopped at the iteration cap with a usable iterate (applied)."""
+        return int(sum(r.fallback.count("iteration_limit") for r in self.runs))
+
+    @property
+    def failures(self) -> int:
+        """Solves whose iterate was not usable (a fallback input was applied)."""
+        return self.not_converged - self.iteration_limit
+
+    def solve_time_stats(self, clock: str = "wall") -> dict[str, Any]:
+        """Quantiles (5 %, median, 95 %, max) without the cold first solve of each run."""
+        name = "solve_wall" if clock == "wall" else "solve_cpu"
+        out: dict[str, Any] = _quantiles(self._cat(name))
+        out["first_s"] = float(np.max([getattr(r, name)[0] for r in self.runs]))
+        out["clock"] = clock
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """JSON-ready metrics."""
+        signals: dict[str, Any] = {}
+        for key in self.runs[0].signals:
+            all_v = np.concatenate([r.signals[key] for r in self.runs])
+            signals[f"max_{key}"] = float(np.max(all_v))
+            signals[f"final_{key}"] = float(np.max([r.signals[key][-1] for r in self.runs]))
+        checks = {
+            f"{key}_max": float(np.max([np.max(r.checks[key], initial=0.0) for r in self.runs]))
+            for key in self.runs[0].checks
+        }
+        at_checkpoints = {}
+        for name, tc in self.checkpoints:
+            row = {}
+            for key in self.runs[0].signals:
+                vals = []
+                for r in self.runs:
+                    k = int(np.clip(np.searchsorted(r.t, tc), 0, r.t.size - 1))
+                    vals.append(float(r.signals[key][k]))
+                row[key] = max(vals)
+            at_checkpoints[name] = row
+        loop = float(sum(r.loop_time for r in self.runs))
+        solve = float(sum(np.sum(r.solve_wall) for r in self.runs))
+        sim_time = float(sum(r.t[-1] + (r.t[1] - r.t[0] if r.t.size > 1 else 0) for r in self.runs))
+        iters = self._cat("iterations", skip_first=False)
+        return {
+            "scenario": self.scenario,
+            **self.config.as_dict(),
+            "n_runs": len(self.runs),
+            "n_steps": int(sum(r.t.size for r in self.runs)),
+            "n_x": self.n_x,
+            "n_g": self.n_g,
+            "solve_time": self.solve_time_stats("wall"),
+            "solve_cpu_time": self.solve_time_stats("cpu"),
+            "iterations_mean": float(np.mean(iters)) if iters.size else None,
+            "iterations_max": int(np.max(iters)) if iters.size else None,
+            "closed_loop_cost": self.closed_loop_cost,
+            "closed_loop_cost_runs": [r.closed_loop_cost for r in self.runs],
+            "failures": self.failures,
+            "iteration_limit": self.iteration_limit,
+            "not_converged": self.not_converged,
+            **signals,
+            **checks,
+            "checkpoints": at_checkpoints,
+            "loop_time_s": loop,
+            "loop_overhead_share": (loop - solve) / loop if loop > 0 else None,
+            "wall_per_simulated_s": loop / sim_time if sim_time > 0 else None,
+            "build_time_s": self.build_time,
+            **self.extra,
+        }
+
+    def save(self, path: str | Path) -> Path:
+        """Write every run's trajectories (``.npz``) and the summary (``.json``)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays: dict[str, np.ndarray] = {}
+        for i, r in enumerate(self.runs):
+            for name in (
+                "t",
+                "x",
+                "u",
+                "u_requested",
+                "reference",
+                "solve_wall",
+                "solve_cpu",
+                "iterations",
+                "success",
+                "stage_cost",
+            ):
+                arrays[f"run{i}_{name}"] = np.asarray(getattr(r, name))
+            for key, v in {**r.signals, **r.checks}.items():
+                arrays[f"run{i}_{key}"] = v
+        npz = path.with_suffix(".npz")
+        np.savez_compressed(npz, **arrays)
+        path.with_suffix(".json").write_text(json.dumps(self.summary(), indent=2))
+        return npz
+
+
+def _stage_cost_fn(scenario: Scenario) -> ca.Function:
+    p = scenario.problem
+    x = ca.SX.sym("x", p.nx)
+    r = ca.SX.sym("r", p.nx)
+    u = ca.SX.sym("u", p.nu)
+    e = p.tracking_error(x, r)
+    cost = ca.bilin(ca.DM(p.Q), e, e) + ca.bilin(ca.DM(p.R), u, u)
+    return ca.Function("stage_cost", [x, u, r], [cost])
+
+
+def _run_one(
+    scenario: Scenario,
+    solver: Solver,
+    plant: Any,
+    x0: np.ndarray,
+    n_steps: int,
+    stage_cost: ca.Function,
+    tick: Callable[[], None] | None,
+) -> RunRecord:
+    """One run. The loop does only what a real controller does (solve, apply, measure);
+    references, costs, signals and checks are evaluated on the recorded arrays afterwards.
+    """
+    problem = scenario.problem
+    dt = scenario.control_period
+    nx, nu = problem.nx, problem.nu
+    K = n_steps
+    xs = np.empty((K + 1, nx))
+    us = np.empty((K, nu))
+    applied = np.empty((K, nu))
+    ureq = np.empty((K, nu))
+    wall = np.empty(K)
+    cpu = np.empty(K)
+    iters = np.empty(K, dtype=int)
+    ok = np.empty(K, dtype=bool)
+    status: list[str] = []
+    fallback: list[str] = []
+    applied_input = getattr(plant, "applied_input", None)
+    u_min, u_max = problem.u_min, problem.u_max
+
+    plant.reset(x0, 0.0)
+    x = np.asarray(x0, dtype=float).copy()
+    previous: SolveResult | None = None
+    last_good: tuple[float, SolveResult] | None = None
+    adjust = scenario.adjust_reference
+    reference_fn = scenario.reference
+    t_start = time.perf_counter()
+    for k in range(K):
+        t = k * dt
+        if adjust is None:
+            reference: Any = reference_fn
+        else:
+
+            def reference(times: np.ndarray, x_meas: np.ndarray = x) -> np.ndarray:
+                return adjust(x_meas, reference_fn(times))
+
+        res = solver.solve(
+            x, reference, stage_params=scenario.stage_params, t0=t, warm_start=previous
+        )
+        u_req = res.u0
+        note = ""
+        if res.success:
+            u = u_req
+            last_good = (t, res)
+        elif (
+            res.iteration_limit
+            and res.max_constraint_violation <= USABLE_VIOLATION
+            and np.all(np.isfinite(u_req))
+        ):
+            u = u_req
+            note = "iteration_limit"
+        elif last_good is not None and t - last_good[0] < last_good[1].solution.borders[-1]:
+            u = last_good[1].solution.control_at(t - last_good[0])[0]
+            note = "previous_plan"
+        elif np.all(np.isfinite(u_req)):
+            u = u_req
+            note = "iterate"
+        else:
+            u = np.zeros(nu)
+            note = "zero"
+        if note:
+            logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
+        u = np.minimum(np.maximum(u, u_min), u_max)
+        # warm start from this result if it is usable, else from the last good one
+        if np.all(np.isfinite(res.x)):
+            previous = res
+        else:
+            previous = None if last_good is None else last_good[1]
+        xs[k] = x
+        us[k], ureq[k] = u, u_req
+        wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
+        status.append(res.status)
+        fallback.append(note)
+        x = plant.step(u, dt)
+        applied[k] = u if applied_input is None else applied_input()
+        if tick is not None:
+            tick()
+    loop_time = time.perf_counter() - t_start
+    xs[K] = x
+    t = np.arange(K) * dt
+    t_all = np.arange(K + 1) * dt
+    refs = np.asarray(reference_fn(t_all), dtype=float)
+    if adjust is not None:
+        refs = np.stack([adjust(xs[k], refs[k : k + 1])[0] for k in range(K + 1)])
+    costs = np.asarray(stage_cost.map(K)(xs[:K].T, us.T, refs[:K].T)).ravel()
+    checks: dict[str, np.ndarray] = {
+        "input_violation": np.maximum(np.max(np.maximum(ureq - u_max, u_min - ureq), axis=1), 0.0)
+    }
+    params = (
+        np.asarray(scenario.stage_params(t_all[1:]))
+        if scenario.stage_params is not None
+        else np.zeros((K, 0))
+    )
+    for name, fn in scenario.plant_checks.items():
+        checks[name] = np.asarray(fn(xs[1:], applied, params), dtype=float)
+    signals = {name: fn(xs[:K], refs[:K]) for name, fn in scenario.signals.items()}
+    return RunRecord(
+        t=t,
+        x=xs,
+        u=us,
+        u_requested=ureq,
+        reference=refs,
+        solve_wall=wall,
+        solve_cpu=cpu,
+        iterations=iters,
+        success=ok,
+        status=tuple(status),
+        fallback=tuple(fallback),
+        stage_cost=costs,
+        signals=signals,
+        checks=checks,
+        loop_time=loop_time,
+    )
+
+
+def simulate(
+    scenario: Scenario,
+    config: ControllerConfig | None = None,
+    *,
+    sim_time: float | None = None,
+    progress: bool = False,
+    solver: Solver | None = None,
+) -> ClosedLoopResult:
+    """Run ``scenario`` in closed loop under ``config`` (default: the MS baseline).
+
+    Parameters
+    ----------
+    sim_time : float, optional
+        Simulate only the first ``sim_time`` seconds of each run (quick checks).
+    progress : bool
+        Show a progress bar on stderr.
+    solver : Solver, optional
+        A prebuilt solver for this configuration (the tuner reuses one per structure).
+    """
+    config = ControllerConfig() if config is None else config
+    duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
+    if not duration > 0:
+        raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
+    n_steps = max(1, round(duration / scenario.control_period))
+    t0 = time.perf_counter()
+    if solver is None:
+        nlp = transcribe(scenario.problem, config.discretization(scenario))
+        solver = make_solver(nlp, config.solver, config.solver_options())
+    build_time = time.perf_counter() - t0
+    stage_cost = _stage_cost_fn(scenario)
+    bar = None
+    tick = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=n_steps * len(scenario.initial_states),
+            unit="solve",
+            desc=f"{scenario.name} {config.method}/{config.solver}",
+            leave=False,
+        )
+        tick = bar.update
+    runs = []
+    try:
+        with scenario.plant_factory() as plant:
+            for x0 in scenario.initial_states:
+                runs.append(
+                    _run_one(
+                        scenario, solver, plant, np.asarray(x0, float), n_steps, stage_cost, tick
+                    )
+                )
+    finally:
+        if bar is not None:
+            bar.close()
+    result = ClosedLoopResult(
+        scenario=scenario.name,
+        config=config,
+        runs=tuple(runs),
+        n_x=solver.nlp.n_x,
+        n_g=solver.nlp.n_g,
+        build_time=build_time,
+        checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
+    )
+    logger.info(
+        "%s %s/%s: Π=%.4g, failures=%d, q95=%.3g ms",
+        scenario.name,
+        config.method,
+        config.solver,
+        result.closed_loop_cost,
+        result.failures,
+        1e3 * (result.solve_time_stats()["q95_s"] or float("nan")),
+    )
+    return result

@@ -1,0 +1,190 @@
+"""Scenarios and controller configurations: what a closed-loop run is made of.
+
+A :class:`Scenario` bundles a prediction model with its OCP, a plant, initial states, a
+reference and the checks measured on the plant. The runner only calls these hooks, so a
+user's own problem (any CasADi model, any FMU, any reference) is one more registry entry;
+nothing in ``sim.runner`` or above knows which scenario it runs.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpc import Discretization, OcpProblem, SolverOptions, check_solver, get_method
+from mpc.models import Model
+from sim.errors import InvalidScenarioError
+from sim.plant import Plant
+
+__all__ = ["ControllerConfig", "Scenario"]
+
+Signal = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    """One closed-loop experiment (possibly several runs from several initial states).
+
+    Attributes
+    ----------
+    model, problem : Model, OcpProblem
+        Prediction model and the OCP the MPC solves.
+    control_period : float
+        MPC sampling period Δt [s].
+    baseline_intervals : int
+        Intervals of the baseline MS grid (Δt each).
+    duration : float
+        Simulated time of one run [s].
+    initial_states : sequence of ndarray (nx,)
+        One run per initial state.
+    reference : callable
+        Absolute times (n,) -> reference states (n, nx).
+    stage_params : callable or None
+        Absolute times (n,) -> path-constraint parameters (n, n_stage_params).
+    plant_factory : callable
+        ``() -> Plant``; called once per scenario run batch, reset per initial state.
+    adjust_reference : callable or None
+        ``(x_measured (nx,), rows (n, nx)) -> rows``, e.g. to keep a reference quaternion in
+        the measured hemisphere.
+    signals : mapping of str to callable
+        ``(states (n, nx), references (n, nx)) -> (n,)`` error signals reported per step,
+        e.g. ``position_error_m``.
+    plant_checks : mapping of str to callable
+        ``(X (K, nx), U_applied (K, nu), stage_params (K, n_p)) -> violations (K,)``
+        (positive is violated), evaluated on the states measured on the plant after each
+        step and the inputs the plant applied.
+    checkpoints : sequence of (str, float)
+        Named times whose errors are reported (e.g. the end of each phase).
+    """
+
+    name: str
+    description: str
+    model: Model
+    problem: OcpProblem
+    control_period: float
+    baseline_intervals: int
+    duration: float
+    initial_states: Sequence[np.ndarray]
+    reference: Callable[[np.ndarray], np.ndarray]
+    plant_factory: Callable[[], Plant]
+    stage_params: Callable[[np.ndarray], np.ndarray] | None = None
+    adjust_reference: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
+    signals: Mapping[str, Signal] = field(default_factory=dict)
+    plant_checks: Mapping[str, Callable[..., float]] = field(default_factory=dict)
+    checkpoints: Sequence[tuple[str, float]] = ()
+    state_labels: Sequence[str] = ()
+    input_labels: Sequence[str] = ()
+
+    def __post_init__(self) -> None:
+        if not self.control_period > 0 or not self.duration >= self.control_period:
+            raise InvalidScenarioError(
+                f"Scenario {self.name!r}: need 0 < control_period <= duration, but got "
+                f"control_period={self.control_period}, duration={self.duration}."
+            )
+        for x0 in self.initial_states:
+            if np.shape(x0) != (self.model.nx,):
+                raise InvalidScenarioError(
+                    f"Scenario {self.name!r}: initial states must have shape "
+                    f"({self.model.nx},), but got {np.shape(x0)}."
+                )
+        if not self.initial_states:
+            raise InvalidScenarioError(f"Scenario {self.name!r} has no initial state.")
+
+    @property
+    def baseline_horizon(self) -> float:
+        return self.control_period * self.baseline_intervals
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+    """An MPC configuration: any method, grid and solver of ``mpc``.
+
+    The grid is ``borders`` if given, else ``n_intervals`` uniform intervals over
+    ``horizon`` (defaults: the scenario's baseline grid).
+
+    Solver defaults are for warm-started real-time solves: 15 iterations (seed 4.1.3),
+    tolerance 1e-4, interior-point start ``mu_init=1e-3``, ``bound_push=1e-6``. Measured on
+    the 120 s ``oos_tracking`` baseline (FATROP, RK4 plant): solver defaults 1e-6/None gave
+    10 non-converged solves and 13.2 iterations on average; these give 2 and 4.2.
+    """
+
+    method: str = "ms_euler"
+    n_nodes: int | None = None
+    n_intervals: int | None = None
+    horizon: float | None = None
+    borders: tuple[float, ...] | None = None
+    solver: str = "fatrop"
+    max_iter: int = 15
+    tol: float = 1e-4
+    mu_init: float | None = 1e-3
+    bound_push: float | None = 1e-6
+    qpsol: str = "qrqp"
+    jit: bool = False
+
+    def __post_init__(self) -> None:
+        get_method(self.method)
+        check_solver(self.solver)
+        if self.borders is not None:
+            if self.n_intervals is not None or self.horizon is not None:
+                raise InvalidScenarioError(
+                    "Give either `borders` or `n_intervals`/`horizon`, not both."
+                )
+            object.__setattr__(self, "borders", tuple(float(b) for b in self.borders))
+        if self.horizon is not None and not self.horizon > 0:
+            raise InvalidScenarioError(f"`horizon > 0` must hold, but got {self.horizon=}.")
+        if self.n_intervals is not None and self.n_intervals < 1:
+            raise InvalidScenarioError(
+                f"`n_intervals >= 1` must hold, but got {self.n_intervals=}."
+            )
+        SolverOptions(max_iter=self.max_iter, tol=self.tol, qpsol=self.qpsol)
+
+    def discretization(self, scenario: Scenario) -> Discretization:
+        if self.borders is not None:
+            return Discretization(
+                method=self.method,
+                borders=self.borders,
+                control_period=scenario.control_period,
+                n_nodes=self.n_nodes,
+            )
+        info = get_method(self.method)
+        n_int = self.n_intervals
+        if n_int is None:
+            n_int = (
+                1
+                if info.is_global
+                else (scenario.baseline_intervals if "n_nodes" not in info.parameters else 2)
+            )
+        horizon = scenario.baseline_horizon if self.horizon is None else self.horizon
+        return Discretization.uniform(
+            self.method,
+            horizon=horizon,
+            n_intervals=n_int,
+            control_period=scenario.control_period,
+            n_nodes=self.n_nodes,
+        )
+
+    def solver_options(self) -> SolverOptions:
+        return SolverOptions(
+            max_iter=self.max_iter,
+            tol=self.tol,
+            qpsol=self.qpsol,
+            jit=self.jit,
+            mu_init=self.mu_init,
+            bound_push=self.bound_push,
+        )
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "method": self.method,
+            "n_nodes": self.n_nodes,
+            "n_intervals": self.n_intervals,
+            "horizon": self.horizon,
+            "borders": None if self.borders is None else list(self.borders),
+            "solver": self.solver,
+            "max_iter": self.max_iter,
+            "tol": self.tol,
+            "jit": self.jit,
+        }
