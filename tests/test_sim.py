@@ -1,0 +1,142 @@
+"""sim/: target, planners, plants, scenario plumbing, runner bookkeeping (fast checks)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+from mpc.models import spacecraft
+from mpc.models.spacecraft import quat_multiply
+from sim.errors import InvalidScenarioError, UnknownScenarioError
+from sim.plant import Rk4Plant
+from sim.planners import TrackingPlanner
+from sim.runner import simulate
+from sim.scenario import ControllerConfig
+from sim.scenarios import SCENARIOS, get_scenario
+from sim.scenarios.oos import fov_violation_deg, same_hemisphere
+from sim.target import TumblingTarget
+
+
+def test_target_is_torque_free_and_tumbles_in_about_100_s() -> None:
+    target = TumblingTarget(duration=200.0)
+    L = target.angular_momentum(np.linspace(0.0, 200.0, 21))
+    np.testing.assert_allclose(L, np.broadcast_to(L[0], L.shape), rtol=1e-8)
+    assert 90.0 < target.period() < 110.0
+    q, _ = target.state(np.linspace(0, 200, 50))
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-12)
+    with pytest.raises(InvalidScenarioError, match="longer `duration`"):
+        target.state(250.0)
+
+
+def test_tracking_reference_is_dynamically_consistent() -> None:
+    planner = TrackingPlanner(target=TumblingTarget(duration=100.0), distance=1.5)
+    t, h = 37.0, 1e-5
+    r0, r1 = planner(np.array([t - h, t + h]))
+    mid = planner(t)[0]
+    np.testing.assert_allclose((r1[0:3] - r0[0:3]) / (2 * h), mid[7:10], atol=1e-7)
+    qdot = 0.5 * quat_multiply(mid[3:7], np.concatenate(([0.0], mid[10:13])))
+    np.testing.assert_allclose((r1[3:7] - r0[3:7]) / (2 * h), qdot, atol=1e-7)
+    assert np.linalg.norm(mid[0:3]) == pytest.approx(1.5)
+    # the camera (body +x) looks at the target at the origin
+    assert fov_violation_deg(mid[None, :], None, np.zeros((1, 3)))[0] == pytest.approx(-30.0)
+
+
+def test_fov_violation_measures_the_off_axis_angle() -> None:
+    x = np.zeros(13)
+    x[3] = 1.0  # identity attitude: camera along +x
+    x[0:3] = [-1.0, -1.0, 0.0]  # target 45° off the boresight in the x-y plane
+    assert fov_violation_deg(x[None, :], None, np.zeros((1, 3)))[0] == pytest.approx(15.0)
+
+
+def test_reference_quaternions_follow_the_measured_hemisphere() -> None:
+    x = np.zeros(13)
+    x[3:7] = [0.0, 0.0, 0.0, 1.0]
+    rows = np.zeros((3, 13))
+    rows[:, 3:7] = [[0.0, 0.0, 0.0, -1.0], [0.0, 0.0, 0.1, -0.99], [0.0, 0.0, 0.2, 0.98]]
+    out = same_hemisphere(x, rows)
+    assert out[0, 6] == 1.0 and out[1, 6] == 0.99  # flipped into the measured hemisphere
+    assert out[2, 6] == 0.98  # continuous with the previous row already
+    assert rows[0, 6] == -1.0  # the input is not modified
+
+
+def test_rk4_plant_matches_a_tight_ode_solution() -> None:
+    model = spacecraft()
+    plant = Rk4Plant(model.dynamics, substeps=50, normalize=slice(3, 7))
+    x0 = np.zeros(13)
+    x0[3] = 1.0
+    x0[10:13] = [0.05, -0.02, 0.03]
+    u = np.array([0.5, -0.2, 0.1, 0.01, 0.02, -0.01])
+    with plant:
+        plant.reset(x0)
+        for _ in range(20):
+            x = plant.step(u, 0.1)
+    f = model.dynamics
+    ref = solve_ivp(lambda t, y: np.array(f(y, u)).ravel(), (0, 2.0), x0, rtol=1e-12,
+                    atol=1e-12, method="DOP853").y[:, -1]
+    np.testing.assert_allclose(x, ref, atol=1e-8)
+
+
+def test_registry_errors_are_clear() -> None:
+    with pytest.raises(UnknownScenarioError, match="Valid scenarios: .*oos_tracking"):
+        get_scenario("docking")
+    with pytest.raises(InvalidScenarioError, match="plant"):
+        get_scenario("oos_tracking", plant="gazebo")
+    with pytest.raises(InvalidScenarioError, match="pendulum1"):
+        get_scenario("pendulum1", plant="rk4")
+    with pytest.raises(InvalidScenarioError, match="offset"):
+        get_scenario("oos_hybrid", offset=(1.0, 2.0))
+    assert {"oos_tracking", "oos_hybrid", "oos_hybrid_offset", "pendulum1",
+            "pendulum3"} <= set(SCENARIOS)
+
+
+def test_controller_config_refuses_bad_combinations() -> None:
+    with pytest.raises(ValueError, match="Valid methods"):
+        ControllerConfig(method="collocation")
+    with pytest.raises(ValueError, match="Valid solvers"):
+        ControllerConfig(solver="acados")
+    with pytest.raises(InvalidScenarioError, match="not both"):
+        ControllerConfig(borders=(0, 0.5, 1.0), n_intervals=2)
+    with pytest.raises(ValueError, match="max_iter"):
+        ControllerConfig(max_iter=0)
+    scenario = get_scenario("pendulum1", n_runs=1)
+    with pytest.raises(InvalidScenarioError, match="sim_time > 0"):
+        simulate(scenario, sim_time=-1.0)
+
+
+def test_pendulum_baselines_stabilise_every_sampled_state() -> None:
+    for name in ("pendulum1", "pendulum3"):
+        scenario = get_scenario(name, n_runs=2, seed=3)
+        result = simulate(scenario)
+        summary = result.summary()
+        assert summary["failures"] == 0, name
+        assert summary["final_angle_error_rad"] < 1e-3, name
+        assert summary["n_runs"] == 2
+        # cold first solves are reported apart from the warm quantiles
+        assert summary["solve_time"]["first_s"] > 0
+
+
+def test_a_configuration_that_always_fails_is_reported_not_raised() -> None:
+    scenario = get_scenario("pendulum3", n_runs=1)
+    result = simulate(scenario, ControllerConfig(solver="ipopt", max_iter=1), sim_time=0.2)
+    s = result.summary()
+    assert s["not_converged"] == s["n_steps"]
+    assert s["failures"] + s["iteration_limit"] == s["n_steps"]
+    assert all(f for f in result.runs[0].fallback)
+
+
+def test_runs_are_deterministic_and_savable(tmp_path) -> None:
+    scenario = get_scenario("oos_hybrid", plant="rk4")
+    a = simulate(scenario, sim_time=3.0)
+    b = simulate(scenario, sim_time=3.0)
+    assert a.closed_loop_cost == b.closed_loop_cost
+    np.testing.assert_array_equal(a.runs[0].x, b.runs[0].x)
+    npz = a.save(tmp_path / "run")
+    data = np.load(npz)
+    assert data["run0_x"].shape == (31, 13)
+    summary = json.loads((tmp_path / "run.json").read_text())
+    assert summary["closed_loop_cost"] == pytest.approx(a.closed_loop_cost)
+    # Π is the sum of the recorded stage costs (seed eq. 3.10)
+    assert np.sum(data["run0_stage_cost"]) == pytest.approx(a.closed_loop_cost)
