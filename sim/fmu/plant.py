@@ -22,6 +22,7 @@ from fmpy.fmi2 import (
     fmi2CallbackFunctions,
     fmi2CallbackLoggerTYPE,
 )
+from fmpy.model_description import ScalarVariable
 
 from sim.errors import FmuError, InvalidPlantError, SimError
 from sim.fmu.build import build_servicer_fmu
@@ -36,6 +37,12 @@ STATE_OUTPUTS = (
 INITIAL_STATE_PARAMETERS = tuple(f"{n[0]}0_{n[2]}" for n in STATE_OUTPUTS)
 INPUTS = ("f_cmd_x", "f_cmd_y", "f_cmd_z", "tau_cmd_x", "tau_cmd_y", "tau_cmd_z")
 APPLIED = ("f_act_x", "f_act_y", "f_act_z", "tau_act_x", "tau_act_y", "tau_act_z")
+
+
+def _start_value(v: ScalarVariable) -> float | bool:
+    if v.type == "Boolean":  # fmpy keeps the XML text
+        return str(v.start).lower() in ("true", "1")
+    return float(v.start)
 
 
 class _LogBuffer:
@@ -122,7 +129,7 @@ class FmuPlant:
         self._bool_params: set[str] = set()
         for v in md.modelVariables:
             if v.causality == "parameter":
-                self._defaults[v.name] = v.start if v.type == "Boolean" else float(v.start)
+                self._defaults[v.name] = _start_value(v)
                 if v.type == "Boolean":
                     self._bool_params.add(v.name)
         missing = [n for n in (*STATE_OUTPUTS, *INPUTS, *APPLIED) if n not in self._vr]
@@ -163,11 +170,7 @@ class FmuPlant:
         """Every FMU parameter with its default (start) value, from the model description."""
         path = fmu_path if fmu_path is not None else build_servicer_fmu()
         md = fmpy.read_model_description(str(path))
-        return {
-            v.name: (v.start if v.type == "Boolean" else float(v.start))
-            for v in md.modelVariables
-            if v.causality == "parameter"
-        }
+        return {v.name: _start_value(v) for v in md.modelVariables if v.causality == "parameter"}
 
     @property
     def parameters(self) -> dict[str, float | bool]:

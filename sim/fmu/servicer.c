@@ -291,9 +291,8 @@ static fmi2Status check_real(Instance *c, fmi2ValueReference vr, fmi2Real value)
         case 1:
             if (mode != MODE_INSTANTIATED && mode != MODE_INITIALIZATION)
                 return fail(c,
-                            "`%s` is a fixed parameter and can only be set before "
-                            "fmi2ExitInitializationMode (call fmi2Reset first), but the "
-                            "instance is in %s.",
+                            "`%s` can only be set before fmi2ExitInitializationMode (call "
+                            "fmi2Reset first), but the instance is in %s.",
                             name, mode_name(mode));
             break;
         default:
@@ -566,11 +565,11 @@ fmi2Status fmi2SetBoolean(fmi2Component c, const fmi2ValueReference vr[], size_t
             return fail(inst, "fmi2SetBoolean: invalid value reference %u (Booleans are %d..%d).",
                         vr[i], SERVICER_BOOLEAN_VR0,
                         SERVICER_BOOLEAN_VR0 + SERVICER_N_BOOLEAN - 1);
-        if (inst->d.mode != MODE_INSTANTIATED && inst->d.mode != MODE_INITIALIZATION)
+        if (SERVICER_BOOLEAN_SETTABLE[vr[i] - SERVICER_BOOLEAN_VR0] == 1 &&
+            inst->d.mode != MODE_INSTANTIATED && inst->d.mode != MODE_INITIALIZATION)
             return fail(inst,
-                        "`%s` is a fixed parameter and can only be set before "
-                        "fmi2ExitInitializationMode (call fmi2Reset first), but the instance "
-                        "is in %s.",
+                        "`%s` can only be set before fmi2ExitInitializationMode (call "
+                        "fmi2Reset first), but the instance is in %s.",
                         SERVICER_BOOLEAN_NAME[vr[i] - SERVICER_BOOLEAN_VR0],
                         mode_name(inst->d.mode));
     }
