@@ -27,8 +27,7 @@ from sim.scenarios import get_scenario
 CONFIGS = {
     "baseline ms_euler N=10 T=1": ControllerConfig(),
     "MS* ms_euler (0,0.6,2.1,4.6)": ControllerConfig(borders=(0.0, 0.6, 2.1, 4.6)),
-    "lgr_loc_star N_l=2 N_int=2": ControllerConfig(method="lgr_loc_star", n_nodes=2,
-                                                   n_intervals=2),
+    "lgr_loc_star N_l=2 N_int=2": ControllerConfig(method="lgr_loc_star", n_nodes=2, n_intervals=2),
 }
 
 
@@ -76,13 +75,16 @@ def main(argv: list[str] | None = None) -> int:
             row["ratio_cost"] = row["closed_loop_cost"] / base["closed_loop_cost"]
             rows.append(row)
             if not args.json:
-                print(f"{name:13s} {label:30s} loop {row['loop_time_s']:6.2f} s "
-                      f"({row['wall_per_simulated_s'] * 1e3:5.1f} ms/sim-s, outside solver "
-                      f"{100 * row['loop_overhead_share']:4.1f} %)  solve median "
-                      f"{row['median_ms']:.3f} q95 {row['q95_ms']:.3f} max {row['max_ms']:.2f} "
-                      f"ms  it {row['iterations_mean']:.2f}  Π {row['closed_loop_cost']:.4g}  "
-                      f"q95/base {row['ratio_q95']:.2f}  Π/base {row['ratio_cost']:.2f}  "
-                      f"fail {row['failures']} itlim {row['iteration_limit']}", flush=True)
+                print(
+                    f"{name:13s} {label:30s} loop {row['loop_time_s']:6.2f} s "
+                    f"({row['wall_per_simulated_s'] * 1e3:5.1f} ms/sim-s, outside solver "
+                    f"{100 * row['loop_overhead_share']:4.1f} %)  solve median "
+                    f"{row['median_ms']:.3f} q95 {row['q95_ms']:.3f} max {row['max_ms']:.2f} "
+                    f"ms  it {row['iterations_mean']:.2f}  Π {row['closed_loop_cost']:.4g}  "
+                    f"q95/base {row['ratio_q95']:.2f}  Π/base {row['ratio_cost']:.2f}  "
+                    f"fail {row['failures']} itlim {row['iteration_limit']}",
+                    flush=True,
+                )
     if args.json:
         json.dump(rows, sys.stdout, indent=2)
         print()

@@ -158,15 +158,22 @@ def _state_times(r: RunRecord) -> np.ndarray:
 
 def _legend_right(ax: Axes) -> None:
     # outside the axes: the curves fill the whole panel, any inside place hides some
-    ax.legend(fontsize="x-small", loc="upper left", bbox_to_anchor=(1.0, 1.0),
-              frameon=False, handlelength=1.5, borderaxespad=0.3)
+    ax.legend(
+        fontsize="x-small",
+        loc="upper left",
+        bbox_to_anchor=(1.0, 1.0),
+        frameon=False,
+        handlelength=1.5,
+        borderaxespad=0.3,
+    )
 
 
 def _input_limits(ax: Axes, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
     """Dashed bound lines; a bound far outside the applied inputs is named, not drawn."""
     data_lo, data_hi = float(np.min(u)), float(np.max(u))
     span = max(data_hi - data_lo, 1e-12)
-    shown, hidden = [], []
+    shown: list[float] = []
+    hidden: list[float] = []
     for b in sorted({float(v) for v in np.concatenate([lo, hi]) if np.isfinite(v)}):
         gap = abs(b - float(np.clip(b, data_lo, data_hi)))
         # if the inputs stay far inside their bounds, drawing the bounds flattens them
@@ -174,9 +181,16 @@ def _input_limits(ax: Axes, u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> No
     for i, b in enumerate(shown):
         ax.axhline(b, color="0.35", ls="--", lw=0.9, label="bounds" if i == 0 else None)
     if hidden:
-        ax.text(0.99, 0.02, "bounds " + ", ".join(f"{b:g}" for b in hidden) + " off scale",
-                transform=ax.transAxes, ha="right", va="bottom", fontsize="x-small",
-                color="0.35")
+        ax.text(
+            0.99,
+            0.02,
+            "bounds " + ", ".join(f"{b:g}" for b in hidden) + " off scale",
+            transform=ax.transAxes,
+            ha="right",
+            va="bottom",
+            fontsize="x-small",
+            color="0.35",
+        )
 
 
 def plot_closed_loop(
@@ -208,9 +222,7 @@ def plot_closed_loop(
         [-] with failed solves marked by red crosses.
     """
     if not 0 <= run < len(result.runs):
-        raise InvalidScenarioError(
-            f"`0 <= run < {len(result.runs)}` must hold, but got {run=}."
-        )
+        raise InvalidScenarioError(f"`0 <= run < {len(result.runs)}` must hold, but got {run=}.")
     sc = _resolve_scenario(result, scenario)
     r = result.runs[run]
     problem = sc.problem
@@ -237,8 +249,14 @@ def plot_closed_loop(
     for title, idx in input_groups:
         ax = next(panels)
         for c, i in enumerate(idx):
-            ax.step(r.t, r.u[:, i], where="post", color=f"C{c % 10}", lw=1.2,
-                    label=_pretty(input_labels[i]))
+            ax.step(
+                r.t,
+                r.u[:, i],
+                where="post",
+                color=f"C{c % 10}",
+                lw=1.2,
+                label=_pretty(input_labels[i]),
+            )
         _input_limits(ax, r.u[:, idx], problem.u_min[idx], problem.u_max[idx])
         ax.set_title(f"input {title}  (applied)", fontsize="medium")
         _legend_right(ax)
@@ -252,8 +270,14 @@ def plot_closed_loop(
     ax.step(r.t, pi, where="post", color="k", lw=1.3)
     failed = ~r.success
     if np.any(failed):
-        ax.plot(r.t[failed], pi[failed], "x", color="tab:red", ms=6,
-                label=f"failed solve ({int(np.sum(failed))})")
+        ax.plot(
+            r.t[failed],
+            pi[failed],
+            "x",
+            color="tab:red",
+            ms=6,
+            label=f"failed solve ({int(np.sum(failed))})",
+        )
         _legend_right(ax)
     ax.set_title(f"closed-loop cost Π(t), Π = {r.closed_loop_cost:.4g}", fontsize="medium")
     for ax in panels:  # unused cells of the grid
@@ -308,8 +332,14 @@ def plot_solve_times(result: ClosedLoopResult, path: str | Path | None) -> Figur
         ax_it.step(r.t, r.iterations, where="post", color=colour, lw=0.7, alpha=0.3)
         bad = np.flatnonzero(~r.success)
         if bad.size:
-            ax.plot(r.t[bad], ms[bad], "x", color="tab:red", ms=6,
-                    label="failed solve" if i == 0 or not many else None)
+            ax.plot(
+                r.t[bad],
+                ms[bad],
+                "x",
+                color="tab:red",
+                ms=6,
+                label="failed solve" if i == 0 or not many else None,
+            )
         if ms.size > 1:
             warm_max = max(warm_max, float(np.max(ms[1:])))
     top = 1.15 * warm_max if warm_max > 0 else None
@@ -319,18 +349,32 @@ def plot_solve_times(result: ClosedLoopResult, path: str | Path | None) -> Figur
         y = first if top is None or first <= top else top
         if y != first:
             clipped.append(first)
-        ax.plot([r.t[0]], [y], "x", color="0.5", ms=8, mew=1.5,
-                label="first (cold) solve" if i == 0 else None)
+        ax.plot(
+            [r.t[0]],
+            [y],
+            "x",
+            color="0.5",
+            ms=8,
+            mew=1.5,
+            label="first (cold) solve" if i == 0 else None,
+        )
     if clipped:
-        ax.annotate(f"cold: {max(clipped):.1f} ms", (result.runs[0].t[0], top),
-                    xytext=(6, -10), textcoords="offset points", fontsize="x-small",
-                    color="0.4")
-    for key, ls, name in (("median_s", "--", "median"), ("p05_s", ":", "5 %"),
-                          ("q95_s", ":", "95 %")):
+        ax.annotate(
+            f"cold: {max(clipped):.1f} ms",
+            (result.runs[0].t[0], top),
+            xytext=(6, -10),
+            textcoords="offset points",
+            fontsize="x-small",
+            color="0.4",
+        )
+    for key, ls, name in (
+        ("median_s", "--", "median"),
+        ("p05_s", ":", "5 %"),
+        ("q95_s", ":", "95 %"),
+    ):
         value = stats[key]
         if value is not None:
-            ax.axhline(1e3 * value, color="k", ls=ls, lw=1.0,
-                       label=f"{name} {1e3 * value:.2f} ms")
+            ax.axhline(1e3 * value, color="k", ls=ls, lw=1.0, label=f"{name} {1e3 * value:.2f} ms")
     if top is not None:
         ax.set_ylim(0.0, top)
     else:
@@ -345,7 +389,8 @@ def plot_solve_times(result: ClosedLoopResult, path: str | Path | None) -> Figur
     cfg = result.config
     ax.set_title(
         f"{result.scenario}: {cfg.method} / {cfg.solver}, solve time per control step "
-        f"(max_iter {cfg.max_iter})", fontsize="medium"
+        f"(max_iter {cfg.max_iter})",
+        fontsize="medium",
     )
     _save(fig, path)
     return fig
@@ -381,8 +426,7 @@ def write_plots(
     stem = f"{result.scenario}_{result.config.method}"
     written = []
     for run in range(min(len(result.runs), MAX_RUN_PLOTS)):
-        path = out / (f"{stem}_closed_loop.png" if run == 0
-                      else f"{stem}_closed_loop_run{run}.png")
+        path = out / (f"{stem}_closed_loop.png" if run == 0 else f"{stem}_closed_loop_run{run}.png")
         plot_closed_loop(result, path, run, scenario=sc)
         written.append(path)
     path = out / f"{stem}_solve_times.png"

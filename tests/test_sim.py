@@ -11,8 +11,8 @@ from scipy.integrate import solve_ivp
 from mpc.models import spacecraft
 from mpc.models.spacecraft import quat_multiply
 from sim.errors import InvalidScenarioError, UnknownScenarioError
-from sim.plant import Rk4Plant
 from sim.planners import TrackingPlanner
+from sim.plant import Rk4Plant
 from sim.runner import simulate
 from sim.scenario import ControllerConfig
 from sim.scenarios import SCENARIOS, get_scenario
@@ -74,13 +74,19 @@ def test_rk4_plant_matches_a_tight_ode_solution() -> None:
         for _ in range(20):
             x = plant.step(u, 0.1)
     f = model.dynamics
-    ref = solve_ivp(lambda t, y: np.array(f(y, u)).ravel(), (0, 2.0), x0, rtol=1e-12,
-                    atol=1e-12, method="DOP853").y[:, -1]
+    ref = solve_ivp(
+        lambda t, y: np.array(f(y, u)).ravel(),
+        (0, 2.0),
+        x0,
+        rtol=1e-12,
+        atol=1e-12,
+        method="DOP853",
+    ).y[:, -1]
     np.testing.assert_allclose(x, ref, atol=1e-8)
 
 
 def test_registry_errors_are_clear() -> None:
-    with pytest.raises(UnknownScenarioError, match="Valid scenarios: .*oos_tracking"):
+    with pytest.raises(UnknownScenarioError, match=r"Valid scenarios: .*oos_tracking"):
         get_scenario("docking")
     with pytest.raises(InvalidScenarioError, match="plant"):
         get_scenario("oos_tracking", plant="gazebo")
@@ -88,8 +94,9 @@ def test_registry_errors_are_clear() -> None:
         get_scenario("pendulum1", plant="rk4")
     with pytest.raises(InvalidScenarioError, match="offset"):
         get_scenario("oos_hybrid", offset=(1.0, 2.0))
-    assert {"oos_tracking", "oos_hybrid", "oos_hybrid_offset", "pendulum1",
-            "pendulum3"} <= set(SCENARIOS)
+    assert {"oos_tracking", "oos_hybrid", "oos_hybrid_offset", "pendulum1", "pendulum3"} <= set(
+        SCENARIOS
+    )
 
 
 def test_controller_config_refuses_bad_combinations() -> None:
