@@ -157,6 +157,8 @@ def _state_times(r: RunRecord) -> np.ndarray:
 
 
 def _legend_right(ax: Axes) -> None:
+    if len(ax.get_legend_handles_labels()[0]) < 2:
+        return  # a single curve is named by the panel title
     # outside the axes: the curves fill the whole panel, any inside place hides some
     ax.legend(
         fontsize="x-small",
@@ -278,7 +280,8 @@ def plot_closed_loop(
             ms=6,
             label=f"failed solve ({int(np.sum(failed))})",
         )
-        _legend_right(ax)
+        # Π rises from the lower left: its lower right corner is free
+        ax.legend(fontsize="x-small", loc="lower right")
     ax.set_title(f"closed-loop cost Π(t), Π = {r.closed_loop_cost:.4g}", fontsize="medium")
     for ax in panels:  # unused cells of the grid
         ax.set_visible(False)

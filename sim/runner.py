@@ -224,6 +224,7 @@ def _run_one(
     n_steps: int,
     stage_cost: ca.Function,
     tick: Callable[[], None] | None,
+    borders: Any = None,
 ) -> RunRecord:
     """One run. The loop does only what a real controller does (solve, apply, measure);
     references, costs, signals and checks are evaluated on the recorded arrays afterwards.
@@ -262,7 +263,12 @@ def _run_one(
                 return adjust(x_meas, reference_fn(times))
 
         res = solver.solve(
-            x, reference, stage_params=scenario.stage_params, t0=t, warm_start=previous
+            x,
+            reference,
+            stage_params=scenario.stage_params,
+            t0=t,
+            warm_start=previous,
+            borders=borders,
         )
         u_req = res.u0
         note = ""
@@ -357,7 +363,9 @@ def simulate(
     progress : bool
         Show a progress bar on stderr.
     solver : Solver, optional
-        A prebuilt solver for this configuration (the tuner reuses one per structure).
+        A prebuilt solver with the structure of this configuration (the tuner reuses one
+        per (method, N_l, N_int, solver)); it solves on the configuration's borders, and a
+        grid that would change its structure raises :class:`mpc.GridStructureError`.
     """
     config = ControllerConfig() if config is None else config
     duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
@@ -365,9 +373,14 @@ def simulate(
         raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
     n_steps = max(1, round(duration / scenario.control_period))
     t0 = time.perf_counter()
+    disc = config.discretization(scenario)
+    borders = None
     if solver is None:
-        nlp = transcribe(scenario.problem, config.discretization(scenario))
-        solver = make_solver(nlp, config.solver, config.solver_options())
+        solver = make_solver(
+            transcribe(scenario.problem, disc), config.solver, config.solver_options()
+        )
+    else:
+        borders = solver.nlp.check_borders(disc.borders)
     build_time = time.perf_counter() - t0
     stage_cost = _stage_cost_fn(scenario)
     bar = None
@@ -388,7 +401,14 @@ def simulate(
             for x0 in scenario.initial_states:
                 runs.append(
                     _run_one(
-                        scenario, solver, plant, np.asarray(x0, float), n_steps, stage_cost, tick
+                        scenario,
+                        solver,
+                        plant,
+                        np.asarray(x0, float),
+                        n_steps,
+                        stage_cost,
+                        tick,
+                        borders,
                     )
                 )
     finally:

@@ -212,7 +212,7 @@ def hybrid_scenario(
     return _common(
         name,
         "approach 4 m -> 1.5 m, escape to 8 m, return to 4 m (seed 4.3)"
-        + ("" if offset is None else f", initial offset {list(np.round(offset, 3))} m"),
+        + ("" if offset is None else f", initial offset {[round(float(v), 3) for v in offset]} m"),
         duration,
         x0,
         OperationalPointPlanner(phases=phases),
