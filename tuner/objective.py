@@ -1,0 +1,200 @@
+"""Evaluating candidates: closed-loop runs on every scenario, scored against the baseline.
+
+Objectives (seed eq. 5.1), means over the study's scenarios:
+
+* ``J1 = mean(q95(solve time) / q95(baseline))`` — normalised by the baseline measured on
+  *this worker's* machine (workers run on different, noisy machines); the ratio to the
+  study's stored baseline is kept as ``J1_study``.
+* ``J2 = mean(Π / Π(baseline))`` — Π is deterministic, so the study's baseline serves.
+
+An :class:`Evaluator` lives in one worker process: it builds the scenarios once, keeps one
+solver per (scenario, method, N_l, N_int, solver) — rebuilt only when new borders change the
+NLP structure — and measures its local baseline once.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpc import GridStructureError, MpcError, Solver, make_solver, transcribe
+from sim import errors as sim_errors
+from sim.runner import ClosedLoopResult, simulate
+from sim.scenario import ControllerConfig, Scenario
+from sim.scenarios import get_scenario
+from tuner.errors import InfeasibleCandidate
+from tuner.space import Candidate
+from tuner.spec import StudySpec
+
+__all__ = ["Evaluation", "Evaluator", "baseline_figures"]
+
+logger = logging.getLogger(__name__)
+
+#: summary keys stored per scenario on every trial
+METRIC_KEYS = (
+    "closed_loop_cost",
+    "failures",
+    "iteration_limit",
+    "not_converged",
+    "iterations_mean",
+    "iterations_max",
+    "n_steps",
+    "n_x",
+    "n_g",
+    "loop_time_s",
+    "loop_overhead_share",
+)
+
+
+def _metrics(summary: dict[str, Any]) -> dict[str, Any]:
+    out = {k: summary.get(k) for k in METRIC_KEYS}
+    for clock in ("solve_time", "solve_cpu_time"):
+        for q, v in summary[clock].items():
+            if q != "clock":
+                out[f"{clock}_{q}"] = v
+    for k, v in summary.items():
+        if k.startswith(("max_", "final_")) or k.endswith("_max"):
+            out[k] = v
+    out["checkpoints"] = summary.get("checkpoints", {})
+    return out
+
+
+def baseline_figures(result: ClosedLoopResult) -> dict[str, Any]:
+    """The numbers of a baseline run that objectives are normalised by."""
+    return _metrics(result.summary())
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Objectives and everything stored on the trial."""
+
+    values: tuple[float, float]
+    attrs: dict[str, Any]
+    results: dict[str, ClosedLoopResult] = field(repr=False)
+
+
+class Evaluator:
+    """Evaluates candidates of one study in one worker process."""
+
+    def __init__(self, spec: StudySpec) -> None:
+        self.spec = spec
+        self.scenarios: dict[str, Scenario] = {
+            name: get_scenario(name, **spec.scenario_options.get(name, {}))
+            for name in spec.scenarios
+        }
+        self._solvers: dict[tuple[Any, ...], Solver] = {}
+        self._local_baseline: dict[str, dict[str, Any]] | None = None
+
+    # ---- baseline ------------------------------------------------------------------------
+    def run_baseline(self) -> dict[str, dict[str, Any]]:
+        """Run the baseline on every scenario (on this machine)."""
+        out = {}
+        for name, scenario in self.scenarios.items():
+            res = simulate(scenario, self.spec.baseline_config(), sim_time=self.spec.sim_time)
+            out[name] = baseline_figures(res)
+            logger.info(
+                "baseline %s: Π=%.6g, q95(cpu)=%.3g ms",
+                name,
+                out[name]["closed_loop_cost"],
+                1e3 * out[name]["solve_cpu_time_q95_s"],
+            )
+        return out
+
+    def local_baseline(self) -> dict[str, dict[str, Any]]:
+        """This worker's baseline, measured once per process."""
+        if self._local_baseline is None:
+            self._local_baseline = self.run_baseline()
+        return self._local_baseline
+
+    # ---- candidates ----------------------------------------------------------------------
+    def config(self, candidate: Candidate) -> ControllerConfig:
+        return ControllerConfig(
+            method=self.spec.method,
+            n_nodes=candidate.n_nodes,
+            borders=candidate.borders,
+            solver=candidate.solver or self.spec.solver,
+            max_iter=self.spec.max_iter,
+        )
+
+    def _solver(
+        self, name: str, scenario: Scenario, config: ControllerConfig, rebuild: bool = False
+    ) -> Solver:
+        key = (name, config.method, config.n_nodes, len(config.borders or ()), config.solver)
+        solver = self._solvers.get(key)
+        if solver is None or rebuild:
+            nlp = transcribe(scenario.problem, config.discretization(scenario))
+            solver = make_solver(nlp, config.solver, config.solver_options())
+            self._solvers[key] = solver
+        return solver
+
+    def _simulate(self, name: str, config: ControllerConfig) -> ClosedLoopResult:
+        scenario = self.scenarios[name]
+        solver = self._solver(name, scenario, config)
+        try:
+            return simulate(scenario, config, sim_time=self.spec.sim_time, solver=solver)
+        except GridStructureError:
+            # the borders move a control node across Δt: this grid needs its own NLP
+            solver = self._solver(name, scenario, config, rebuild=True)
+            return simulate(scenario, config, sim_time=self.spec.sim_time, solver=solver)
+
+    def evaluate(
+        self, candidate: Candidate, study_baseline: dict[str, dict[str, Any]]
+    ) -> Evaluation:
+        """Simulate ``candidate`` on every scenario; raise InfeasibleCandidate if it fails."""
+        spec = self.spec
+        config = self.config(candidate)
+        local = self.local_baseline()
+        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
+        attrs: dict[str, Any] = {
+            "borders": list(candidate.borders),
+            "horizon": candidate.horizon,
+            "solver": config.solver,
+            "clock": spec.clock,
+        }
+        results: dict[str, ClosedLoopResult] = {}
+        j1, j1_study, j2 = [], [], []
+        for name in spec.scenarios:
+            try:
+                res = self._simulate(name, config)
+            except (MpcError, sim_errors.SimError) as exc:
+                raise InfeasibleCandidate(f"{name}: {type(exc).__name__}: {exc}", attrs) from exc
+            results[name] = res
+            m = _metrics(res.summary())
+            attrs[name] = m
+            share = (m["failures"] or 0) / max(1, m["n_steps"] or 1)
+            if share > spec.max_failure_share:
+                raise InfeasibleCandidate(
+                    f"{name}: {m['failures']} of {m['n_steps']} solves failed "
+                    f"(> {spec.max_failure_share:.0%})",
+                    attrs,
+                )
+            checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]
+            bad_checks = {
+                k: m[k] for k in checks if m.get(k) is not None and m[k] > spec.max_check_violation
+            }
+            if bad_checks:
+                raise InfeasibleCandidate(
+                    f"{name}: plant checks beyond {spec.max_check_violation}: {bad_checks}",
+                    attrs,
+                )
+            cost = m["closed_loop_cost"]
+            q95 = m[clock_key]
+            if not (
+                cost is not None and math.isfinite(cost) and q95 is not None and math.isfinite(q95)
+            ):
+                raise InfeasibleCandidate(f"{name}: non-finite closed-loop metrics", attrs)
+            j1.append(q95 / local[name][clock_key])
+            j1_study.append(q95 / study_baseline[name][clock_key])
+            j2.append(cost / study_baseline[name]["closed_loop_cost"])
+            attrs[f"{name}_q95_ratio"] = j1[-1]
+            attrs[f"{name}_cost_ratio"] = j2[-1]
+        attrs["J1_study"] = float(np.mean(j1_study))
+        attrs["J1_local"] = float(np.mean(j1))
+        attrs["local_baseline_q95_s"] = {n: local[n][clock_key] for n in spec.scenarios}
+        return Evaluation(
+            values=(float(np.mean(j1)), float(np.mean(j2))), attrs=attrs, results=results
+        )
