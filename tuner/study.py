@@ -1,0 +1,116 @@
+"""Creating and loading ocptune studies (Optuna, multi-objective TPE).
+
+Layout of what a study stores:
+
+* study user attrs: ``ocptune_spec`` (``StudySpec.as_dict()``), ``baseline`` (per scenario
+  the baseline's figures, measured once by whoever created the study), ``control_period``.
+* trial params: ``n_nodes``, ``n_intervals``, ``len_k{N_int}_{i}`` (and ``solver``).
+* trial values: ``(J1, J2)``; trial user attrs: :attr:`tuner.objective.Evaluation.attrs`
+  (per-scenario metrics under the scenario's name, ``J1_study``, ``borders``, ...) and, for a
+  pruned trial, ``prune_reason``.
+
+The schema and the study are created once, before any worker starts (concurrent first-time
+creation races, optuna#1092); workers only load.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from typing import Any
+
+import optuna
+
+from tuner.errors import InvalidStudySpecError
+from tuner.objective import Evaluator
+from tuner.spec import StudySpec
+
+__all__ = ["create_study", "load_study", "make_sampler", "study_spec"]
+
+logger = logging.getLogger(__name__)
+
+SPEC_ATTR = "ocptune_spec"
+BASELINE_ATTR = "baseline"
+PERIOD_ATTR = "control_period"
+
+
+def make_sampler(seed: int) -> optuna.samplers.TPESampler:
+    """Multi-objective TPE over a conditional space (seed 5.2).
+
+    ``multivariate`` must be set explicitly: for several objectives Optuna 5 defaults it to
+    False. ``group`` models each interval count's lengths jointly; ``constant_liar`` keeps
+    concurrent workers from sampling the same point.
+    """
+    return optuna.samplers.TPESampler(
+        multivariate=True, group=True, constant_liar=True, seed=seed
+    )
+
+
+def create_study(name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluator | None = None
+                 ) -> optuna.Study:
+    """Create the study, run the baseline once and store it with the spec.
+
+    Raises :class:`~tuner.errors.InvalidStudySpecError` if a study of that name exists.
+    """
+    evaluator = evaluator or Evaluator(spec)
+    periods = {s.control_period for s in evaluator.scenarios.values()}
+    if len(periods) != 1:
+        raise InvalidStudySpecError(
+            f"All scenarios of a study must share one control period, but got {sorted(periods)}."
+        )
+    period = periods.pop()
+    spec.space.check(period)
+    try:
+        study = optuna.create_study(
+            study_name=name, storage=storage, sampler=make_sampler(spec.seed),
+            directions=["minimize", "minimize"], load_if_exists=False,
+        )
+    except optuna.exceptions.DuplicatedStudyError:
+        raise InvalidStudySpecError(
+            f"A study named {name!r} exists already in this storage; join it with "
+            "`ocptune worker`, or choose another name."
+        ) from None
+    study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
+    study.set_user_attr(SPEC_ATTR, spec.as_dict())
+    study.set_user_attr(PERIOD_ATTR, period)
+    logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
+    study.set_user_attr(BASELINE_ATTR, _jsonable(evaluator.run_baseline()))
+    return study
+
+
+def study_spec(study: optuna.Study) -> StudySpec:
+    attrs = study.user_attrs
+    if SPEC_ATTR not in attrs:
+        raise InvalidStudySpecError(
+            f"Study {study.study_name!r} was not created by ocptune (no {SPEC_ATTR!r})."
+        )
+    return StudySpec.from_dict(attrs[SPEC_ATTR])
+
+
+def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> optuna.Study:
+    """Load an existing ocptune study with the project's sampler.
+
+    Every worker process needs its own sampler seed (``spec.seed + worker_seed``; default
+    the process id): two workers with one seed asking at the same moment would sample the
+    same point.
+    """
+    try:
+        summaries = optuna.get_all_study_summaries(storage)
+    except Exception:  # pragma: no cover - storage errors surface below
+        summaries = []
+    if summaries and name not in {s.study_name for s in summaries}:
+        raise InvalidStudySpecError(
+            f"No study named {name!r} in this storage; studies: "
+            f"{', '.join(sorted(s.study_name for s in summaries)) or 'none'}. Create it with "
+            "`ocptune tune`."
+        )
+    study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(0))
+    spec = study_spec(study)
+    offset = os.getpid() if worker_seed is None else worker_seed
+    study.sampler = make_sampler(spec.seed + 1 + offset)
+    return study
+
+
+def _jsonable(value: Any) -> Any:
+    return json.loads(json.dumps(value, default=float))
