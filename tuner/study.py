@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import warnings
 from typing import Any
 
 import optuna
@@ -42,9 +43,11 @@ def make_sampler(seed: int) -> optuna.samplers.TPESampler:
     False. ``group`` models each interval count's lengths jointly; ``constant_liar`` keeps
     concurrent workers from sampling the same point.
     """
-    return optuna.samplers.TPESampler(
-        multivariate=True, group=True, constant_liar=True, seed=seed
-    )
+    with warnings.catch_warnings():  # `group` and `constant_liar` are "experimental"
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        return optuna.samplers.TPESampler(
+            multivariate=True, group=True, constant_liar=True, seed=seed
+        )
 
 
 def create_study(name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluator | None = None
