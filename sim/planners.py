@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -92,9 +93,16 @@ class OperationalPointPlanner:
             )
 
     def phase_index(self, t: Any) -> np.ndarray:
-        starts = np.array([p.start for p in self.phases])
+        starts = self._starts
         return np.clip(np.searchsorted(starts, np.atleast_1d(t), side="right") - 1, 0, None)
 
     def __call__(self, t: Any) -> np.ndarray:
-        poses = np.stack([p.pose for p in self.phases])
-        return poses[self.phase_index(t)]
+        return self._poses[self.phase_index(t)]
+
+    @cached_property
+    def _starts(self) -> np.ndarray:
+        return np.array([p.start for p in self.phases])
+
+    @cached_property
+    def _poses(self) -> np.ndarray:
+        return np.stack([p.pose for p in self.phases])

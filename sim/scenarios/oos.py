@@ -77,14 +77,15 @@ def same_hemisphere(x_meas: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """Flip reference quaternions into the hemisphere of the measured one, row by row.
 
     A target that turns past 180° flips the sign of a scalar-positive quaternion; without
-    this, the error ``vec(q_ref* ⊗ q)`` would see a spurious full turn.
+    this, the error ``vec(q_ref* ⊗ q)`` would see a spurious full turn. Row ``i`` is
+    flipped when it points away from row ``i − 1`` (row −1 being the measured quaternion);
+    the flips accumulate, which is a cumulative product of signs.
     """
     rows = np.array(rows, dtype=float)
-    prev = x_meas[3:7]
-    for i in range(rows.shape[0]):
-        if rows[i, 3:7] @ prev < 0:
-            rows[i, 3:7] *= -1.0
-        prev = rows[i, 3:7]
+    q = rows[:, 3:7]
+    prev = np.vstack((x_meas[3:7], q[:-1]))
+    signs = np.cumprod(np.where(np.einsum("ij,ij->i", q, prev) < 0, -1.0, 1.0))
+    rows[:, 3:7] = q * signs[:, None]
     return rows
 
 
