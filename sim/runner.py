@@ -201,7 +201,7 @@ class ClosedLoopResult:
             for key, v in {**r.signals, **r.checks}.items():
                 arrays[f"run{i}_{key}"] = v
         npz = path.with_suffix(".npz")
-        np.savez_compressed(npz, **arrays)
+        np.savez_compressed(npz, **arrays)  # type: ignore[arg-type]
         path.with_suffix(".json").write_text(json.dumps(self.summary(), indent=2))
         return npz
 
@@ -310,7 +310,7 @@ def _run_one(
             tick()
     loop_time = time.perf_counter() - t_start
     xs[K] = x
-    t = np.arange(K) * dt
+    times = np.arange(K) * dt
     t_all = np.arange(K + 1) * dt
     refs = np.asarray(reference_fn(t_all), dtype=float)
     if adjust is not None:
@@ -328,7 +328,7 @@ def _run_one(
         checks[name] = np.asarray(fn(xs[1:], applied, params), dtype=float)
     signals = {name: fn(xs[:K], refs[:K]) for name, fn in scenario.signals.items()}
     return RunRecord(
-        t=t,
+        t=times,
         x=xs,
         u=us,
         u_requested=ureq,

@@ -73,7 +73,7 @@ class Scenario:
     stage_params: Callable[[np.ndarray], np.ndarray] | None = None
     adjust_reference: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None
     signals: Mapping[str, Signal] = field(default_factory=dict)
-    plant_checks: Mapping[str, Callable[..., float]] = field(default_factory=dict)
+    plant_checks: Mapping[str, Callable[..., np.ndarray]] = field(default_factory=dict)
     checkpoints: Sequence[tuple[str, float]] = ()
     state_labels: Sequence[str] = ()
     input_labels: Sequence[str] = ()

@@ -10,12 +10,12 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 import pytest
 
 from mpc import SOLVERS, TRANSCRIPTIONS, Discretization, SolverOptions, make_solver, transcribe
 from mpc.models.registry import get_model
+from sim.plant import Rk4Plant
 from tests.conftest import lq_problem
 
 T = 1.0
@@ -62,24 +62,10 @@ def test_lq_cost_converges_to_riccati_value(method: str, solver: str) -> None:
     assert err_fine < 0.03, (err_coarse, err_fine)
 
 
-def _rk4_plant(model_fn: ca.Function, dt: float, substeps: int = 10) -> ca.Function:
-    x = ca.SX.sym("x", model_fn.size1_in(0))
-    u = ca.SX.sym("u", model_fn.size1_in(1))
-    h = dt / substeps
-    xs = x
-    for _ in range(substeps):
-        k1 = model_fn(xs, u)
-        k2 = model_fn(xs + h / 2 * k1, u)
-        k3 = model_fn(xs + h / 2 * k2, u)
-        k4 = model_fn(xs + h * k3, u)
-        xs = xs + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    return ca.Function("plant", [x, u], [xs])
-
-
 @pytest.fixture(scope="module")
 def pendulum():
     setup = get_model("pendulum1")
-    return setup, _rk4_plant(setup.model.dynamics, setup.control_period)
+    return setup, Rk4Plant(setup.model.dynamics, substeps=10)
 
 
 @pytest.mark.parametrize("solver", sorted(SOLVERS))
@@ -98,7 +84,8 @@ def test_closed_loop_stabilises_pendulum1(pendulum, method: str, solver: str) ->
         res = mpc.solve(x, setup.reference, warm_start=previous)
         failures += not res.success
         u = np.clip(res.u0, setup.problem.u_min, setup.problem.u_max)
-        x = np.asarray(plant(x, u)).ravel()
+        plant.reset(x)
+        x = plant.step(u, setup.control_period)
         previous = res
     assert failures <= steps // 10, failures
     assert abs(x[0] - np.pi) < 0.2 * e0 + 1e-4

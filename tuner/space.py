@@ -178,8 +178,8 @@ class SearchSpace:
     def from_dict(cls, d: dict[str, Any]) -> SearchSpace:
         return cls(
             nodes=tuple(d["nodes"]),
-            intervals=tuple(d["intervals"]),  # type: ignore[arg-type]
-            length_bounds=tuple(d["length_bounds"]),  # type: ignore[arg-type]
-            horizon_bounds=tuple(d["horizon_bounds"]),  # type: ignore[arg-type]
+            intervals=tuple(d["intervals"]),
+            length_bounds=tuple(d["length_bounds"]),
+            horizon_bounds=tuple(d["horizon_bounds"]),
             solvers=None if d.get("solvers") is None else tuple(d["solvers"]),
         )
