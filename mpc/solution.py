@@ -152,7 +152,10 @@ class SolveResult:
         The solver stopped at the iteration limit (not converged; the iterate may still be
         usable, see ``max_constraint_violation``).
     wall_time, cpu_time : float
-        Wall-clock and process CPU time of the call [s], Python call included.
+        Wall-clock and process CPU time of the whole :meth:`~mpc.Solver.solve` call [s]:
+        parameter assembly, warm start, conversions, the solver, result extraction.
+    solver_time : float
+        Wall-clock time of the bare CasADi solver call [s].
     objective : float
         Objective value at the returned point.
     max_constraint_violation : float
@@ -176,6 +179,7 @@ class SolveResult:
     iteration_limit: bool
     wall_time: float
     cpu_time: float
+    solver_time: float
     objective: float
     max_constraint_violation: float
     x: np.ndarray = field(repr=False)
@@ -217,6 +221,7 @@ class SolveResult:
             "iterations": self.iterations,
             "solve_time_s": self.wall_time,
             "cpu_time_s": self.cpu_time,
+            "solver_time_s": self.solver_time,
             "max_constraint_violation": self.max_constraint_violation,
             "u0": self.u0.tolist(),
             "structured": self.structured,

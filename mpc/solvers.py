@@ -340,6 +340,7 @@ class Solver:
             A previous result (shifted by ``shift``, default the control period) or a
             primal guess; ``None`` is a cold start.
         """
+        start = (time.perf_counter(), time.process_time())
         nlp = self.nlp
         key = None if borders is None else tuple(float(v) for v in np.ravel(borders))
         grid = self._grid_cache.get(key)
@@ -361,17 +362,24 @@ class Solver:
             guess = self.shifted_guess(warm_start, dt, borders)
         else:
             guess = np.asarray(warm_start, dtype=float).reshape(nlp.n_x)
-        return self._call(guess, p, borders)
+        return self._call(guess, p, borders, start)
 
-    def _call(self, guess: np.ndarray, p: np.ndarray, borders: Any) -> SolveResult:
+    def _call(
+        self,
+        guess: np.ndarray,
+        p: np.ndarray,
+        borders: Any,
+        start: tuple[float, float] | None = None,
+    ) -> SolveResult:
         nlp = self.nlp
         # lists convert to DM faster than arrays (measured: 34 µs vs 46 µs for n_x = 199)
         x0_dm, p_dm = ca.DM(guess.tolist()), ca.DM(p.tolist())
         w0, c0 = time.perf_counter(), time.process_time()
         out = self._fn(x0=x0_dm, p=p_dm, lbx=self._lbx, ubx=self._ubx, lbg=self._lbg, ubg=self._ubg)
-        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        solver_wall = time.perf_counter() - w0
         stats = self._fn.stats()
-        structure = self._detected(stats) if self.name == "fatrop" else None
+        # FATROP's structure is fixed at construction (probed and checked there)
+        structure = self.detected_structure if self.name == "fatrop" else None
         x = np.array(out["x"].nonzeros())
         g = np.array(out["g"].nonzeros())
         viol = 0.0
@@ -395,6 +403,10 @@ class Solver:
             success = False
             message = "solver returned non-finite values"
         b = np.asarray(nlp.discretization.borders if borders is None else borders, float)
+        solution = Solution(nlp=nlp, x=x, p=p, borders=b)
+        if start is None:
+            start = (w0, c0)
+        wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
         return SolveResult(
             success=success,
             status=status,
@@ -403,6 +415,7 @@ class Solver:
             iteration_limit=limit,
             wall_time=wall,
             cpu_time=cpu,
+            solver_time=solver_wall,
             objective=objective,
             max_constraint_violation=viol,
             x=x,
@@ -412,7 +425,7 @@ class Solver:
             structure=structure,
             structured=self.structured,
             solver=self.name,
-            solution=Solution(nlp=nlp, x=x, p=p, borders=b),
+            solution=solution,
         )
 
 

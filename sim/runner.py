@@ -53,7 +53,8 @@ class RunRecord:
     u: np.ndarray  # (K, nu) applied inputs
     u_requested: np.ndarray  # (K, nu) the MPC's first input before clipping / fallback
     reference: np.ndarray  # (K + 1, nx)
-    solve_wall: np.ndarray  # (K,) [s]
+    solve_wall: np.ndarray  # (K,) [s] whole Solver.solve call
+    solver_time: np.ndarray  # (K,) [s] the bare numerical solver inside it
     solve_cpu: np.ndarray  # (K,) [s]
     iterations: np.ndarray  # (K,)
     success: np.ndarray  # (K,) bool
@@ -151,6 +152,7 @@ class ClosedLoopResult:
             at_checkpoints[name] = row
         loop = float(sum(r.loop_time for r in self.runs))
         solve = float(sum(np.sum(r.solve_wall) for r in self.runs))
+        bare = float(sum(np.sum(r.solver_time) for r in self.runs))
         sim_time = float(sum(r.t[-1] + (r.t[1] - r.t[0] if r.t.size > 1 else 0) for r in self.runs))
         iters = self._cat("iterations", skip_first=False)
         return {
@@ -173,7 +175,10 @@ class ClosedLoopResult:
             **checks,
             "checkpoints": at_checkpoints,
             "loop_time_s": loop,
-            "loop_overhead_share": (loop - solve) / loop if loop > 0 else None,
+            # strict: everything but the numerical solver (plant, reference, bookkeeping and
+            # the Python side of the adapter); and outside the whole Solver.solve call
+            "loop_overhead_share": (loop - bare) / loop if loop > 0 else None,
+            "loop_outside_solve_call_share": (loop - solve) / loop if loop > 0 else None,
             "wall_per_simulated_s": loop / sim_time if sim_time > 0 else None,
             "build_time_s": self.build_time,
             **self.extra,
@@ -238,6 +243,7 @@ def _run_one(
     applied = np.empty((K, nu))
     ureq = np.empty((K, nu))
     wall = np.empty(K)
+    bare = np.empty(K)
     cpu = np.empty(K)
     iters = np.empty(K, dtype=int)
     ok = np.empty(K, dtype=bool)
@@ -302,6 +308,7 @@ def _run_one(
         xs[k] = x
         us[k], ureq[k] = u, u_req
         wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
+        bare[k] = res.solver_time
         status.append(res.status)
         fallback.append(note)
         x = plant.step(u, dt)
@@ -334,6 +341,7 @@ def _run_one(
         u_requested=ureq,
         reference=refs,
         solve_wall=wall,
+        solver_time=bare,
         solve_cpu=cpu,
         iterations=iters,
         success=ok,
