@@ -1,1 +1,34 @@
-"""ocptune.tuner — see ARCHITECTURE.md."""
+"""ocptune.tuner — the multi-objective Bayesian optimisation over LGR-LOC* (seed ch. 5).
+
+A study (:func:`create_study`) stores its :class:`StudySpec` and the baseline's figures;
+workers evaluate candidates of the :class:`SearchSpace` with an :class:`Evaluator` (closed
+loops on every scenario); :func:`write_report` runs the seed's analysis workflow and
+:func:`validate_trial` re-runs a chosen trial as a plain method.
+"""
+
+from tuner.errors import AnalysisError, InfeasibleCandidate, InvalidStudySpecError, TunerError
+from tuner.objective import Evaluation, Evaluator
+from tuner.report import write_report
+from tuner.space import Candidate, SearchSpace
+from tuner.spec import StudySpec
+from tuner.study import create_study, load_study, make_sampler, study_spec
+from tuner.validate import format_table, validate_trial
+
+__all__ = [
+    "AnalysisError",
+    "Candidate",
+    "Evaluation",
+    "Evaluator",
+    "InfeasibleCandidate",
+    "InvalidStudySpecError",
+    "SearchSpace",
+    "StudySpec",
+    "TunerError",
+    "create_study",
+    "format_table",
+    "load_study",
+    "make_sampler",
+    "study_spec",
+    "validate_trial",
+    "write_report",
+]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["InfeasibleCandidate", "InvalidStudySpecError", "TunerError"]
+__all__ = ["AnalysisError", "InfeasibleCandidate", "InvalidStudySpecError", "TunerError"]
 
 
 class TunerError(Exception):
@@ -20,3 +20,7 @@ class InfeasibleCandidate(TunerError):
         super().__init__(reason)
         self.reason = reason
         self.attrs = attrs or {}
+
+
+class AnalysisError(TunerError, ValueError):
+    """An analysis asked for something the study does not have (a scenario, a trial)."""

@@ -104,6 +104,10 @@ class Evaluator:
             )
         return out
 
+    def set_local_baseline(self, baseline: dict[str, dict[str, Any]]) -> None:
+        """Use figures measured on this machine already (the study creator's baseline)."""
+        self._local_baseline = baseline
+
     def local_baseline(self) -> dict[str, dict[str, Any]]:
         """This worker's baseline, measured once per process."""
         if self._local_baseline is None:
@@ -165,8 +169,10 @@ class Evaluator:
             results[name] = res
             m = _metrics(res.summary())
             attrs[name] = m
-            share = (m["failures"] or 0) / max(1, m["n_steps"] or 1)
-            if share > spec.max_failure_share:
+            # at least one failed solve is tolerated, so short quick-check runs are not
+            # pruned for a single failure
+            allowed = max(1, int(spec.max_failure_share * (m["n_steps"] or 0)))
+            if (m["failures"] or 0) > allowed:
                 raise InfeasibleCandidate(
                     f"{name}: {m['failures']} of {m['n_steps']} solves failed "
                     f"(> {spec.max_failure_share:.0%})",

@@ -44,7 +44,8 @@ class StudySpec:
     seed : int
         TPE sampler seed.
     max_failure_share : float
-        A candidate with more failed solves than this share of its steps is infeasible.
+        A candidate with more failed solves than this share of its steps (and more than
+        one) is infeasible.
     max_check_violation : float
         A candidate whose plant checks (e.g. field of view [deg]) exceed this is infeasible.
     """

@@ -74,11 +74,15 @@ def create_study(name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluat
             f"A study named {name!r} exists already in this storage; join it with "
             "`ocptune worker`, or choose another name."
         ) from None
-    study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
+    with warnings.catch_warnings():  # set_metric_names is "experimental"
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
     study.set_user_attr(SPEC_ATTR, spec.as_dict())
     study.set_user_attr(PERIOD_ATTR, period)
     logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
-    study.set_user_attr(BASELINE_ATTR, _jsonable(evaluator.run_baseline()))
+    baseline = _jsonable(evaluator.run_baseline())
+    study.set_user_attr(BASELINE_ATTR, baseline)
+    evaluator.set_local_baseline(baseline)  # measured on this machine: no second run
     return study
 
 
@@ -98,11 +102,8 @@ def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> op
     the process id): two workers with one seed asking at the same moment would sample the
     same point.
     """
-    try:
-        summaries = optuna.get_all_study_summaries(storage)
-    except Exception:  # pragma: no cover - storage errors surface below
-        summaries = []
-    if summaries and name not in {s.study_name for s in summaries}:
+    summaries = optuna.get_all_study_summaries(storage)
+    if name not in {s.study_name for s in summaries}:
         raise InvalidStudySpecError(
             f"No study named {name!r} in this storage; studies: "
             f"{', '.join(sorted(s.study_name for s in summaries)) or 'none'}. Create it with "

@@ -1,0 +1,309 @@
+"""``tuner.report.write_report`` and ``ocptune report`` on a small real study.
+
+The study is built with a plain ask/tell loop over :class:`tuner.objective.Evaluator` (no
+worker code): 12 trials of 3 s closed loops on the RK4 plant, about 10 s. What is checked
+comes from outside the report: the Pareto set against ``study.best_trials`` and a brute
+force dominance check, the filter against the stored ratios.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import optuna
+import pytest
+from optuna.trial import FrozenTrial, TrialState
+
+from service.cli import main
+from tuner.errors import InfeasibleCandidate
+from tuner.objective import Evaluator
+from tuner.report import MIN_IMPORTANCE_TRIALS, AnalysisError, write_report
+from tuner.space import SearchSpace
+from tuner.spec import StudySpec
+from tuner.study import create_study
+
+pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+STUDY = "t"
+#: a known N_l = 1, 3-interval trial (seed remark 5.3.8 in miniature), enqueued first
+KNOWN_MS3 = {"n_nodes": 1, "n_intervals": 3, "len_k3_0": 0.3, "len_k3_1": 0.6, "len_k3_2": 0.9}
+
+
+def build_study(
+    directory: Path, *, n_trials: int = 12, enqueue: tuple[dict[str, Any], ...] = (KNOWN_MS3,)
+) -> tuple[optuna.Study, str]:
+    """A small ocptune study evaluated in this process; returns it and its storage URL."""
+    storage = f"sqlite:///{directory}/s.db"
+    spec = StudySpec(
+        scenarios=("oos_tracking", "oos_hybrid"),
+        scenario_options={"oos_tracking": {"plant": "rk4"}, "oos_hybrid": {"plant": "rk4"}},
+        sim_time=3.0,
+        n_trials=n_trials,
+        space=SearchSpace(nodes=(1, 2), intervals=(1, 3), horizon_bounds=(0.5, 3.0)),
+    )
+    evaluator = Evaluator(spec)
+    study = create_study(STUDY, storage, spec, evaluator=evaluator)
+    for params in enqueue:
+        study.enqueue_trial(params)
+    period = study.user_attrs["control_period"]
+    for _ in range(spec.n_trials):
+        trial = study.ask()
+        candidate = spec.space.suggest(trial, period)
+        try:
+            ev = evaluator.evaluate(candidate, study.user_attrs["baseline"])
+        except InfeasibleCandidate as exc:
+            for key, value in exc.attrs.items():
+                trial.set_user_attr(key, value)
+            trial.set_user_attr("prune_reason", exc.reason)
+            study.tell(trial, state=TrialState.PRUNED)
+            continue
+        for key, value in ev.attrs.items():
+            trial.set_user_attr(key, value)
+        study.tell(trial, ev.values)
+    return study, storage
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> tuple[optuna.Study, str]:
+    return build_study(tmp_path_factory.mktemp("study"))
+
+
+@pytest.fixture(scope="module")
+def report(
+    built: tuple[optuna.Study, str], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("report")
+    return write_report(built[0], out), out
+
+
+def complete(study: optuna.Study) -> list[FrozenTrial]:
+    return study.get_trials(states=(TrialState.COMPLETE,))
+
+
+def dominates(a: FrozenTrial, b: FrozenTrial) -> bool:
+    return all(x <= y for x, y in zip(a.values, b.values, strict=True)) and a.values != b.values
+
+
+def copy_study(
+    study: optuna.Study,
+    keep: Callable[[FrozenTrial], bool] = lambda t: True,
+    attrs: Callable[[FrozenTrial], dict[str, Any]] = lambda t: {},
+) -> optuna.Study:
+    """An in-memory copy with some trials and changed user attrs (finished trials are
+    read-only in a storage, so they are recreated)."""
+    new = optuna.create_study(directions=study.directions)
+    for key, value in study.user_attrs.items():
+        new.set_user_attr(key, value)
+    for t in study.trials:
+        if keep(t):
+            new.add_trial(
+                optuna.trial.create_trial(
+                    state=t.state,
+                    params=t.params,
+                    distributions=t.distributions,
+                    values=t.values if t.state == TrialState.COMPLETE else None,
+                    user_attrs={**t.user_attrs, **attrs(t)},
+                )
+            )
+    return new
+
+
+# ------------------------------------------------------------------------------------------
+# write_report
+# ------------------------------------------------------------------------------------------
+
+
+def test_the_fixture_study_has_the_known_trial(built) -> None:
+    study, _ = built
+    first = study.trials[0]
+    assert first.params == KNOWN_MS3
+    assert first.state == TrialState.COMPLETE, first.user_attrs.get("prune_reason")
+
+
+def test_files_are_written_and_pngs_are_pngs(report) -> None:
+    summary, out = report
+    assert {"pareto.png", "horizon.png", "pareto.csv", "summary.json"} <= set(summary["files"])
+    for name in summary["files"]:
+        path = out / name
+        assert path.is_file() and path.stat().st_size > 0, name
+        if name.endswith(".png"):
+            assert path.read_bytes()[:8] == PNG_MAGIC, name
+    assert json.loads((out / "summary.json").read_text()) == summary
+    assert sorted(p.name for p in out.iterdir()) == sorted(summary["files"])
+
+
+def test_counts_and_prune_reasons_come_from_the_trials(built, report) -> None:
+    study, _ = built
+    summary, _ = report
+    assert summary["study"] == STUDY
+    for state in TrialState:
+        assert summary["counts"][state.name] == sum(t.state == state for t in study.trials)
+    pruned = [t for t in study.trials if t.state == TrialState.PRUNED]
+    assert [p["number"] for p in summary["pruned"]] == [t.number for t in pruned]
+    assert [p["reason"] for p in summary["pruned"]] == [
+        t.user_attrs["prune_reason"] for t in pruned
+    ]
+    assert sum(summary["prune_reasons"].values()) == len(pruned)
+
+
+def test_pareto_trials_are_optunas_best_trials_and_non_dominated(built, report) -> None:
+    study, _ = built
+    summary, out = report
+    numbers = [row["number"] for row in summary["pareto_trials"]]
+    assert sorted(numbers) == sorted(t.number for t in study.best_trials)
+    done = complete(study)
+    front = [t for t in done if t.number in numbers]
+    for p in front:
+        assert not any(dominates(q, p) for q in done), p.number
+    for t in done:
+        if t.number not in numbers:
+            assert any(dominates(p, t) for p in front), t.number
+    with (out / "pareto.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["number"]) for r in rows] == numbers
+    for row, t in zip(summary["pareto_trials"], front, strict=True):
+        assert (row["J1"], row["J2"]) == tuple(t.values)
+        assert row["borders"] == pytest.approx(t.user_attrs["borders"])
+        assert row["oos_tracking_cost_ratio"] == t.user_attrs["oos_tracking_cost_ratio"]
+
+
+def test_best_group_has_the_most_filtered_pareto_trials(report) -> None:
+    summary, _ = report
+    best = summary["best_group"]
+    groups = {(g["n_nodes"], g["n_intervals"]): g for g in summary["groups"]}
+    key = "n_pareto_filtered" if best["basis"] == "filtered" else "n_pareto"
+    assert best["n_pareto"] == max(g[key] for g in groups.values())
+    assert groups[(best["n_nodes"], best["n_intervals"])][key] == best["n_pareto"]
+    tag = f"l{best['n_nodes']}_int{best['n_intervals']}"
+    assert {f"horizon_{tag}.png", f"lengths_{tag}_J1.png", f"lengths_{tag}_J2.png"} <= set(
+        summary["files"]
+    )
+
+
+def test_importances_are_computed_or_skipped_with_a_reason(report) -> None:
+    summary, _ = report
+    for n_int, entry in summary["importances"].items():
+        if "skipped" in entry:
+            assert entry["n_trials"] < MIN_IMPORTANCE_TRIALS or len(entry["params"]) < 2
+            assert any(f"N_int = {n_int} skipped" in note for note in summary["notes"])
+        else:
+            for objective in ("J1", "J2"):
+                assert set(entry[objective]) == set(entry["params"])
+                assert sum(entry[objective].values()) == pytest.approx(1.0)
+
+
+def test_the_tracking_filter_removes_exactly_the_trials_with_cost_ratio_above_one(
+    built, tmp_path: Path
+) -> None:
+    study, _ = built
+    worse = [t.number for t in complete(study)][1:3]  # two trials made worse than baseline
+    copy = copy_study(
+        study, attrs=lambda t: {"oos_tracking_cost_ratio": 1.25} if t.number in worse else {}
+    )
+    summary = write_report(copy, tmp_path)
+    ratio = {t.number: t.user_attrs["oos_tracking_cost_ratio"] for t in complete(copy)}
+    assert summary["filter"]["scenario"] == "oos_tracking"  # the spec's first by default
+    assert summary["filter"]["removed"] == sorted(n for n, r in ratio.items() if r > 1)
+    assert set(worse) <= set(summary["filter"]["removed"])
+    assert summary["filter"]["kept"] == sorted(n for n, r in ratio.items() if r <= 1)
+    kept = [t for t in complete(copy) if t.number in summary["filter"]["kept"]]
+    front = set(summary["filter"]["pareto"])
+    for t in kept:
+        assert (t.number in front) == (not any(dominates(q, t) for q in kept))
+
+
+def test_the_filter_scenario_is_configurable(built, tmp_path: Path) -> None:
+    study, _ = built
+    summary = write_report(study, tmp_path, filter_scenario="oos_hybrid")
+    ratio = {t.number: t.user_attrs["oos_hybrid_cost_ratio"] for t in complete(study)}
+    assert summary["filter"]["rule"] == "oos_hybrid_cost_ratio <= 1"
+    assert summary["filter"]["removed"] == sorted(n for n, r in ratio.items() if r > 1)
+    with pytest.raises(AnalysisError, match="oos_tracking"):
+        write_report(study, tmp_path, filter_scenario="oos_hybrid_offset")
+
+
+def test_too_few_trials_skip_importances_and_a_running_trial_is_counted(
+    built, tmp_path: Path
+) -> None:
+    study, _ = built
+    first = [t.number for t in complete(study)][: MIN_IMPORTANCE_TRIALS - 1]
+    copy = copy_study(study, keep=lambda t: t.number in first)
+    copy.ask()  # a running study: one trial in progress
+    summary = write_report(copy, tmp_path)
+    assert summary["counts"]["RUNNING"] == 1
+    assert summary["counts"]["COMPLETE"] == len(first)
+    assert summary["importances"] and all("skipped" in e for e in summary["importances"].values())
+    assert "importances.png" not in summary["files"]
+    assert (tmp_path / "pareto.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_a_study_without_completed_trials_gets_a_summary(built, tmp_path: Path) -> None:
+    study, _ = built
+    copy = copy_study(study, keep=lambda t: t.state != TrialState.COMPLETE)
+    summary = write_report(copy, tmp_path)
+    assert summary["pareto_trials"] == [] and summary["best_group"] is None
+    assert "no completed trial: no figures" in summary["notes"]
+    assert not any(name.endswith(".png") for name in summary["files"])
+    assert (tmp_path / "summary.json").is_file()
+
+
+# ------------------------------------------------------------------------------------------
+# ocptune report
+# ------------------------------------------------------------------------------------------
+
+
+def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
+    code = main(list(argv))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_cli_report_json(built, tmp_path: Path, capsys) -> None:
+    study, storage = built
+    code, out, err = run(
+        capsys, "report", "--study", STUDY, "--storage", storage, "--out", str(tmp_path), "--json"
+    )
+    assert code == 0, err
+    summary = json.loads(out)
+    assert sorted(r["number"] for r in summary["pareto_trials"]) == sorted(
+        t.number for t in study.best_trials
+    )
+    assert (tmp_path / "pareto.png").read_bytes()[:8] == PNG_MAGIC
+
+
+def test_cli_report_table(built, tmp_path: Path, capsys) -> None:
+    _, storage = built
+    code, out, err = run(
+        capsys, "report", "--study", STUDY, "--storage", storage, "--out", str(tmp_path)
+    )
+    assert code == 0, err
+    assert "Pareto trials" in out and "best (N_l, N_int)" in out
+
+
+@pytest.mark.parametrize(
+    ("study", "storage", "out", "extra", "message"),
+    [
+        ("nope", None, None, (), "No study named 'nope'"),
+        (STUDY, "sqlite:///{tmp}/missing.db", None, (), "no database file"),
+        (STUDY, None, "{tmp}/file.txt/sub", (), "cannot write to the `--out` directory"),
+        (STUDY, None, None, ("--filter-scenario", "pendulum1"), "filter_scenario"),
+    ],
+    ids=["unknown-study", "missing-database", "out-not-writable", "unknown-filter-scenario"],
+)
+def test_cli_report_bad_input_exits_2(
+    built, tmp_path: Path, capsys, study, storage, out, extra, message
+) -> None:
+    (tmp_path / "file.txt").write_text("not a directory")
+    storage = built[1] if storage is None else storage.format(tmp=tmp_path)
+    out = str(tmp_path / "out") if out is None else out.format(tmp=tmp_path)
+    code, _, err = run(
+        capsys, "report", "--study", study, "--storage", storage, "--out", out, *extra
+    )
+    assert code == 2
+    assert err.startswith("error: ") and message in err
+    assert not (tmp_path / "missing.db").exists()  # a mistyped path creates no database
