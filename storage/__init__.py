@@ -1,1 +1,38 @@
-"""ocptune.storage — see ARCHITECTURE.md."""
+"""ocptune.storage — the study database and the trials' files (see ARCHITECTURE.md).
+
+* :func:`make_storage` — an Optuna ``RDBStorage`` (SQLite file by default, PostgreSQL for
+  workers on several machines) with heartbeats and retries of trials whose worker died.
+* :func:`budget_lock` — a lock across processes and machines, taken around "count the
+  trials and create one" so that a study's trial budget is exact.
+* :func:`artifact_store` — where each trial's closed-loop trajectories (``.npz``) go.
+"""
+
+from storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
+from storage._lock import budget_lock, lock_key
+from storage._rdb import has_schema, make_storage
+from storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
+from storage.errors import (
+    InvalidStorageUrlError,
+    LockTimeoutError,
+    StorageError,
+    StorageUnavailableError,
+)
+
+__all__ = [
+    "DEFAULT_ARTIFACT_DIR",
+    "DEFAULT_URL",
+    "SUPPORTED_BACKENDS",
+    "InvalidStorageUrlError",
+    "LockTimeoutError",
+    "StorageError",
+    "StorageUnavailableError",
+    "artifact_store",
+    "budget_lock",
+    "default_artifact_dir",
+    "has_schema",
+    "lock_key",
+    "make_storage",
+    "parse_url",
+    "redact",
+    "resolve_url",
+]

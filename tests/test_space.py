@@ -23,8 +23,9 @@ def spaces(draw):
     tmin = draw(st.floats(0.1, lmin * lo + 0.05))
     tmax = draw(st.floats(max(tmin + 0.1, lmin * hi + 0.1), 12.0))
     nodes = tuple(sorted(draw(st.sets(st.integers(1, 4), min_size=1))))
-    return SearchSpace(nodes=nodes, intervals=(lo, hi), length_bounds=(lmin, lmax),
-                       horizon_bounds=(tmin, tmax))
+    return SearchSpace(
+        nodes=nodes, intervals=(lo, hi), length_bounds=(lmin, lmax), horizon_bounds=(tmin, tmax)
+    )
 
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -44,8 +45,7 @@ def test_every_sampled_candidate_satisfies_the_constraints(space, period, seed) 
         assert c.lengths[0] >= period - 1e-12
         assert c.n_nodes in space.nodes
         assert all(
-            space.length_bounds[0] - 1e-9 <= x <= space.length_bounds[1] + 1e-9
-            for x in c.lengths
+            space.length_bounds[0] - 1e-9 <= x <= space.length_bounds[1] + 1e-9 for x in c.lengths
         )
         study.tell(trial, (c.horizon, float(c.n_intervals)))
 

@@ -1,0 +1,230 @@
+"""``storage``: RDB storages on SQLite and PostgreSQL, URL errors, the cross-process lock.
+
+The PostgreSQL tests use ``$OCPTUNE_TEST_PG_URL`` (default: the local trust-auth server,
+database ``test``) and are skipped if it cannot be reached.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import multiprocessing
+import os
+import signal
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.artifacts import FileSystemArtifactStore
+from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+
+from storage import (
+    DEFAULT_URL,
+    InvalidStorageUrlError,
+    LockTimeoutError,
+    StorageError,
+    StorageUnavailableError,
+    artifact_store,
+    budget_lock,
+    default_artifact_dir,
+    has_schema,
+    make_storage,
+)
+
+pytestmark = pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")
+
+PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
+
+
+@pytest.fixture(scope="module")
+def pg_url() -> str:
+    try:
+        make_storage(PG_URL, create_tables=True)
+    except StorageError as exc:
+        pytest.skip(f"PostgreSQL not available: {exc}")
+    return PG_URL
+
+
+@pytest.fixture
+def sqlite_url(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'studies.db'}"
+
+
+# ---- make_storage ----------------------------------------------------------------------------
+
+
+def test_sqlite_storage_is_configured_for_workers(tmp_path: Path, sqlite_url: str) -> None:
+    path = tmp_path / "studies.db"
+    with pytest.raises(StorageUnavailableError, match="create the study first"):
+        make_storage(sqlite_url)  # a worker never creates a database
+    assert not path.exists()
+    assert not has_schema(sqlite_url)
+
+    storage = make_storage(sqlite_url, heartbeat_interval=2, grace_period=7, create_tables=True)
+    assert isinstance(storage, RDBStorage) and path.is_file() and has_schema(sqlite_url)
+    assert (storage.heartbeat_interval, storage.grace_period) == (2, 7)
+    assert storage.engine_kwargs == {"connect_args": {"timeout": 60}}
+    callback = storage.get_heartbeat_stale_trial_callback()
+    assert isinstance(callback, RetryHeartbeatStaleTrialCallback) and callback._max_retry == 3
+
+    worker = make_storage(sqlite_url, max_retry=1)  # the schema exists now
+    study = optuna.create_study(study_name="s", storage=storage)
+    study.tell(study.ask(), 1.0)
+    assert optuna.load_study(study_name="s", storage=worker).trials[0].value == 1.0
+
+
+def test_postgresql_storage_is_configured_for_workers(pg_url: str) -> None:
+    storage = make_storage(pg_url, heartbeat_interval=1, grace_period=3)
+    assert storage.engine_kwargs == {"pool_pre_ping": True}
+    assert (storage.heartbeat_interval, storage.grace_period) == (1, 3)
+    name = f"test-storage-{uuid.uuid4().hex}"
+    study = optuna.create_study(study_name=name, storage=storage)
+    try:
+        trial = study.ask()
+        storage.record_heartbeat(trial._trial_id)  # the worker's heartbeat, by the public API
+        study.tell(trial, 2.0)
+        assert study.trials[0].value == 2.0
+    finally:
+        optuna.delete_study(study_name=name, storage=storage)
+
+
+def test_default_url_is_a_sqlite_file_in_the_working_directory(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert DEFAULT_URL == "sqlite:///ocptune.db"
+    make_storage(create_tables=True)
+    assert (tmp_path / "ocptune.db").is_file()
+    assert default_artifact_dir() == Path("ocptune-artifacts")
+
+
+@pytest.mark.parametrize(
+    ("url", "message"),
+    [
+        ("not a url", "Cannot parse the storage URL"),
+        ("nosuchdb://host/db", "'nosuchdb' .* is not supported"),
+        ("postgresql+nosuchdriver://u@h/db", "no driver 'postgresql\\+nosuchdriver'"),
+        ("mysql+mysqldb://u@localhost/db", "driver of 'mysql\\+mysqldb' is not installed"),
+        ("", "non-empty string"),
+    ],
+)
+def test_bad_urls_are_refused_with_a_clear_message(url: str, message: str) -> None:
+    if url.startswith("mysql") and importlib.util.find_spec("MySQLdb") is not None:
+        pytest.skip("MySQLdb is installed here")
+    with pytest.raises(InvalidStorageUrlError, match=message) as info:
+        make_storage(url)
+    assert isinstance(info.value, ValueError)  # the CLI reports it as bad input
+
+
+def test_unreachable_database_is_a_storage_error() -> None:
+    with pytest.raises(StorageUnavailableError, match="Cannot use the storage"):
+        make_storage("postgresql+psycopg2://postgres@127.0.0.1:1/none")
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"heartbeat_interval": 0}, "heartbeat_interval >= 1"),
+        ({"heartbeat_interval": 5, "grace_period": 5}, "grace_period > heartbeat_interval"),
+        ({"max_retry": -1}, "max_retry >= 0"),
+    ],
+)
+def test_bad_heartbeat_options(sqlite_url: str, options: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        make_storage(sqlite_url, create_tables=True, **options)
+
+
+# ---- artifact_store ------------------------------------------------------------------------
+
+
+def test_artifact_store_defaults_next_to_the_sqlite_file(tmp_path: Path, sqlite_url: str) -> None:
+    assert default_artifact_dir(sqlite_url) == tmp_path / "ocptune-artifacts"
+    assert default_artifact_dir(PG_URL) == Path("ocptune-artifacts")
+    store = artifact_store(tmp_path / "a" / "b")
+    assert isinstance(store, FileSystemArtifactStore) and (tmp_path / "a" / "b").is_dir()
+
+
+# ---- budget_lock -----------------------------------------------------------------------------
+
+
+def _try_lock(url: str, name: str, timeout: float, results: multiprocessing.Queue) -> None:
+    try:
+        with budget_lock(url, name, timeout=timeout):
+            results.put("acquired")
+    except LockTimeoutError:
+        results.put("timeout")
+
+
+def _hold_lock(url: str, name: str, held: multiprocessing.Event) -> None:
+    with budget_lock(url, name):
+        held.set()
+        time.sleep(60)
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def lock_url(request: pytest.FixtureRequest, sqlite_url: str) -> str:
+    if request.param == "sqlite":
+        make_storage(sqlite_url, create_tables=True)
+        return sqlite_url
+    return request.getfixturevalue("pg_url")
+
+
+def test_budget_lock_excludes_another_process(lock_url: str) -> None:
+    ctx = multiprocessing.get_context("spawn")
+    results = ctx.Queue()
+    name = f"lock-{uuid.uuid4().hex}"
+    with budget_lock(lock_url, name):
+        p = ctx.Process(target=_try_lock, args=(lock_url, name, 0.5, results))
+        p.start()
+        assert results.get(timeout=30) == "timeout"
+        p.join(timeout=10)
+    p = ctx.Process(target=_try_lock, args=(lock_url, name, 5.0, results))
+    p.start()
+    assert results.get(timeout=30) == "acquired"
+    p.join(timeout=10)
+
+
+def test_budget_lock_dies_with_its_holder(lock_url: str) -> None:
+    ctx = multiprocessing.get_context("spawn")
+    held = ctx.Event()
+    name = f"lock-{uuid.uuid4().hex}"
+    p = ctx.Process(target=_hold_lock, args=(lock_url, name, held))
+    p.start()
+    try:
+        assert held.wait(timeout=30)
+        with pytest.raises(LockTimeoutError, match="another process holds it"):
+            with budget_lock(lock_url, name, timeout=0.2):
+                pass
+    finally:
+        os.kill(p.pid, signal.SIGKILL)
+        p.join(timeout=10)
+    with budget_lock(lock_url, name, timeout=5):  # released by the kernel / the server
+        pass
+
+
+def test_budget_lock_is_reentrant_and_excludes_other_threads(lock_url: str) -> None:
+    name = f"lock-{uuid.uuid4().hex}"
+    outcome: list[str] = []
+
+    def other_thread() -> None:
+        try:
+            with budget_lock(lock_url, name, timeout=0.2):
+                outcome.append("acquired")
+        except LockTimeoutError:
+            outcome.append("timeout")
+
+    with budget_lock(lock_url, name):
+        with budget_lock(lock_url, name, timeout=0.1):  # the same thread: no deadlock
+            pass
+        t = threading.Thread(target=other_thread)
+        t.start()
+        t.join()
+    assert outcome == ["timeout"]
+
+
+def test_postgresql_locks_of_different_names_are_independent(pg_url: str) -> None:
+    with budget_lock(pg_url, f"a-{uuid.uuid4().hex}"):
+        with budget_lock(pg_url, f"b-{uuid.uuid4().hex}", timeout=0.5):
+            pass
