@@ -170,3 +170,25 @@ def test_help_has_examples(capsys) -> None:
     for command in ("tune", "worker"):
         code, out, _ = run(capsys, command, "--help")
         assert code == 0 and "examples:" in out and f"ocptune {command} --study" in out
+
+
+def test_the_cli_study_gets_its_report(finished: dict, capsys) -> None:
+    """End to end from the CLI: the study `tune` ran is analysed by `report`."""
+    out_dir = finished["tmp"] / "report"
+    code, out, err = run(
+        capsys,
+        "report",
+        "--study",
+        finished["name"],
+        "--storage",
+        finished["url"],
+        "--out",
+        str(out_dir),
+        "--json",
+    )
+    assert code == 0, err
+    summary = json.loads(out)
+    assert summary["study"] == finished["name"]
+    assert (out_dir / "summary.json").is_file()
+    pngs = list(out_dir.glob("*.png"))
+    assert pngs and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
