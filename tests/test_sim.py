@@ -34,8 +34,11 @@ def test_target_is_torque_free_and_tumbles_in_about_100_s() -> None:
 def test_tracking_reference_is_dynamically_consistent() -> None:
     planner = TrackingPlanner(target=TumblingTarget(duration=100.0), distance=1.5)
     t, h = 37.0, 1e-5
-    r0, r1 = planner(np.array([t - h, t + h]))
-    mid = planner(t)[0]
+    r0, r1 = planner.exact(np.array([t - h, t + h]))
+    mid = planner.exact(t)[0]
+    # the tabulated reference the MPC reads agrees with the closed form
+    ts = np.linspace(0.0, 99.0, 997)
+    np.testing.assert_allclose(planner(ts), planner.exact(ts), atol=2e-7)
     np.testing.assert_allclose((r1[0:3] - r0[0:3]) / (2 * h), mid[7:10], atol=1e-7)
     qdot = 0.5 * quat_multiply(mid[3:7], np.concatenate(([0.0], mid[10:13])))
     np.testing.assert_allclose((r1[3:7] - r0[3:7]) / (2 * h), qdot, atol=1e-7)
