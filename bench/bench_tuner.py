@@ -4,8 +4,11 @@ Run ``python bench/bench_tuner.py [--trials 20] [--sim-time 20] [--plant fmu|rk4
 [--storage sqlite|postgresql] [--json]``. Each worker count runs a fresh study of the same
 spec (seed's space, ``oos_tracking`` + ``oos_hybrid``) in a temporary directory and reports:
 
-* trials per minute from the first worker start to the last trial's end (baseline
-  measurement excluded — it runs once per study, at creation),
+* trials per minute from the first trial's start to the last trial's end (baseline
+  measurement excluded — it runs once per study, at creation). Both worker counts evaluate
+  the same candidates (sampled once with a seeded random sampler and enqueued), so the
+  ratio compares equal work — with TPE sampling each run would pick other candidates of
+  other cost (measured: a 1.67× and a 2.37× "scaling" from two such runs),
 * the 1 → 2 worker scaling ratio,
 * storage overhead per trial: a trial's duration in the database (start → complete) minus
   the closed-loop time its scenarios report (loop and solver build), i.e. sampling, lock,
@@ -29,8 +32,10 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
+from storage import make_storage
 from tuner.runner import tune
 from tuner.spec import StudySpec
+from tuner.study import create_study
 
 PG_URL = "postgresql+psycopg2://postgres@127.0.0.1:5432/test"
 
@@ -46,6 +51,9 @@ def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict:
     )
     url = f"sqlite:///{tmp}/bench_{workers}.db" if args.storage == "sqlite" else PG_URL
     name = f"bench-{workers}-{uuid.uuid4().hex[:8]}"
+    study = create_study(name, make_storage(url, create_tables=True), spec)
+    for params in _candidates(spec, args.trials):
+        study.enqueue_trial(params)
     t0 = time.perf_counter()
     tune(name, url, spec, workers=workers, artifact_dir=tmp / f"art_{workers}", progress=False)
     wall = time.perf_counter() - t0
@@ -76,6 +84,19 @@ def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict:
         "overhead_per_trial_s_median": float(np.median(overhead)) if overhead else None,
         "storage": args.storage,
     }
+
+
+def _candidates(spec: StudySpec, n: int) -> list[dict]:
+    """``n`` parameter sets of the spec's space, the same for every run (seeded)."""
+    sampler = optuna.samplers.RandomSampler(seed=123)
+    study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
+    out = []
+    for _ in range(n):
+        trial = study.ask()
+        spec.space.suggest(trial, 0.1)
+        out.append(dict(trial.params))
+        study.tell(trial, (0.0, 0.0))
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
