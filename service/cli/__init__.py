@@ -1,0 +1,92 @@
+"""The ``ocptune`` command line: inspect the registries, run one-off solves and closed loops.
+
+Commands: ``methods`` and ``scenarios`` list the registries, ``solve`` solves a model's OCP
+once, ``simulate`` runs a scenario in closed loop, ``plant export`` writes the servicer FMU,
+``tune`` creates or resumes a study and runs it with local workers, ``worker`` joins one.
+
+Exit codes: 0 success; 1 a ``solve`` ran but did not converge; 2 bad input (unknown model,
+scenario, method or solver, an invalid grid, unparsable options) or a plant that cannot be
+provided (the FMU cannot be built or imported). Errors are reported on stderr as one line
+starting with ``error: ``, never as a traceback. A closed loop whose solves partly fail
+still exits 0: the failures are part of its metrics.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from collections.abc import Sequence
+
+from mpc import MpcError
+from service.cli import mpc_commands, sim_commands, tuner_commands
+from service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
+from service.cli._common import EXIT_OK as EXIT_OK
+from service.cli._common import EXIT_USAGE, _error, _fill
+from service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
+
+__all__ = ["build_parser", "main"]
+
+logger = logging.getLogger(__name__)
+
+_LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+_TOP_EPILOG = """\
+examples:
+  ocptune methods
+  ocptune solve --model pendulum1 --method lgr_loc_star --nodes 2 --intervals 3
+  ocptune scenarios
+  ocptune simulate --scenario oos_tracking --plant rk4 --sim-time 20
+  ocptune plant export servicer.fmu
+  ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
+  ocptune worker --study quick --storage sqlite:///ocptune.db
+
+Run `ocptune COMMAND --help` for the options of a command.
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``ocptune`` (exposed for documentation and tests)."""
+    parser = argparse.ArgumentParser(
+        prog="ocptune",
+        description=_fill(
+            "Transcriptions of optimal-control problems for MPC: list the registered "
+            "methods and scenarios, solve a registered model's OCP once, run a scenario in "
+            "closed loop and export the servicer plant FMU."
+        ),
+        epilog=_TOP_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--log-level",
+        default="WARNING",
+        choices=_LOG_LEVELS,
+        type=str.upper,
+        help="logging threshold on stderr (default: %(default)s)",
+    )
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    # in this order in `ocptune --help`
+    mpc_commands.register(commands)  # methods, solve
+    sim_commands.register(commands)  # scenarios, simulate, plant
+    tuner_commands.register(commands)  # report, validate, tune, worker
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``ocptune`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) and argparse's own usage errors (2)
+        return exc.code if isinstance(exc.code, int) else EXIT_USAGE
+    logging.basicConfig(
+        level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    try:
+        return int(args.handler(args))
+    except (MpcError, ValueError) as exc:
+        logger.debug("bad input", exc_info=True)
+        return _error(str(exc))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,278 @@
+"""``ocptune methods`` and ``ocptune solve``: the transcription registry and one-off solves."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import textwrap
+import time
+from typing import Any
+
+from mpc import (
+    SOLVERS,
+    TRANSCRIPTIONS,
+    SolveResult,
+    SolverOptions,
+    check_solver,
+    get_method,
+    make_solver,
+    transcribe,
+)
+from mpc.models.registry import MODELS, get_model
+from service.cli._common import (
+    EXIT_NOT_CONVERGED,
+    EXIT_OK,
+    _fill,
+    _finite_or_none,
+    _fmt_list,
+    _parse_borders,
+    logger,
+)
+
+_SOLVE_MAX_ITER = 100
+
+_METHODS_EPILOG = """\
+example:
+  ocptune methods --json | python -m json.tool
+"""
+
+_SOLVE_EPILOG = f"""\
+Without --intervals/--borders the model's default grid for the method is used: the
+baseline's uniform steps of one control period for shooting and Newton-Cotes methods,
+2 uniform intervals for local collocation, one interval for global methods.
+
+exit status:
+  0  the solver converged
+  1  the solve ran but did not converge (status and message are printed; in --json
+     mode "success" is false)
+  2  bad input: unknown model/method/solver, invalid grid or options
+
+examples:
+  ocptune solve --model pendulum1 --method ms_euler
+  ocptune solve --model spacecraft --method lgr_loc_star --nodes 2 --intervals 2 --json
+  ocptune solve --model pendulum1 --method lgr_loc_star --borders 0,0.033,0.066,0.099 \\
+      --solver ipopt --sparsity jacobian.png
+
+models:  {", ".join(MODELS)}
+methods: {", ".join(TRANSCRIPTIONS)}
+solvers: {", ".join(SOLVERS)}
+"""
+
+
+def register(commands: Any) -> None:
+    """Add the ``methods`` and ``solve`` subparsers to ``commands``."""
+    methods = commands.add_parser(
+        "methods",
+        help="list the registered transcription methods",
+        description=_fill(
+            "List every registered transcription with the grid parameters it takes, "
+            "whether it has FATROP's stage structure, its default number of collocation "
+            "nodes N_l and a description."
+        ),
+        epilog=_METHODS_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    methods.add_argument(
+        "--json",
+        action="store_true",
+        help="print a JSON list of objects (name, description, parameters, "
+        "fatrop_structure, default_nodes) instead of a table",
+    )
+    methods.set_defaults(handler=_cmd_methods)
+
+    solve = commands.add_parser(
+        "solve",
+        help="transcribe a registered model's OCP and solve it once (cold start)",
+        description=_fill(
+            "Transcribe the default OCP of a registered model with METHOD on the given "
+            "grid, solve it once from a cold start at the model's default initial state and "
+            "reference, and print status, objective, iterations, solve time and the first "
+            "control (for FATROP also the detected stage structure and whether it was "
+            "exploited)."
+        ),
+        epilog=_SOLVE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    solve.add_argument(
+        "--model",
+        required=True,
+        metavar="NAME",
+        help=f"registered model set-up ({', '.join(MODELS)})",
+    )
+    solve.add_argument(
+        "--method",
+        required=True,
+        metavar="NAME",
+        help="transcription method (see `ocptune methods`)",
+    )
+    solve.add_argument(
+        "--nodes",
+        type=int,
+        metavar="N_l",
+        help="collocation nodes per interval (global methods: in total); only for methods "
+        "with the n_nodes parameter; default the method's own",
+    )
+    grid = solve.add_mutually_exclusive_group()
+    grid.add_argument(
+        "--intervals",
+        type=int,
+        metavar="N_int",
+        help="number of uniform intervals over the model's horizon",
+    )
+    grid.add_argument(
+        "--borders",
+        metavar="t0,t1,...",
+        help="explicit interval borders in seconds, comma-separated, starting at 0 and "
+        "strictly increasing, e.g. 0,0.05,0.1",
+    )
+    solve.add_argument(
+        "--solver",
+        default="fatrop",
+        metavar="NAME",
+        help=f"{', '.join(SOLVERS)} (default: %(default)s)",
+    )
+    solve.add_argument(
+        "--max-iter",
+        type=int,
+        default=_SOLVE_MAX_ITER,
+        metavar="K",
+        help="iteration limit (default: %(default)s — generous for this one-off cold "
+        f"solve; the MPC default of SolverOptions is {SolverOptions().max_iter})",
+    )
+    solve.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of the readable report"
+    )
+    solve.add_argument(
+        "--sparsity",
+        metavar="PNG",
+        help="also write the spy plot of the constraint Jacobian to this file",
+    )
+    solve.set_defaults(handler=_cmd_solve)
+
+
+# ------------------------------------------------------------------------------------------
+# methods
+# ------------------------------------------------------------------------------------------
+
+
+def _cmd_methods(args: argparse.Namespace) -> int:
+    entries = [info.as_dict() for info in TRANSCRIPTIONS.values()]
+    if args.json:
+        print(json.dumps(entries, indent=2))
+        return EXIT_OK
+    header = ("METHOD", "PARAMETERS", "FATROP", "N_l", "DESCRIPTION")
+    rows = [
+        (
+            e["name"],
+            ", ".join(e["parameters"]),
+            "yes" if e["fatrop_structure"] else "no",
+            "-" if e["default_nodes"] is None else str(e["default_nodes"]),
+            e["description"],
+        )
+        for e in entries
+    ]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(4)]
+    indent = sum(widths) + 2 * 4
+    width = max(40, shutil.get_terminal_size((120, 24)).columns - indent)
+    for row in [header, *rows]:
+        lead = "  ".join(cell.ljust(w) for cell, w in zip(row[:4], widths, strict=True))
+        lines = textwrap.wrap(row[4], width) or [""]
+        print(f"{lead}  {lines[0]}".rstrip())
+        for line in lines[1:]:
+            print(" " * indent + line)
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------------------
+# solve
+# ------------------------------------------------------------------------------------------
+
+
+def _cmd_solve(args: argparse.Namespace) -> int:
+    setup = get_model(args.model)
+    info = get_method(args.method)
+    borders = None if args.borders is None else _parse_borders(args.borders)
+    disc = setup.discretization(
+        args.method, n_nodes=args.nodes, n_intervals=args.intervals, borders=borders
+    )
+    options = SolverOptions(max_iter=args.max_iter)
+    check_solver(args.solver)  # fail before the (possibly slow) transcription
+    t = time.perf_counter()
+    nlp = transcribe(setup.problem, disc)
+    logger.info(
+        "transcribed %s: n_x=%d, n_g=%d in %.3f s",
+        args.method,
+        nlp.n_x,
+        nlp.n_g,
+        time.perf_counter() - t,
+    )
+    if args.sparsity:
+        from mpc.sparsity import plot_jacobian_pattern
+
+        try:
+            plot_jacobian_pattern(nlp, args.sparsity, title=f"{args.model}, {args.method}")
+        except OSError as exc:
+            raise ValueError(f"cannot write `--sparsity` file {args.sparsity!r}: {exc}") from exc
+        logger.info("wrote the Jacobian pattern to %s", args.sparsity)
+    t = time.perf_counter()
+    solver = make_solver(nlp, args.solver, options)
+    build_time = time.perf_counter() - t
+    logger.info("built %s in %.3f s", args.solver, build_time)
+    result = solver.solve(setup.x0, setup.reference)
+    report = {
+        "model": args.model,
+        "method": args.method,
+        "solver": args.solver,
+        "n_nodes": disc.n_nodes if disc.n_nodes is not None else info.default_nodes,
+        "borders": list(disc.borders),
+        "n_x": nlp.n_x,
+        "n_g": nlp.n_g,
+        "declared_structure": None if nlp.structure is None else nlp.structure.as_dict(),
+        "max_iter": args.max_iter,
+        "build_time_s": build_time,
+        **result.summary(),
+    }
+    if args.json:
+        print(json.dumps(_finite_or_none(report), indent=2))
+    else:
+        _print_solve(report, result)
+    return EXIT_OK if result.success else EXIT_NOT_CONVERGED
+
+
+def _print_solve(report: dict[str, Any], result: SolveResult) -> None:
+    grid = f"{len(report['borders']) - 1} intervals, borders {_fmt_list(report['borders'])} s"
+    if report["n_nodes"] is not None:
+        grid = f"N_l = {report['n_nodes']}, {grid}"
+    lines = [
+        ("model", report["model"]),
+        ("method", f"{report['method']} ({grid})"),
+        ("solver", f"{report['solver']} (max_iter {report['max_iter']}, cold start)"),
+        ("NLP", f"n_x = {report['n_x']}, n_g = {report['n_g']}"),
+        ("success", "yes" if result.success else "NO (not converged)"),
+        ("status", f"{result.message} ({report['solver']} status {result.status!r})"),
+        ("objective", f"{result.objective:.6g}"),
+        ("iterations", str(result.iterations)),
+        (
+            "solve time",
+            f"{1e3 * result.wall_time:.2f} ms wall, {1e3 * result.cpu_time:.2f} ms "
+            f"CPU (solver build {1e3 * report['build_time_s']:.0f} ms)",
+        ),
+        ("max violation", f"{result.max_constraint_violation:.2e}"),
+        ("u0", _fmt_list(result.u0)),
+    ]
+    if report["solver"] == "fatrop":
+        s = result.structure
+        if s is None:
+            detected = "none reported"
+        else:
+            detected = f"N = {s.N}, nx = {list(s.nx)}, nu = {list(s.nu)}, ng = {list(s.ng)}"
+        exploited = (
+            "exploited"
+            if result.structured
+            else "NOT exploited (the method has no stage structure)"
+        )
+        lines.append(("structure", f"{detected}; {exploited}"))
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        print(f"{key.ljust(width)}  {value}")

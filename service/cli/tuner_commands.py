@@ -1,0 +1,683 @@
+"""``ocptune tune``, ``worker``, ``report`` and ``validate``: running and analysing studies."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mpc import SOLVERS
+from service.cli._common import (
+    _PLANTS,
+    EXIT_OK,
+    _error,
+    _fill,
+    _finite_or_none,
+    _fmt_list,
+    logger,
+)
+from sim.errors import FmuBuildError, InvalidScenarioError
+from sim.scenarios import SCENARIOS, get_scenario
+from tuner.spec import CLOCKS, StudySpec
+
+# ------------------------------------------------------------------------------------------
+# report and validate: analysis of a study (seed table 5.2, table 5.3)
+# ------------------------------------------------------------------------------------------
+
+_REPORT_EPILOG = """\
+Writes into DIR (created if missing): pareto.png (J2 over J1 by (N_l, N_int), the Pareto
+front highlighted; left only the trials whose cost on the filter scenario is not worse than
+the baseline's, right all), horizon.png, per (N_l, N_int) the objectives over the horizon and
+the interval lengths, importances.png, pareto.csv, HTML figures if plotly is installed, and
+summary.json (counts by state, prune reasons, Pareto trials, best (N_l, N_int), files).
+Only COMPLETE trials are plotted; a running study can be reported.
+
+exit status:
+  0  the report was written
+  2  bad input: unknown study or storage, --filter-scenario not a scenario of the study,
+     DIR cannot be created or written
+
+examples:
+  ocptune report --study oos --storage sqlite:///studies.db --out report/
+  ocptune report --study oos --storage sqlite:///studies.db --out report/ --json
+"""
+
+_VALIDATE_EPILOG = """\
+Rows: the baseline (MS Euler on the baseline grid), MS* (for N_l = 1: plain Euler multiple
+shooting on the trial's borders, without LGR-LOC*'s extra variables) and the trial's
+LGR-LOC* configuration; per scenario the 95 % quantile of the solve time on the study's
+clock [ms] and the closed-loop cost Π, with their change relative to the baseline. For
+N_l = 1 MS* and LGR-LOC* solve the same NLP: their Π must agree within the solver
+tolerance (printed). Scenario options (e.g. the plant) are the study's; oos_hybrid_offset
+takes those of oos_hybrid.
+
+exit status:
+  0  the validation ran (solves that fail are counted in the rows)
+  2  bad input: unknown study, storage or scenario, a trial number that is not a COMPLETE
+     trial of the study; or the FMU plant cannot be provided
+
+examples:
+  ocptune validate --study oos --storage sqlite:///studies.db --trial 42
+  ocptune validate --study oos --storage sqlite:///studies.db --trial 42 \\
+      --scenarios oos_tracking --sim-time 20 --json
+"""
+
+
+def _add_report(commands: Any) -> None:
+    report = commands.add_parser(
+        "report",
+        help="write the analysis of a study (Pareto front, horizon, interval lengths)",
+        description=_fill(
+            "Analyse study NAME along the seed's workflow (table 5.2): Pareto front of the "
+            "solve-time ratio J1 and the closed-loop-cost ratio J2 by (N_l, N_int), the "
+            "objectives over the horizon and over the interval lengths, parameter "
+            "importances and the table of Pareto trials."
+        ),
+        epilog=_REPORT_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    report.add_argument("--study", required=True, metavar="NAME", help="study name")
+    report.add_argument(
+        "--storage", required=True, metavar="URL", help="Optuna storage, e.g. sqlite:///s.db"
+    )
+    report.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    report.add_argument(
+        "--filter-scenario",
+        metavar="NAME",
+        help="scenario whose cost must not be worse than the baseline's for the filtered "
+        "Pareto panel (default: the study's first scenario, the nominal tracking one)",
+    )
+    report.add_argument(
+        "--json", action="store_true", help="print summary.json instead of the readable summary"
+    )
+    report.set_defaults(handler=_cmd_report)
+
+
+def _add_validate(commands: Any) -> None:
+    validate = commands.add_parser(
+        "validate",
+        help="re-run a trial as a plain method against the baseline (seed table 5.3)",
+        description=_fill(
+            "Re-run COMPLETE trial N of study NAME on validation scenarios: the baseline, "
+            "for N_l = 1 the plain multiple shooting MS* on the trial's borders, and the "
+            "trial's LGR-LOC* configuration; print solve-time quantiles and closed-loop "
+            "costs relative to the baseline."
+        ),
+        epilog=_VALIDATE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    validate.add_argument("--study", required=True, metavar="NAME", help="study name")
+    validate.add_argument(
+        "--storage", required=True, metavar="URL", help="Optuna storage, e.g. sqlite:///s.db"
+    )
+    validate.add_argument("--trial", required=True, type=int, metavar="N", help="trial number")
+    validate.add_argument(
+        "--scenarios",
+        metavar="a,b",
+        help="comma-separated validation scenarios (default: oos_tracking,oos_hybrid_offset)",
+    )
+    validate.add_argument(
+        "--sim-time",
+        type=float,
+        metavar="SECONDS",
+        help="simulate only the first SECONDS of each run (default: the study's sim_time)",
+    )
+    validate.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of the table"
+    )
+    validate.set_defaults(handler=_cmd_validate)
+
+
+def _open_study(name: str, storage: str) -> Any:
+    """Load study ``name`` for analysis; a missing study or storage raises ValueError."""
+    import sqlalchemy.exc
+
+    from tuner.study import load_study
+
+    if storage.startswith("sqlite:///"):
+        path = storage[len("sqlite:///") :].split("?", 1)[0]
+        # optuna would create an empty database for a mistyped path
+        if path and path != ":memory:" and not Path(path).is_file():
+            raise ValueError(f"`--storage` {storage!r}: no database file {path!r}.")
+    try:
+        return load_study(name, storage)
+    except KeyError:  # optuna's answer for a storage without any study
+        raise ValueError(f"No study named {name!r} in {storage!r}: it holds no studies.") from None
+    except sqlalchemy.exc.SQLAlchemyError as exc:
+        raise ValueError(f"cannot open the storage {storage!r}: {exc}") from None
+
+
+def _cmd_report(args: argparse.Namespace) -> int:
+    import tempfile
+
+    from tuner.report import write_report
+
+    study = _open_study(args.study, args.storage)
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out):
+            pass
+    except OSError as exc:
+        return _error(f"cannot write to the `--out` directory {args.out!r}: {exc}")
+    try:
+        summary = write_report(study, out, filter_scenario=args.filter_scenario)
+    except OSError as exc:
+        return _error(f"cannot write the report to {args.out!r}: {exc}")
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return EXIT_OK
+    counts = summary["counts"]
+    states = ", ".join(f"{n} {s.lower()}" for s, n in counts.items() if n)
+    filt = summary["filter"]
+    lines = [
+        ("study", f"{summary['study']} ({sum(counts.values())} trials: {states or 'none'})"),
+        ("filter", f"{filt['rule']}: {len(filt['kept'])} kept, {len(filt['removed'])} removed"),
+    ]
+    best = summary["best_group"]
+    if best is not None:
+        lines.append(
+            (
+                "best (N_l, N_int)",
+                f"({best['n_nodes']}, {best['n_intervals']}): {best['n_pareto']} Pareto "
+                f"trials ({best['basis']}), min J2 {best['min_J2']:.4g}",
+            )
+        )
+    for reason, n in summary["prune_reasons"].items():
+        lines.append(("pruned", f"{n} × {reason}"))
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        print(f"{key.ljust(width)}  {value}")
+    print("\nPareto trials (J1: solve-time ratio, J2: closed-loop-cost ratio):")
+    print(f"  {'#':>5}  N_l  N_int  {'T [s]':>6}  {'J1':>6}  {'J2':>6}  borders [s]")
+    for row in summary["pareto_trials"]:
+        print(
+            f"  {row['number']:>5}  {row['n_nodes']:>3}  {row['n_intervals']:>5}  "
+            f"{row['horizon']:>6.3g}  {row['J1']:>6.3f}  {row['J2']:>6.3f}  "
+            f"{_fmt_list(row['borders'])}"
+        )
+    for note in summary["notes"]:
+        print(f"note: {note}")
+    print(f"wrote {len(summary['files'])} files to {out}: {', '.join(summary['files'])}")
+    return EXIT_OK
+
+
+def _cmd_validate(args: argparse.Namespace) -> int:
+    from tuner.validate import format_table, validate_trial
+
+    study = _open_study(args.study, args.storage)
+    kwargs: dict[str, Any] = {"sim_time": args.sim_time}
+    if args.scenarios is not None:
+        kwargs["scenarios"] = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
+    try:
+        result = validate_trial(study, args.trial, **kwargs)
+    except (ImportError, FmuBuildError) as exc:
+        logger.debug("plant unavailable", exc_info=True)
+        return _error(f"a plant of the validation scenarios cannot be started: {exc}")
+    if args.json:
+        print(json.dumps(_finite_or_none(result), indent=2))
+        return EXIT_OK
+    sim = "full runs" if result["sim_time"] is None else f"first {result['sim_time']:g} s"
+    print(
+        f"study {result['study']}, trial {result['trial']}: N_l = {result['n_nodes']}, "
+        f"{result['n_intervals']} intervals, borders {_fmt_list(result['borders'])} s "
+        f"({sim}, {result['clock']} clock)\n"
+    )
+    print(format_table(result["rows"]))
+    eq = result["equivalence"]
+    if eq is not None:
+        print(
+            "\nMS* vs LGR-LOC* (the same NLP for N_l = 1): relative difference of Π "
+            + ", ".join(f"{k} {v:.1e}" for k, v in eq["cost_rel_diff"].items())
+            + "; MS* has "
+            + ", ".join(f"{v}" for v in sorted(set(eq["n_x_saved"].values())))
+            + " fewer variables"
+        )
+    return EXIT_OK
+
+
+# ------------------------------------------------------------------------------------------
+# tune and worker: running a study
+# ------------------------------------------------------------------------------------------
+
+_TUNE_EPILOG = f"""\
+A new study is created with the spec given by the options (defaults in brackets are those
+of a new study: the seed's space and scenarios, 600 trials) and its baseline is measured
+once; then K worker processes evaluate trials until the budget of --trials COMPLETE or
+PRUNED trials is met (failed trials are replaced; trials of workers that die are retried).
+Running `ocptune tune` again on an existing study resumes it with its stored spec; options
+given then must agree with it (a study's trials are only comparable under one spec: the
+options that differ are named). Workers on other machines join with
+`ocptune worker` (PostgreSQL storage, artifacts on a shared file system).
+
+The storage default sqlite:///ocptune.db is a file in the working directory; artifacts
+(each trial's trajectories, .npz) default to ocptune-artifacts/ next to a SQLite file.
+
+exit status:
+  0  the budget is met (or the rest runs in workers elsewhere)
+  1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
+  2  bad input: malformed or inconsistent options, unknown scenario, a study of that name
+     with another spec, an unusable storage URL or database; or the FMU plant cannot be
+     provided (--plant rk4 runs without it)
+
+examples:
+  ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
+  ocptune tune --study oos --storage sqlite:///studies.db --scenarios oos_tracking,oos_hybrid \\
+      --plant rk4 --sim-time 30 --trials 200 --workers 4 --json
+  ocptune tune --study oos --storage sqlite:///studies.db      # resume it
+  ocptune tune --study big --storage postgresql+psycopg2://user@db:5432/ocptune \\
+      --artifacts /shared/ocptune-artifacts --nodes 1,2 --intervals 1,5 --solvers fatrop,sqp
+
+scenarios: {", ".join(SCENARIOS)}
+solvers:   {", ".join(SOLVERS)}
+"""
+
+_WORKER_EPILOG = """\
+The worker loads the study's spec and baseline from the storage, measures its own baseline
+once (J1 is normalised on the machine that ran the trial) and evaluates trials until the
+study's budget is met; started on a study whose budget is met it exits at once. Start as
+many as you like, on as many machines as share the storage (and --artifacts directory).
+
+exit status:
+  0  the budget is met, or --max-trials were evaluated
+  1  the worker stopped early: trials failed repeatedly (the log has the tracebacks)
+  2  bad input: unknown study, an unusable storage URL or database
+
+examples:
+  ocptune worker --study oos --storage postgresql+psycopg2://user@db:5432/ocptune \\
+      --artifacts /shared/ocptune-artifacts
+  ocptune worker --study quick --storage sqlite:///ocptune.db --max-trials 5 --json
+"""
+
+_EXIT_STOPPED = 1  # `tune`/`worker`: the workers stopped early after repeated failures
+
+
+def _add_tune(commands: Any) -> None:
+    spec = StudySpec()
+    space = spec.space
+    tune = commands.add_parser(
+        "tune",
+        help="create or resume a study and run it to its budget with local workers",
+        description=_fill(
+            "Search the LGR-LOC* transcriptions (N_l, N_int, interval lengths) for the "
+            "Pareto front of solve time and closed-loop cost relative to the baseline "
+            "(multi-objective TPE): create study NAME, or resume it, and evaluate trials "
+            "with K worker processes on this machine until its budget is met; print the "
+            "counts and the Pareto trials."
+        ),
+        epilog=_TUNE_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    tune.add_argument("--study", required=True, metavar="NAME", help="study name")
+    tune.add_argument(
+        "--storage",
+        metavar="URL",
+        help="SQLAlchemy URL of the study database (default: sqlite:///ocptune.db, in the "
+        "working directory)",
+    )
+    tune.add_argument(
+        "--trials",
+        type=int,
+        metavar="N",
+        help=f"budget: COMPLETE + PRUNED trials of the study [{spec.n_trials}]",
+    )
+    tune.add_argument(
+        "--workers", type=int, default=1, metavar="K", help="worker processes (default: 1)"
+    )
+    tune.add_argument(
+        "--artifacts",
+        metavar="DIR",
+        help="directory of the trials' trajectory files (default: ocptune-artifacts/ next to "
+        "a SQLite database, else in the working directory)",
+    )
+    group = tune.add_argument_group("search space")
+    group.add_argument(
+        "--nodes",
+        metavar="a,b",
+        help=f"allowed N_l, comma-separated, each in 1..4 [{_csv(space.nodes)}]",
+    )
+    group.add_argument(
+        "--intervals",
+        metavar="MIN,MAX",
+        help=f"range of N_int (one number: exactly that many) [{_csv(space.intervals)}]",
+    )
+    group.add_argument(
+        "--length-bounds",
+        metavar="MIN,MAX",
+        help=f"bounds of each interval length [s] [{_csv(space.length_bounds)}]",
+    )
+    group.add_argument(
+        "--horizon-bounds",
+        metavar="MIN,MAX",
+        help=f"bounds of the horizon, the sum of the lengths [s] [{_csv(space.horizon_bounds)}]",
+    )
+    group.add_argument(
+        "--solvers",
+        metavar="a,b",
+        help=f"also search the solver among these ({', '.join(SOLVERS)}) [off: {spec.solver}]",
+    )
+    group = tune.add_argument_group("scenarios and objectives")
+    group.add_argument(
+        "--scenarios",
+        metavar="a,b",
+        help=f"comma-separated scenarios; J1, J2 are means over them [{_csv(spec.scenarios)}]",
+    )
+    group.add_argument(
+        "--sim-time",
+        type=float,
+        metavar="SECONDS",
+        help="simulate only the first SECONDS of each run [the scenario's duration]",
+    )
+    group.add_argument(
+        "--plant",
+        choices=_PLANTS,
+        help="plant of the scenarios that have a choice (the OOS ones): fmu = the servicer "
+        "FMU, rk4 = the prediction model integrated by RK4 [the scenario's default, fmu]",
+    )
+    group.add_argument(
+        "--clock",
+        choices=CLOCKS,
+        help=f"solve time of J1: CPU or wall-clock time [{spec.clock}]",
+    )
+    group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
+    tune.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of the summary"
+    )
+    tune.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bar (there is none anyway with --json or when stderr is not a terminal)",
+    )
+    tune.set_defaults(handler=_cmd_tune)
+
+
+def _add_worker(commands: Any) -> None:
+    worker = commands.add_parser(
+        "worker",
+        help="join an existing study and evaluate trials until its budget is met",
+        description=_fill(
+            "Join study NAME (created by `ocptune tune`) in the storage at URL and evaluate "
+            "its trials until the study's budget is met, together with any other workers; "
+            "print what this worker did and the study's counts."
+        ),
+        epilog=_WORKER_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    worker.add_argument("--study", required=True, metavar="NAME", help="study name")
+    worker.add_argument(
+        "--storage", required=True, metavar="URL", help="SQLAlchemy URL of the study database"
+    )
+    worker.add_argument(
+        "--artifacts",
+        metavar="DIR",
+        help="directory of the trials' trajectory files, the same for every worker (default: "
+        "ocptune-artifacts/ next to a SQLite database, else in the working directory)",
+    )
+    worker.add_argument(
+        "--max-trials",
+        type=int,
+        metavar="N",
+        help="stop after evaluating N trials even if budget is left",
+    )
+    worker.add_argument(
+        "--worker-seed",
+        type=int,
+        metavar="N",
+        help="offset of this worker's sampler seed (default: the process id); every "
+        "concurrent worker needs its own",
+    )
+    worker.add_argument(
+        "--json", action="store_true", help="print one JSON object instead of the summary"
+    )
+    worker.set_defaults(handler=_cmd_worker)
+
+
+def _csv(values: Sequence[Any]) -> str:
+    return ",".join(f"{v:g}" if isinstance(v, float) else str(v) for v in values)
+
+
+def _parse_csv(text: str, flag: str, kind: type, example: str, count: int | None = None) -> tuple:
+    parts = [p.strip() for p in text.split(",")]
+    expected = f"{count} comma-separated" if count else "comma-separated"
+    what = "integers" if kind is int else "numbers" if kind is float else "names"
+    bad = ValueError(f"`{flag}` must be {expected} {what} such as {example}, but got {text!r}.")
+    if not parts or any(not p for p in parts) or (count is not None and len(parts) != count):
+        raise bad
+    if kind is str:
+        return tuple(parts)
+    try:
+        values = tuple(kind(p) for p in parts)
+    except ValueError:
+        raise bad from None
+    if kind is float and not all(math.isfinite(v) for v in values):
+        raise bad
+    return values
+
+
+def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Parse `tune`'s spec options: ``(StudySpec changes, SearchSpace changes)``.
+
+    Only syntax and ranges are checked here (before any storage is opened); the changes
+    are applied to a base spec by :func:`_tune_spec`.
+    """
+    if args.trials is not None and args.trials < 1:
+        raise ValueError(f"`--trials >= 1` must hold, but got {args.trials}.")
+    if args.sim_time is not None and not (math.isfinite(args.sim_time) and args.sim_time > 0):
+        raise ValueError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
+    space: dict[str, Any] = {}
+    if args.nodes is not None:
+        space["nodes"] = _parse_csv(args.nodes, "--nodes", int, "1,2")
+    if args.intervals is not None:
+        intervals = _parse_csv(args.intervals, "--intervals", int, "1,5")
+        if len(intervals) > 2:
+            raise ValueError(
+                f"`--intervals` must be MIN,MAX (or one number) such as 1,5, but got "
+                f"{args.intervals!r}."
+            )
+        space["intervals"] = (intervals[0], intervals[-1])
+    if args.length_bounds is not None:
+        space["length_bounds"] = _parse_csv(
+            args.length_bounds, "--length-bounds", float, "0.1,3", 2
+        )
+    if args.horizon_bounds is not None:
+        space["horizon_bounds"] = _parse_csv(
+            args.horizon_bounds, "--horizon-bounds", float, "0.5,8", 2
+        )
+    if args.solvers is not None:
+        space["solvers"] = _parse_csv(args.solvers, "--solvers", str, "fatrop,sqp")
+    changes: dict[str, Any] = {}
+    if args.scenarios is not None:
+        changes["scenarios"] = _parse_csv(
+            args.scenarios, "--scenarios", str, "oos_tracking,oos_hybrid"
+        )
+        for name in changes["scenarios"]:
+            get_scenario(name)  # an unknown name fails here, listing the valid ones
+    for flag, key in (("sim_time", "sim_time"), ("clock", "clock"), ("trials", "n_trials")):
+        if getattr(args, flag) is not None:
+            changes[key] = getattr(args, flag)
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    return changes, space
+
+
+def _tune_spec(args: argparse.Namespace, base: StudySpec) -> StudySpec:
+    """``base`` (a stored spec, or the defaults of a new study) changed by the options."""
+    changes, space = _spec_changes(args)
+    scenarios = changes.get("scenarios", base.scenarios)
+    if args.plant is not None:
+        changes["scenario_options"] = _plant_options(scenarios, args.plant)
+    elif "scenarios" in changes:
+        changes["scenario_options"] = {
+            k: v for k, v in base.scenario_options.items() if k in scenarios
+        }
+    if space:
+        changes["space"] = dataclasses.replace(base.space, **space)
+    return dataclasses.replace(base, **changes)
+
+
+def _plant_options(scenarios: Sequence[str], plant: str | None) -> dict[str, dict[str, Any]]:
+    """``{"plant": plant}`` for each scenario that takes the option (found by asking it)."""
+    options: dict[str, dict[str, Any]] = {}
+    for name in scenarios:
+        try:
+            get_scenario(name, plant=plant)
+        except InvalidScenarioError:
+            continue  # the scenario has no choice of plant (UnknownScenarioError propagates)
+        options[name] = {"plant": plant}
+    if not options:
+        raise ValueError(
+            f"`--plant` is only for scenarios with a choice of plant, and none of "
+            f"{', '.join(scenarios)} has one; run without it."
+        )
+    return options
+
+
+def _cmd_tune(args: argparse.Namespace) -> int:
+    import optuna
+
+    from storage import StorageError
+    from tuner.runner import WorkerError, existing_spec, tune
+
+    if args.workers < 1:
+        raise ValueError(f"`--workers >= 1` must hold, but got {args.workers}.")
+    _spec_changes(args)  # malformed options fail before the storage is opened
+    optuna.logging.set_verbosity(logging.WARNING)  # tuner.worker logs each trial
+    progress = sys.stderr.isatty() and not args.no_progress and not args.json
+    try:
+        # options change the stored spec of an existing study: equal means resume, and
+        # tune() names the fields that differ
+        stored = existing_spec(args.study, args.storage)
+        spec = _tune_spec(args, stored if stored is not None else StudySpec())
+        summary = tune(
+            args.study,
+            args.storage,
+            spec,
+            workers=args.workers,
+            artifact_dir=args.artifacts,
+            progress=progress,
+        )
+    except StorageError as exc:
+        return _error(str(exc))
+    except (ImportError, FmuBuildError) as exc:
+        logger.debug("plant unavailable", exc_info=True)
+        return _error(
+            f"a plant of the study's scenarios cannot be started: {exc}. Use `--plant rk4` to "
+            "run without the FMU."
+        )
+    except WorkerError as exc:
+        return _error(str(exc))
+    if args.json:
+        print(json.dumps(_finite_or_none(summary), indent=2))
+    else:
+        _print_tune(summary)
+    stopped = any(w.get("gave_up") for w in summary["workers"])
+    return _EXIT_STOPPED if stopped and not summary["budget_met"] else EXIT_OK
+
+
+def _cmd_worker(args: argparse.Namespace) -> int:
+    import optuna
+
+    from storage import StorageError, make_storage
+    from tuner.runner import summarize_study
+    from tuner.study import load_study
+    from tuner.worker import run_worker
+
+    if args.max_trials is not None and args.max_trials < 1:
+        raise ValueError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
+    optuna.logging.set_verbosity(logging.WARNING)
+    try:
+        report = run_worker(
+            args.study,
+            args.storage,
+            artifact_dir=args.artifacts,
+            worker_seed=args.worker_seed,
+            stop_after=args.max_trials,
+        )
+        study = load_study(args.study, make_storage(args.storage), worker_seed=0)
+        summary = {**summarize_study(study), "worker": report.as_dict()}
+    except StorageError as exc:
+        return _error(str(exc))
+    except (ImportError, FmuBuildError) as exc:
+        logger.debug("plant unavailable", exc_info=True)
+        return _error(f"a plant of the study's scenarios cannot be started: {exc}.")
+    if args.json:
+        print(json.dumps(_finite_or_none(summary), indent=2))
+    else:
+        _print_worker(summary)
+    return _EXIT_STOPPED if report.gave_up and not summary["budget_met"] else EXIT_OK
+
+
+def _study_lines(summary: dict[str, Any]) -> list[tuple[str, str]]:
+    others = ", ".join(
+        f"{summary[k]} {k}" for k in ("failed", "running", "waiting") if summary.get(k)
+    )
+    return [
+        (
+            "budget",
+            f"{summary['done']} of {summary['budget']} trials done: {summary['complete']} "
+            f"complete, {summary['pruned']} pruned"
+            + (f" ({others})" if others else "")
+            + ("" if summary["budget_met"] else " — budget not met"),
+        ),
+        ("pareto", f"{len(summary['pareto'])} trials (J1 solve-time ratio, J2 cost ratio)"),
+    ]
+
+
+def _print_study(lines: list[tuple[str, str]], summary: dict[str, Any]) -> None:
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        print(f"{key.ljust(width)}  {value}")
+    if summary["pareto"]:
+        print(f"\n  {'#':>5}  {'J1':>7}  {'J2':>7}  params")
+        for t in summary["pareto"]:
+            params = ", ".join(
+                f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}"
+                for k, v in t["params"].items()
+            )
+            j1, j2 = t["values"]
+            print(f"  {t['number']:>5}  {j1:>7.4f}  {j2:>7.4f}  {params}")
+
+
+def _print_tune(summary: dict[str, Any]) -> None:
+    lines = [
+        (
+            "study",
+            f"{summary['study']} ({'created' if summary['created'] else 'resumed'}) in "
+            f"{summary['storage']}",
+        ),
+        *_study_lines(summary),
+        (
+            "this run",
+            f"{summary['evaluated']} trials evaluated in {summary['elapsed_s']:.1f} s "
+            f"({summary['trials_per_minute']:.1f} trials/min)",
+        ),
+    ]
+    _print_study(lines, summary)
+
+
+def _print_worker(summary: dict[str, Any]) -> None:
+    w = summary["worker"]
+    lines = [
+        ("study", summary["study"]),
+        (
+            "this worker",
+            f"{w['evaluated']} trials ({w['completed']} complete, {w['pruned']} pruned, "
+            f"{w['failed']} failed) in {w['seconds']:.1f} s; stopped: {w['stop_reason']}",
+        ),
+        *_study_lines(summary),
+    ]
+    _print_study(lines, summary)
+
+
+def register(commands: Any) -> None:
+    """Add the ``report``, ``validate``, ``tune`` and ``worker`` subparsers to ``commands``."""
+    _add_report(commands)
+    _add_validate(commands)
+    _add_tune(commands)
+    _add_worker(commands)
