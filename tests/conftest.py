@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -47,3 +49,20 @@ def lq_problem() -> tuple[OcpProblem, np.ndarray]:
 @pytest.fixture
 def lq() -> tuple[OcpProblem, np.ndarray]:
     return lq_problem()
+
+
+PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
+
+
+@pytest.fixture(scope="module")
+def pg_url() -> str:
+    """The real PostgreSQL of this machine and of CI; its absence is a failure, not a skip."""
+    from storage import StorageError, make_storage
+
+    try:
+        make_storage(PG_URL, create_tables=True)
+    except StorageError as exc:
+        pytest.fail(
+            f"PostgreSQL is required at {PG_URL} (set OCPTUNE_TEST_PG_URL to another one): {exc}"
+        )
+    return PG_URL

@@ -250,9 +250,6 @@ def test_scenarios_table_has_one_line_per_scenario(capsys) -> None:
 
 
 def test_plant_export_writes_the_fmu(capsys, tmp_path: Path) -> None:
-    fmu = pytest.importorskip("sim.fmu", reason="the FMU plant package sim.fmu is missing")
-    if not hasattr(fmu, "export_servicer_fmu"):
-        pytest.skip("sim.fmu does not export export_servicer_fmu yet")
     target = tmp_path / "out" / "servicer.fmu"
     code, out, err = run(capsys, "plant", "export", str(target))
     assert code == 0, err

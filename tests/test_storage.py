@@ -24,7 +24,6 @@ from storage import (
     DEFAULT_URL,
     InvalidStorageUrlError,
     LockTimeoutError,
-    StorageError,
     StorageUnavailableError,
     artifact_store,
     budget_lock,
@@ -32,19 +31,9 @@ from storage import (
     has_schema,
     make_storage,
 )
+from tests.conftest import PG_URL
 
 pytestmark = pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")
-
-PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
-
-
-@pytest.fixture(scope="module")
-def pg_url() -> str:
-    try:
-        make_storage(PG_URL, create_tables=True)
-    except StorageError as exc:
-        pytest.skip(f"PostgreSQL not available: {exc}")
-    return PG_URL
 
 
 @pytest.fixture

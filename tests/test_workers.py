@@ -24,7 +24,7 @@ import pytest
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from storage import StorageError, make_storage
+from storage import make_storage
 from tuner import runner
 from tuner.errors import InfeasibleCandidate
 from tuner.objective import Evaluator
@@ -38,7 +38,6 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning"),
 ]
 
-PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
 FAST = {"heartbeat_interval": 1, "grace_period": 3}
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
 
@@ -56,15 +55,6 @@ def pendulum_spec(n_trials: int, sim_time: float = 0.1, **space: Any) -> StudySp
         space=SearchSpace(**{**bounds, **space}),
         n_trials=n_trials,
     )
-
-
-@pytest.fixture(scope="module")
-def pg_url() -> str:
-    try:
-        make_storage(PG_URL, create_tables=True)
-    except StorageError as exc:
-        pytest.skip(f"PostgreSQL not available: {exc}")
-    return PG_URL
 
 
 @pytest.fixture
