@@ -181,9 +181,9 @@ class SolveResult:
     cpu_time: float
     solver_time: float
     objective: float
-    max_constraint_violation: float
     x: np.ndarray = field(repr=False)
     p: np.ndarray = field(repr=False)
+    g: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
     raw_lam_g: Any = field(repr=False, default=None)
     raw_lam_x: Any = field(repr=False, default=None)
     structure: StageStructure | None
@@ -194,6 +194,17 @@ class SolveResult:
     @property
     def u0(self) -> np.ndarray:
         return self.solution.u0
+
+    @cached_property
+    def max_constraint_violation(self) -> float:
+        """Largest violation of constraints and bounds at ``x`` (computed on first access:
+        the closed loop reads it only for solves that did not converge)."""
+        nlp = self.solution.nlp
+        x, g = self.x, self.g
+        viol = max(float(np.max(nlp.lbx - x)), float(np.max(x - nlp.ubx)), 0.0)
+        if g.size:
+            viol = max(viol, float(np.max(nlp.lbg - g)), float(np.max(g - nlp.ubg)))
+        return viol
 
     @property
     def lam_g(self) -> np.ndarray:

@@ -32,6 +32,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
+import scipy.sparse
 
 from mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolverError
 from mpc.nlp import Nlp, StageStructure
@@ -276,7 +277,7 @@ class Solver:
         self._lbg = ca.DM(nlp.lbg)
         self._ubg = ca.DM(nlp.ubg)
         self._buffers = _CallBuffers(self._fn, nlp)
-        self._shift_cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
+        self._shift_cache: dict[tuple[float, tuple[float, ...]], Any] = {}
         self._grid_cache: dict[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = {}
         self.detected_structure: StageStructure | None = None
         if self.structured:
@@ -349,7 +350,9 @@ class Solver:
         key = (float(shift), b)
         S = self._shift_cache.get(key)
         if S is None:
-            S = self.nlp.shift_matrix(shift, b)
+            # sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay
+            # in cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204)
+            S = scipy.sparse.csr_matrix(self.nlp.shift_matrix(shift, b))
             self._shift_cache[key] = S
         return S @ previous.x
 
@@ -422,10 +425,6 @@ class Solver:
         structure = self.detected_structure if self.name == "fatrop" else None
         x = buf.x.copy()
         g = buf.g.copy()
-        viol = 0.0
-        if g.size:
-            viol = max(float(np.max(nlp.lbg - g)), float(np.max(g - nlp.ubg)), 0.0)
-        viol = max(viol, float(np.max(nlp.lbx - x)), float(np.max(x - nlp.ubx)))
         success = bool(stats.get("success", False))
         raw = stats.get("return_status", "unknown")
         # FATROP returns an integer code; CasADi's unified status is the readable form
@@ -435,7 +434,7 @@ class Solver:
         if success:
             message = f"converged in {iters} iterations"
         elif limit:
-            message = f"iteration limit {self.options.max_iter} reached (violation {viol:.2e})"
+            message = f"iteration limit {self.options.max_iter} reached"
         else:
             message = f"solver stopped after {iters} iterations with status {status}"
         objective = float(buf.f[0])
@@ -457,7 +456,7 @@ class Solver:
             cpu_time=cpu,
             solver_time=solver_wall,
             objective=objective,
-            max_constraint_violation=viol,
+            g=g,
             x=x,
             p=p,
             raw_lam_g=buf.lam_g.copy(),

@@ -273,7 +273,9 @@ def test_a_space_whose_mpc_fails_yields_pruned_trials(
     # one long interval and few nodes: the pendulum MPC loses most solves
     spec = pendulum_spec(3, intervals=(1, 1), length_bounds=(0.85, 1.0), horizon_bounds=(0.85, 1.0))
     new_study(study_name, pg_url, spec)
-    report = run_worker(study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST)
+    report = run_worker(
+        study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST, worker_seed=0
+    )
     trials = trials_of(study_name, pg_url)
     pruned = [t for t in trials if t.state == TrialState.PRUNED]
     assert pruned and all("solves failed" in t.user_attrs["prune_reason"] for t in pruned)
