@@ -183,14 +183,25 @@ class Recording:
         return reference.aligned(self.states[k, 3:7])
 
 
-def record(setup: ModelSetup, reference: MovingReference, n: int,
-           options: SolverOptions, progress: bool = True) -> Recording:
+def record(
+    setup: ModelSetup,
+    reference: MovingReference,
+    n: int,
+    options: SolverOptions,
+    progress: bool = True,
+) -> Recording:
     """Run the baseline MPC ``n`` steps on the RK4 plant and record ``x_k``, ``t_k``."""
     disc = setup.discretization(BASELINE[0])
-    solver = make_solver(transcribe(setup.problem, disc), BASELINE[1],
-                         SolverOptions(max_iter=options.max_iter, tol=options.tol,
-                                       mu_init=options.mu_init,
-                                       bound_push=options.bound_push))
+    solver = make_solver(
+        transcribe(setup.problem, disc),
+        BASELINE[1],
+        SolverOptions(
+            max_iter=options.max_iter,
+            tol=options.tol,
+            mu_init=options.mu_init,
+            bound_push=options.bound_push,
+        ),
+    )
     plant = rk4_plant(setup)
     dt = setup.control_period
     u_min, u_max = setup.problem.u_min, setup.problem.u_max
@@ -201,8 +212,7 @@ def record(setup: ModelSetup, reference: MovingReference, n: int,
     failures = 0
     for k in _progress(range(n), "record ms_euler/fatrop", progress):
         states[k] = x
-        result = solver.solve(x, reference.aligned(x[3:7]), t0=float(times[k]),
-                              warm_start=previous)
+        result = solver.solve(x, reference.aligned(x[3:7]), t0=float(times[k]), warm_start=previous)
         failures += not result.success
         u = result.u0
         if not np.all(np.isfinite(u)):
@@ -213,8 +223,11 @@ def record(setup: ModelSetup, reference: MovingReference, n: int,
         x = np.asarray(plant(x, np.clip(u, u_min, u_max))).ravel()
         x[3:7] /= np.linalg.norm(x[3:7])  # keep the measured quaternion unit
     if progress and not _use_tqdm():
-        print(f"recorded {n} steps with ms_euler/fatrop, {failures} failures",
-              file=sys.stderr, flush=True)
+        print(
+            f"recorded {n} steps with ms_euler/fatrop, {failures} failures",
+            file=sys.stderr,
+            flush=True,
+        )
     return Recording(times=times, states=states, failures=failures)
 
 
@@ -241,23 +254,31 @@ class Variant:
 def variants(setup: ModelSetup) -> list[Variant]:
     """Every registered method on its default grid, plus LGR-LOC* with N_l = 1 on the
     baseline's 10 intervals and N_l = 2 on 2 intervals (duplicates of a default dropped)."""
-    out = [Variant(label=m, method=m, discretization=setup.discretization(m))
-           for m in TRANSCRIPTIONS]
+    out = [
+        Variant(label=m, method=m, discretization=setup.discretization(m)) for m in TRANSCRIPTIONS
+    ]
     for n_nodes, n_intervals in ((1, setup.n_intervals), (2, 2)):
-        out.append(Variant(
-            label=f"lgr_loc_star[N_l={n_nodes},N_int={n_intervals}]", method="lgr_loc_star",
-            discretization=setup.discretization("lgr_loc_star", n_nodes=n_nodes,
-                                                n_intervals=n_intervals),
-        ))
+        out.append(
+            Variant(
+                label=f"lgr_loc_star[N_l={n_nodes},N_int={n_intervals}]",
+                method="lgr_loc_star",
+                discretization=setup.discretization(
+                    "lgr_loc_star", n_nodes=n_nodes, n_intervals=n_intervals
+                ),
+            )
+        )
     unique: dict[Any, Variant] = {}
     for v in out:
         kept = unique.get(v.key)
         if kept is None:
             unique[v.key] = v
         else:  # e.g. lgr_loc_star's default is N_l = 2 on 2 intervals
-            unique[v.key] = Variant(label=kept.label, method=kept.method,
-                                    discretization=kept.discretization,
-                                    aliases=(*kept.aliases, v.label))
+            unique[v.key] = Variant(
+                label=kept.label,
+                method=kept.method,
+                discretization=kept.discretization,
+                aliases=(*kept.aliases, v.label),
+            )
     return list(unique.values())
 
 
@@ -268,8 +289,15 @@ def _use_tqdm() -> bool:
 def _progress(iterable: Any, desc: str, enabled: bool, total: int | None = None) -> Any:
     """A tqdm bar on a terminal; otherwise the bare iterable (callers print one line)."""
     if enabled and _use_tqdm():
-        return tqdm(iterable, desc=desc, total=total, file=sys.stderr, leave=True,
-                    mininterval=0.5, dynamic_ncols=True)
+        return tqdm(
+            iterable,
+            desc=desc,
+            total=total,
+            file=sys.stderr,
+            leave=True,
+            mininterval=0.5,
+            dynamic_ncols=True,
+        )
     return iterable
 
 
@@ -286,9 +314,17 @@ class Replay:
     results: list[SolveResult]
 
 
-def replay(solver: Solver, recording: Recording, reference: MovingReference, *,
-           warmup: int, budget: float, keep_results: bool, desc: str,
-           progress: bool) -> Replay:
+def replay(
+    solver: Solver,
+    recording: Recording,
+    reference: MovingReference,
+    *,
+    warmup: int,
+    budget: float,
+    keep_results: bool,
+    desc: str,
+    progress: bool,
+) -> Replay:
     """Solve the recorded sequence: cold at k = 0, then warm-started k = 1 .. n-1.
 
     ``warmup`` untimed solves along k = 1 .. warmup follow the cold solve (stopped after
@@ -301,8 +337,9 @@ def replay(solver: Solver, recording: Recording, reference: MovingReference, *,
     # warm-up: not recorded
     start, prev = time.perf_counter(), first
     for k in range(1, min(warmup, n - 1) + 1):
-        prev = solver.solve(X[k], recording.reference_at(reference, k), t0=float(T[k]),
-                            warm_start=prev)
+        prev = solver.solve(
+            X[k], recording.reference_at(reference, k), t0=float(T[k]), warm_start=prev
+        )
         if time.perf_counter() - start > 10.0:
             break
     # timed pass over the same sequence as the recording, again from the cold solve (the
@@ -329,12 +366,20 @@ def replay(solver: Solver, recording: Recording, reference: MovingReference, *,
         if budget > 0 and time.perf_counter() - start > budget and k < n - 1:
             truncated = True
             break
-    return Replay(first=first, wall=wall, call=call, iterations=iters, failures=failures,
-                  truncated=truncated, results=results)
+    return Replay(
+        first=first,
+        wall=wall,
+        call=call,
+        iterations=iters,
+        failures=failures,
+        truncated=truncated,
+        results=results,
+    )
 
 
-def raw_nlpsol_floor(solver: Solver, first: SolveResult, results: list[SolveResult],
-                     warmup: int) -> dict[str, float]:
+def raw_nlpsol_floor(
+    solver: Solver, first: SolveResult, results: list[SolveResult], warmup: int
+) -> dict[str, float]:
     """Time the bare CasADi ``nlpsol`` against the adapter on the same solves.
 
     The guesses are the adapter's own shifted guesses of a replay's previous results and
@@ -384,10 +429,19 @@ def _reference_rows(solver: Solver, p: np.ndarray) -> np.ndarray:
     return p[start : start + nlp.n_ref * nx].reshape(nlp.n_ref, nx)
 
 
-def bench_combination(setup: ModelSetup, variant: Variant, solver_name: str,
-                      options: SolverOptions, recording: Recording,
-                      reference: MovingReference, *, warmup: int, budget: float,
-                      keep_results: bool, progress: bool) -> tuple[dict[str, Any], Any]:
+def bench_combination(
+    setup: ModelSetup,
+    variant: Variant,
+    solver_name: str,
+    options: SolverOptions,
+    recording: Recording,
+    reference: MovingReference,
+    *,
+    warmup: int,
+    budget: float,
+    keep_results: bool,
+    progress: bool,
+) -> tuple[dict[str, Any], Any]:
     """Build and replay one combination; an exception becomes the row's ``error``."""
     row: dict[str, Any] = {
         "method": variant.label,
@@ -395,11 +449,22 @@ def bench_combination(setup: ModelSetup, variant: Variant, solver_name: str,
         "base_method": variant.method,
         "n_intervals": variant.discretization.n_intervals,
         "n_nodes": variant.discretization.n_nodes or get_method(variant.method).default_nodes,
-        "n_x": None, "n_g": None, "n_solves": 0, "build_s": None,
-        "first_ms": None, "first_success": None,
-        "median_ms": None, "q95_ms": None, "max_ms": None, "call_median_ms": None,
-        "iterations_mean": None, "failures": None, "truncated": False,
-        "ratio_median": None, "ratio_q95": None, "error": None,
+        "n_x": None,
+        "n_g": None,
+        "n_solves": 0,
+        "build_s": None,
+        "first_ms": None,
+        "first_success": None,
+        "median_ms": None,
+        "q95_ms": None,
+        "max_ms": None,
+        "call_median_ms": None,
+        "iterations_mean": None,
+        "failures": None,
+        "truncated": False,
+        "ratio_median": None,
+        "ratio_q95": None,
+        "error": None,
     }
     desc = f"{variant.label}/{solver_name}"
     try:
@@ -408,8 +473,16 @@ def bench_combination(setup: ModelSetup, variant: Variant, solver_name: str,
         row["n_x"], row["n_g"] = nlp.n_x, nlp.n_g
         solver = make_solver(nlp, solver_name, options)
         row["build_s"] = time.perf_counter() - t0
-        rep = replay(solver, recording, reference, warmup=warmup, budget=budget,
-                     keep_results=keep_results, desc=desc, progress=progress)
+        rep = replay(
+            solver,
+            recording,
+            reference,
+            warmup=warmup,
+            budget=budget,
+            keep_results=keep_results,
+            desc=desc,
+            progress=progress,
+        )
     except Exception as exc:  # robustness: report, keep going
         row["error"] = f"{type(exc).__name__}: {exc}".replace("\n", " ")
         if progress:
@@ -429,8 +502,12 @@ def bench_combination(setup: ModelSetup, variant: Variant, solver_name: str,
         truncated=rep.truncated,
     )
     if progress and not _use_tqdm():
-        print(f"{desc}: median {row['median_ms']:.2f} ms, {row['n_solves']} solves, "
-              f"{row['failures']} failures", file=sys.stderr, flush=True)
+        print(
+            f"{desc}: median {row['median_ms']:.2f} ms, {row['n_solves']} solves, "
+            f"{row['failures']} failures",
+            file=sys.stderr,
+            flush=True,
+        )
     return row, (solver, rep)
 
 
@@ -446,11 +523,20 @@ def _fmt(value: Any, spec: str) -> str:
 
 
 _COLUMNS = (  # header, row key, format
-    ("method", "method", "s"), ("solver", "solver", "s"), ("n_x", "n_x", "d"),
-    ("n_g", "n_g", "d"), ("first_ms", "first_ms", ".2f"), ("median_ms", "median_ms", ".2f"),
-    ("q95_ms", "q95_ms", ".2f"), ("max_ms", "max_ms", ".2f"), ("call_ms", "call_median_ms", ".2f"),
-    ("iters", "iterations_mean", ".1f"), ("fail", "failures", "d"), ("n", "n_solves", "d"),
-    ("r_med", "ratio_median", ".2f"), ("r_q95", "ratio_q95", ".2f"),
+    ("method", "method", "s"),
+    ("solver", "solver", "s"),
+    ("n_x", "n_x", "d"),
+    ("n_g", "n_g", "d"),
+    ("first_ms", "first_ms", ".2f"),
+    ("median_ms", "median_ms", ".2f"),
+    ("q95_ms", "q95_ms", ".2f"),
+    ("max_ms", "max_ms", ".2f"),
+    ("call_ms", "call_median_ms", ".2f"),
+    ("iters", "iterations_mean", ".1f"),
+    ("fail", "failures", "d"),
+    ("n", "n_solves", "d"),
+    ("r_med", "ratio_median", ".2f"),
+    ("r_q95", "ratio_q95", ".2f"),
 )
 
 
@@ -468,8 +554,10 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         cells[11] += "+" if r["truncated"] else ""
         table.append(cells)
         errors.append(None)
-    widths = [max(len(row[i]) for row, e in zip(table, errors, strict=True) if e is None)
-              for i in range(len(_COLUMNS))]
+    widths = [
+        max(len(row[i]) for row, e in zip(table, errors, strict=True) if e is None)
+        for i in range(len(_COLUMNS))
+    ]
     widths[0] = max(len(row[0]) for row in table)
     widths[1] = max(len(row[1]) for row in table)
     lines = []
@@ -504,30 +592,50 @@ def _stdout_to_stderr() -> Iterator[None]:
 # ------------------------------------------------------------------------------------------
 
 
-def _parse(argv: Sequence[str] | None, setup: ModelSetup) -> tuple[argparse.Namespace,
-                                                                     list[Variant]]:
+def _parse(
+    argv: Sequence[str] | None, setup: ModelSetup
+) -> tuple[argparse.Namespace, list[Variant]]:
     parser = argparse.ArgumentParser(
-        prog="bench_mpc.py", description=__doc__.split("\n\n")[0],
+        prog="bench_mpc.py",
+        description=__doc__.split("\n\n")[0],
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--json", action="store_true", help="print only a JSON list of rows")
-    parser.add_argument("--solves", type=int, default=600,
-                        help="recorded closed-loop steps (default 600 = 60 s)")
-    parser.add_argument("--methods", default=None,
-                        help="comma-separated methods or variant labels (default: all); a "
-                        "method name selects all its variants")
-    parser.add_argument("--solvers", default=",".join(SOLVER_NAMES),
-                        help="comma-separated solvers (default fatrop,ipopt,sqp)")
+    parser.add_argument(
+        "--solves", type=int, default=600, help="recorded closed-loop steps (default 600 = 60 s)"
+    )
+    parser.add_argument(
+        "--methods",
+        default=None,
+        help="comma-separated methods or variant labels (default: all); a "
+        "method name selects all its variants",
+    )
+    parser.add_argument(
+        "--solvers",
+        default=",".join(SOLVER_NAMES),
+        help="comma-separated solvers (default fatrop,ipopt,sqp)",
+    )
     parser.add_argument("--jit", action="store_true", help="SolverOptions(jit=True)")
     parser.add_argument("--max-iter", type=int, default=15, help="solver iteration limit")
-    parser.add_argument("--solver-defaults", action="store_true",
-                        help="the solvers' own tol/mu_init/bound_push instead of the real-time "
-                        "settings the closed loop uses (tol 1e-4, mu_init 1e-3, bound_push 1e-6)")
-    parser.add_argument("--warmup", type=int, default=20,
-                        help="untimed solves before timing each combination (default 20)")
-    parser.add_argument("--budget", type=float, default=60.0,
-                        help="seconds of timed solving per combination before it is cut "
-                        "short (default 60; 0 = no limit)")
+    parser.add_argument(
+        "--solver-defaults",
+        action="store_true",
+        help="the solvers' own tol/mu_init/bound_push instead of the real-time "
+        "settings the closed loop uses (tol 1e-4, mu_init 1e-3, bound_push 1e-6)",
+    )
+    parser.add_argument(
+        "--warmup",
+        type=int,
+        default=20,
+        help="untimed solves before timing each combination (default 20)",
+    )
+    parser.add_argument(
+        "--budget",
+        type=float,
+        default=60.0,
+        help="seconds of timed solving per combination before it is cut "
+        "short (default 60; 0 = no limit)",
+    )
     args = parser.parse_args(argv)
     if args.solves < 2:
         parser.error(f"`--solves >= 2` must hold, but got {args.solves}.")
@@ -537,13 +645,15 @@ def _parse(argv: Sequence[str] | None, setup: ModelSetup) -> tuple[argparse.Name
     else:
         # labels such as lgr_loc_star[N_l=1,N_int=10] contain commas: split outside brackets
         names = [s.strip() for s in re.split(r",(?![^\[]*\])", args.methods) if s.strip()]
-        valid = sorted({v.method for v in all_variants} | {v.label for v in all_variants}
-                       | {a for v in all_variants for a in v.aliases})
+        valid = sorted(
+            {v.method for v in all_variants}
+            | {v.label for v in all_variants}
+            | {a for v in all_variants for a in v.aliases}
+        )
         bad = [n for n in names if n not in valid]
         if bad:
             parser.error(f"unknown methods {bad}; valid: {', '.join(valid)}")
-        chosen = [v for v in all_variants
-                  if {v.label, v.method, *v.aliases} & set(names)]
+        chosen = [v for v in all_variants if {v.label, v.method, *v.aliases} & set(names)]
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in solvers if s not in SOLVER_NAMES]
     if bad:
@@ -552,13 +662,15 @@ def _parse(argv: Sequence[str] | None, setup: ModelSetup) -> tuple[argparse.Name
     return args, chosen
 
 
-def run(args: argparse.Namespace, setup: ModelSetup,
-        chosen: list[Variant]) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+def run(
+    args: argparse.Namespace, setup: ModelSetup, chosen: list[Variant]
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     if args.solver_defaults:
         options = SolverOptions(max_iter=args.max_iter, jit=args.jit)
     else:  # what sim.ControllerConfig uses for warm-started real-time solves
-        options = SolverOptions(max_iter=args.max_iter, jit=args.jit, tol=1e-4, mu_init=1e-3,
-                                bound_push=1e-6)
+        options = SolverOptions(
+            max_iter=args.max_iter, jit=args.jit, tol=1e-4, mu_init=1e-3, bound_push=1e-6
+        )
     reference = MovingReference()
     t_start = time.perf_counter()
     recording = record(setup, reference, args.solves, options)
@@ -571,8 +683,15 @@ def run(args: argparse.Namespace, setup: ModelSetup,
     for variant, solver_name in combos:
         is_base = (variant.label, solver_name) == BASELINE
         row, extra = bench_combination(
-            setup, variant, solver_name, options, recording, reference,
-            warmup=args.warmup, budget=args.budget, keep_results=is_base and not args.json,
+            setup,
+            variant,
+            solver_name,
+            options,
+            recording,
+            reference,
+            warmup=args.warmup,
+            budget=args.budget,
+            keep_results=is_base and not args.json,
             progress=True,
         )
         rows.append(row)
@@ -598,22 +717,31 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(json.dumps(rows, indent=1))
         return 0
     rows, info = run(args, setup, chosen)
-    print(f"# bench_mpc: spacecraft, {args.solves} recorded steps (Δt = "
-          f"{setup.control_period} s), max_iter = {args.max_iter}, jit = {args.jit}, "
-          f"warm-up {args.warmup}, budget {args.budget:g} s")
-    print(f"# casadi {ca.CasadiMeta.version()}, numpy {np.__version__}, Python "
-          f"{platform.python_version()}, {os.cpu_count()} CPUs")
-    print(f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}"
-          f"/{args.solves}")
+    print(
+        f"# bench_mpc: spacecraft, {args.solves} recorded steps (Δt = "
+        f"{setup.control_period} s), max_iter = {args.max_iter}, jit = {args.jit}, "
+        f"warm-up {args.warmup}, budget {args.budget:g} s"
+    )
+    print(
+        f"# casadi {ca.CasadiMeta.version()}, numpy {np.__version__}, Python "
+        f"{platform.python_version()}, {os.cpu_count()} CPUs"
+    )
+    print(
+        f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}/{args.solves}"
+    )
     print(format_table(rows))
-    print("# times: SolveResult.wall_time over warm-started solves k = 1..n-1; call_ms: "
-          "whole Solver.solve; '*' cold first solve failed; '+' cut short by --budget")
+    print(
+        "# times: SolveResult.wall_time over warm-started solves k = 1..n-1; call_ms: "
+        "whole Solver.solve; '*' cold first solve failed; '+' cut short by --budget"
+    )
     if "raw_median_ms" in info:
-        print(f"ms_euler/fatrop raw nlpsol: median {info['raw_median_ms']:.2f} ms "
-              f"(q95 {info['raw_q95_ms']:.2f} ms, iterations mean "
-              f"{info['raw_iterations_mean']:.1f}); interleaved on the same solves: "
-              f"SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
-              f"whole Solver.solve median {info['adapter_call_median_ms']:.2f} ms")
+        print(
+            f"ms_euler/fatrop raw nlpsol: median {info['raw_median_ms']:.2f} ms "
+            f"(q95 {info['raw_q95_ms']:.2f} ms, iterations mean "
+            f"{info['raw_iterations_mean']:.1f}); interleaved on the same solves: "
+            f"SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
+            f"whole Solver.solve median {info['adapter_call_median_ms']:.2f} ms"
+        )
     print(f"# total {info['total_s']:.0f} s")
     return 0
 

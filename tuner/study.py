@@ -50,8 +50,9 @@ def make_sampler(seed: int) -> optuna.samplers.TPESampler:
         )
 
 
-def create_study(name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluator | None = None
-                 ) -> optuna.Study:
+def create_study(
+    name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluator | None = None
+) -> optuna.Study:
     """Create the study, run the baseline once and store it with the spec.
 
     Raises :class:`~tuner.errors.InvalidStudySpecError` if a study of that name exists.
@@ -66,8 +67,11 @@ def create_study(name: str, storage: Any, spec: StudySpec, *, evaluator: Evaluat
     spec.space.check(period)
     try:
         study = optuna.create_study(
-            study_name=name, storage=storage, sampler=make_sampler(spec.seed),
-            directions=["minimize", "minimize"], load_if_exists=False,
+            study_name=name,
+            storage=storage,
+            sampler=make_sampler(spec.seed),
+            directions=["minimize", "minimize"],
+            load_if_exists=False,
         )
     except optuna.exceptions.DuplicatedStudyError:
         raise InvalidStudySpecError(
