@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from mpc import OcpProblem
+from mpc import OcpProblem, SolverOptions
+from mpc.models.registry import get_model
 
 
 def smooth_ode_problem(u_fixed: float = 0.5) -> OcpProblem:
@@ -66,3 +67,13 @@ def pg_url() -> str:
             f"PostgreSQL is required at {PG_URL} (set OCPTUNE_TEST_PG_URL to another one): {exc}"
         )
     return PG_URL
+
+
+#: converged solves for comparisons between methods and solvers
+TIGHT_OPTIONS = SolverOptions(max_iter=200, tol=1e-9)
+
+
+@pytest.fixture(scope="module")
+def pendulum1():
+    """The registered 1-joint pendulum set-up (model, OCP, x0, reference)."""
+    return get_model("pendulum1")

@@ -13,20 +13,14 @@ from mpc import (
     InvalidProblemError,
     OcpProblem,
     PathConstraint,
-    SolverOptions,
     UnknownMethodError,
     UnknownSolverError,
     make_solver,
     transcribe,
 )
-from mpc.models.registry import get_model
+from tests.conftest import TIGHT_OPTIONS
 
-OPTS = SolverOptions(max_iter=200, tol=1e-9)
-
-
-@pytest.fixture(scope="module")
-def pendulum1():
-    return get_model("pendulum1")
+OPTS = TIGHT_OPTIONS
 
 
 def test_zero_nodes_is_refused_with_a_hint() -> None:

@@ -14,13 +14,9 @@ from mpc import (
     transcribe,
 )
 from mpc.models.registry import get_model
+from tests.conftest import TIGHT_OPTIONS
 
-OPTS = SolverOptions(max_iter=200, tol=1e-9)
-
-
-@pytest.fixture(scope="module")
-def pendulum1():
-    return get_model("pendulum1")
+OPTS = TIGHT_OPTIONS
 
 
 @pytest.mark.parametrize("method", ["ms_euler", "ms_rk4"])

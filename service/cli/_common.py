@@ -53,3 +53,12 @@ def _finite_or_none(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_finite_or_none(v) for v in value]
     return value
+
+
+def add_no_progress(parser: Any) -> None:
+    """The ``--no-progress`` flag of the long-running commands."""
+    parser.add_argument(
+        "--no-progress",
+        action="store_true",
+        help="no progress bar (there is none anyway with --json or when stderr is not a terminal)",
+    )

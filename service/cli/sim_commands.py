@@ -21,6 +21,7 @@ from service.cli._common import (
     _finite_or_none,
     _fmt_list,
     _parse_borders,
+    add_no_progress,
     logger,
 )
 from sim.errors import FmuBuildError, InvalidScenarioError
@@ -196,11 +197,7 @@ def _add_simulate(commands: Any) -> None:
         metavar="PATH",
         help="write the trajectories to PATH with suffix .npz and the metrics to .json",
     )
-    simulate_.add_argument(
-        "--no-progress",
-        action="store_true",
-        help="no progress bar (there is none anyway with --json or when stderr is not a terminal)",
-    )
+    add_no_progress(simulate_)
     simulate_.set_defaults(handler=_cmd_simulate)
 
 

@@ -20,6 +20,7 @@ from service.cli._common import (
     _fill,
     _finite_or_none,
     _fmt_list,
+    add_no_progress,
     logger,
 )
 from sim.errors import FmuBuildError, InvalidScenarioError
@@ -389,11 +390,7 @@ def _add_tune(commands: Any) -> None:
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
     )
-    tune.add_argument(
-        "--no-progress",
-        action="store_true",
-        help="no progress bar (there is none anyway with --json or when stderr is not a terminal)",
-    )
+    add_no_progress(tune)
     tune.set_defaults(handler=_cmd_tune)
 
 
