@@ -61,8 +61,30 @@ class PathConstraint:
     nodes : "all" or int or tuple of int
         ``"all"``: every node of the horizon that carries a decision state and a control,
         except the initial node (its state is measured, not optimised) and the terminal node
-        (the terminal region governs it). An int ``k``: at most the first ``k`` of those
-        nodes. A tuple: explicit indices into that list (0-based).
+        (the terminal region governs it). A tuple: explicit indices into that list
+        (0-based). An int ``k``: ``k`` points spread over the horizon, the same number for
+        every method and grid (see below).
+
+    Notes
+    -----
+    **k points spread over the horizon.** Point ``j = 1..k`` lies at position
+    ``p_j = j N_int / k`` of the grid's interval index: in interval ``ceil(p_j) − 1`` at the
+    fraction ``p_j − ceil(p_j) + 1`` of its length. On a uniform grid these are the times
+    ``j T / k`` (the seed's MS baseline, 10 × 0.1 s with ``k = 5``: 0.2, 0.4, ..., 1.0 s,
+    all shooting nodes); on a non-uniform grid they follow its spacing. The rule depends on
+    the interval count only, not on the borders, so one built NLP keeps its rows when the
+    tuner moves the borders. Each point is evaluated on the method's own prediction inside
+    its interval, from that interval's variables only, so FATROP's stage structure is kept:
+    the integrator's partial step from the interval start for shooting (at the interval
+    end it equals the next node), the interval's Lagrange polynomial for pseudospectral
+    methods, the quadratic / cubic of eqs. 2.25 / 2.35 for trapezoidal / Hermite-Simpson.
+    The input at a point is the interval's (held) input, or the linear interpolation of
+    the control nodes where the method interpolates inputs.
+
+    Why: the seed imposes the camera pyramid on 5 prediction nodes for MS *and* LGR-LOC*
+    (4.1.2). Taking "the first k eligible nodes" instead constrained 3 nodes of LGR-LOC*
+    2 × 2, 2 of N_l = 1 on 3 intervals and none on one interval, so a candidate could look
+    better only because it was less constrained.
     """
 
     name: str
@@ -89,12 +111,36 @@ class PathConstraint:
     def size(self) -> int:
         return int(self.function.size1_out(0))
 
+    @property
+    def spread(self) -> int | None:
+        """``k`` if the constraint is imposed on ``k`` points spread over the horizon."""
+        return None if isinstance(self.nodes, str | tuple) else int(self.nodes)
+
+    def positions(self, n_intervals: int) -> list[tuple[int, float]]:
+        """``(interval, fraction of its length)`` of the ``k`` spread points, in time order."""
+        k = self.spread
+        if k is None:
+            raise InvalidProblemError(
+                f"Path constraint {self.name!r} is imposed on nodes {self.nodes!r}, not on "
+                "spread points."
+            )
+        out = []
+        for j in range(1, k + 1):
+            # exact rational arithmetic: position j N / k, interval ceil(.) - 1
+            interval = -(-j * n_intervals // k) - 1
+            fraction = (j * n_intervals - interval * k) / k
+            out.append((interval, float(fraction)))
+        return out
+
     def select(self, n_available: int) -> list[int]:
-        """Indices (into the eligible nodes) at which the constraint is imposed."""
+        """Indices (into the eligible nodes) at which a node-wise constraint is imposed."""
         if self.nodes == "all":
             return list(range(n_available))
         if isinstance(self.nodes, int):
-            return list(range(min(self.nodes, n_available)))
+            raise InvalidProblemError(
+                f"Path constraint {self.name!r} is imposed on {self.nodes} spread points, "
+                "not on nodes; use `positions`."
+            )
         idx = sorted(set(int(i) for i in self.nodes))
         bad = [i for i in idx if not 0 <= i < n_available]
         if bad:

@@ -26,6 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from mpc.collocation import interpolation_matrix
 from mpc.collocation import scheme as collocation_scheme
 from mpc.errors import InvalidDiscretizationError, UnknownMethodError
 from mpc.nlp import Nlp, Segment, StageStructure, _tie_pattern
@@ -104,6 +105,8 @@ class _Builder:
         self.slack_var: int | None = None
         self.terminal_point: int | None = None
         self._row_counter = 0
+        # per interval: the method's own prediction inside it, from its variables only
+        self.interpolants: dict[int, _Interpolant] = {}
 
     # -- variables --------------------------------------------------------------------------
     def var(self, name: str, size: int, stage: int, role: str, lb: Any, ub: Any) -> ca.SX:
@@ -239,16 +242,49 @@ class _Builder:
             self.row(vf - s, -np.inf, p.terminal_alpha, stage=stage)
             self.cost += p.terminal_penalty * s
 
+    def interpolant(
+        self,
+        interval: int,
+        stage: int,
+        state: Callable[[float], ca.SX],
+        control: Callable[[float], ca.SX],
+    ) -> None:
+        """Register how the method predicts state and input inside ``interval`` (τ → SX)."""
+        self.interpolants[interval] = _Interpolant(stage=stage, state=state, control=control)
+
     def path_constraints(self) -> None:
         eligible = [i for i, ok in enumerate(self.pt_eligible) if ok and i > 0]
         eligible = [i for i in eligible if i != self.terminal_point]
+        spread: dict[tuple[int, float], int] = {}  # one point per position for all constraints
         for pc in self.problem.path_constraints:
-            for k in pc.select(len(eligible)):
-                i = eligible[k]
+            if pc.spread is None:
+                targets = [eligible[k] for k in pc.select(len(eligible))]
+            else:
+                targets = []
+                for interval, fraction in pc.positions(self.disc.n_intervals):
+                    key = (interval, fraction)
+                    if key not in spread:
+                        spread[key] = self._spread_point(interval, fraction)
+                    targets.append(spread[key])
+            for i in targets:
                 par = self.pt_par[i]
                 assert par is not None
                 g = pc.function(self.pt_state[i], self.pt_control[i], par)
                 self.row(g, -np.inf, 0.0, stage=self.pt_stage[i])
+
+    def _spread_point(self, interval: int, fraction: float) -> int:
+        """A reference point at ``fraction`` of ``interval``, on the method's own prediction."""
+        ip = self.interpolants[interval]
+        tau = 2.0 * fraction - 1.0
+        return self.point(
+            interval,
+            tau,
+            ip.state(tau),
+            ip.control(tau),
+            var=-1,
+            stage=ip.stage,
+            eligible=False,
+        )
 
     # -- assembly -----------------------------------------------------------------------------
     def finish(self) -> Nlp:
@@ -318,6 +354,50 @@ class _Builder:
         return StageStructure(N=n_stages - 1, nx=tuple(nx), nu=tuple(nu), ng=tuple(ng))
 
 
+@dataclass(frozen=True)
+class _Interpolant:
+    """State and input inside one interval as functions of τ ∈ [−1, 1] (CasADi SX)."""
+
+    stage: int
+    state: Callable[[float], ca.SX]
+    control: Callable[[float], ca.SX]
+
+
+def _lagrange(tau_nodes: Any, values: list[ca.SX]) -> Callable[[float], ca.SX]:
+    """τ ↦ the Lagrange polynomial through ``values`` at ``tau_nodes``."""
+    nodes = np.asarray(tau_nodes, dtype=float)
+
+    def at(tau: float) -> ca.SX:
+        w = interpolation_matrix(nodes, np.array([tau]))[0]
+        out = float(w[0]) * values[0]
+        for wi, v in zip(w[1:], values[1:], strict=True):
+            out = out + float(wi) * v
+        return out
+
+    return at
+
+
+def _held(value: ca.SX) -> Callable[[float], ca.SX]:
+    """τ ↦ ``value``: an input held over the interval."""
+    return lambda tau: value
+
+
+def _piecewise_linear(tau_nodes: Any, values: list[ca.SX]) -> Callable[[float], ca.SX]:
+    """τ ↦ linear interpolation of ``values`` at increasing ``tau_nodes``, held outside."""
+    nodes = np.asarray(tau_nodes, dtype=float)
+
+    def at(tau: float) -> ca.SX:
+        if tau <= nodes[0] or nodes.size == 1:
+            return values[0]
+        if tau >= nodes[-1]:
+            return values[-1]
+        k = int(np.searchsorted(nodes, tau, side="right") - 1)
+        r = (tau - nodes[k]) / (nodes[k + 1] - nodes[k])
+        return (1.0 - r) * values[k] + r * values[k + 1]
+
+    return at
+
+
 # ------------------------------------------------------------------------------------------
 # Shared builders
 # ------------------------------------------------------------------------------------------
@@ -367,6 +447,12 @@ def _shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretiz
         for k in range(N):
             b.cost += b.h[k] * b.L(pts[k])
             b.segments.append(Segment(k, "linear", (pts[k], pts[k + 1]), (-1.0, 1.0)))
+
+            def partial_step(tau: float, k: int = k) -> ca.SX:
+                # from x_k only, so stage-local; at τ = 1 it is x_{k+1} (the dynamics row)
+                return integrator(b.f, X[k], U[k], (tau + 1.0) / 2.0 * b.h[k])
+
+            b.interpolant(k, k, partial_step, _held(U[k]))
         b.terminal(pts[N], stage=N)
         return b.finish()
 
@@ -417,6 +503,12 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
                 b.eq(X[k + 1] - X[k] - h / 2 * (fk + fk1), stage=0)
                 b.cost += h / 2 * (b.L(pts[k]) + b.L(pts[k + 1]))
                 b.segments.append(Segment(k, "trapezoidal", (pts[k], pts[k + 1]), (-1.0, 1.0)))
+
+                def quadratic(tau: float, k: int = k, fk: Any = fk, fk1: Any = fk1) -> ca.SX:
+                    s = (tau + 1.0) / 2.0 * b.h[k]  # seed eq. 2.25
+                    return X[k] + s * fk + s**2 / (2 * b.h[k]) * (fk1 - fk)
+
+                b.interpolant(k, 0, quadratic, _piecewise_linear((-1.0, 1.0), [U[k], U[k + 1]]))
                 continue
             # interval end seen from inside interval k (input u_k): a point without reference
             end = b.point(
@@ -433,6 +525,18 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
             L1 = ca.bilin(ca.DM(problem.Q), e1, e1) + ca.bilin(ca.DM(problem.R), U[k], U[k])
             b.cost += h / 6 * (b.L(pts[k]) + 4 * b.L(m) + L1)
             b.segments.append(Segment(k, "hermite", (pts[k], end), (-1.0, 1.0)))
+
+            def cubic(tau: float, k: int = k, fk: Any = fk, fk1: Any = fk1) -> ca.SX:
+                r = (tau + 1.0) / 2.0  # cubic Hermite through (x_k, f_k), (x_k+1, f_k+1)
+                h = b.h[k]
+                return (
+                    (2 * r**3 - 3 * r**2 + 1) * X[k]
+                    + (r**3 - 2 * r**2 + r) * h * fk
+                    + (-2 * r**3 + 3 * r**2) * X[k + 1]
+                    + (r**3 - r**2) * h * fk1
+                )
+
+            b.interpolant(k, 0, cubic, _held(U[k]))
         b.terminal(pts[N], stage=0)
         return b.finish()
 
@@ -534,6 +638,12 @@ def _build_ps(b: _Builder, sch: Any, D: ca.DM, family: str) -> Nlp:
         b.segments.append(
             Segment(l, "lagrange", tuple(pts), tuple(float(t) for t in sch.tau_interp))
         )
+        b.interpolant(
+            l,
+            0,
+            _lagrange(sch.tau_interp, list(interp_X)),
+            _piecewise_linear(sch.tau_colloc[:n], list(Us)),
+        )
         start, start_off, start_u, start_pt = end, end_off, end_u, end_pt
     b.terminal(start_pt, stage=0)
     return b.finish()
@@ -587,6 +697,7 @@ def _build_star(b: _Builder, sch: Any, D: ca.DM) -> Nlp:
         b.segments.append(
             Segment(l, "lagrange", (*pts, end_pt), tuple(float(t) for t in sch.tau_interp))
         )
+        b.interpolant(l, l, _lagrange(sch.tau_interp, [*Xs, end]), _held(U[l]))
     final = b.point(n_int - 1, 1.0, xf, None, var=offf, stage=n_int, eligible=False)
     b.terminal(final, stage=n_int)
     return b.finish()

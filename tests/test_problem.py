@@ -113,8 +113,9 @@ def _double_integrator(**kw) -> OcpProblem:
 
 
 @pytest.mark.parametrize("method", ["ms_euler", "lgr_loc_star", "hermite_simpson", "lgr_loc"])
-def test_path_constraint_holds_on_the_chosen_nodes_only(method: str) -> None:
-    # keep the position below 0.5 on the first 3 eligible nodes; the reference pulls to 1
+def test_path_constraint_holds_at_its_spread_points_only(method: str) -> None:
+    # keep the position below 0.5 at 3 points spread over the horizon (t = 2/3, 4/3, 2 s on
+    # this uniform grid); the reference pulls to 1
     x = ca.SX.sym("x", 2)
     u = ca.SX.sym("u")
     p = ca.SX.sym("p", 1)
@@ -123,6 +124,7 @@ def test_path_constraint_holds_on_the_chosen_nodes_only(method: str) -> None:
         path_constraints=(PathConstraint(name="ceiling", function=g, nodes=3),),
         n_stage_params=1,
     )
+    free = _double_integrator(n_stage_params=1)
     disc = Discretization.uniform(
         method,
         horizon=2.0,
@@ -131,16 +133,18 @@ def test_path_constraint_holds_on_the_chosen_nodes_only(method: str) -> None:
         n_nodes=2 if "lgr" in method else None,
     )
     nlp = transcribe(problem, disc)
+    assert nlp.n_g - transcribe(free, disc).n_g == 3  # one row per point
     res = make_solver(nlp, "ipopt", OPTS).solve(
         np.zeros(2), np.array([1.0, 0.0]), stage_params=np.array([0.5])
     )
     assert res.success
-    X = res.solution.states
-    eligible = [i for i in range(1, len(X)) if nlp.point_var[i] >= 0 and i != nlp.terminal_point][
-        :3
-    ]
-    assert np.all(X[eligible, 0] <= 0.5 + 1e-7)
-    assert X[nlp.terminal_point, 0] > 0.5  # later nodes are free to pass the ceiling
+    at_points = res.solution.state_at(np.array([2 / 3, 4 / 3, 2.0]))[:, 0]
+    assert np.all(at_points <= 0.5 + 1e-7)
+    assert at_points.max() > 0.5 - 1e-6  # active: the reference would take it to 1
+    unconstrained = make_solver(transcribe(free, disc), "ipopt", OPTS).solve(
+        np.zeros(2), np.array([1.0, 0.0]), stage_params=np.array([0.5])
+    )
+    assert unconstrained.solution.state_at(np.array([2.0]))[0, 0] > 0.5
 
 
 def test_soft_terminal_region_penalises_instead_of_failing() -> None:
