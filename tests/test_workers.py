@@ -295,4 +295,5 @@ def test_a_worker_whose_trials_keep_failing_stops(
         study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST, max_consecutive_failures=2
     )
     assert (report.evaluated, report.failed) == (2, 2)
-    assert report.stop_reason == "2 trials in a row failed" and report.gave_up
+    assert report.stop_reason == "2 trials in a row failed with OSError: disk full"
+    assert report.gave_up

@@ -10,10 +10,20 @@ Objectives (seed eq. 5.1), means over the study's scenarios:
 An :class:`Evaluator` lives in one worker process: it builds the scenarios once, keeps one
 solver per (scenario, method, N_l, N_int, solver) — rebuilt only when new borders change the
 NLP structure — and measures its local baseline once.
+
+What becomes of a candidate whose closed loops go wrong (seed 5.2: "a simulation can also be
+pruned ... if the optimizer does not find a solution"): only *numerical infeasibility* of the
+candidate — too many failed solves, plant checks beyond their limit, non-finite metrics, or a
+grid its method cannot represent (:class:`mpc.InvalidDiscretizationError`) — raises
+:class:`~tuner.errors.InfeasibleCandidate` (the trial is PRUNED with the reason, which tells
+the sampler "this region is bad"). Anything else — a FATROP structure mismatch, an FMU that
+does not load, a bug — propagates, and the worker records the trial FAIL with the error: a
+fault of the software or the machine says nothing about the candidate.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from dataclasses import dataclass, field
@@ -21,8 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from mpc import GridStructureError, MpcError, Solver, make_solver, transcribe
-from sim import errors as sim_errors
+from mpc import GridStructureError, InvalidDiscretizationError, Solver, make_solver, transcribe
 from sim.runner import ClosedLoopResult, simulate
 from sim.scenario import ControllerConfig, Scenario
 from sim.scenarios import get_scenario
@@ -83,8 +92,7 @@ class Evaluator:
     def __init__(self, spec: StudySpec) -> None:
         self.spec = spec
         self.scenarios: dict[str, Scenario] = {
-            name: get_scenario(name, **spec.scenario_options.get(name, {}))
-            for name in spec.scenarios
+            name: get_scenario(name, **options) for name, options in spec.options_of.items()
         }
         self._solvers: dict[tuple[Any, ...], Solver] = {}
         self._local_baseline: dict[str, dict[str, Any]] | None = None
@@ -115,7 +123,8 @@ class Evaluator:
         return self._local_baseline
 
     # ---- candidates ----------------------------------------------------------------------
-    def config(self, candidate: Candidate) -> ControllerConfig:
+    def star_config(self, candidate: Candidate) -> ControllerConfig:
+        """The candidate in the searched method's own form (LGR-LOC* with its N_l)."""
         return ControllerConfig(
             method=self.spec.method,
             n_nodes=candidate.n_nodes,
@@ -123,6 +132,15 @@ class Evaluator:
             solver=candidate.solver or self.spec.solver,
             max_iter=self.spec.max_iter,
         )
+
+    def config(self, candidate: Candidate) -> ControllerConfig:
+        """The configuration simulated and timed: with ``spec.n1_as_shooting`` an N_l = 1
+        candidate of LGR-LOC* is plain ``ms_euler`` on the same borders (same NLP optimum,
+        without the extra end states, seed 5.3.1); otherwise :meth:`star_config`."""
+        star = self.star_config(candidate)
+        if self.spec.n1_as_shooting and star.method == "lgr_loc_star" and star.n_nodes == 1:
+            return dataclasses.replace(star, method="ms_euler", n_nodes=None)
+        return star
 
     def _solver(
         self, name: str, scenario: Scenario, config: ControllerConfig, rebuild: bool = False
@@ -148,7 +166,11 @@ class Evaluator:
     def evaluate(
         self, candidate: Candidate, study_baseline: dict[str, dict[str, Any]]
     ) -> Evaluation:
-        """Simulate ``candidate`` on every scenario; raise InfeasibleCandidate if it fails."""
+        """Simulate ``candidate`` on every scenario.
+
+        Raises :class:`~tuner.errors.InfeasibleCandidate` if the candidate is numerically
+        infeasible (see the module docstring); any other error propagates.
+        """
         spec = self.spec
         config = self.config(candidate)
         local = self.local_baseline()
@@ -158,13 +180,14 @@ class Evaluator:
             "horizon": candidate.horizon,
             "solver": config.solver,
             "clock": spec.clock,
+            "timed_as": config.method,
         }
         results: dict[str, ClosedLoopResult] = {}
         j1, j1_study, j2 = [], [], []
         for name in spec.scenarios:
             try:
                 res = self._simulate(name, config)
-            except (MpcError, sim_errors.SimError) as exc:
+            except InvalidDiscretizationError as exc:  # the method cannot represent this grid
                 raise InfeasibleCandidate(f"{name}: {type(exc).__name__}: {exc}", attrs) from exc
             results[name] = res
             m = _metrics(res.summary())

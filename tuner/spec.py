@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 from mpc import check_solver, get_method
 from sim.scenario import ControllerConfig
-from sim.scenarios import SCENARIOS
+from sim.scenarios import SCENARIOS, scenario_options
 from tuner.errors import InvalidStudySpecError
 from tuner.space import SearchSpace
 
@@ -25,7 +28,10 @@ class StudySpec:
     scenarios : tuple of str
         Scenarios each candidate is simulated on (J1, J2 are means over them, seed eq. 5.1).
     scenario_options : dict
-        Options passed to every scenario factory that takes them (e.g. ``{"plant": "fmu"}``).
+        Options per scenario, ``{scenario: {option: value}}``, e.g.
+        ``{"oos_tracking": {"plant": "rk4"}}``; a scenario not named takes its defaults.
+        Every scenario must be one of ``scenarios`` and every option one its factory takes
+        (:func:`sim.scenarios.scenario_options`); values must be JSON (the spec is stored so).
     sim_time : float or None
         Simulate only the first seconds of each scenario (quick studies).
     space : SearchSpace
@@ -48,6 +54,12 @@ class StudySpec:
         one) is infeasible.
     max_check_violation : float
         A candidate whose plant checks (e.g. field of view [deg]) exceed this is infeasible.
+    n1_as_shooting : bool
+        Simulate and time an N_l = 1 candidate of ``lgr_loc_star`` as plain ``ms_euler`` on
+        its borders (default). Both solve the same NLP optimum, but LGR-LOC*'s FATROP form
+        carries an extra end state per interval and is 2.2-2.6× slower (seed 5.3.1, measured
+        in bench/); a user deploys the plain form, so that is what J1 should time. False
+        reproduces the seed literally. Trials record the form in ``timed_as``.
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -62,6 +74,7 @@ class StudySpec:
     seed: int = 0
     max_failure_share: float = 0.02
     max_check_violation: float = 0.5
+    n1_as_shooting: bool = True
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -86,6 +99,59 @@ class StudySpec:
             )
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise InvalidStudySpecError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
+        if not isinstance(self.n1_as_shooting, bool):
+            raise InvalidStudySpecError(
+                f"`n1_as_shooting` must be True or False, but got {self.n1_as_shooting!r}."
+            )
+        object.__setattr__(self, "scenario_options", self._checked_options())
+
+    def _checked_options(self) -> dict[str, dict[str, Any]]:
+        given = self.scenario_options
+        if not isinstance(given, Mapping):
+            raise InvalidStudySpecError(
+                "`scenario_options` must map scenario names to options, e.g. "
+                f"{{'oos_tracking': {{'plant': 'rk4'}}}}, but got {given!r}."
+            )
+        out: dict[str, dict[str, Any]] = {}
+        for name, options in given.items():
+            if name not in self.scenarios:
+                hint = ""
+                if name not in SCENARIOS and any(
+                    name in (scenario_options(s) or {}) for s in self.scenarios
+                ):
+                    hint = (
+                        f" {name!r} is an option, and options are given per scenario: "
+                        f"{{{self.scenarios[0]!r}: {{{name!r}: ...}}}}."
+                    )
+                raise InvalidStudySpecError(
+                    f"`scenario_options` names {name!r}, which is not a scenario of this study "
+                    f"({', '.join(self.scenarios)}).{hint}"
+                )
+            if not isinstance(options, Mapping):
+                raise InvalidStudySpecError(
+                    f"`scenario_options[{name!r}]` must map option names to values, but got "
+                    f"{options!r}."
+                )
+            accepted = scenario_options(name)
+            unknown = sorted(set(options) - set(accepted)) if accepted is not None else []
+            if unknown:
+                raise InvalidStudySpecError(
+                    f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its "
+                    f"options: {', '.join(sorted(accepted or ())) or 'none'}."
+                )
+            try:
+                json.dumps(dict(options))
+            except (TypeError, ValueError) as exc:
+                raise InvalidStudySpecError(
+                    f"`scenario_options[{name!r}]` must be JSON (the spec is stored so): {exc}."
+                ) from None
+            out[name] = dict(options)
+        return out
+
+    @property
+    def options_of(self) -> dict[str, dict[str, Any]]:
+        """Options of every scenario of the study (``{}`` for those given none)."""
+        return {name: dict(self.scenario_options.get(name, {})) for name in self.scenarios}
 
     def baseline_config(self) -> ControllerConfig:
         """The seed's baseline (4.1.2): MS Euler on each scenario's uniform baseline grid."""
@@ -105,11 +171,28 @@ class StudySpec:
             "seed": self.seed,
             "max_failure_share": self.max_failure_share,
             "max_check_violation": self.max_check_violation,
+            "n1_as_shooting": self.n1_as_shooting,
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> StudySpec:
+    def from_dict(cls, d: Mapping[str, Any]) -> StudySpec:
+        """The spec of :meth:`as_dict` (e.g. stored with a study).
+
+        Unknown keys are refused with their names. A spec stored before ``n1_as_shooting``
+        existed was evaluated in LGR-LOC*'s literal form, so it reads as False.
+        """
+        if not isinstance(d, Mapping):
+            raise InvalidStudySpecError(f"A study spec must be a mapping, but got {d!r}.")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise InvalidStudySpecError(
+                f"Unknown study spec keys {unknown}; valid keys: {sorted(known)}."
+            )
         d = dict(d)
-        d["space"] = SearchSpace.from_dict(d["space"])
-        d["scenarios"] = tuple(d["scenarios"])
+        d.setdefault("n1_as_shooting", False)
+        if "space" in d:
+            d["space"] = SearchSpace.from_dict(d["space"])
+        if "scenarios" in d:
+            d["scenarios"] = tuple(d["scenarios"])
         return cls(**d)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import logging
 import os
+import re
 import socket
 import tempfile
 import threading
@@ -118,8 +119,9 @@ def run_worker(
         ``heartbeat_interval``, ``grace_period``, ``max_retry`` for
         :func:`storage.make_storage` (every process of a study should use the same).
     max_consecutive_failures : int
-        Stop after this many trials in a row FAILED (not pruned): something is wrong with
-        this worker or its machine, not with the candidates.
+        Stop after this many trials in a row FAILED (not pruned) with the same error (its
+        type and message, numbers aside): something is wrong with this worker, its machine
+        or the code, not with the candidates. Different errors in a row do not stop it.
 
     Returns
     -------
@@ -148,6 +150,7 @@ def run_worker(
     numbers: list[int] = []
     stop_reason = "budget met"
     failures_in_a_row = 0
+    last_error: str | None = None
     while True:
         if stop_after is not None and len(numbers) >= stop_after:
             stop_reason = "stop_after"
@@ -155,14 +158,19 @@ def run_worker(
         done = worker.run_one()
         if done is None:
             break
-        number, outcome = done
+        number, outcome, reason = done
         numbers.append(number)
         counts[outcome] += 1
-        failures_in_a_row = failures_in_a_row + 1 if outcome == _FAILED else 0
+        if outcome == _FAILED:
+            key = _error_key(reason)
+            failures_in_a_row = failures_in_a_row + 1 if key == last_error else 1
+            last_error = key
+        else:
+            failures_in_a_row, last_error = 0, None
         if failures_in_a_row >= max_consecutive_failures:
-            stop_reason = f"{failures_in_a_row} trials in a row failed"
+            stop_reason = f"{failures_in_a_row} trials in a row failed with {reason}"
             logger.error(
-                "study %s: %s in this worker; it stops (see the tracebacks above)",
+                "study %s: %s; this worker stops (see the tracebacks above)",
                 study_name,
                 stop_reason,
             )
@@ -272,8 +280,9 @@ class _Worker:
         return self._evaluator
 
     # ---- one trial -----------------------------------------------------------------------
-    def run_one(self) -> tuple[int, str] | None:
-        """Claim, evaluate and record one trial: ``(number, outcome)``; None: budget met."""
+    def run_one(self) -> tuple[int, str, str] | None:
+        """Claim, evaluate and record one trial: ``(number, outcome, fail reason or "")``;
+        None: budget met."""
         study = self.study
         with ExitStack() as trial_scope:
             locked = trial_scope.enter_context(ExitStack())
@@ -291,7 +300,7 @@ class _Worker:
                 finally:
                     locked.close()  # claimed and sampled: other workers may go on
                 trial.set_user_attr("worker", self.name)
-                return trial.number, self._evaluate(trial, candidate, t0)
+                return trial.number, self._evaluate(trial, candidate, t0), ""
             except optuna.exceptions.UpdateFinishedTrialError:
                 logger.warning(
                     "trial %d was finished by another process while this worker evaluated it "
@@ -299,7 +308,7 @@ class _Worker:
                     "retry carries on",
                     trial.number,
                 )
-                return trial.number, _FAILED
+                return trial.number, _FAILED, "finished by another process"
             except (KeyboardInterrupt, SystemExit) as exc:
                 self._tell_failed(trial, f"interrupted ({type(exc).__name__})", t0)
                 raise
@@ -310,8 +319,9 @@ class _Worker:
                     time.perf_counter() - t0,
                     _fmt_params(trial.params),
                 )
-                self._tell_failed(trial, f"{type(exc).__name__}: {exc}", t0)
-                return trial.number, _FAILED
+                reason = f"{type(exc).__name__}: {exc}"
+                self._tell_failed(trial, reason, t0)
+                return trial.number, _FAILED, reason
 
     def _ask_within_budget(self) -> optuna.Trial | None:
         study = self.study
@@ -402,6 +412,11 @@ class _Worker:
             pass  # already finished by another process
         except Exception:
             logger.warning("could not record trial %d as failed", trial.number, exc_info=True)
+
+
+def _error_key(reason: str) -> str:
+    """A fail reason without its numbers: the same fault on other candidates matches."""
+    return re.sub(r"[-+]?\d[\d.eE+-]*", "#", reason)
 
 
 def _fmt_params(params: Mapping[str, Any]) -> str:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+import inspect
 from collections.abc import Callable
 from typing import Any
 
@@ -10,16 +12,17 @@ from sim.scenario import Scenario
 from sim.scenarios.oos import hybrid_scenario, tracking_scenario
 from sim.scenarios.pendulum import pendulum_scenario
 
-__all__ = ["SCENARIOS", "get_scenario", "register_scenario"]
+__all__ = ["SCENARIOS", "get_scenario", "register_scenario", "scenario_options"]
 
+# partials, not lambdas: their signatures tell which options a scenario takes
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "oos_tracking": tracking_scenario,
     "oos_hybrid": hybrid_scenario,
-    "oos_hybrid_offset": lambda **kw: hybrid_scenario(
-        offset=(0.4, -0.3, 0.25), name="oos_hybrid_offset", **kw
+    "oos_hybrid_offset": functools.partial(
+        hybrid_scenario, offset=(0.4, -0.3, 0.25), name="oos_hybrid_offset"
     ),
-    "pendulum1": lambda **kw: pendulum_scenario("pendulum1", **kw),
-    "pendulum3": lambda **kw: pendulum_scenario("pendulum3", **kw),
+    "pendulum1": functools.partial(pendulum_scenario, "pendulum1"),
+    "pendulum3": functools.partial(pendulum_scenario, "pendulum3"),
 }
 
 
@@ -30,15 +33,45 @@ def register_scenario(name: str, factory: Callable[..., Scenario]) -> None:
     SCENARIOS[name] = factory
 
 
-def get_scenario(name: str, **options: Any) -> Scenario:
-    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``)."""
+def scenario_options(name: str) -> dict[str, Any] | None:
+    """The options scenario ``name`` takes, with their defaults (keyword parameters of its
+    factory); ``None`` if the factory takes ``**kwargs`` and so cannot tell.
+
+    Raises :class:`~sim.errors.UnknownScenarioError` for an unregistered name.
+    """
+    factory = _factory(name)
+    params = inspect.signature(factory).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    return {
+        p.name: None if p.default is inspect.Parameter.empty else p.default
+        for p in params
+        if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    }
+
+
+def _factory(name: str) -> Callable[..., Scenario]:
     try:
-        factory = SCENARIOS[name]
+        return SCENARIOS[name]
     except KeyError:
         raise UnknownScenarioError(
             f"Unknown scenario {name!r}. Valid scenarios: {', '.join(sorted(SCENARIOS))}."
         ) from None
+
+
+def get_scenario(name: str, **options: Any) -> Scenario:
+    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``)."""
+    factory = _factory(name)
+    accepted = scenario_options(name)
+    unknown = sorted(set(options) - set(accepted)) if accepted is not None else []
+    if unknown:
+        raise InvalidScenarioError(
+            f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its options: "
+            f"{', '.join(sorted(accepted or ())) or 'none'}."
+        )
+    if accepted is not None:
+        return factory(**options)  # a TypeError now is a bug of the factory: let it show
     try:
         return factory(**options)
-    except TypeError as exc:  # an option the factory does not take
+    except TypeError as exc:  # a **kwargs factory refusing an option
         raise InvalidScenarioError(f"Scenario {name!r}: {exc}") from None
