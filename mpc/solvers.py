@@ -2,8 +2,8 @@
 
 A :class:`Solver` is built once per NLP (building costs milliseconds to seconds) and then
 solves many times; only numbers change between solves. Everything per-solve is returned in
-a :class:`~mpc.solution.SolveResult`; nothing is stored on the adapter except caches of
-matrices that depend on the grid.
+a :class:`~mpc.solution.SolveResult`; nothing is stored on the adapter except bounded
+caches of matrices that depend on the grid, and the scratch buffers of the call.
 
 Measured facts this module relies on (CasADi 3.8.2):
 
@@ -25,10 +25,11 @@ import os
 import subprocess
 import tempfile
 import time
-from collections.abc import Mapping
+from collections import OrderedDict
+from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 import casadi as ca
 import numpy as np
@@ -247,8 +248,53 @@ class _CallBuffers:
             self._buf.set_res(j, memoryview(outs[name]))  # type: ignore[call-arg, arg-type]
 
 
+_K = TypeVar("_K", bound=Hashable)
+_V = TypeVar("_V")
+
+#: entries kept per solver cache (grids, shift maps); see :class:`Solver`
+CACHE_SIZE = 64
+
+
+class _Lru(Generic[_K, _V]):
+    """A dict that keeps the ``maxsize`` most recently used entries."""
+
+    def __init__(self, maxsize: int) -> None:
+        self.maxsize = maxsize
+        self._data: OrderedDict[_K, _V] = OrderedDict()
+
+    def get(self, key: _K) -> _V | None:
+        value = self._data.get(key)
+        if value is not None:
+            self._data.move_to_end(key)
+        return value
+
+    def put(self, key: _K, value: _V) -> None:
+        self._data[key] = value
+        self._data.move_to_end(key)
+        while len(self._data) > self.maxsize:
+            self._data.popitem(last=False)
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
 class Solver:
     """A built solver for one :class:`~mpc.nlp.Nlp`.
+
+    One solver serves one loop at a time: the arrays it evaluates from and into are shared
+    scratch memory (:class:`_CallBuffers`), so it is neither thread-safe nor reentrant. Two
+    concurrent loops need two solvers; one loop after another may reuse one.
+
+    Per grid (interval borders) it caches the validated borders with their reference times,
+    and per (shift, borders) the sparse warm-start map. Both caches are LRUs of
+    :data:`CACHE_SIZE` entries: a closed loop uses one grid and one shift (more only after
+    failed solves), while a study gives a reused solver new borders every trial and would
+    otherwise grow them without end (200 border sets: 200 grids and 199 shift maps kept). An
+    LRU hit costs 0.41 µs against 0.27 µs for a plain dict (both mostly hashing the borders
+    tuple; CPython 3.11, fastest of 7 × 200 000), two per solve: +0.3 µs on a pendulum1
+    closed-loop step of ~220 µs (0.1 %); the closed loops of pendulum1 and oos_tracking
+    (RK4 plant) give bit-identical Π and the same time per step within the shared
+    machine's noise (±15 %).
 
     Parameters
     ----------
@@ -277,8 +323,10 @@ class Solver:
         self._lbg = ca.DM(nlp.lbg)
         self._ubg = ca.DM(nlp.ubg)
         self._buffers = _CallBuffers(self._fn, nlp)
-        self._shift_cache: dict[tuple[float, tuple[float, ...]], Any] = {}
-        self._grid_cache: dict[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = {}
+        self._shift_cache: _Lru[tuple[float, tuple[float, ...]], Any] = _Lru(CACHE_SIZE)
+        self._grid_cache: _Lru[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = _Lru(
+            CACHE_SIZE
+        )
         self.detected_structure: StageStructure | None = None
         if self.structured:
             self._check_structure()
@@ -327,6 +375,14 @@ class Solver:
             ng=tuple(int(v) for v in stats["ng"]),
         )
 
+    def cache_info(self) -> dict[str, int]:
+        """Entries in the grid and shift-map caches, and their common bound."""
+        return {
+            "grids": len(self._grid_cache),
+            "shifts": len(self._shift_cache),
+            "maxsize": CACHE_SIZE,
+        }
+
     # -------------------------------------------------------------------------------------
     def initial_guess(self, x0: Any) -> np.ndarray:
         """Cold start: every state at ``x0``, inputs at zero (clipped to the bounds)."""
@@ -353,7 +409,7 @@ class Solver:
             # sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay
             # in cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204)
             S = scipy.sparse.csr_matrix(self.nlp.shift_matrix(shift, b))
-            self._shift_cache[key] = S
+            self._shift_cache.put(key, S)
         return S @ previous.x
 
     def solve(
@@ -393,7 +449,7 @@ class Solver:
                 else nlp.check_borders(borders)
             )
             grid = (b, nlp.reference_times(b))
-            self._grid_cache[key] = grid
+            self._grid_cache.put(key, grid)
         p = nlp.parameters(
             x0, reference, borders=grid[0], stage_params=stage_params, t0=t0, _checked_times=grid[1]
         )
