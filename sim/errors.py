@@ -8,6 +8,7 @@ __all__ = [
     "InvalidPlantError",
     "InvalidScenarioError",
     "SimError",
+    "SolverMismatchError",
     "UnknownScenarioError",
 ]
 
@@ -34,3 +35,7 @@ class InvalidScenarioError(SimError, ValueError):
 
 class UnknownScenarioError(SimError, ValueError):
     """A scenario name is not in the registry."""
+
+
+class SolverMismatchError(SimError, ValueError):
+    """A prebuilt solver was built for another configuration or problem than the run's."""

@@ -31,11 +31,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc import Solver, SolveResult, make_solver, transcribe
-from sim.errors import InvalidScenarioError
+from mpc import Solver, SolveResult, get_method, make_solver, transcribe
+from sim.errors import InvalidScenarioError, SolverMismatchError
 from sim.scenario import ControllerConfig, Scenario
 
-__all__ = ["ClosedLoopResult", "RunRecord", "simulate"]
+__all__ = ["ClosedLoopResult", "RunRecord", "check_solver_matches", "simulate"]
 
 logger = logging.getLogger(__name__)
 
@@ -211,6 +211,72 @@ class ClosedLoopResult:
         return npz
 
 
+#: SolverOptions fields a configuration sets; ``cache_dir`` is left out (it says where
+#: compiled code lives, not what it computes)
+_OPTION_FIELDS = ("max_iter", "tol", "mu_init", "bound_push", "qpsol", "jit", "plugin_options")
+
+
+def _n_nodes(method: str, n_nodes: int | None) -> int | None:
+    """Effective ``N_l``: the method's default when ``None``."""
+    return get_method(method).default_nodes if n_nodes is None else n_nodes
+
+
+def check_solver_matches(solver: Solver, scenario: Scenario, config: ControllerConfig) -> None:
+    """Refuse a prebuilt ``solver`` that was not built for ``scenario`` under ``config``.
+
+    Compared: the problem, the control period, the method, the effective ``N_l``, the
+    solver name and the solver options (``max_iter, tol, mu_init, bound_push, qpsol, jit``
+    and ``plugin_options``, which a configuration always leaves empty). The borders are
+    not compared: the tuner reuses one solver for every grid of one structure, which
+    ``Nlp.check_borders`` checks.
+
+    The problem is compared by identity: an :class:`~mpc.OcpProblem` holds CasADi
+    functions, which have no value equality, and a fingerprint of its arrays would miss a
+    change in the dynamics. Build the solver from ``scenario.problem`` of the very scenario
+    object that is simulated (the tuner's Evaluator does).
+
+    Raises
+    ------
+    SolverMismatchError
+        Naming every difference, e.g. "solver was built for method ms_euler, config asks
+        lgr_loc_star".
+    """
+    nlp = solver.nlp
+    built = nlp.discretization
+    diffs = []
+    if nlp.problem is not scenario.problem:
+        diffs.append(
+            f"solver was built for another OcpProblem object than scenario {scenario.name!r}'s"
+        )
+    if built.control_period != scenario.control_period:
+        diffs.append(
+            f"solver was built for control period {built.control_period} s, scenario "
+            f"{scenario.name!r} has {scenario.control_period} s"
+        )
+    if nlp.method != config.method:
+        diffs.append(f"solver was built for method {nlp.method}, config asks {config.method}")
+    n_built, n_asked = _n_nodes(nlp.method, built.n_nodes), _n_nodes(config.method, config.n_nodes)
+    if n_built != n_asked:
+        diffs.append(f"solver was built for n_nodes={n_built}, config asks n_nodes={n_asked}")
+    if solver.name != config.solver:
+        diffs.append(f"solver was built as {solver.name}, config asks {config.solver}")
+    asked = config.solver_options()
+    for name in _OPTION_FIELDS:
+        have, want = getattr(solver.options, name), getattr(asked, name)
+        if name == "plugin_options":
+            have, want = dict(have), dict(want)
+        if have != want:
+            diffs.append(f"solver was built with {name}={have!r}, config asks {name}={want!r}")
+    if diffs:
+        raise SolverMismatchError(
+            "The prebuilt solver does not belong to this run: "
+            + "; ".join(diffs)
+            + ". Build it with make_solver(transcribe(scenario.problem, "
+            "config.discretization(scenario)), config.solver, config.solver_options()), or "
+            "pass no solver."
+        )
+
+
 def _stage_cost_fn(scenario: Scenario) -> ca.Function:
     p = scenario.problem
     x = ca.SX.sym("x", p.nx)
@@ -371,9 +437,11 @@ def simulate(
     progress : bool
         Show a progress bar on stderr.
     solver : Solver, optional
-        A prebuilt solver with the structure of this configuration (the tuner reuses one
-        per (method, N_l, N_int, solver)); it solves on the configuration's borders, and a
-        grid that would change its structure raises :class:`mpc.GridStructureError`.
+        A prebuilt solver of this configuration (the tuner reuses one per (scenario,
+        method, N_l, N_int, solver)); it solves on the configuration's borders. One built
+        for another configuration or problem raises :class:`SolverMismatchError` (see
+        :func:`check_solver_matches`); borders that would change its structure raise
+        :class:`mpc.GridStructureError`.
     """
     config = ControllerConfig() if config is None else config
     duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
@@ -388,6 +456,7 @@ def simulate(
             transcribe(scenario.problem, disc), config.solver, config.solver_options()
         )
     else:
+        check_solver_matches(solver, scenario, config)
         borders = solver.nlp.check_borders(disc.borders)
     build_time = time.perf_counter() - t0
     stage_cost = _stage_cost_fn(scenario)
