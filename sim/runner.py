@@ -1,8 +1,16 @@
 """The closed-loop runner: scenario × controller configuration → metrics and trajectories.
 
-Every control period the MPC is solved from the measured state (warm-started from the
-previous solution shifted by one period), its first input is applied to the plant for one
-period, and everything is recorded. Times are ``t_k = k Δt``, never accumulated.
+Every control period the MPC is solved from the measured state, its first input is applied
+to the plant for one period, and everything is recorded. Times are ``t_k = k Δt``, never
+accumulated.
+
+Warm start: the last *usable* plan — converged, or stopped at the iteration cap with a
+usable iterate (below) — computed at step ``j``, shifted ``(k - j) Δt`` ahead onto the new
+horizon (one period when every solve is usable). A failed iterate is never a warm start:
+its values can be far from any solution (non-finite, or violating constraints by more
+than ``USABLE_VIOLATION``) and would start the next solve there. Cold start (states at the
+measurement, inputs at zero) when there is no usable plan yet or when ``(k - j) Δt``
+reaches the end of its horizon.
 
 Solves that do not converge are counted, never hidden, in two classes:
 
@@ -287,6 +295,49 @@ def _stage_cost_fn(scenario: Scenario) -> ca.Function:
     return ca.Function("stage_cost", [x, u, r], [cost])
 
 
+def _warm_start(
+    k: int, usable: tuple[int, SolveResult] | None, dt: float
+) -> tuple[SolveResult | None, float | None]:
+    """Warm start of the solve at step ``k``: the last usable plan and its shift [s].
+
+    The plan computed at step ``j`` starts at ``t_j = j Δt``; its local time ``s`` is the
+    new horizon's local time ``s - (k - j) Δt``, so it is moved ``(k - j) Δt`` ahead (one
+    period in a loop without failures; ``(k - j)`` is an integer, so the shift is the same
+    float every step and its map stays cached). ``(None, None)`` — a cold start — when
+    there is no usable plan or the shift reaches the end of its horizon.
+    """
+    if usable is None:
+        return None, None
+    j, res = usable
+    shift = (k - j) * dt
+    if shift >= res.solution.borders[-1]:
+        return None, None
+    return res, shift
+
+
+def _applied_input(
+    res: SolveResult, k: int, last_good: tuple[int, SolveResult] | None, dt: float
+) -> tuple[np.ndarray, str]:
+    """The input to apply (before clipping) and the fallback note (module docstring)."""
+    u_req = res.u0
+    if res.success:
+        return u_req, ""
+    if (
+        res.iteration_limit
+        and res.max_constraint_violation <= USABLE_VIOLATION
+        and np.all(np.isfinite(u_req))
+    ):
+        return u_req, "iteration_limit"
+    if last_good is not None:
+        j, good = last_good
+        elapsed = (k - j) * dt
+        if elapsed < good.solution.borders[-1]:
+            return good.solution.control_at(elapsed)[0], "previous_plan"
+    if np.all(np.isfinite(u_req)):
+        return u_req, "iterate"
+    return np.zeros(res.solution.nlp.problem.nu), "zero"
+
+
 def _run_one(
     scenario: Scenario,
     solver: Solver,
@@ -320,8 +371,8 @@ def _run_one(
 
     plant.reset(x0, 0.0)
     x = np.asarray(x0, dtype=float).copy()
-    previous: SolveResult | None = None
-    last_good: tuple[float, SolveResult] | None = None
+    last_good: tuple[int, SolveResult] | None = None  # last converged solve (step, result)
+    usable: tuple[int, SolveResult] | None = None  # last converged or usable-limit solve
     adjust = scenario.adjust_reference
     reference_fn = scenario.reference
     t_start = time.perf_counter()
@@ -334,45 +385,26 @@ def _run_one(
             def reference(times: np.ndarray, x_meas: np.ndarray = x) -> np.ndarray:
                 return adjust(x_meas, reference_fn(times))
 
+        warm, shift = _warm_start(k, usable, dt)
         res = solver.solve(
             x,
             reference,
             stage_params=scenario.stage_params,
             t0=t,
-            warm_start=previous,
+            warm_start=warm,
+            shift=shift,
             borders=borders,
         )
-        u_req = res.u0
-        note = ""
+        u, note = _applied_input(res, k, last_good, dt)
         if res.success:
-            u = u_req
-            last_good = (t, res)
-        elif (
-            res.iteration_limit
-            and res.max_constraint_violation <= USABLE_VIOLATION
-            and np.all(np.isfinite(u_req))
-        ):
-            u = u_req
-            note = "iteration_limit"
-        elif last_good is not None and t - last_good[0] < last_good[1].solution.borders[-1]:
-            u = last_good[1].solution.control_at(t - last_good[0])[0]
-            note = "previous_plan"
-        elif np.all(np.isfinite(u_req)):
-            u = u_req
-            note = "iterate"
-        else:
-            u = np.zeros(nu)
-            note = "zero"
+            last_good = usable = (k, res)
+        elif note == "iteration_limit":
+            usable = (k, res)
         if note:
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)
-        # warm start from this result if it is usable, else from the last good one
-        if np.all(np.isfinite(res.x)):
-            previous = res
-        else:
-            previous = None if last_good is None else last_good[1]
         xs[k] = x
-        us[k], ureq[k] = u, u_req
+        us[k], ureq[k] = u, res.u0
         wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
         bare[k] = res.solver_time
         status.append(res.status)
