@@ -10,7 +10,10 @@ horizon (one period when every solve is usable). A failed iterate is never a war
 its values can be far from any solution (non-finite, or violating constraints by more
 than ``USABLE_VIOLATION``) and would start the next solve there. Cold start (states at the
 measurement, inputs at zero) when there is no usable plan yet or when ``(k - j) Δt``
-reaches the end of its horizon.
+reaches the end of its horizon. Converged loops are unchanged by this rule; its cost shows
+where failures run in streaks: pendulum3, IPOPT capped at 1 (2) iterations, 546 solves,
+failures 318 → 451 (131 → 277) against warm starts from failed iterates, which carried one
+or two iterations of progress from step to step (at 3 iterations: 0 failures either way).
 
 Solves that do not converge are counted, never hidden, in two classes:
 
