@@ -1,8 +1,19 @@
 """The closed-loop runner: scenario × controller configuration → metrics and trajectories.
 
-Every control period the MPC is solved from the measured state (warm-started from the
-previous solution shifted by one period), its first input is applied to the plant for one
-period, and everything is recorded. Times are ``t_k = k Δt``, never accumulated.
+Every control period the MPC is solved from the measured state, its first input is applied
+to the plant for one period, and everything is recorded. Times are ``t_k = k Δt``, never
+accumulated.
+
+Warm start: the last *usable* plan — converged, or stopped at the iteration cap with a
+usable iterate (below) — computed at step ``j``, shifted ``(k - j) Δt`` ahead onto the new
+horizon (one period when every solve is usable). A failed iterate is never a warm start:
+its values can be far from any solution (non-finite, or violating constraints by more
+than ``USABLE_VIOLATION``) and would start the next solve there. Cold start (states at the
+measurement, inputs at zero) when there is no usable plan yet or when ``(k - j) Δt``
+reaches the end of its horizon. Converged loops are unchanged by this rule; its cost shows
+where failures run in streaks: pendulum3, IPOPT capped at 1 (2) iterations, 546 solves,
+failures 318 → 451 (131 → 277) against warm starts from failed iterates, which carried one
+or two iterations of progress from step to step (at 3 iterations: 0 failures either way).
 
 Solves that do not converge are counted, never hidden, in two classes:
 
@@ -31,11 +42,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc import Solver, SolveResult, make_solver, transcribe
-from sim.errors import InvalidScenarioError
+from mpc import Solver, SolveResult, get_method, make_solver, transcribe
+from sim.errors import InvalidScenarioError, SolverMismatchError
 from sim.scenario import ControllerConfig, Scenario
 
-__all__ = ["ClosedLoopResult", "RunRecord", "simulate"]
+__all__ = ["ClosedLoopResult", "RunRecord", "check_solver_matches", "simulate"]
 
 logger = logging.getLogger(__name__)
 
@@ -211,6 +222,72 @@ class ClosedLoopResult:
         return npz
 
 
+#: SolverOptions fields a configuration sets; ``cache_dir`` is left out (it says where
+#: compiled code lives, not what it computes)
+_OPTION_FIELDS = ("max_iter", "tol", "mu_init", "bound_push", "qpsol", "jit", "plugin_options")
+
+
+def _n_nodes(method: str, n_nodes: int | None) -> int | None:
+    """Effective ``N_l``: the method's default when ``None``."""
+    return get_method(method).default_nodes if n_nodes is None else n_nodes
+
+
+def check_solver_matches(solver: Solver, scenario: Scenario, config: ControllerConfig) -> None:
+    """Refuse a prebuilt ``solver`` that was not built for ``scenario`` under ``config``.
+
+    Compared: the problem, the control period, the method, the effective ``N_l``, the
+    solver name and the solver options (``max_iter, tol, mu_init, bound_push, qpsol, jit``
+    and ``plugin_options``, which a configuration always leaves empty). The borders are
+    not compared: the tuner reuses one solver for every grid of one structure, which
+    ``Nlp.check_borders`` checks.
+
+    The problem is compared by identity: an :class:`~mpc.OcpProblem` holds CasADi
+    functions, which have no value equality, and a fingerprint of its arrays would miss a
+    change in the dynamics. Build the solver from ``scenario.problem`` of the very scenario
+    object that is simulated (the tuner's Evaluator does).
+
+    Raises
+    ------
+    SolverMismatchError
+        Naming every difference, e.g. "solver was built for method ms_euler, config asks
+        lgr_loc_star".
+    """
+    nlp = solver.nlp
+    built = nlp.discretization
+    diffs = []
+    if nlp.problem is not scenario.problem:
+        diffs.append(
+            f"solver was built for another OcpProblem object than scenario {scenario.name!r}'s"
+        )
+    if built.control_period != scenario.control_period:
+        diffs.append(
+            f"solver was built for control period {built.control_period} s, scenario "
+            f"{scenario.name!r} has {scenario.control_period} s"
+        )
+    if nlp.method != config.method:
+        diffs.append(f"solver was built for method {nlp.method}, config asks {config.method}")
+    n_built, n_asked = _n_nodes(nlp.method, built.n_nodes), _n_nodes(config.method, config.n_nodes)
+    if n_built != n_asked:
+        diffs.append(f"solver was built for n_nodes={n_built}, config asks n_nodes={n_asked}")
+    if solver.name != config.solver:
+        diffs.append(f"solver was built as {solver.name}, config asks {config.solver}")
+    asked = config.solver_options()
+    for name in _OPTION_FIELDS:
+        have, want = getattr(solver.options, name), getattr(asked, name)
+        if name == "plugin_options":
+            have, want = dict(have), dict(want)
+        if have != want:
+            diffs.append(f"solver was built with {name}={have!r}, config asks {name}={want!r}")
+    if diffs:
+        raise SolverMismatchError(
+            "The prebuilt solver does not belong to this run: "
+            + "; ".join(diffs)
+            + ". Build it with make_solver(transcribe(scenario.problem, "
+            "config.discretization(scenario)), config.solver, config.solver_options()), or "
+            "pass no solver."
+        )
+
+
 def _stage_cost_fn(scenario: Scenario) -> ca.Function:
     p = scenario.problem
     x = ca.SX.sym("x", p.nx)
@@ -219,6 +296,49 @@ def _stage_cost_fn(scenario: Scenario) -> ca.Function:
     e = p.tracking_error(x, r)
     cost = ca.bilin(ca.DM(p.Q), e, e) + ca.bilin(ca.DM(p.R), u, u)
     return ca.Function("stage_cost", [x, u, r], [cost])
+
+
+def _warm_start(
+    k: int, usable: tuple[int, SolveResult] | None, dt: float
+) -> tuple[SolveResult | None, float | None]:
+    """Warm start of the solve at step ``k``: the last usable plan and its shift [s].
+
+    The plan computed at step ``j`` starts at ``t_j = j Δt``; its local time ``s`` is the
+    new horizon's local time ``s - (k - j) Δt``, so it is moved ``(k - j) Δt`` ahead (one
+    period in a loop without failures; ``(k - j)`` is an integer, so the shift is the same
+    float every step and its map stays cached). ``(None, None)`` — a cold start — when
+    there is no usable plan or the shift reaches the end of its horizon.
+    """
+    if usable is None:
+        return None, None
+    j, res = usable
+    shift = (k - j) * dt
+    if shift >= res.solution.borders[-1]:
+        return None, None
+    return res, shift
+
+
+def _applied_input(
+    res: SolveResult, k: int, last_good: tuple[int, SolveResult] | None, dt: float
+) -> tuple[np.ndarray, str]:
+    """The input to apply (before clipping) and the fallback note (module docstring)."""
+    u_req = res.u0
+    if res.success:
+        return u_req, ""
+    if (
+        res.iteration_limit
+        and res.max_constraint_violation <= USABLE_VIOLATION
+        and np.all(np.isfinite(u_req))
+    ):
+        return u_req, "iteration_limit"
+    if last_good is not None:
+        j, good = last_good
+        elapsed = (k - j) * dt
+        if elapsed < good.solution.borders[-1]:
+            return good.solution.control_at(elapsed)[0], "previous_plan"
+    if np.all(np.isfinite(u_req)):
+        return u_req, "iterate"
+    return np.zeros(res.solution.nlp.problem.nu), "zero"
 
 
 def _run_one(
@@ -254,8 +374,8 @@ def _run_one(
 
     plant.reset(x0, 0.0)
     x = np.asarray(x0, dtype=float).copy()
-    previous: SolveResult | None = None
-    last_good: tuple[float, SolveResult] | None = None
+    last_good: tuple[int, SolveResult] | None = None  # last converged solve (step, result)
+    usable: tuple[int, SolveResult] | None = None  # last converged or usable-limit solve
     adjust = scenario.adjust_reference
     reference_fn = scenario.reference
     t_start = time.perf_counter()
@@ -268,45 +388,26 @@ def _run_one(
             def reference(times: np.ndarray, x_meas: np.ndarray = x) -> np.ndarray:
                 return adjust(x_meas, reference_fn(times))
 
+        warm, shift = _warm_start(k, usable, dt)
         res = solver.solve(
             x,
             reference,
             stage_params=scenario.stage_params,
             t0=t,
-            warm_start=previous,
+            warm_start=warm,
+            shift=shift,
             borders=borders,
         )
-        u_req = res.u0
-        note = ""
+        u, note = _applied_input(res, k, last_good, dt)
         if res.success:
-            u = u_req
-            last_good = (t, res)
-        elif (
-            res.iteration_limit
-            and res.max_constraint_violation <= USABLE_VIOLATION
-            and np.all(np.isfinite(u_req))
-        ):
-            u = u_req
-            note = "iteration_limit"
-        elif last_good is not None and t - last_good[0] < last_good[1].solution.borders[-1]:
-            u = last_good[1].solution.control_at(t - last_good[0])[0]
-            note = "previous_plan"
-        elif np.all(np.isfinite(u_req)):
-            u = u_req
-            note = "iterate"
-        else:
-            u = np.zeros(nu)
-            note = "zero"
+            last_good = usable = (k, res)
+        elif note == "iteration_limit":
+            usable = (k, res)
         if note:
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)
-        # warm start from this result if it is usable, else from the last good one
-        if np.all(np.isfinite(res.x)):
-            previous = res
-        else:
-            previous = None if last_good is None else last_good[1]
         xs[k] = x
-        us[k], ureq[k] = u, u_req
+        us[k], ureq[k] = u, res.u0
         wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
         bare[k] = res.solver_time
         status.append(res.status)
@@ -371,9 +472,11 @@ def simulate(
     progress : bool
         Show a progress bar on stderr.
     solver : Solver, optional
-        A prebuilt solver with the structure of this configuration (the tuner reuses one
-        per (method, N_l, N_int, solver)); it solves on the configuration's borders, and a
-        grid that would change its structure raises :class:`mpc.GridStructureError`.
+        A prebuilt solver of this configuration (the tuner reuses one per (scenario,
+        method, N_l, N_int, solver)); it solves on the configuration's borders. One built
+        for another configuration or problem raises :class:`SolverMismatchError` (see
+        :func:`check_solver_matches`); borders that would change its structure raise
+        :class:`mpc.GridStructureError`.
     """
     config = ControllerConfig() if config is None else config
     duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
@@ -388,6 +491,7 @@ def simulate(
             transcribe(scenario.problem, disc), config.solver, config.solver_options()
         )
     else:
+        check_solver_matches(solver, scenario, config)
         borders = solver.nlp.check_borders(disc.borders)
     build_time = time.perf_counter() - t0
     stage_cost = _stage_cost_fn(scenario)
