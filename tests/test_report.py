@@ -21,7 +21,7 @@ from optuna.trial import FrozenTrial, TrialState
 from service.cli import main
 from tuner.errors import InfeasibleCandidate
 from tuner.objective import Evaluator
-from tuner.report import MIN_IMPORTANCE_TRIALS, AnalysisError, write_report
+from tuner.report import HORIZON_PARAM, MIN_IMPORTANCE_TRIALS, AnalysisError, write_report
 from tuner.space import SearchSpace
 from tuner.spec import StudySpec
 from tuner.study import create_study
@@ -30,8 +30,10 @@ pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalW
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 STUDY = "t"
+SPACE = SearchSpace(nodes=(1, 2), intervals=(1, 3), horizon_bounds=(0.5, 3.0))
+PERIOD = 0.1  # [s] Δt of the OOS scenarios
 #: a known N_l = 1, 3-interval trial (seed remark 5.3.8 in miniature), enqueued first
-KNOWN_MS3 = {"n_nodes": 1, "n_intervals": 3, "len_k3_0": 0.3, "len_k3_1": 0.6, "len_k3_2": 0.9}
+KNOWN_MS3 = SPACE.params_for((0.3, 0.6, 0.9), PERIOD, n_nodes=1)
 
 
 def build_study(
@@ -44,13 +46,14 @@ def build_study(
         scenario_options={"oos_tracking": {"plant": "rk4"}, "oos_hybrid": {"plant": "rk4"}},
         sim_time=3.0,
         n_trials=n_trials,
-        space=SearchSpace(nodes=(1, 2), intervals=(1, 3), horizon_bounds=(0.5, 3.0)),
+        space=SPACE,
     )
     evaluator = Evaluator(spec)
     study = create_study(STUDY, storage, spec, evaluator=evaluator)
     for params in enqueue:
         study.enqueue_trial(params)
     period = study.user_attrs["control_period"]
+    assert period == PERIOD  # the enqueued parameters were made for it
     for _ in range(spec.n_trials):
         trial = study.ask()
         candidate = spec.space.suggest(trial, period)
@@ -123,6 +126,7 @@ def test_the_fixture_study_has_the_known_trial(built) -> None:
     first = study.trials[0]
     assert first.params == KNOWN_MS3
     assert first.state == TrialState.COMPLETE, first.user_attrs.get("prune_reason")
+    assert first.user_attrs["borders"] == pytest.approx([0.0, 0.3, 0.9, 1.8], abs=1e-12)
 
 
 def test_files_are_written_and_pngs_are_pngs(report) -> None:
@@ -195,6 +199,9 @@ def test_importances_are_computed_or_skipped_with_a_reason(report) -> None:
             for objective in ("J1", "J2"):
                 assert set(entry[objective]) == set(entry["params"])
                 assert sum(entry[objective].values()) == pytest.approx(1.0)
+        # N_l, T and the lengths in seconds, not the sampled horizon and shares
+        lengths = {f"Δt_adp,{i} [s]" for i in range(1, int(n_int) + 1)} if n_int != "1" else set()
+        assert set(entry["params"]) <= {"n_nodes", HORIZON_PARAM, *lengths}, entry["params"]
 
 
 def test_the_tracking_filter_removes_exactly_the_trials_with_cost_ratio_above_one(

@@ -17,13 +17,13 @@ from optuna.trial import TrialState
 
 from service.cli import main
 from sim.scenarios import get_scenario
-from tests.test_report import KNOWN_MS3, STUDY, build_study
+from tests.test_report import KNOWN_MS3, PERIOD, SPACE, STUDY, build_study
 from tuner.report import AnalysisError
 from tuner.validate import BASELINE, PLAIN, STAR, format_table, validate_trial
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
 
-KNOWN_LGR2 = {"n_nodes": 2, "n_intervals": 2, "len_k2_0": 0.4, "len_k2_1": 0.8}
+KNOWN_LGR2 = SPACE.params_for((0.4, 0.8), PERIOD, n_nodes=2)
 SIM_TIME = 1.0  # [s]; the equivalence holds from the first step
 
 

@@ -12,9 +12,11 @@
   trials: the objectives over T and over the interval lengths (one interval: scatter over
   the length; two: ``len_0`` against ``len_1`` coloured by the objective; three or more:
   parallel coordinates of the absolute and the relative lengths);
-* ``importances.png`` — Optuna parameter importances per N_int and objective;
+* ``importances.png`` — Optuna's importances per N_int and objective of N_l, the horizon
+  and the interval lengths in seconds (not of the sampled horizon and shares, see
+  :mod:`tuner.space`: a copy of the trials carries the grid as parameters);
 * ``pareto.csv`` — the Pareto trials (number, N_l, N_int, borders, T, J1, J2, ratios);
-* ``*.html`` — Optuna's plotly figures, only if plotly is importable;
+* ``*.html`` — Optuna's plotly figures (of the same copy), only if plotly is importable;
 * ``summary.json`` — what :func:`write_report` returns.
 
 Only COMPLETE trials enter plots and tables; pruned and failed trials are counted, with
@@ -34,7 +36,7 @@ import math
 import re
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -76,6 +78,7 @@ class _Point:
 
     number: int
     n_nodes: int
+    solver: str | None  # None: the spec's solver
     lengths: tuple[float, ...]  # [s]
     horizon: float  # [s]
     j1: float
@@ -106,14 +109,18 @@ class _Point:
 def _point(trial: FrozenTrial, space: SearchSpace, period: float) -> _Point | None:
     """``None`` if the trial lacks the parameters of the space (not sampled by ocptune)."""
     try:
-        candidate = space.suggest(optuna.trial.FixedTrial(trial.params), period)
+        candidate = space.candidate(trial.params, period)
     except (KeyError, ValueError):
         return None
+    # the grid as evaluated, in seconds; the params give it only through the space
+    borders = trial.user_attrs.get("borders")
+    lengths = tuple(float(v) for v in np.diff(borders)) if borders else candidate.lengths
     j1, j2 = (float(v) for v in trial.values)
     return _Point(
         number=trial.number,
         n_nodes=candidate.n_nodes,
-        lengths=candidate.lengths,
+        solver=candidate.solver,
+        lengths=lengths,
         horizon=float(trial.user_attrs.get("horizon", candidate.horizon)),
         j1=j1,
         j2=j2,
@@ -304,7 +311,7 @@ def write_report(
                 "min_J2": min(p.j2 for p in members),
             }
         )
-    summary["importances"] = _importances(study, points, notes)
+    summary["importances"] = _importances(points, spec.space, notes)
 
     files: list[str] = summary["files"]
     files.append(_write_csv(out / "pareto.csv", summary["pareto_trials"]))
@@ -335,7 +342,7 @@ def write_report(
             )
         if any(_computed(v) for v in summary["importances"].values()):
             files.append(_plot_importances(out / "importances.png", summary["importances"]))
-    files.extend(_write_html(study, out, points, notes))
+    files.extend(_write_html(out, points, spec.space, notes))
     files.append("summary.json")
     summary = _jsonable(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
@@ -347,33 +354,92 @@ def write_report(
 # ------------------------------------------------------------------------------------------
 
 
-def _sub_study(study: optuna.Study, numbers: Iterable[int]) -> optuna.Study:
-    """An in-memory study holding copies of some trials of ``study`` (for Optuna's tools)."""
-    wanted = set(numbers)
+#: parameter names of the copies in seconds (:func:`_seconds_study`)
+HORIZON_PARAM = "T [s]"
+
+
+def length_param(i: int) -> str:
+    """The name of length ``i`` (from 0) in the copies in seconds: ``Δt_adp,{i + 1} [s]``."""
+    return f"Δt_adp,{i + 1} [s]"
+
+
+def _seconds_study(points: Sequence[_Point], space: SearchSpace, name: str) -> optuna.Study:
+    """An in-memory study of ``points`` whose parameters are the grid in seconds.
+
+    Parameters: ``n_nodes``, ``n_intervals``, ``solver`` (if searched), :data:`HORIZON_PARAM`
+    and for N_int >= 2 :func:`length_param` per interval; values (J1, J2). The sampled
+    horizon and shares (:mod:`tuner.space`) are not what a reader of importances and
+    parallel coordinates thinks in. Trial numbers are the copy's own.
+    """
+    from optuna.distributions import (
+        CategoricalDistribution,
+        FloatDistribution,
+        IntDistribution,
+    )
+
     storage = optuna.storages.InMemoryStorage()
     # the in-memory storage logs every study it creates at INFO; these are internal copies
     logger = logging.getLogger(optuna.storages.InMemoryStorage.__module__)
     level = logger.level
     logger.setLevel(logging.WARNING)
     try:
-        name = storage.get_study_name_from_id(
-            storage.create_new_study(study.directions, f"{study.study_name}-subset")
+        study_id = storage.create_new_study(
+            [optuna.study.StudyDirection.MINIMIZE] * len(OBJECTIVES), name
         )
     finally:
         logger.setLevel(level)
-    sub = optuna.load_study(study_name=name, storage=storage)
-    sub.add_trials([t for t in study.get_trials(deepcopy=False) if t.number in wanted])
-    return sub
+    study = optuna.load_study(study_name=storage.get_study_name_from_id(study_id), storage=storage)
+    lengths = [x for p in points for x in p.lengths]
+    horizons = [p.horizon for p in points]
+    # the ranges hold every value (a create_trial outside its distribution is refused)
+    length_dist = FloatDistribution(
+        min(space.length_bounds[0], *lengths), max(space.length_bounds[1], *lengths)
+    )
+    dist: dict[str, Any] = {
+        "n_nodes": CategoricalDistribution(sorted({*space.nodes, *(p.n_nodes for p in points)})),
+        "n_intervals": IntDistribution(
+            min(space.intervals[0], *(p.n_intervals for p in points)),
+            max(space.intervals[1], *(p.n_intervals for p in points)),
+        ),
+        "solver": CategoricalDistribution(
+            sorted({p.solver for p in points if p.solver is not None}) or [""]
+        ),
+        HORIZON_PARAM: FloatDistribution(
+            min(space.horizon_bounds[0], *horizons), max(space.horizon_bounds[1], *horizons)
+        ),
+    }
+    trials = []
+    for p in points:
+        params: dict[str, Any] = {
+            "n_nodes": p.n_nodes,
+            "n_intervals": p.n_intervals,
+            HORIZON_PARAM: p.horizon,
+        }
+        if p.solver is not None:
+            params["solver"] = p.solver
+        if p.n_intervals > 1:  # one interval: its length is T
+            params.update({length_param(i): x for i, x in enumerate(p.lengths)})
+        trials.append(
+            optuna.trial.create_trial(
+                params=params,
+                distributions={k: dist.get(k, length_dist) for k in params},
+                values=[p.j1, p.j2],
+                user_attrs={"trial": p.number},
+            )
+        )
+    study.add_trials(trials)
+    return study
 
 
 def _importances(
-    study: optuna.Study, points: Sequence[_Point], notes: list[str]
+    points: Sequence[_Point], space: SearchSpace, notes: list[str]
 ) -> dict[str, dict[str, Any]]:
-    """Per N_int and objective, Optuna's importances of the parameters that vary there."""
+    """Per N_int and objective, Optuna's importances of N_l, T and the lengths [s] that vary."""
     out: dict[str, dict[str, Any]] = {}
     for n_int in sorted({p.n_intervals for p in points}):
         members = [p for p in points if p.n_intervals == n_int]
-        params = _varying_params(study, [p.number for p in members])
+        sub = _seconds_study(members, space, f"N_int={n_int}")
+        params = _varying_params(sub)
         entry: dict[str, Any] = {"n_trials": len(members), "params": params}
         out[str(n_int)] = entry
         if len(members) < MIN_IMPORTANCE_TRIALS or len(params) < MIN_IMPORTANCE_PARAMS:
@@ -384,7 +450,6 @@ def _importances(
             )
             notes.append(f"importances for N_int = {n_int} skipped: {entry['skipped']}")
             continue
-        sub = _sub_study(study, (p.number for p in members))
         entry["evaluator"] = "PedAnovaImportanceEvaluator"
         for i, objective in enumerate(OBJECTIVES):
             with warnings.catch_warnings(record=True) as caught:
@@ -414,13 +479,11 @@ def _objective_target(i: int) -> Callable[[FrozenTrial], float]:
     return lambda t: float(t.values[i])
 
 
-def _varying_params(study: optuna.Study, numbers: Sequence[int]) -> list[str]:
-    wanted = set(numbers)
+def _varying_params(study: optuna.Study) -> list[str]:
     values: dict[str, set[Any]] = {}
     for t in study.get_trials(deepcopy=False):
-        if t.number in wanted:
-            for k, v in t.params.items():
-                values.setdefault(k, set()).add(v)
+        for k, v in t.params.items():
+            values.setdefault(k, set()).add(v)
     return sorted(k for k, v in values.items() if len(v) > 1)
 
 
@@ -449,7 +512,7 @@ def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> str:
 
 
 def _write_html(
-    study: optuna.Study, out: Path, points: Sequence[_Point], notes: list[str]
+    out: Path, points: Sequence[_Point], space: SearchSpace, notes: list[str]
 ) -> list[str]:
     """Optuna's interactive plotly figures, if plotly is installed (it is not required)."""
     try:
@@ -462,7 +525,7 @@ def _write_html(
     import optuna.visualization as vis
 
     written = []
-    complete = _sub_study(study, (p.number for p in points))
+    complete = _seconds_study(points, space, "complete")
     figures: list[tuple[str, Callable[..., Any], dict[str, Any]]] = [
         ("pareto.html", vis.plot_pareto_front, {"target_names": list(OBJECTIVES)})
     ]
@@ -475,7 +538,7 @@ def _write_html(
             )
         )
     for g in sorted({p.group for p in points}):
-        members = [p.number for p in points if p.group == g]
+        members = [p for p in points if p.group == g]
         if g[1] < 2 or len(members) < 2:
             continue
         figures.append(
@@ -483,8 +546,8 @@ def _write_html(
                 f"lengths_l{g[0]}_int{g[1]}_J2.html",
                 vis.plot_parallel_coordinate,
                 {
-                    "study": _sub_study(study, members),
-                    "params": [f"len_k{g[1]}_{i}" for i in range(g[1])],
+                    "study": _seconds_study(members, space, _group_label(g)),
+                    "params": [length_param(i) for i in range(g[1])],
                     "target": _objective_target(1),
                     "target_name": "J2",
                 },

@@ -4,7 +4,8 @@ Layout of what a study stores:
 
 * study user attrs: ``ocptune_spec`` (``StudySpec.as_dict()``), ``baseline`` (per scenario
   the baseline's figures, measured once by whoever created the study), ``control_period``.
-* trial params: ``n_nodes``, ``n_intervals``, ``len_k{N_int}_{i}`` (and ``solver``).
+* trial params: ``n_nodes``, ``n_intervals``, ``horizon_k{N_int}`` [s] and
+  ``share_k{N_int}_{i}`` (:mod:`tuner.space`; and ``solver``).
 * trial values: ``(J1, J2)``; trial user attrs: :attr:`tuner.objective.Evaluation.attrs`
   (per-scenario metrics under the scenario's name, ``J1_study``, ``borders``, ...) and, for a
   pruned trial, ``prune_reason``.
@@ -40,8 +41,8 @@ def make_sampler(seed: int) -> optuna.samplers.TPESampler:
     """Multi-objective TPE over a conditional space (seed 5.2).
 
     ``multivariate`` must be set explicitly: for several objectives Optuna 5 defaults it to
-    False. ``group`` models each interval count's lengths jointly; ``constant_liar`` keeps
-    concurrent workers from sampling the same point.
+    False. ``group`` models each interval count's horizon and shares jointly;
+    ``constant_liar`` keeps concurrent workers from sampling the same point.
     """
     with warnings.catch_warnings():  # `group` and `constant_liar` are "experimental"
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)

@@ -88,7 +88,7 @@ def validate_trial(
         raise AnalysisError(f"`sim_time > 0` must hold, but got {sim_time=}.")
     sim_time = spec.sim_time if sim_time is None else sim_time
     period = float(study.user_attrs.get(PERIOD_ATTR, 0.0))
-    candidate = spec.space.suggest(optuna.trial.FixedTrial(trial.params), period)
+    candidate = spec.space.candidate(trial.params, period)
     star = Evaluator(spec).config(candidate)
     configs: list[tuple[str, ControllerConfig]] = [(BASELINE, spec.baseline_config())]
     explicit = candidate.n_nodes == 1 and spec.method == "lgr_loc_star"

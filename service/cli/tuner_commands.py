@@ -480,7 +480,7 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
         space["intervals"] = (intervals[0], intervals[-1])
     if args.length_bounds is not None:
         space["length_bounds"] = _parse_csv(
-            args.length_bounds, "--length-bounds", float, "0.1,3", 2
+            args.length_bounds, "--length-bounds", float, "0.1,5", 2
         )
     if args.horizon_bounds is not None:
         space["horizon_bounds"] = _parse_csv(
