@@ -4,16 +4,22 @@ Every control period the MPC is solved from the measured state, its first input 
 to the plant for one period, and everything is recorded. Times are ``t_k = k Δt``, never
 accumulated.
 
-Warm start: the last *usable* plan — converged, or stopped at the iteration cap with a
-usable iterate (below) — computed at step ``j``, shifted ``(k - j) Δt`` ahead onto the new
-horizon (one period when every solve is usable). A failed iterate is never a warm start:
-its values can be far from any solution (non-finite, or violating constraints by more
-than ``USABLE_VIOLATION``) and would start the next solve there. Cold start (states at the
-measurement, inputs at zero) when there is no usable plan yet or when ``(k - j) Δt``
-reaches the end of its horizon. Converged loops are unchanged by this rule; its cost shows
-where failures run in streaks: pendulum3, IPOPT capped at 1 (2) iterations, 546 solves,
-failures 318 → 451 (131 → 277) against warm starts from failed iterates, which carried one
-or two iterations of progress from step to step (at 3 iterations: 0 failures either way).
+Warm start: the last plan that is a sound start, computed at step ``j`` and shifted
+``(k - j) Δt`` ahead onto the new horizon (one period when every solve is sound). Sound:
+converged, or stopped by the iteration cap with finite values — the cap interrupted a
+solve under way, and its iterate carries that progress, even when it violates the
+constraints too much for its input to be applied (below). A solve that failed otherwise
+(restoration failure, infeasibility detected, non-finite values) is never a start: the
+last sound plan is shifted in instead. Cold start (states at the measurement, inputs at
+zero) when there is none yet or when ``(k - j) Δt`` reaches the end of its horizon.
+
+Measured on ``oos_hybrid`` with the seed's MS* grid (0, 0.6, 2.1, 4.6) s, FATROP, FMU
+plant (``ocptune simulate --scenario oos_hybrid --method ms_euler --borders
+0,0.6,2.1,4.6 --json``): 1 failed solve, Π 2.12e5. Refusing iteration-limit iterates too
+(only converged plans as starts) turned one cap hit at t = 95.4 s into a streak of 78
+failed solves, Π 2.75e5: each solve restarted from an ever older plan. On pendulum3 with
+IPOPT capped at 1 (2) iterations that rule gave 451 (277) failures of 546 instead of
+318 (131).
 
 Solves that do not converge are counted, never hidden, in two classes:
 
@@ -401,8 +407,8 @@ def _run_one(
         u, note = _applied_input(res, k, last_good, dt)
         if res.success:
             last_good = usable = (k, res)
-        elif note == "iteration_limit":
-            usable = (k, res)
+        elif res.iteration_limit and np.all(np.isfinite(res.x)):
+            usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
         if note:
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)

@@ -1,4 +1,7 @@
-"""The closed loop warm-starts only from a usable plan, shifted onto the new horizon."""
+"""The closed loop warm-starts only from a sound plan, shifted onto the new horizon.
+
+Sound: converged, or stopped by the iteration cap with finite values (sim/runner.py).
+"""
 
 from __future__ import annotations
 
@@ -22,9 +25,12 @@ class Call:
     result: Any
 
 
-def _recorded_run(scenario: Scenario, config: ControllerConfig, fail_at=(), sim_time=0.3):
+def _recorded_run(
+    scenario: Scenario, config: ControllerConfig, fail_at=(), sim_time=0.3, limit=False
+):
     """Run the loop on a real solver that records every solve; the solves at the steps in
-    ``fail_at`` are reported as failed, with a finite iterate far from the solution."""
+    ``fail_at`` are reported as failed (``limit``: at the iteration cap), with a finite
+    iterate far from the solution."""
     nlp = transcribe(scenario.problem, config.discretization(scenario))
     solver = make_solver(nlp, config.solver, config.solver_options())
     calls: list[Call] = []
@@ -39,7 +45,12 @@ def _recorded_run(scenario: Scenario, config: ControllerConfig, fail_at=(), sim_
         res = real_solve(x0, reference, warm_start=warm_start, shift=shift, **kwargs)
         if len(calls) in fail_at:
             res = dataclasses.replace(
-                res, success=False, iteration_limit=False, status="forced", x=res.x + 0.5
+                res,
+                success=False,
+                iteration_limit=limit,
+                status="forced",
+                x=res.x + 0.5,
+                g=res.g + 1.0,
             )
         calls.append(Call(warm_start, shift, guesses[-1], res))
         return res
@@ -89,20 +100,25 @@ def test_cold_start_once_the_good_plan_is_used_up(pendulum1) -> None:
     assert calls[16].warm_start is calls[15].result
 
 
-def _usable(res: Any) -> bool:
-    return bool(
-        res.success
-        or (
-            res.iteration_limit
-            and res.max_constraint_violation <= USABLE_VIOLATION
-            and np.all(np.isfinite(res.u0))
-        )
+def test_an_iterate_stopped_by_the_cap_seeds_the_next_solve(pendulum1) -> None:
+    # its constraint violation is far too large to apply its input, but it is progress
+    dt = pendulum1.control_period
+    solver, calls, run = _recorded_run(pendulum1, ControllerConfig(), fail_at={3}, limit=True)
+    assert calls[3].result.max_constraint_violation > USABLE_VIOLATION
+    assert run.fallback[3] == "previous_plan"  # not applied
+    assert calls[4].warm_start is calls[3].result and calls[4].shift == dt
+    np.testing.assert_allclose(
+        calls[4].guess, solver.nlp.shift_matrix(dt) @ calls[3].result.x, rtol=0, atol=1e-14
     )
+
+
+def _sound(res: Any) -> bool:
+    return bool(res.success or (res.iteration_limit and np.all(np.isfinite(res.x))))
 
 
 def test_real_failures_never_seed_the_next_solve() -> None:
     # IPOPT stopped after one iteration fails on the 3-joint pendulum at many steps, some
-    # with an unusable iterate (fallback "iterate")
+    # with an iterate whose input is not applied (fallback "iterate")
     scenario = get_scenario("pendulum3", n_runs=1)
     config = ControllerConfig(solver="ipopt", max_iter=1)
     dt = scenario.control_period
@@ -111,7 +127,7 @@ def test_real_failures_never_seed_the_next_solve() -> None:
     failed = [k for k, note in enumerate(run.fallback) if note == "iterate"]
     assert len(failed) >= 5 and failed[0] + 1 < len(calls)
     for k, c in enumerate(calls):
-        usable = [j for j in range(k) if _usable(calls[j].result)]
+        usable = [j for j in range(k) if _sound(calls[j].result)]
         if not usable or (k - usable[-1]) * dt >= horizon:
             assert c.warm_start is None, k
         else:
