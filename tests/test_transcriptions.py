@@ -4,10 +4,12 @@
 * One interval with N_l = 2 / 3 satisfies the adapted trapezoidal / Hermite-Simpson rules
   (seed eqs. B.6, B.7).
 * Convergence orders with a fixed input on a smooth ODE against scipy's solve_ivp.
+* The MPC constraint (seed eq. 3.9) against the NLP without it plus explicit equalities.
 """
 
 from __future__ import annotations
 
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
@@ -68,7 +70,9 @@ def test_convergence_order(method: str, n_nodes: int | None, order: int, grids: 
     errors = [np.linalg.norm(_final_state(method, n, T, n_nodes) - exact) for n in grids]
     observed = np.log2(np.array(errors[:-1]) / np.array(errors[1:]))
     assert errors[-1] > 1e-13, "refine less: the error reached round-off"
-    assert observed[-1] == pytest.approx(order, abs=0.35), (errors, observed)
+    # measured on the finest pair: within 0.02 of the order, 7.16 for N_l = 4 (not yet
+    # asymptotic); 0.2 still tells every order from its neighbours
+    assert observed[-1] == pytest.approx(order, abs=0.2), (errors, observed)
 
 
 def test_lgr_loc_star_one_node_is_multiple_shooting_euler() -> None:
@@ -140,15 +144,68 @@ def test_predicted_trajectory_is_continuous_and_hits_nodes() -> None:
         np.testing.assert_allclose(left, right, atol=1e-6, err_msg=method)
 
 
-def test_mpc_constraint_ties_inputs_inside_the_first_control_period() -> None:
+# (method, borders, n_nodes, tie pattern): LGR's 8 nodes on (0, 0.099) s are at 0, 0.00557,
+# 0.0178, ... s, trapezoidal's controls at the borders; only the second one (0.00557 s,
+# 0.005 s) lies inside (0, Δt = 0.011 s)
+TIE_CASES = [
+    ("lgr", (0.0, 0.099), 8, (False, True) + (False,) * 6),
+    ("trapezoidal", (0.0, 0.005, 0.05, 0.099), None, (False, True, False, False)),
+]
+
+
+@pytest.mark.parametrize(
+    ("method", "borders", "n_nodes", "pattern"), TIE_CASES, ids=["lgr", "trap"]
+)
+def test_tied_inputs_solve_the_untied_nlp_with_the_inputs_constrained_equal(
+    method: str, borders: tuple, n_nodes: int | None, pattern: tuple
+) -> None:
+    """Seed eq. 3.9 from outside: the tied NLP's optimum is that of the NLP without the tie
+    (a control period too short to tie anything) plus the explicit equality u_2 = u_1 for the
+    node inside (0, Δt); and the tie binds (the free optimum is lower, its u_2 differs).
+    """
     setup = get_model("pendulum1")
-    disc = Discretization(method="lgr", borders=(0.0, 0.099), control_period=0.011, n_nodes=8)
-    nlp = transcribe(setup.problem, disc)
-    times = nlp.control_times()
-    assert nlp.tied == tuple(bool(0 < t < 0.011) and i > 0 for i, t in enumerate(times))
-    assert sum(nlp.tied) >= 1
-    res = make_solver(nlp, "ipopt", SolverOptions(max_iter=100)).solve(setup.x0, setup.reference)
-    u = res.solution.control_values
-    for i, tied in enumerate(nlp.tied):
-        if tied:
-            np.testing.assert_array_equal(u[i], u[0])
+    dt = 0.011
+    x0 = setup.x0 + np.array([0.0, 0.3])
+    tied_nlp = transcribe(
+        setup.problem,
+        Discretization(method=method, borders=borders, control_period=dt, n_nodes=n_nodes),
+    )
+    free_nlp = transcribe(
+        setup.problem,
+        Discretization(method=method, borders=borders, control_period=1e-6, n_nodes=n_nodes),
+    )
+    assert tied_nlp.tied == pattern
+    assert not any(free_nlp.tied)
+    tied = make_solver(tied_nlp, "ipopt", TIGHT).solve(x0, setup.reference)
+    free = make_solver(free_nlp, "ipopt", TIGHT).solve(x0, setup.reference)
+    assert tied.success and free.success
+
+    # the untied NLP with u_2 − u_1 = 0 appended
+    nu = setup.problem.nu
+    times = free_nlp.control_times()
+    assert times[1] < dt < times[2]  # only the second control node lies inside (0, Δt)
+    u = [free_nlp.x[v : v + nu] for v in free_nlp.control_var]
+    g = ca.vertcat(free_nlp.g, u[1] - u[0])
+    lbg = np.concatenate([free_nlp.lbg, np.zeros(nu)])
+    ubg = np.concatenate([free_nlp.ubg, np.zeros(nu)])
+    p = free_nlp.parameters(x0, setup.reference)
+    solver = ca.nlpsol(
+        "constrained",
+        "ipopt",
+        {"x": free_nlp.x, "p": free_nlp.p, "f": free_nlp.f, "g": g},
+        {"print_time": False, "ipopt": {"print_level": 0, "tol": 1e-12, "sb": "yes"}},
+    )
+    out = solver(
+        x0=np.zeros(free_nlp.n_x), p=p, lbx=free_nlp.lbx, ubx=free_nlp.ubx, lbg=lbg, ubg=ubg
+    )
+    assert solver.stats()["success"]
+    x_eq = np.asarray(out["x"]).ravel()
+    u_eq = np.stack([x_eq[v : v + nu] for v in free_nlp.control_var])
+    X_eq = np.asarray(free_nlp.eval_points(x_eq, p)[0]).T
+
+    assert tied.objective == pytest.approx(float(out["f"]), rel=1e-8)
+    np.testing.assert_allclose(tied.solution.control_values, u_eq, atol=1e-7)
+    np.testing.assert_allclose(tied.solution.states, X_eq, atol=1e-9)
+    # the tie is active: without it the optimum is lower and u_2 differs from u_1
+    assert free.objective < (1 - 1e-3) * tied.objective
+    assert abs(free.solution.control_values[1, 0] - free.solution.control_values[0, 0]) > 1e-3
