@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import casadi as ca
 import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mpc.models import spacecraft
+from mpc import OcpProblem, Solver, SolveResult, make_solver, transcribe
+from mpc.models import Model, spacecraft
 from mpc.models.spacecraft import quat_multiply
 from sim.errors import InvalidScenarioError, UnknownScenarioError
 from sim.planners import TrackingPlanner
 from sim.plant import Rk4Plant
 from sim.runner import simulate
-from sim.scenario import ControllerConfig
+from sim.scenario import ControllerConfig, Scenario
 from sim.scenarios import SCENARIOS, get_scenario
 from sim.scenarios.oos import fov_violation_deg, same_hemisphere
 from sim.target import TumblingTarget
@@ -131,10 +134,111 @@ def test_pendulum_baselines_stabilise_every_sampled_state() -> None:
 def test_a_configuration_that_always_fails_is_reported_not_raised() -> None:
     scenario = get_scenario("pendulum3", n_runs=1)
     result = simulate(scenario, ControllerConfig(solver="ipopt", max_iter=1), sim_time=0.2)
+    run = result.runs[0]
+    # every raw status is IPOPT's iteration cap, and every solve is counted as not converged
+    assert set(run.status) == {"Maximum_Iterations_Exceeded"}
+    assert result.summary()["not_converged"] == len(run.status) == 18
+    assert all(f for f in run.fallback)
+
+
+#: the raw status a ScriptedSolver reports per script entry ("ok": the solver's own)
+SCRIPTED_STATUS = {
+    "cap": "Maximum_Iterations_Exceeded",
+    "cap_bad": "Maximum_Iterations_Exceeded",
+    "error": "Restoration_Failed",
+}
+
+
+class ScriptedSolver:
+    """A real solver whose results are relabelled by a script, one entry per solve.
+
+    ``"ok"`` passes the result through; ``"cap"`` is an iteration-limit stop at the
+    (converged, hence usable) iterate; ``"cap_bad"`` the same with every constraint off by
+    1 (unusable: beyond ``USABLE_VIOLATION``); ``"error"`` a failure of another kind.
+    """
+
+    def __init__(self, inner: Solver, script: list[str]) -> None:
+        self._inner, self._script = inner, list(script)
+        self.results: list[SolveResult] = []
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+    def solve(self, *args, **kwargs) -> SolveResult:
+        res = self._inner.solve(*args, **kwargs)
+        kind = self._script[len(self.results)]
+        if kind != "ok":
+            res = dataclasses.replace(
+                res,
+                success=False,
+                status=SCRIPTED_STATUS[kind],
+                iteration_limit=kind.startswith("cap"),
+                g=res.g + (1.0 if kind == "cap_bad" else 0.0),
+            )
+        self.results.append(res)
+        return res
+
+
+def test_non_converged_solves_are_classified_by_their_raw_status_and_iterate() -> None:
+    scenario = get_scenario("pendulum1", n_runs=1)
+    config = ControllerConfig()
+    script = ["ok", "ok", "cap", "cap_bad", "ok", "error", "error", "ok"]
+    nlp = transcribe(scenario.problem, config.discretization(scenario))
+    solver = ScriptedSolver(make_solver(nlp, config.solver, config.solver_options()), script)
+    dt = scenario.control_period
+    result = simulate(scenario, config, sim_time=len(script) * dt, solver=solver)
+    run = result.runs[0]
+    assert list(run.status) == [r.status for r in solver.results]  # the raw statuses
+    # by hand from the script: 4 not converged, one of them a usable iteration-limit stop
     s = result.summary()
-    assert s["not_converged"] == s["n_steps"]
-    assert s["failures"] + s["iteration_limit"] == s["n_steps"]
-    assert all(f for f in result.runs[0].fallback)
+    assert (s["not_converged"], s["iteration_limit"], s["failures"]) == (4, 1, 3)
+    plan, cap = "previous_plan", "iteration_limit"
+    assert run.fallback == ("", "", cap, plan, "", plan, plan, "")
+    # a usable iterate is applied; a failure applies the last converged plan at the current
+    # time (steps 3 and 5, 6: the plans of steps 1 and 4)
+    u_min, u_max = scenario.problem.u_min, scenario.problem.u_max
+    np.testing.assert_array_equal(run.u[2], np.clip(solver.results[2].u0, u_min, u_max))
+    for k, good in ((3, 1), (5, 4), (6, 4)):
+        planned = solver.results[good].solution.control_at((k - good) * dt)[0]
+        np.testing.assert_allclose(run.u[k], np.clip(planned, u_min, u_max), atol=1e-12)
+
+
+def test_closed_loop_cost_of_a_three_step_run_computed_by_hand() -> None:
+    """Π (seed eq. 3.10) = Σ_k e_kᵀQe_k + u_kᵀRu_k over the closed-loop steps k = 0, 1, 2.
+
+    ẋ = (x2, u) with u fixed to 1 by its bounds, so the plant (RK4, exact for this
+    quadratic motion) follows x1 = x1(0) + x2(0) t + t²/2, x2 = x2(0) + t; reference (t, 0);
+    Q = diag(2, 1), R = 3, Δt = 0.5 s. From x(0) = (1, 0):
+    k = 0: e = (1, 0) → 2 + 3; k = 1: x = (1.125, 0.5), e = (0.625, 0.5) → 1.03125 + 3;
+    k = 2: x = (1.5, 1), e = (0.5, 1) → 1.5 + 3; Π = 13.53125.
+    From x(0) = (0, 1): e = (0, 1), (0.125, 1.5), (0.5, 2) → 4 + 5.28125 + 7.5 = 16.78125.
+    """
+    x, u = ca.SX.sym("x", 2), ca.SX.sym("u", 1)
+    f = ca.Function("f", [x, u], [ca.vertcat(x[1], u)], ["x", "u"], ["xdot"])
+    model = Model(name="di", dynamics=f, state_names=("p", "v"), input_names=("a",))
+    Q = np.diag([2.0, 1.0])
+    problem = OcpProblem(dynamics=f, Q=Q, R=[[3.0]], P=Q, u_min=1.0, u_max=1.0)
+    scenario = Scenario(
+        name="by_hand",
+        description="three steps of a double integrator under a fixed input",
+        model=model,
+        problem=problem,
+        control_period=0.5,
+        baseline_intervals=2,
+        duration=1.5,
+        initial_states=(np.array([1.0, 0.0]), np.array([0.0, 1.0])),
+        reference=lambda t: np.stack([np.asarray(t, float), np.zeros(np.size(t))], axis=1),
+        plant_factory=lambda: Rk4Plant(f, substeps=10),
+    )
+    result = simulate(scenario, ControllerConfig(solver="ipopt"))
+    first, second = result.runs
+    np.testing.assert_allclose(first.x[:3], [[1.0, 0.0], [1.125, 0.5], [1.5, 1.0]], atol=1e-12)
+    np.testing.assert_allclose(first.u, np.ones((3, 1)), atol=1e-12)
+    np.testing.assert_allclose(first.stage_cost, [5.0, 4.03125, 4.5], atol=1e-10)
+    assert first.closed_loop_cost == pytest.approx(13.53125, abs=1e-10)
+    assert second.closed_loop_cost == pytest.approx(16.78125, abs=1e-10)
+    # several runs: the mean (the tuner's J2 compares these)
+    assert result.closed_loop_cost == pytest.approx((13.53125 + 16.78125) / 2, abs=1e-10)
 
 
 def test_runs_are_deterministic_and_savable(tmp_path) -> None:
@@ -146,7 +250,7 @@ def test_runs_are_deterministic_and_savable(tmp_path) -> None:
     npz = a.save(tmp_path / "run")
     data = np.load(npz)
     assert data["run0_x"].shape == (31, 13)
+    np.testing.assert_array_equal(data["run0_x"], a.runs[0].x)
+    np.testing.assert_array_equal(data["run0_stage_cost"], a.runs[0].stage_cost)
     summary = json.loads((tmp_path / "run.json").read_text())
     assert summary["closed_loop_cost"] == pytest.approx(a.closed_loop_cost)
-    # Π is the sum of the recorded stage costs (seed eq. 3.10)
-    assert np.sum(data["run0_stage_cost"]) == pytest.approx(a.closed_loop_cost)
