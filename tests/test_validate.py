@@ -4,11 +4,13 @@ The study is the one of ``tests/test_report.py`` with fewer trials: the known N_
 3-interval trial, a known N_l = 2 one, one sampled trial and one left running. The truth is
 from outside the validation: LGR-LOC* with N_l = 1 is the NLP of Euler multiple shooting
 (seed B.1.1), so both give the same closed loop, and MS* drops N_int · n_x variables
-(seed 5.3.1).
+(seed 5.3.1); the costs are those of closed loops run apart; ratios and changes are checked
+on a table of numbers chosen by hand.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import optuna
@@ -16,9 +18,11 @@ import pytest
 from optuna.trial import TrialState
 
 from service.cli import main
+from sim.runner import simulate
 from sim.scenarios import get_scenario
 from tests.test_report import KNOWN_MS3, STUDY, build_study
 from tuner.report import AnalysisError
+from tuner.study import study_spec
 from tuner.validate import BASELINE, PLAIN, STAR, format_table, validate_trial
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
@@ -80,10 +84,10 @@ def test_ms_star_and_lgr_loc_star_with_one_node_give_the_same_closed_loop(ms3) -
     rows = {r["label"]: r for r in ms3["rows"]}
     for name in ms3["scenarios"]:
         ms, star = rows[PLAIN]["scenarios"][name], rows[STAR]["scenarios"][name]
-        assert ms["cost"] == pytest.approx(star["cost"], rel=1e-3), name
-        assert ms3["equivalence"]["cost_rel_diff"][name] == pytest.approx(
-            abs(ms["cost"] - star["cost"]) / star["cost"]
-        )
+        # the same NLP solved to the solvers' tolerance 1e-4: measured 1e-16 (tracking) and
+        # 1.4e-5 (hybrid offset) relative
+        assert ms["cost"] == pytest.approx(star["cost"], rel=1e-4), name
+        assert ms3["equivalence"]["cost_rel_diff"][name] < 1e-4, name
         assert ms["failures"] == star["failures"] == 0
         # the interval ends LGR-LOC* adds for FATROP's stage structure: N_int · n_x
         nx = get_scenario(name, plant="rk4").model.nx
@@ -91,16 +95,72 @@ def test_ms_star_and_lgr_loc_star_with_one_node_give_the_same_closed_loop(ms3) -
         assert ms3["equivalence"]["n_x_saved"][name] == ms3["n_intervals"] * nx
 
 
-def test_ratios_are_computed_from_the_absolute_numbers(ms3) -> None:
-    base = ms3["rows"][0]["scenarios"]
-    for row in ms3["rows"]:
-        for name, m in row["scenarios"].items():
-            assert m["q95_ms"] > 0 and m["cost"] > 0
-            assert m["q95_ratio"] == pytest.approx(m["q95_ms"] / base[name]["q95_ms"])
-            assert m["cost_ratio"] == pytest.approx(m["cost"] / base[name]["cost"])
-            assert m["q95_change"] == pytest.approx(m["q95_ratio"] - 1)
-            assert m["cost_change"] == pytest.approx(m["cost_ratio"] - 1)
-    assert all(m["cost_ratio"] == 1 for m in base.values())
+def test_costs_are_those_of_separate_closed_loops(built, ms3) -> None:
+    """Π of the baseline and of MS* (ms_euler on the trial's borders, seed 5.4) against
+    closed loops run here; the loop is deterministic, so they agree to round-off."""
+    study, _, _ = built
+    baseline = study_spec(study).baseline_config()
+    ms_star = dataclasses.replace(baseline, borders=tuple(ms3["borders"]))
+    scenario = get_scenario("oos_tracking", plant="rk4")
+    base_cost = simulate(scenario, baseline, sim_time=SIM_TIME).closed_loop_cost
+    ms_cost = simulate(scenario, ms_star, sim_time=SIM_TIME).closed_loop_cost
+    rows = {r["label"]: r["scenarios"]["oos_tracking"] for r in ms3["rows"]}
+    assert rows[BASELINE]["cost"] == pytest.approx(base_cost, rel=1e-12)
+    assert rows[PLAIN]["cost"] == pytest.approx(ms_cost, rel=1e-12)
+    assert rows[PLAIN]["cost_ratio"] == pytest.approx(ms_cost / base_cost, rel=1e-12)
+    assert abs(ms_cost / base_cost - 1) > 1e-3  # the ratio is not trivially 1
+    # solve times are measured (their ratios: test_ratios_and_changes_of_a_hand_made_table)
+    assert all(m["q95_ms"] > 0 for r in ms3["rows"] for m in r["scenarios"].values())
+
+
+class FakeRun:
+    """What validate_trial reads of a closed loop, with numbers chosen by hand."""
+
+    def __init__(self, q95_ms: float, cost: float, n_x: int) -> None:
+        self._summary = {
+            "solve_time": {"q95_s": q95_ms / 1e3},  # both clocks: the spec picks one
+            "solve_cpu_time": {"q95_s": q95_ms / 1e3},
+            "closed_loop_cost": cost,
+            "failures": 0,
+            "not_converged": 0,
+            "n_x": n_x,
+            "n_g": 0,
+        }
+
+    def summary(self) -> dict:
+        return self._summary
+
+
+def test_ratios_and_changes_of_a_hand_made_table(built, monkeypatch) -> None:
+    # per configuration (q95 [ms], Π on oos_tracking, n_x); oos_hybrid_offset has 10 × Π
+    numbers = {BASELINE: (2.0, 4.0, 100), PLAIN: (1.0, 3.0, 100), STAR: (3.0, 2.5, 139)}
+
+    def label(config) -> str:
+        if config.method == "lgr_loc_star":
+            return STAR
+        return BASELINE if config.borders is None else PLAIN
+
+    def fake_simulate(scenario, config, *, sim_time=None):
+        q95, cost, n_x = numbers[label(config)]
+        return FakeRun(q95, cost * (10 if scenario.name == "oos_hybrid_offset" else 1), n_x)
+
+    monkeypatch.setattr("tuner.validate.simulate", fake_simulate)
+    study, _, _ = built
+    number = next(t.number for t in study.trials if t.params == KNOWN_MS3)
+    result = validate_trial(study, number)
+    rows = {r["label"]: r["scenarios"] for r in result["rows"]}
+    for name in ("oos_tracking", "oos_hybrid_offset"):
+        # by hand: MS* 1/2 and 3/4 of the baseline, LGR-LOC* 3/2 and 5/8
+        assert (rows[BASELINE][name]["q95_ratio"], rows[BASELINE][name]["cost_ratio"]) == (1, 1)
+        assert (rows[PLAIN][name]["q95_ratio"], rows[PLAIN][name]["cost_ratio"]) == (0.5, 0.75)
+        assert (rows[PLAIN][name]["q95_change"], rows[PLAIN][name]["cost_change"]) == (-0.5, -0.25)
+        assert (rows[STAR][name]["q95_ratio"], rows[STAR][name]["cost_ratio"]) == (1.5, 0.625)
+        assert (rows[STAR][name]["q95_change"], rows[STAR][name]["cost_change"]) == (0.5, -0.375)
+        assert result["equivalence"]["cost_rel_diff"][name] == pytest.approx(0.2)  # |3 − 2.5|/2.5
+        assert result["equivalence"]["n_x_saved"][name] == 39
+    text = format_table(result["rows"])
+    for cell in ("-50.00 %", "-25.00 %", "+50.00 %", "-37.50 %", "2.000", "25"):
+        assert cell in text, cell
 
 
 def test_format_table_shows_every_row_and_the_changes(ms3) -> None:
