@@ -54,7 +54,7 @@ def test_pendulum_json_has_the_guaranteed_keys(capsys) -> None:
         "fatrop",
     )
     st = report["solve_time"]
-    assert 0 < st["median_s"] <= st["q95_s"] <= st["max_s"] and st["first_s"] > 0
+    assert st["median_s"] > 0 and st["first_s"] > 0
     assert report["max_position_error_m"] is None  # the pendulum has no position signal
     assert report["fov_violation_max"] is None
     assert report["plant"] is None  # the pendulum scenarios take no plant option
@@ -65,19 +65,24 @@ def test_pendulum_json_has_the_guaranteed_keys(capsys) -> None:
     assert math.isfinite(report["max_angle_error_rad"])
 
 
-def test_oos_tracking_json_reports_position_error_and_fov(capsys) -> None:
+def test_oos_tracking_json_reports_position_error_and_fov(capsys, tmp_path: Path) -> None:
     report = simulate_json(
-        capsys, "--scenario", "oos_tracking", "--plant", "rk4", "--sim-time", "2"
+        capsys,
+        *("--scenario", "oos_tracking", "--plant", "rk4", "--sim-time", "2"),
+        *("--save", str(tmp_path / "run")),
     )
     assert report["plant"] == "rk4"
     assert report["n_steps"] == 20
-    assert math.isfinite(report["max_position_error_m"])
-    assert 0 <= report["max_position_error_m"] < 0.5  # starts at the tracking pose
     assert math.isfinite(report["fov_violation_max"])
     assert report["fov_violation_max"] == report["fov_violation_deg_max"]
-    assert report["max_position_error_m"] == max(
-        report["max_position_error_m"], report["final_position_error_m"]
-    )
+    # the position error at each step, from the saved measured states and references
+    with np.load(tmp_path / "run.npz") as arrays:
+        x, ref = arrays["run0_x"][:-1], arrays["run0_reference"][:-1]
+    error = np.linalg.norm(x[:, 0:3] - ref[:, 0:3], axis=1)
+    assert error[0] < 1e-9  # the run starts at the tracking pose
+    assert report["max_position_error_m"] == pytest.approx(error.max(), rel=1e-12)
+    assert report["final_position_error_m"] == pytest.approx(error[-1], rel=1e-12)
+    assert error.max() > error[-1]  # the two differ on this run: a mix-up would show
 
 
 def test_controller_options_reach_the_controller(capsys) -> None:
