@@ -41,7 +41,13 @@ def test_care_residual(double_integrator) -> None:
     P, K = ti.P, ti.K
     residual = A_DI.T @ P + P @ A_DI - P @ B_DI @ np.linalg.solve(R_DI, B_DI.T @ P) + Q_DI
     np.testing.assert_allclose(residual, 0.0, atol=1e-10)
-    np.testing.assert_allclose(K, np.linalg.solve(R_DI, B_DI.T @ P), atol=1e-12)
+    # the double integrator's CARE by hand: entries (1,1), (1,2), (2,2) of the residual give
+    # p12 = √(q1 r), p11 = p12 p22 / r, p22 = √(r (q2 + 2 p12)); the LQR gain is (p12, p22)/r
+    (q1, q2), r = np.diag(Q_DI), R_DI[0, 0]
+    p12 = np.sqrt(q1 * r)
+    p22 = np.sqrt(r * (q2 + 2 * p12))
+    np.testing.assert_allclose(P, [[p12 * p22 / r, p12], [p12, p22]], rtol=1e-10)
+    np.testing.assert_allclose(K, [[p12 / r, p22 / r]], rtol=1e-10)
     assert P.shape == (2, 2) and K.shape == (1, 2)
     np.testing.assert_allclose(P, P.T)
     assert np.linalg.eigvalsh(P).min() > 0
@@ -82,12 +88,23 @@ def test_alpha_multi_input_asymmetric_box() -> None:
     ti = lqr_terminal_ingredients(
         model, np.zeros(3), u_eq, np.eye(3), np.eye(2), u_max=u_max, u_min=u_min
     )
-    margin = np.minimum(u_max - u_eq, u_eq - u_min)
-    gains = [ti.K[i] @ np.linalg.solve(ti.P, ti.K[i]) for i in range(2)]
-    assert ti.alpha == pytest.approx(min(margin[i] ** 2 / gains[i] for i in range(2)))
     xs = sample_in_ellipsoid(ti.P, ti.alpha, np.zeros(3), 1000, rng)
     us = u_eq - xs @ ti.K.T
     assert np.all(us <= u_max) and np.all(us >= u_min)
+
+    # the largest such level: on the boundary xᵀPx = alpha the box holds, at 1.01 alpha it
+    # is left. Boundary points uniform in the whitened coordinates (P = L Lᵀ, x = L⁻ᵀ s):
+    # the 0.5 % cap where an input is within 1 % of its extreme gets ~100 of 20 000 points
+    s = rng.standard_normal((20_000, 3))
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    boundary = np.linalg.solve(np.linalg.cholesky(ti.P).T, s.T).T * np.sqrt(ti.alpha)
+
+    def box_violation(x: np.ndarray) -> float:
+        u = u_eq - x @ ti.K.T
+        return float(np.max(np.maximum(u - u_max, u_min - u)))
+
+    assert box_violation(boundary) <= 1e-12
+    assert box_violation(np.sqrt(1.01) * boundary) > 0
 
 
 @pytest.mark.parametrize("nx", [1, 2, 4])
