@@ -20,17 +20,23 @@ from tests.conftest import lq_problem
 
 T = 1.0
 DT = 0.02
-#               coarse grid               fine grid        (n_intervals, n_nodes)
+#               coarse grid    fine grid     (n_intervals, n_nodes); bound on the fine grid's
+#                                            relative error (measured × ~2, floor 1e-9 for
+#                                            the solver tolerance 1e-10)
 GRIDS = {
-    "ms_euler": ((10, None), (50, None)),
-    "ms_rk4": ((5, None), (20, None)),
-    "trapezoidal": ((5, None), (20, None)),
-    "hermite_simpson": ((3, None), (10, None)),
-    "lgl": ((1, 4), (1, 10)),
-    "lgr": ((1, 4), (1, 10)),
-    "lgl_loc": ((2, 3), (4, 5)),
-    "lgr_loc": ((2, 2), (4, 4)),
-    "lgr_loc_star": ((2, 2), (5, 3)),
+    # inputs held over each interval h: the cost converges as O(h) (measured 1.2 %, 2.0 %)
+    "ms_euler": ((10, None), (50, None), 0.02),
+    "ms_rk4": ((5, None), (20, None), 0.03),
+    # measured 8.7e-4, 9.5e-4
+    "trapezoidal": ((5, None), (20, None), 2e-3),
+    "hermite_simpson": ((3, None), (10, None), 2e-3),
+    # spectral: measured 2e-14, 4e-15, 1.8e-7, 3.1e-9
+    "lgl": ((1, 4), (1, 10), 1e-9),
+    "lgr": ((1, 4), (1, 10), 1e-9),
+    "lgl_loc": ((2, 3), (4, 5), 5e-7),
+    "lgr_loc": ((2, 2), (4, 4), 1e-8),
+    # inputs held over each interval (measured 3.8e-3)
+    "lgr_loc_star": ((2, 2), (5, 3), 1e-2),
 }
 X0 = np.array([0.6, -0.4])
 
@@ -55,11 +61,11 @@ def _cost(method: str, solver: str, n_int: int, n_nodes: int | None) -> float:
 def test_lq_cost_converges_to_riccati_value(method: str, solver: str) -> None:
     _, P = lq_problem()
     exact = float(X0 @ P @ X0)
-    (nc, kc), (nf, kf) = GRIDS[method]
+    (nc, kc), (nf, kf), bound = GRIDS[method]
     err_coarse = abs(_cost(method, solver, nc, kc) - exact) / exact
     err_fine = abs(_cost(method, solver, nf, kf) - exact) / exact
     assert err_fine < err_coarse or err_fine < 1e-6, (err_coarse, err_fine)
-    assert err_fine < 0.03, (err_coarse, err_fine)
+    assert err_fine < bound, (err_coarse, err_fine)
 
 
 @pytest.fixture(scope="module")
