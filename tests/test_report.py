@@ -93,9 +93,10 @@ def copy_study(
     study: optuna.Study,
     keep: Callable[[FrozenTrial], bool] = lambda t: True,
     attrs: Callable[[FrozenTrial], dict[str, Any]] = lambda t: {},
+    values: Callable[[FrozenTrial], list[float] | None] = lambda t: None,
 ) -> optuna.Study:
-    """An in-memory copy with some trials and changed user attrs (finished trials are
-    read-only in a storage, so they are recreated)."""
+    """An in-memory copy with some trials, changed user attrs and (complete trials) values
+    (finished trials are read-only in a storage, so they are recreated)."""
     new = optuna.create_study(directions=study.directions)
     for key, value in study.user_attrs.items():
         new.set_user_attr(key, value)
@@ -106,7 +107,7 @@ def copy_study(
                     state=t.state,
                     params=t.params,
                     distributions=t.distributions,
-                    values=t.values if t.state == TrialState.COMPLETE else None,
+                    values=(values(t) or t.values) if t.state == TrialState.COMPLETE else None,
                     user_attrs={**t.user_attrs, **attrs(t)},
                 )
             )
@@ -172,13 +173,43 @@ def test_pareto_trials_are_optunas_best_trials_and_non_dominated(built, report) 
         assert row["oos_tracking_cost_ratio"] == t.user_attrs["oos_tracking_cost_ratio"]
 
 
-def test_best_group_has_the_most_filtered_pareto_trials(report) -> None:
-    summary, _ = report
+def test_best_group_has_the_most_filtered_pareto_trials(built, tmp_path: Path) -> None:
+    """The best (N_l, N_int) from outside the report: a front of six trials set by hand
+    (J1 = 1..6, J2 = 6..1; the others dominated), the first of them removed by the filter;
+    the brute-force front of the rest counted per group, ties to the lowest J2."""
+    study, _ = built
+    on_line = [t.number for t in complete(study)][:6]
+    copy = copy_study(
+        study,
+        attrs=lambda t: {"oos_tracking_cost_ratio": 1.5 if t.number == on_line[0] else 0.9},
+        values=lambda t: (
+            [float(1 + on_line.index(t.number)), float(6 - on_line.index(t.number))]
+            if t.number in on_line
+            else [50.0, 50.0]
+        ),
+    )
+    summary = write_report(copy, tmp_path)
+    done = complete(copy)
+    kept = [t for t in done if t.user_attrs["oos_tracking_cost_ratio"] <= 1]
+    front = [t for t in kept if not any(dominates(q, t) for q in kept)]
+    assert sorted(t.number for t in front) == sorted(on_line[1:])
+
+    def group(t: FrozenTrial) -> tuple[int, int]:
+        return (t.params["n_nodes"], t.params["n_intervals"])
+
+    members: dict[tuple[int, int], list[float]] = {}
+    for t in front:
+        members.setdefault(group(t), []).append(t.values[1])
+    expected = min(members, key=lambda g: (-len(members[g]), min(members[g])))
     best = summary["best_group"]
-    groups = {(g["n_nodes"], g["n_intervals"]): g for g in summary["groups"]}
-    key = "n_pareto_filtered" if best["basis"] == "filtered" else "n_pareto"
-    assert best["n_pareto"] == max(g[key] for g in groups.values())
-    assert groups[(best["n_nodes"], best["n_intervals"])][key] == best["n_pareto"]
+    assert (best["n_nodes"], best["n_intervals"], best["basis"]) == (*expected, "filtered")
+    assert (best["n_pareto"], best["min_J2"]) == (len(members[expected]), min(members[expected]))
+    full = {t.number for t in done if not any(dominates(q, t) for q in done)}
+    assert full == set(on_line)
+    for g in summary["groups"]:
+        key = (g["n_nodes"], g["n_intervals"])
+        assert g["n_pareto"] == sum(group(t) == key for t in done if t.number in full)
+        assert g["n_pareto_filtered"] == len(members.get(key, ()))
     tag = f"l{best['n_nodes']}_int{best['n_intervals']}"
     assert {f"horizon_{tag}.png", f"lengths_{tag}_J1.png", f"lengths_{tag}_J2.png"} <= set(
         summary["files"]
