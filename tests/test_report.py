@@ -94,24 +94,72 @@ def copy_study(
     keep: Callable[[FrozenTrial], bool] = lambda t: True,
     attrs: Callable[[FrozenTrial], dict[str, Any]] = lambda t: {},
     values: Callable[[FrozenTrial], list[float] | None] = lambda t: None,
+    state: Callable[[FrozenTrial], TrialState] = lambda t: t.state,
 ) -> optuna.Study:
-    """An in-memory copy with some trials, changed user attrs and (complete trials) values
-    (finished trials are read-only in a storage, so they are recreated)."""
+    """An in-memory copy with some trials, changed user attrs, states and (complete trials)
+    values (finished trials are read-only in a storage, so they are recreated)."""
     new = optuna.create_study(directions=study.directions)
     for key, value in study.user_attrs.items():
         new.set_user_attr(key, value)
     for t in study.trials:
         if keep(t):
+            new_state = state(t)
             new.add_trial(
                 optuna.trial.create_trial(
-                    state=t.state,
+                    state=new_state,
                     params=t.params,
                     distributions=t.distributions,
-                    values=(values(t) or t.values) if t.state == TrialState.COMPLETE else None,
+                    values=(values(t) or t.values) if new_state == TrialState.COMPLETE else None,
                     user_attrs={**t.user_attrs, **attrs(t)},
                 )
             )
     return new
+
+
+#: prune reasons set by hand in `hand_made`, and their kinds (numbers as #) written out
+HAND_REASONS = (
+    "3 of 30 solves failed",
+    "12 of 30 solves failed",
+    "the horizon 0.4 s is shorter than 0.5 s",
+)
+HAND_KINDS = {"# of # solves failed": 2, "the horizon # s is shorter than # s": 1}
+
+
+@pytest.fixture(scope="module")
+def hand_made(
+    built: tuple[optuna.Study, str], tmp_path_factory: pytest.TempPathFactory
+) -> tuple[optuna.Study, dict[str, Any], list[int], list[int]]:
+    """The fixture's completed trials with values and states set by hand, and its report.
+
+    The first six lie on a front (J1 = 1..6, J2 = 6..1), the first of them with a tracking
+    cost ratio of 1.5 (removed by the filter, the others 0.9); the last three are PRUNED
+    with HAND_REASONS; the rest are dominated (50, 50).
+    """
+    study, _ = built
+    done = [t.number for t in complete(study)]
+    assert len(done) >= 9, "the fixture study needs 9 completed trials"
+    on_line, pruned = done[:6], done[-3:]
+    reasons = dict(zip(pruned, HAND_REASONS, strict=True))
+
+    def attrs(t: FrozenTrial) -> dict[str, Any]:
+        out: dict[str, Any] = {"oos_tracking_cost_ratio": 1.5 if t.number == on_line[0] else 0.9}
+        if t.number in reasons:
+            out["prune_reason"] = reasons[t.number]
+        return out
+
+    copy = copy_study(
+        study,
+        keep=lambda t: t.number in done,
+        attrs=attrs,
+        values=lambda t: (
+            [float(1 + on_line.index(t.number)), float(6 - on_line.index(t.number))]
+            if t.number in on_line
+            else [50.0, 50.0]
+        ),
+        state=lambda t: TrialState.PRUNED if t.number in reasons else TrialState.COMPLETE,
+    )
+    summary = write_report(copy, tmp_path_factory.mktemp("hand_made"))
+    return copy, summary, on_line, pruned
 
 
 # ------------------------------------------------------------------------------------------
@@ -128,6 +176,7 @@ def test_the_fixture_study_has_the_known_trial(built) -> None:
 
 def test_files_are_written_and_pngs_are_pngs(report) -> None:
     summary, out = report
+    assert summary["study"] == STUDY
     assert {"pareto.png", "horizon.png", "pareto.csv", "summary.json"} <= set(summary["files"])
     for name in summary["files"]:
         path = out / name
@@ -138,18 +187,19 @@ def test_files_are_written_and_pngs_are_pngs(report) -> None:
     assert sorted(p.name for p in out.iterdir()) == sorted(summary["files"])
 
 
-def test_counts_and_prune_reasons_come_from_the_trials(built, report) -> None:
+def test_counts_and_prune_reasons_of_a_hand_made_study(built, hand_made) -> None:
     study, _ = built
-    summary, _ = report
-    assert summary["study"] == STUDY
-    for state in TrialState:
-        assert summary["counts"][state.name] == sum(t.state == state for t in study.trials)
-    pruned = [t for t in study.trials if t.state == TrialState.PRUNED]
-    assert [p["number"] for p in summary["pruned"]] == [t.number for t in pruned]
-    assert [p["reason"] for p in summary["pruned"]] == [
-        t.user_attrs["prune_reason"] for t in pruned
+    _, summary, _, pruned = hand_made
+    n_done = len(complete(study))
+    assert summary["counts"] == {
+        **{s.name: 0 for s in TrialState},
+        "COMPLETE": n_done - 3,
+        "PRUNED": 3,
+    }
+    assert summary["pruned"] == [
+        {"number": n, "reason": r} for n, r in zip(pruned, HAND_REASONS, strict=True)
     ]
-    assert sum(summary["prune_reasons"].values()) == len(pruned)
+    assert summary["prune_reasons"] == HAND_KINDS
 
 
 def test_pareto_trials_are_optunas_best_trials_and_non_dominated(built, report) -> None:
@@ -173,22 +223,10 @@ def test_pareto_trials_are_optunas_best_trials_and_non_dominated(built, report) 
         assert row["oos_tracking_cost_ratio"] == t.user_attrs["oos_tracking_cost_ratio"]
 
 
-def test_best_group_has_the_most_filtered_pareto_trials(built, tmp_path: Path) -> None:
-    """The best (N_l, N_int) from outside the report: a front of six trials set by hand
-    (J1 = 1..6, J2 = 6..1; the others dominated), the first of them removed by the filter;
-    the brute-force front of the rest counted per group, ties to the lowest J2."""
-    study, _ = built
-    on_line = [t.number for t in complete(study)][:6]
-    copy = copy_study(
-        study,
-        attrs=lambda t: {"oos_tracking_cost_ratio": 1.5 if t.number == on_line[0] else 0.9},
-        values=lambda t: (
-            [float(1 + on_line.index(t.number)), float(6 - on_line.index(t.number))]
-            if t.number in on_line
-            else [50.0, 50.0]
-        ),
-    )
-    summary = write_report(copy, tmp_path)
+def test_best_group_has_the_most_filtered_pareto_trials(hand_made) -> None:
+    """The best (N_l, N_int) from outside the report: the brute-force front of the trials
+    the filter keeps, counted per group, ties to the lowest J2."""
+    copy, summary, on_line, _ = hand_made
     done = complete(copy)
     kept = [t for t in done if t.user_attrs["oos_tracking_cost_ratio"] <= 1]
     front = [t for t in kept if not any(dominates(q, t) for q in kept)]
