@@ -93,6 +93,8 @@ def test_closed_loop_stabilises_pendulum1(pendulum, method: str, solver: str) ->
         plant.reset(x)
         x = plant.step(u, setup.control_period)
         previous = res
-    assert failures <= steps // 10, failures
-    assert abs(x[0] - np.pi) < 0.2 * e0 + 1e-4
-    assert abs(x[1]) < 0.05
+    # measured on every method × solver: no failure, the angle error down to 0.044-0.090 of
+    # e0 (LGR-LOC* slowest: inputs held per interval) and |ω| <= 7.7e-4 rad/s after 1 s
+    assert failures == 0
+    assert abs(x[0] - np.pi) < 0.12 * e0
+    assert abs(x[1]) < 2e-3
