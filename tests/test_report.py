@@ -270,16 +270,14 @@ def test_the_tracking_filter_removes_exactly_the_trials_with_cost_ratio_above_on
     built, tmp_path: Path
 ) -> None:
     study, _ = built
-    worse = [t.number for t in complete(study)][1:3]  # two trials made worse than baseline
-    copy = copy_study(
-        study, attrs=lambda t: {"oos_tracking_cost_ratio": 1.25} if t.number in worse else {}
-    )
+    done = [t.number for t in complete(study)]
+    worse, even = done[1:3], done[3]  # ratios set by hand: 1.25 (two), 1.0 (one), 0.9
+    ratio = {n: 1.25 if n in worse else 1.0 if n == even else 0.9 for n in done}
+    copy = copy_study(study, attrs=lambda t: {"oos_tracking_cost_ratio": ratio[t.number]})
     summary = write_report(copy, tmp_path)
-    ratio = {t.number: t.user_attrs["oos_tracking_cost_ratio"] for t in complete(copy)}
     assert summary["filter"]["scenario"] == "oos_tracking"  # the spec's first by default
-    assert summary["filter"]["removed"] == sorted(n for n, r in ratio.items() if r > 1)
-    assert set(worse) <= set(summary["filter"]["removed"])
-    assert summary["filter"]["kept"] == sorted(n for n, r in ratio.items() if r <= 1)
+    assert summary["filter"]["removed"] == sorted(worse)
+    assert summary["filter"]["kept"] == sorted(set(done) - set(worse))  # 1.0 is kept
     kept = [t for t in complete(copy) if t.number in summary["filter"]["kept"]]
     front = set(summary["filter"]["pareto"])
     for t in kept:
@@ -288,10 +286,18 @@ def test_the_tracking_filter_removes_exactly_the_trials_with_cost_ratio_above_on
 
 def test_the_filter_scenario_is_configurable(built, tmp_path: Path) -> None:
     study, _ = built
-    summary = write_report(study, tmp_path, filter_scenario="oos_hybrid")
-    ratio = {t.number: t.user_attrs["oos_hybrid_cost_ratio"] for t in complete(study)}
+    done = [t.number for t in complete(study)]
+    worse = done[:2]  # by hand: hybrid ratio 1.1 for two trials; tracking 1.5 for all
+    copy = copy_study(
+        study,
+        attrs=lambda t: {
+            "oos_hybrid_cost_ratio": 1.1 if t.number in worse else 0.95,
+            "oos_tracking_cost_ratio": 1.5,
+        },
+    )
+    summary = write_report(copy, tmp_path, filter_scenario="oos_hybrid")
     assert summary["filter"]["rule"] == "oos_hybrid_cost_ratio <= 1"
-    assert summary["filter"]["removed"] == sorted(n for n, r in ratio.items() if r > 1)
+    assert summary["filter"]["removed"] == sorted(worse)
     with pytest.raises(AnalysisError, match="oos_tracking"):
         write_report(study, tmp_path, filter_scenario="oos_hybrid_offset")
 
