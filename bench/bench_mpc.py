@@ -44,7 +44,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc import (
+from ocptune.mpc import (
     TRANSCRIPTIONS,
     Discretization,
     Solver,
@@ -54,7 +54,7 @@ from mpc import (
     make_solver,
     transcribe,
 )
-from mpc.models.registry import ModelSetup, get_model
+from ocptune.mpc.models.registry import ModelSetup, get_model
 
 try:
     from tqdm import tqdm

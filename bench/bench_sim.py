@@ -20,9 +20,9 @@ import json
 import sys
 import time
 
-from sim.runner import simulate
-from sim.scenario import ControllerConfig
-from sim.scenarios import get_scenario
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig
+from ocptune.sim.scenarios import get_scenario
 
 CONFIGS = {
     "baseline ms_euler N=10 T=1": ControllerConfig(),

@@ -32,10 +32,10 @@ import numpy as np
 import optuna
 from optuna.trial import TrialState
 
-from storage import make_storage
-from tuner.runner import tune
-from tuner.spec import StudySpec
-from tuner.study import create_study
+from ocptune.storage import make_storage
+from ocptune.tuner.runner import tune
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study
 
 PG_URL = "postgresql+psycopg2://postgres@127.0.0.1:5432/test"
 

@@ -12,7 +12,7 @@ The public surface::
 Nothing here knows about simulation, Optuna, HTTP or SQL.
 """
 
-from mpc.errors import (
+from ocptune.mpc.errors import (
     GridStructureError,
     InvalidDiscretizationError,
     InvalidProblemError,
@@ -23,12 +23,12 @@ from mpc.errors import (
     UnknownModelError,
     UnknownSolverError,
 )
-from mpc.nlp import Nlp, StageStructure
-from mpc.problem import Discretization, OcpProblem, PathConstraint
-from mpc.solution import Solution, SolveResult
-from mpc.solvers import SOLVERS, Solver, SolverOptions, check_solver, make_solver
-from mpc.sparsity import jacobian_pattern, plot_jacobian_pattern, sparsity_summary
-from mpc.transcription import TRANSCRIPTIONS, MethodInfo, get_method, transcribe
+from ocptune.mpc.nlp import Nlp, StageStructure
+from ocptune.mpc.problem import Discretization, OcpProblem, PathConstraint
+from ocptune.mpc.solution import Solution, SolveResult
+from ocptune.mpc.solvers import SOLVERS, Solver, SolverOptions, check_solver, make_solver
+from ocptune.mpc.sparsity import jacobian_pattern, plot_jacobian_pattern, sparsity_summary
+from ocptune.mpc.transcription import TRANSCRIPTIONS, MethodInfo, get_method, transcribe
 
 __all__ = [
     "SOLVERS",

@@ -18,9 +18,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc.collocation import interpolation_matrix
-from mpc.errors import GridStructureError, InvalidDiscretizationError
-from mpc.problem import Discretization, OcpProblem
+from ocptune.mpc.collocation import interpolation_matrix
+from ocptune.mpc.errors import GridStructureError, InvalidDiscretizationError
+from ocptune.mpc.problem import Discretization, OcpProblem
 
 __all__ = ["Nlp", "Segment", "StageStructure"]
 

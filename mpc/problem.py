@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc.errors import InvalidDiscretizationError, InvalidProblemError
+from ocptune.mpc.errors import InvalidDiscretizationError, InvalidProblemError
 
 __all__ = ["Discretization", "OcpProblem", "PathConstraint"]
 

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from mpc.collocation import interpolation_matrix
-from mpc.errors import SolveFailedError
-from mpc.nlp import Nlp, StageStructure
+from ocptune.mpc.collocation import interpolation_matrix
+from ocptune.mpc.errors import SolveFailedError
+from ocptune.mpc.nlp import Nlp, StageStructure
 
 __all__ = ["Solution", "SolveResult"]
 

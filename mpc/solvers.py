@@ -35,9 +35,9 @@ import casadi as ca
 import numpy as np
 import scipy.sparse
 
-from mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolverError
-from mpc.nlp import Nlp, StageStructure
-from mpc.solution import Solution, SolveResult
+from ocptune.mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolverError
+from ocptune.mpc.nlp import Nlp, StageStructure
+from ocptune.mpc.solution import Solution, SolveResult
 
 __all__ = ["SOLVERS", "Solver", "SolverOptions", "check_solver", "make_solver"]
 

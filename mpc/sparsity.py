@@ -20,8 +20,8 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sps
 
-from mpc.errors import StructureMismatchError
-from mpc.nlp import Nlp
+from ocptune.mpc.errors import StructureMismatchError
+from ocptune.mpc.nlp import Nlp
 
 if TYPE_CHECKING:  # pragma: no cover
     from matplotlib.axes import Axes

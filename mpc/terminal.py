@@ -14,7 +14,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
-from mpc.models._model import Model
+from ocptune.mpc.models._model import Model
 
 __all__ = ["TerminalIngredients", "linearize", "lqr_terminal_ingredients", "sample_in_ellipsoid"]
 

@@ -26,11 +26,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc.collocation import interpolation_matrix
-from mpc.collocation import scheme as collocation_scheme
-from mpc.errors import InvalidDiscretizationError, UnknownMethodError
-from mpc.nlp import Nlp, Segment, StageStructure, _tie_pattern
-from mpc.problem import Discretization, OcpProblem
+from ocptune.mpc.collocation import interpolation_matrix
+from ocptune.mpc.collocation import scheme as collocation_scheme
+from ocptune.mpc.errors import InvalidDiscretizationError, UnknownMethodError
+from ocptune.mpc.nlp import Nlp, Segment, StageStructure, _tie_pattern
+from ocptune.mpc.problem import Discretization, OcpProblem
 
 __all__ = ["TRANSCRIPTIONS", "MethodInfo", "get_method", "transcribe"]
 

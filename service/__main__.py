@@ -1,5 +1,5 @@
-"""``python -m service`` runs the ``ocptune`` command line."""
+"""``python -m ocptune.service`` runs the ``ocptune`` command line."""
 
-from service.cli import main
+from ocptune.service.cli import main
 
 raise SystemExit(main())

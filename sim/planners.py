@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from mpc.models.spacecraft import quat_multiply, quat_to_rotation_matrix
-from sim.errors import InvalidScenarioError
-from sim.target import TumblingTarget
+from ocptune.mpc.models.spacecraft import quat_multiply, quat_to_rotation_matrix
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.target import TumblingTarget
 
 __all__ = ["OperationalPointPlanner", "Phase", "TrackingPlanner", "pointing_pose"]
 

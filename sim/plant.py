@@ -14,7 +14,7 @@ from typing import Protocol, runtime_checkable
 import casadi as ca
 import numpy as np
 
-from sim.errors import InvalidPlantError
+from ocptune.sim.errors import InvalidPlantError
 
 __all__ = ["Plant", "Rk4Plant"]
 

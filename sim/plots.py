@@ -20,9 +20,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from sim.errors import InvalidScenarioError
-from sim.runner import ClosedLoopResult, RunRecord
-from sim.scenario import Scenario
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.runner import ClosedLoopResult, RunRecord
+from ocptune.sim.scenario import Scenario
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
@@ -139,7 +139,7 @@ def _resolve_scenario(result: ClosedLoopResult, scenario: Scenario | None) -> Sc
                 f"({result.scenario!r}), but got {scenario.name!r}."
             )
         return scenario
-    from sim.scenarios import SCENARIOS, get_scenario
+    from ocptune.sim.scenarios import SCENARIOS, get_scenario
 
     if result.scenario not in SCENARIOS:
         raise InvalidScenarioError(

@@ -48,9 +48,9 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc import Solver, SolveResult, get_method, make_solver, transcribe
-from sim.errors import InvalidScenarioError, SolverMismatchError
-from sim.scenario import ControllerConfig, Scenario
+from ocptune.mpc import Solver, SolveResult, get_method, make_solver, transcribe
+from ocptune.sim.errors import InvalidScenarioError, SolverMismatchError
+from ocptune.sim.scenario import ControllerConfig, Scenario
 
 __all__ = ["ClosedLoopResult", "RunRecord", "check_solver_matches", "simulate"]
 

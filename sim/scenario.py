@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from mpc import Discretization, OcpProblem, SolverOptions, check_solver, get_method
-from mpc.models import Model
-from sim.errors import InvalidScenarioError
-from sim.plant import Plant
+from ocptune.mpc import Discretization, OcpProblem, SolverOptions, check_solver, get_method
+from ocptune.mpc.models import Model
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.plant import Plant
 
 __all__ = ["ControllerConfig", "Scenario"]
 

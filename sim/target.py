@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from mpc.models.spacecraft import quat_multiply, quat_to_rotation_matrix
-from sim.errors import InvalidScenarioError
+from ocptune.mpc.models.spacecraft import quat_multiply, quat_to_rotation_matrix
+from ocptune.sim.errors import InvalidScenarioError
 
 __all__ = ["TumblingTarget"]
 

@@ -7,11 +7,11 @@
 * :func:`artifact_store` — where each trial's closed-loop trajectories (``.npz``) go.
 """
 
-from storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
-from storage._lock import budget_lock, lock_key
-from storage._rdb import has_schema, make_storage
-from storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
-from storage.errors import (
+from ocptune.storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
+from ocptune.storage._lock import budget_lock, lock_key
+from ocptune.storage._rdb import has_schema, make_storage
+from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
+from ocptune.storage.errors import (
     InvalidStorageUrlError,
     LockTimeoutError,
     StorageError,

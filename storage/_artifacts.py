@@ -6,8 +6,8 @@ from pathlib import Path
 
 from optuna.artifacts import FileSystemArtifactStore
 
-from storage._url import parse_url, sqlite_path
-from storage.errors import StorageUnavailableError
+from ocptune.storage._url import parse_url, sqlite_path
+from ocptune.storage.errors import StorageUnavailableError
 
 __all__ = ["DEFAULT_ARTIFACT_DIR", "artifact_store", "default_artifact_dir"]
 

@@ -34,8 +34,8 @@ from typing import Any
 import sqlalchemy
 from sqlalchemy.engine import URL
 
-from storage._url import first_line, parse_url, redact, sqlite_path
-from storage.errors import LockTimeoutError, StorageUnavailableError
+from ocptune.storage._url import first_line, parse_url, redact, sqlite_path
+from ocptune.storage.errors import LockTimeoutError, StorageUnavailableError
 
 __all__ = ["budget_lock", "lock_key"]
 

@@ -12,9 +12,9 @@ import sqlalchemy.exc
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from sqlalchemy.engine import URL
 
-from storage._lock import budget_lock
-from storage._url import first_line, parse_url, redact, sqlite_path
-from storage.errors import StorageUnavailableError
+from ocptune.storage._lock import budget_lock
+from ocptune.storage._url import first_line, parse_url, redact, sqlite_path
+from ocptune.storage.errors import StorageUnavailableError
 
 __all__ = ["has_schema", "make_storage"]
 

@@ -8,7 +8,7 @@ import sqlalchemy
 import sqlalchemy.exc
 from sqlalchemy.engine import URL, make_url
 
-from storage.errors import InvalidStorageUrlError
+from ocptune.storage.errors import InvalidStorageUrlError
 
 __all__ = [
     "DEFAULT_URL",

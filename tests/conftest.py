@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from mpc import OcpProblem, SolverOptions
-from mpc.models.registry import get_model
+from ocptune.mpc import OcpProblem, SolverOptions
+from ocptune.mpc.models.registry import get_model
 
 
 def smooth_ode_problem(u_fixed: float = 0.5) -> OcpProblem:
@@ -58,7 +58,7 @@ PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@1
 @pytest.fixture(scope="module")
 def pg_url() -> str:
     """The real PostgreSQL of this machine and of CI; its absence is a failure, not a skip."""
-    from storage import StorageError, make_storage
+    from ocptune.storage import StorageError, make_storage
 
     try:
         make_storage(PG_URL, create_tables=True)

@@ -8,9 +8,9 @@ import sys
 
 import pytest
 
-from mpc import TRANSCRIPTIONS
-from mpc.models.registry import get_model
-from service.cli import main
+from ocptune.mpc import TRANSCRIPTIONS
+from ocptune.mpc.models.registry import get_model
+from ocptune.service.cli import main
 
 
 def run(capsys: pytest.CaptureFixture[str], *argv: str) -> tuple[int, str, str]:
@@ -191,7 +191,7 @@ def test_every_help_has_an_example(capsys, command: list[str]) -> None:
 
 def test_python_m_service() -> None:
     proc = subprocess.run(
-        [sys.executable, "-m", "service", "methods", "--json"],
+        [sys.executable, "-m", "ocptune.service", "methods", "--json"],
         capture_output=True,
         text=True,
         check=False,

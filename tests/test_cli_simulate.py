@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.cli import _scenario_with_plant, main
-from sim.scenarios import SCENARIOS
+from ocptune.service.cli import _scenario_with_plant, main
+from ocptune.sim.scenarios import SCENARIOS
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GUARANTEED = (
@@ -279,8 +279,8 @@ def test_every_new_help_has_an_example(capsys, command: list[str]) -> None:
 def test_a_plant_that_cannot_start_is_an_error_not_a_traceback(capsys, monkeypatch) -> None:
     import dataclasses
 
-    from sim.errors import FmuBuildError
-    from sim.scenarios import get_scenario
+    from ocptune.sim.errors import FmuBuildError
+    from ocptune.sim.scenarios import get_scenario
 
     def no_compiler():
         raise FmuBuildError("no C compiler found")

@@ -16,8 +16,8 @@ from pathlib import Path
 import optuna
 import pytest
 
-from service.cli import main
-from storage import make_storage
+from ocptune.service.cli import main
+from ocptune.storage import make_storage
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),

@@ -24,9 +24,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.runner import simulate
-from sim.scenario import ControllerConfig
-from sim.scenarios import get_scenario
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig
+from ocptune.sim.scenarios import get_scenario
 
 PLANT = "fmu"
 FOV_TOL_DEG = 0.5

@@ -7,7 +7,7 @@ import pytest
 from numpy.polynomial import legendre as L
 from numpy.polynomial import polynomial as P
 
-from mpc.collocation import (
+from ocptune.mpc.collocation import (
     differentiation_matrix,
     interpolation_matrix,
     lgl_points,

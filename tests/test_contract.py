@@ -13,9 +13,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc import SOLVERS, TRANSCRIPTIONS, Discretization, SolverOptions, make_solver, transcribe
-from mpc.models.registry import get_model
-from sim.plant import Rk4Plant
+from ocptune.mpc import (
+    SOLVERS,
+    TRANSCRIPTIONS,
+    Discretization,
+    SolverOptions,
+    make_solver,
+    transcribe,
+)
+from ocptune.mpc.models.registry import get_model
+from ocptune.sim.plant import Rk4Plant
 from tests.conftest import lq_problem
 
 T = 1.0

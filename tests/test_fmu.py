@@ -17,11 +17,11 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
 from fmpy.validation import validate_fmu
 
-from mpc.models import spacecraft
-from sim.errors import FmuBuildError, FmuError, InvalidPlantError
-from sim.fmu import FmuPlant, build_servicer_fmu, export_servicer_fmu, servicer_sources
-from sim.fmu import build as fmu_build
-from sim.plant import Plant, Rk4Plant
+from ocptune.mpc.models import spacecraft
+from ocptune.sim.errors import FmuBuildError, FmuError, InvalidPlantError
+from ocptune.sim.fmu import FmuPlant, build_servicer_fmu, export_servicer_fmu, servicer_sources
+from ocptune.sim.fmu import build as fmu_build
+from ocptune.sim.plant import Plant, Rk4Plant
 
 STATE = ("p_x", "p_y", "p_z", "q_w", "q_x", "q_y", "q_z", "v_x", "v_y", "v_z", "w_x", "w_y", "w_z")
 INPUTS = ("f_cmd_x", "f_cmd_y", "f_cmd_z", "tau_cmd_x", "tau_cmd_y", "tau_cmd_z")

@@ -12,9 +12,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mpc import TRANSCRIPTIONS, Discretization, make_solver, transcribe
-from sim.scenarios import get_scenario
-from sim.scenarios.oos import fov_constraint
+from ocptune.mpc import TRANSCRIPTIONS, Discretization, make_solver, transcribe
+from ocptune.sim.scenarios import get_scenario
+from ocptune.sim.scenarios.oos import fov_constraint
 from tests.conftest import TIGHT_OPTIONS
 
 FOV_ROWS_PER_POINT = 4  # the four faces of the pyramid

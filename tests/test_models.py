@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mpc.models import Model, pendulum, pendulum1, pendulum3, spacecraft
-from mpc.models.spacecraft import (
+from ocptune.mpc.models import Model, pendulum, pendulum1, pendulum3, spacecraft
+from ocptune.mpc.models.spacecraft import (
     quat_conjugate,
     quat_error_angle,
     quat_multiply,

@@ -6,7 +6,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mpc import (
+from ocptune.mpc import (
     Discretization,
     GridStructureError,
     InvalidDiscretizationError,

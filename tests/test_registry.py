@@ -5,8 +5,8 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from mpc.models import spacecraft
-from mpc.models.registry import spacecraft_error, spacecraft_ocp
+from ocptune.mpc.models import spacecraft
+from ocptune.mpc.models.registry import spacecraft_error, spacecraft_ocp
 
 
 def test_spacecraft_terminal_weight_solves_the_riccati_equation_of_the_error_dynamics():

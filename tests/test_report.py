@@ -18,13 +18,13 @@ import optuna
 import pytest
 from optuna.trial import FrozenTrial, TrialState
 
-from service.cli import main
-from tuner.errors import InfeasibleCandidate
-from tuner.objective import Evaluator
-from tuner.report import HORIZON_PARAM, MIN_IMPORTANCE_TRIALS, AnalysisError, write_report
-from tuner.space import SearchSpace
-from tuner.spec import StudySpec
-from tuner.study import create_study
+from ocptune.service.cli import main
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.report import HORIZON_PARAM, MIN_IMPORTANCE_TRIALS, AnalysisError, write_report
+from ocptune.tuner.space import SearchSpace
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
 

@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mpc import OcpProblem, Solver, SolveResult, make_solver, transcribe
-from mpc.models import Model, spacecraft
-from mpc.models.spacecraft import quat_multiply
-from sim.errors import InvalidScenarioError, UnknownScenarioError
-from sim.planners import TrackingPlanner
-from sim.plant import Rk4Plant
-from sim.runner import simulate
-from sim.scenario import ControllerConfig, Scenario
-from sim.scenarios import SCENARIOS, get_scenario
-from sim.scenarios.oos import fov_violation_deg, same_hemisphere
-from sim.target import TumblingTarget
+from ocptune.mpc import OcpProblem, Solver, SolveResult, make_solver, transcribe
+from ocptune.mpc.models import Model, spacecraft
+from ocptune.mpc.models.spacecraft import quat_multiply
+from ocptune.sim.errors import InvalidScenarioError, UnknownScenarioError
+from ocptune.sim.planners import TrackingPlanner
+from ocptune.sim.plant import Rk4Plant
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig, Scenario
+from ocptune.sim.scenarios import SCENARIOS, get_scenario
+from ocptune.sim.scenarios.oos import fov_violation_deg, same_hemisphere
+from ocptune.sim.target import TumblingTarget
 
 
 def test_target_is_torque_free_and_tumbles_in_about_100_s() -> None:

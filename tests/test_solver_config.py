@@ -8,11 +8,11 @@ import re
 import numpy as np
 import pytest
 
-from mpc import make_solver, transcribe
-from sim.errors import SimError, SolverMismatchError
-from sim.runner import simulate
-from sim.scenario import ControllerConfig, Scenario
-from sim.scenarios import get_scenario
+from ocptune.mpc import make_solver, transcribe
+from ocptune.sim.errors import SimError, SolverMismatchError
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig, Scenario
+from ocptune.sim.scenarios import get_scenario
 
 #: 3 intervals over the pendulum's 0.099 s horizon; Δt = 0.011 s
 BORDERS = (0.0, 0.022, 0.055, 0.099)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mpc import (
+from ocptune.mpc import (
     Discretization,
     SolveFailedError,
     SolverOptions,
@@ -13,7 +13,7 @@ from mpc import (
     make_solver,
     transcribe,
 )
-from mpc.models.registry import get_model
+from ocptune.mpc.models.registry import get_model
 from tests.conftest import TIGHT_OPTIONS
 
 OPTS = TIGHT_OPTIONS

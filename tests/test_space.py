@@ -15,9 +15,9 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from tuner.errors import InvalidStudySpecError
-from tuner.space import Candidate, SearchSpace
-from tuner.study import make_sampler
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.space import Candidate, SearchSpace
+from ocptune.tuner.study import make_sampler
 
 optuna.logging.set_verbosity(optuna.logging.WARNING)
 

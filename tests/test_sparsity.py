@@ -13,9 +13,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mpc import Nlp, transcribe
-from mpc.models.registry import get_model
-from mpc.sparsity import (
+from ocptune.mpc import Nlp, transcribe
+from ocptune.mpc.models.registry import get_model
+from ocptune.mpc.sparsity import (
     jacobian_pattern,
     plot_jacobian_pattern,
     sparsity_summary,
@@ -126,5 +126,5 @@ def test_plot_into_given_axes_and_import_stays_light() -> None:
     fig = Figure()
     ax = fig.add_subplot()
     assert plot_jacobian_pattern(build("pendulum1", "ms_euler"), ax=ax) is fig
-    code = "import sys, mpc, mpc.sparsity; sys.exit('matplotlib' in sys.modules)"
+    code = "import sys, ocptune.mpc, ocptune.mpc.sparsity; sys.exit('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0

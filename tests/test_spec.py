@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from sim.errors import InvalidScenarioError
-from sim.runner import simulate
-from sim.scenario import ControllerConfig
-from sim.scenarios import get_scenario, scenario_options
-from tuner.errors import InvalidStudySpecError
-from tuner.objective import Evaluator
-from tuner.space import Candidate, SearchSpace
-from tuner.spec import StudySpec
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig
+from ocptune.sim.scenarios import get_scenario, scenario_options
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.space import Candidate, SearchSpace
+from ocptune.tuner.spec import StudySpec
 
 # ---- scenario options -------------------------------------------------------------------
 

@@ -16,7 +16,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from mpc import Discretization, OcpProblem, transcribe
+from ocptune.mpc import Discretization, OcpProblem, transcribe
 
 
 def _one_interval(lam: float, h: float, n_nodes: int) -> tuple[np.ndarray, object]:

@@ -20,7 +20,7 @@ import pytest
 from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
-from storage import (
+from ocptune.storage import (
     DEFAULT_URL,
     InvalidStorageUrlError,
     LockTimeoutError,

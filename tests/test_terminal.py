@@ -6,8 +6,8 @@ import casadi
 import numpy as np
 import pytest
 
-from mpc.models import Model, pendulum1, pendulum3, spacecraft
-from mpc.terminal import TerminalIngredients, lqr_terminal_ingredients, sample_in_ellipsoid
+from ocptune.mpc.models import Model, pendulum1, pendulum3, spacecraft
+from ocptune.mpc.terminal import TerminalIngredients, lqr_terminal_ingredients, sample_in_ellipsoid
 
 
 def linear_model(A: np.ndarray, B: np.ndarray, name: str = "linear") -> Model:

@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from mpc import (
+from ocptune.mpc import (
     Discretization,
     SolverOptions,
     make_solver,
     transcribe,
 )
-from mpc.models.registry import get_model
+from ocptune.mpc.models.registry import get_model
 from tests.conftest import smooth_ode_problem
 
 TIGHT = SolverOptions(max_iter=300, tol=1e-12)

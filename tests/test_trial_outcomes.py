@@ -13,16 +13,16 @@ from typing import Any
 import pytest
 from optuna.trial import TrialState
 
-from mpc import InvalidDiscretizationError, StructureMismatchError
-from sim.errors import FmuError
-from storage import make_storage
-from tuner import objective
-from tuner.errors import InfeasibleCandidate
-from tuner.objective import Evaluator
-from tuner.space import Candidate, SearchSpace
-from tuner.spec import StudySpec
-from tuner.study import create_study, load_study
-from tuner.worker import run_worker
+from ocptune.mpc import InvalidDiscretizationError, StructureMismatchError
+from ocptune.sim.errors import FmuError
+from ocptune.storage import make_storage
+from ocptune.tuner import objective
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.space import Candidate, SearchSpace
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study, load_study
+from ocptune.tuner.worker import run_worker
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),

@@ -17,13 +17,13 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from service.cli import main
-from sim.runner import simulate
-from sim.scenarios import get_scenario
+from ocptune.service.cli import main
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenarios import get_scenario
+from ocptune.tuner.report import AnalysisError
+from ocptune.tuner.study import study_spec
+from ocptune.tuner.validate import BASELINE, PLAIN, STAR, format_table, validate_trial
 from tests.test_report import KNOWN_MS3, PERIOD, SPACE, STUDY, build_study
-from tuner.report import AnalysisError
-from tuner.study import study_spec
-from tuner.validate import BASELINE, PLAIN, STAR, format_table, validate_trial
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
 
@@ -144,7 +144,7 @@ def test_ratios_and_changes_of_a_hand_made_table(built, monkeypatch) -> None:
         q95, cost, n_x = numbers[label(config)]
         return FakeRun(q95, cost * (10 if scenario.name == "oos_hybrid_offset" else 1), n_x)
 
-    monkeypatch.setattr("tuner.validate.simulate", fake_simulate)
+    monkeypatch.setattr("ocptune.tuner.validate.simulate", fake_simulate)
     study, _, _ = built
     number = next(t.number for t in study.trials if t.params == KNOWN_MS3)
     result = validate_trial(study, number)

@@ -11,10 +11,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from mpc import make_solver, transcribe
-from sim.runner import USABLE_VIOLATION, simulate
-from sim.scenario import ControllerConfig, Scenario
-from sim.scenarios import get_scenario
+from ocptune.mpc import make_solver, transcribe
+from ocptune.sim.runner import USABLE_VIOLATION, simulate
+from ocptune.sim.scenario import ControllerConfig, Scenario
+from ocptune.sim.scenarios import get_scenario
 
 
 @dataclasses.dataclass

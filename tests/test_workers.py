@@ -24,14 +24,14 @@ import pytest
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from storage import make_storage
-from tuner import runner
-from tuner.errors import InfeasibleCandidate
-from tuner.objective import Evaluator
-from tuner.space import SearchSpace
-from tuner.spec import StudySpec
-from tuner.study import create_study, load_study
-from tuner.worker import run_worker
+from ocptune.storage import make_storage
+from ocptune.tuner import runner
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.space import SearchSpace
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study, load_study
+from ocptune.tuner.worker import run_worker
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),

@@ -6,13 +6,18 @@ loops on every scenario); :func:`write_report` runs the seed's analysis workflow
 :func:`validate_trial` re-runs a chosen trial as a plain method.
 """
 
-from tuner.errors import AnalysisError, InfeasibleCandidate, InvalidStudySpecError, TunerError
-from tuner.objective import Evaluation, Evaluator
-from tuner.report import write_report
-from tuner.space import Candidate, SearchSpace
-from tuner.spec import StudySpec
-from tuner.study import create_study, load_study, make_sampler, study_spec
-from tuner.validate import format_table, validate_trial
+from ocptune.tuner.errors import (
+    AnalysisError,
+    InfeasibleCandidate,
+    InvalidStudySpecError,
+    TunerError,
+)
+from ocptune.tuner.objective import Evaluation, Evaluator
+from ocptune.tuner.report import write_report
+from ocptune.tuner.space import Candidate, SearchSpace
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study, load_study, make_sampler, study_spec
+from ocptune.tuner.validate import format_table, validate_trial
 
 __all__ = [
     "AnalysisError",

@@ -31,13 +31,19 @@ from typing import Any
 
 import numpy as np
 
-from mpc import GridStructureError, InvalidDiscretizationError, Solver, make_solver, transcribe
-from sim.runner import ClosedLoopResult, simulate
-from sim.scenario import ControllerConfig, Scenario
-from sim.scenarios import get_scenario
-from tuner.errors import InfeasibleCandidate
-from tuner.space import Candidate
-from tuner.spec import StudySpec
+from ocptune.mpc import (
+    GridStructureError,
+    InvalidDiscretizationError,
+    Solver,
+    make_solver,
+    transcribe,
+)
+from ocptune.sim.runner import ClosedLoopResult, simulate
+from ocptune.sim.scenario import ControllerConfig, Scenario
+from ocptune.sim.scenarios import get_scenario
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.space import Candidate
+from ocptune.tuner.spec import StudySpec
 
 __all__ = ["Evaluation", "Evaluator", "baseline_figures"]
 

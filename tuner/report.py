@@ -45,9 +45,9 @@ import numpy as np
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
-from tuner.errors import AnalysisError
-from tuner.space import SearchSpace
-from tuner.study import PERIOD_ATTR, study_spec
+from ocptune.tuner.errors import AnalysisError
+from ocptune.tuner.space import SearchSpace
+from ocptune.tuner.study import PERIOD_ATTR, study_spec
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes

@@ -23,7 +23,7 @@ from optuna.storages import RDBStorage
 from optuna.trial import TrialState
 from tqdm import tqdm
 
-from storage import (
+from ocptune.storage import (
     artifact_store,
     budget_lock,
     has_schema,
@@ -31,10 +31,17 @@ from storage import (
     redact,
     resolve_url,
 )
-from tuner.errors import InvalidStudySpecError, TunerError
-from tuner.spec import StudySpec
-from tuner.study import BASELINE_ATTR, SPEC_ATTR, _jsonable, create_study, load_study, study_spec
-from tuner.worker import WorkerReport, fail_stale_trials, run_worker
+from ocptune.tuner.errors import InvalidStudySpecError, TunerError
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import (
+    BASELINE_ATTR,
+    SPEC_ATTR,
+    _jsonable,
+    create_study,
+    load_study,
+    study_spec,
+)
+from ocptune.tuner.worker import WorkerReport, fail_stale_trials, run_worker
 
 __all__ = ["WorkerError", "existing_spec", "study_counts", "summarize_study", "tune"]
 

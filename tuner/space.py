@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from mpc import SOLVERS
-from tuner.errors import InvalidStudySpecError
+from ocptune.mpc import SOLVERS
+from ocptune.tuner.errors import InvalidStudySpecError
 
 __all__ = ["Candidate", "SearchSpace"]
 

@@ -8,11 +8,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from mpc import check_solver, get_method
-from sim.scenario import ControllerConfig
-from sim.scenarios import SCENARIOS, scenario_options
-from tuner.errors import InvalidStudySpecError
-from tuner.space import SearchSpace
+from ocptune.mpc import check_solver, get_method
+from ocptune.sim.scenario import ControllerConfig
+from ocptune.sim.scenarios import SCENARIOS, scenario_options
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.space import SearchSpace
 
 __all__ = ["StudySpec"]
 

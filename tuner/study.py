@@ -24,9 +24,9 @@ from typing import Any
 
 import optuna
 
-from tuner.errors import InvalidStudySpecError
-from tuner.objective import Evaluator
-from tuner.spec import StudySpec
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.spec import StudySpec
 
 __all__ = ["create_study", "load_study", "make_sampler", "study_spec"]
 

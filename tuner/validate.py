@@ -24,12 +24,12 @@ from typing import Any
 import optuna
 from optuna.trial import TrialState
 
-from sim.runner import simulate
-from sim.scenario import ControllerConfig
-from sim.scenarios import get_scenario
-from tuner.errors import AnalysisError
-from tuner.objective import Evaluator
-from tuner.study import PERIOD_ATTR, study_spec
+from ocptune.sim.runner import simulate
+from ocptune.sim.scenario import ControllerConfig
+from ocptune.sim.scenarios import get_scenario
+from ocptune.tuner.errors import AnalysisError
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.study import PERIOD_ATTR, study_spec
 
 __all__ = ["format_table", "validate_trial"]
 

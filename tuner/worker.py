@@ -47,12 +47,12 @@ from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from sim.runner import ClosedLoopResult
-from storage import artifact_store, budget_lock, make_storage
-from tuner.errors import InfeasibleCandidate, InvalidStudySpecError
-from tuner.objective import Evaluation, Evaluator
-from tuner.spec import StudySpec
-from tuner.study import BASELINE_ATTR, PERIOD_ATTR, _jsonable, load_study, study_spec
+from ocptune.sim.runner import ClosedLoopResult
+from ocptune.storage import artifact_store, budget_lock, make_storage
+from ocptune.tuner.errors import InfeasibleCandidate, InvalidStudySpecError
+from ocptune.tuner.objective import Evaluation, Evaluator
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import BASELINE_ATTR, PERIOD_ATTR, _jsonable, load_study, study_spec
 
 __all__ = ["BUDGET_STATES", "WorkerReport", "fail_stale_trials", "run_worker"]
 

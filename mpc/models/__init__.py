@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from mpc.models._model import Model
-from mpc.models.pendulum import pendulum, pendulum1, pendulum3
-from mpc.models.spacecraft import spacecraft
+from ocptune.mpc.models._model import Model
+from ocptune.mpc.models.pendulum import pendulum, pendulum1, pendulum3
+from ocptune.mpc.models.spacecraft import spacecraft
 
 __all__ = ["Model", "pendulum", "pendulum1", "pendulum3", "spacecraft"]

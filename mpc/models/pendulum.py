@@ -18,7 +18,7 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
-from mpc.models._model import Model
+from ocptune.mpc.models._model import Model
 
 __all__ = ["pendulum", "pendulum1", "pendulum3", "upright_equilibrium"]
 

@@ -14,13 +14,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc.errors import InvalidDiscretizationError, UnknownModelError
-from mpc.models._model import Model
-from mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
-from mpc.models.spacecraft import spacecraft
-from mpc.problem import Discretization, OcpProblem, PathConstraint
-from mpc.terminal import lqr_terminal_ingredients
-from mpc.transcription import get_method
+from ocptune.mpc.errors import InvalidDiscretizationError, UnknownModelError
+from ocptune.mpc.models._model import Model
+from ocptune.mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
+from ocptune.mpc.models.spacecraft import spacecraft
+from ocptune.mpc.problem import Discretization, OcpProblem, PathConstraint
+from ocptune.mpc.terminal import lqr_terminal_ingredients
+from ocptune.mpc.transcription import get_method
 
 __all__ = [
     "MODELS",

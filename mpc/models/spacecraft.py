@@ -27,7 +27,7 @@ import casadi
 import numpy as np
 from numpy.typing import ArrayLike
 
-from mpc.models._model import Model
+from ocptune.mpc.models._model import Model
 
 __all__ = [
     "quat_conjugate",

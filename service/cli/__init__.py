@@ -18,12 +18,12 @@ import logging
 import sys
 from collections.abc import Sequence
 
-from mpc import MpcError
-from service.cli import mpc_commands, sim_commands, tuner_commands
-from service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
-from service.cli._common import EXIT_OK as EXIT_OK
-from service.cli._common import EXIT_USAGE, _error, _fill
-from service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
+from ocptune.mpc import MpcError
+from ocptune.service.cli import mpc_commands, sim_commands, tuner_commands
+from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
+from ocptune.service.cli._common import EXIT_OK as EXIT_OK
+from ocptune.service.cli._common import EXIT_USAGE, _error, _fill
+from ocptune.service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
 
 __all__ = ["build_parser", "main"]
 

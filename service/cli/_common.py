@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 # the name of the former single module, so log records read as before the split
-logger = logging.getLogger("service.cli")
+logger = logging.getLogger("ocptune.service.cli")
 
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
 _PLANTS = ("fmu", "rk4")

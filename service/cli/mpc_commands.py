@@ -9,7 +9,7 @@ import textwrap
 import time
 from typing import Any
 
-from mpc import (
+from ocptune.mpc import (
     SOLVERS,
     TRANSCRIPTIONS,
     SolveResult,
@@ -19,8 +19,8 @@ from mpc import (
     make_solver,
     transcribe,
 )
-from mpc.models.registry import MODELS, get_model
-from service.cli._common import (
+from ocptune.mpc.models.registry import MODELS, get_model
+from ocptune.service.cli._common import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
     _fill,
@@ -208,7 +208,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         time.perf_counter() - t,
     )
     if args.sparsity:
-        from mpc.sparsity import plot_jacobian_pattern
+        from ocptune.mpc.sparsity import plot_jacobian_pattern
 
         try:
             plot_jacobian_pattern(nlp, args.sparsity, title=f"{args.model}, {args.method}")

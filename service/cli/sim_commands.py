@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mpc import SOLVERS, TRANSCRIPTIONS
-from service.cli._common import (
+from ocptune.mpc import SOLVERS, TRANSCRIPTIONS
+from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
     _error,
@@ -24,10 +24,10 @@ from service.cli._common import (
     add_no_progress,
     logger,
 )
-from sim.errors import FmuBuildError, InvalidScenarioError
-from sim.runner import ClosedLoopResult, simulate
-from sim.scenario import ControllerConfig, Scenario
-from sim.scenarios import SCENARIOS, get_scenario
+from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
+from ocptune.sim.runner import ClosedLoopResult, simulate
+from ocptune.sim.scenario import ControllerConfig, Scenario
+from ocptune.sim.scenarios import SCENARIOS, get_scenario
 
 _SCENARIOS_EPILOG = """\
 examples:
@@ -340,7 +340,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     write_error = None
     try:
         if args.plot is not None:
-            from sim.plots import write_plots
+            from ocptune.sim.plots import write_plots
 
             report["plots"] = [str(p) for p in write_plots(result, args.plot, scenario=scenario)]
         if args.save is not None:
@@ -477,7 +477,7 @@ def _print_simulate(report: dict[str, Any], result: ClosedLoopResult) -> None:
 
 def _cmd_plant_export(args: argparse.Namespace) -> int:
     try:
-        from sim.fmu import export_servicer_fmu
+        from ocptune.sim.fmu import export_servicer_fmu
     except ImportError as exc:
         logger.debug("sim.fmu unavailable", exc_info=True)
         return _error(f"the servicer FMU is not available in this installation: {exc}.")

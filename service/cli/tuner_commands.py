@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from mpc import SOLVERS
-from service.cli._common import (
+from ocptune.mpc import SOLVERS
+from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
     _error,
@@ -23,9 +23,9 @@ from service.cli._common import (
     add_no_progress,
     logger,
 )
-from sim.errors import FmuBuildError, InvalidScenarioError
-from sim.scenarios import SCENARIOS, get_scenario
-from tuner.spec import CLOCKS, StudySpec
+from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
+from ocptune.sim.scenarios import SCENARIOS, get_scenario
+from ocptune.tuner.spec import CLOCKS, StudySpec
 
 # ------------------------------------------------------------------------------------------
 # report and validate: analysis of a study (seed table 5.2, table 5.3)
@@ -139,7 +139,7 @@ def _open_study(name: str, storage: str) -> Any:
     """Load study ``name`` for analysis; a missing study or storage raises ValueError."""
     import sqlalchemy.exc
 
-    from tuner.study import load_study
+    from ocptune.tuner.study import load_study
 
     if storage.startswith("sqlite:///"):
         path = storage[len("sqlite:///") :].split("?", 1)[0]
@@ -157,7 +157,7 @@ def _open_study(name: str, storage: str) -> Any:
 def _cmd_report(args: argparse.Namespace) -> int:
     import tempfile
 
-    from tuner.report import write_report
+    from ocptune.tuner.report import write_report
 
     study = _open_study(args.study, args.storage)
     out = Path(args.out)
@@ -210,7 +210,7 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
-    from tuner.validate import format_table, validate_trial
+    from ocptune.tuner.validate import format_table, validate_trial
 
     study = _open_study(args.study, args.storage)
     kwargs: dict[str, Any] = {"sim_time": args.sim_time}
@@ -538,8 +538,8 @@ def _plant_options(scenarios: Sequence[str], plant: str | None) -> dict[str, dic
 def _cmd_tune(args: argparse.Namespace) -> int:
     import optuna
 
-    from storage import StorageError
-    from tuner.runner import WorkerError, existing_spec, tune
+    from ocptune.storage import StorageError
+    from ocptune.tuner.runner import WorkerError, existing_spec, tune
 
     if args.workers < 1:
         raise ValueError(f"`--workers >= 1` must hold, but got {args.workers}.")
@@ -580,10 +580,10 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 def _cmd_worker(args: argparse.Namespace) -> int:
     import optuna
 
-    from storage import StorageError, make_storage
-    from tuner.runner import summarize_study
-    from tuner.study import load_study
-    from tuner.worker import run_worker
+    from ocptune.storage import StorageError, make_storage
+    from ocptune.tuner.runner import summarize_study
+    from ocptune.tuner.study import load_study
+    from ocptune.tuner.worker import run_worker
 
     if args.max_trials is not None and args.max_trials < 1:
         raise ValueError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")

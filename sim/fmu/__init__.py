@@ -12,15 +12,15 @@ The public surface::
 value references are generated from.
 """
 
-from sim.fmu.build import (
+from ocptune.sim.fmu.build import (
     ServicerSources,
     build_servicer_fmu,
     default_cache_dir,
     export_servicer_fmu,
     servicer_sources,
 )
-from sim.fmu.plant import FmuPlant
-from sim.fmu.variables import (
+from ocptune.sim.fmu.plant import FmuPlant
+from ocptune.sim.fmu.variables import (
     MODEL_IDENTIFIER,
     VARIABLES,
     Variable,

@@ -29,8 +29,8 @@ from collections.abc import Iterator
 
 import fmpy
 
-from sim.errors import FmuBuildError
-from sim.fmu.variables import (
+from ocptune.sim.errors import FmuBuildError
+from ocptune.sim.fmu.variables import (
     HEADER_NAME,
     MODEL_IDENTIFIER,
     SOURCE_FILES,

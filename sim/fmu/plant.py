@@ -24,8 +24,8 @@ from fmpy.fmi2 import (
 )
 from fmpy.model_description import ScalarVariable
 
-from sim.errors import FmuError, InvalidPlantError, SimError
-from sim.fmu.build import build_servicer_fmu
+from ocptune.sim.errors import FmuError, InvalidPlantError, SimError
+from ocptune.sim.fmu.build import build_servicer_fmu
 
 __all__ = ["FmuPlant"]
 

@@ -7,10 +7,10 @@ import inspect
 from collections.abc import Callable
 from typing import Any
 
-from sim.errors import InvalidScenarioError, UnknownScenarioError
-from sim.scenario import Scenario
-from sim.scenarios.oos import hybrid_scenario, tracking_scenario
-from sim.scenarios.pendulum import pendulum_scenario
+from ocptune.sim.errors import InvalidScenarioError, UnknownScenarioError
+from ocptune.sim.scenario import Scenario
+from ocptune.sim.scenarios.oos import hybrid_scenario, tracking_scenario
+from ocptune.sim.scenarios.pendulum import pendulum_scenario
 
 __all__ = ["SCENARIOS", "get_scenario", "register_scenario", "scenario_options"]
 

@@ -25,15 +25,15 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from mpc import PathConstraint
-from mpc.models import spacecraft
-from mpc.models.registry import spacecraft_ocp
-from mpc.models.spacecraft import quat_error_angle, quat_multiply, quat_to_rotation_matrix
-from sim.errors import InvalidScenarioError
-from sim.planners import OperationalPointPlanner, Phase, TrackingPlanner, pointing_pose
-from sim.plant import Plant, Rk4Plant
-from sim.scenario import Scenario
-from sim.target import TumblingTarget
+from ocptune.mpc import PathConstraint
+from ocptune.mpc.models import spacecraft
+from ocptune.mpc.models.registry import spacecraft_ocp
+from ocptune.mpc.models.spacecraft import quat_error_angle, quat_multiply, quat_to_rotation_matrix
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.planners import OperationalPointPlanner, Phase, TrackingPlanner, pointing_pose
+from ocptune.sim.plant import Plant, Rk4Plant
+from ocptune.sim.scenario import Scenario
+from ocptune.sim.target import TumblingTarget
 
 __all__ = ["FOV_HALF_ANGLE_DEG", "hybrid_scenario", "tracking_scenario"]
 
@@ -106,7 +106,7 @@ def _plant_factory(plant: str, parameters: dict[str, float] | None) -> Any:
         return lambda: Rk4Plant(model.dynamics, substeps=10, normalize=slice(3, 7))
 
     def make() -> Plant:
-        from sim.fmu import FmuPlant
+        from ocptune.sim.fmu import FmuPlant
 
         return FmuPlant(parameters=parameters)
 

@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpc.models.registry import get_model
-from mpc.terminal import sample_in_ellipsoid
-from sim.plant import Rk4Plant
-from sim.scenario import Scenario
+from ocptune.mpc.models.registry import get_model
+from ocptune.mpc.terminal import sample_in_ellipsoid
+from ocptune.sim.plant import Rk4Plant
+from ocptune.sim.scenario import Scenario
 
 __all__ = ["pendulum_scenario"]
 
