@@ -15,6 +15,8 @@ Nothing here knows about simulation, Optuna, HTTP or SQL.
 from ocptune.mpc.errors import (
     GridStructureError,
     InvalidDiscretizationError,
+    InvalidInputError,
+    InvalidModelError,
     InvalidProblemError,
     MpcError,
     SolveFailedError,
@@ -36,6 +38,8 @@ __all__ = [
     "Discretization",
     "GridStructureError",
     "InvalidDiscretizationError",
+    "InvalidInputError",
+    "InvalidModelError",
     "InvalidProblemError",
     "MethodInfo",
     "MpcError",

@@ -18,6 +18,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.polynomial import legendre as npleg
 
+from ocptune.mpc.errors import InvalidDiscretizationError
+
 __all__ = [
     "CollocationScheme",
     "barycentric_weights",
@@ -32,7 +34,9 @@ __all__ = [
 
 def _check_n(n: int, minimum: int) -> None:
     if not isinstance(n, int | np.integer) or n < minimum:
-        raise ValueError(f"`n >= {minimum}` must hold for this node family, but got {n=}.")
+        raise InvalidDiscretizationError(
+            f"`n >= {minimum}` must hold for this node family, but got {n=}."
+        )
 
 
 def _polish_roots(poly: npleg.Legendre, roots: np.ndarray) -> np.ndarray:
@@ -113,9 +117,11 @@ def barycentric_weights(tau: np.ndarray) -> np.ndarray:
 def _check_distinct(tau: np.ndarray, name: str) -> np.ndarray:
     tau = np.asarray(tau, dtype=float).ravel()
     if tau.size == 0:
-        raise ValueError(f"`{name}` must contain at least one point, but got {tau!r}.")
+        raise InvalidDiscretizationError(
+            f"`{name}` must contain at least one point, but got {tau!r}."
+        )
     if np.unique(tau).size != tau.size:
-        raise ValueError(f"`{name}` must contain distinct points, but got {tau!r}.")
+        raise InvalidDiscretizationError(f"`{name}` must contain distinct points, but got {tau!r}.")
     return tau
 
 
@@ -222,7 +228,9 @@ def scheme(family: str, n: int) -> CollocationScheme:
         tau, w = lgl_points(n)
         interp = tau
     else:
-        raise ValueError(f"`family` must be one of ('lgr', 'lgl'), but got {family=!r}.")
+        raise InvalidDiscretizationError(
+            f"`family` must be one of ('lgr', 'lgl'), but got {family=!r}."
+        )
     return CollocationScheme(
         family=family,
         tau_colloc=tau,

@@ -5,6 +5,8 @@ from __future__ import annotations
 __all__ = [
     "GridStructureError",
     "InvalidDiscretizationError",
+    "InvalidInputError",
+    "InvalidModelError",
     "InvalidProblemError",
     "MpcError",
     "SolveFailedError",
@@ -21,6 +23,14 @@ class MpcError(Exception):
 
 class InvalidProblemError(MpcError, ValueError):
     """An :class:`~mpc.OcpProblem` is inconsistent (shapes, bounds, weights)."""
+
+
+class InvalidModelError(MpcError, ValueError):
+    """A model's parameters or names are invalid (mass, inertia, joints, duplicates)."""
+
+
+class InvalidInputError(MpcError, ValueError):
+    """Solve-time inputs (reference, stage parameters) do not fit the NLP."""
 
 
 class InvalidDiscretizationError(MpcError, ValueError):

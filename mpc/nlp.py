@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 
 from ocptune.mpc.collocation import interpolation_matrix
-from ocptune.mpc.errors import GridStructureError, InvalidDiscretizationError
+from ocptune.mpc.errors import GridStructureError, InvalidDiscretizationError, InvalidInputError
 from ocptune.mpc.problem import Discretization, OcpProblem
 
 __all__ = ["Nlp", "Segment", "StageStructure"]
@@ -221,7 +221,9 @@ class Nlp:
         parts = [np.asarray(x0, dtype=float).reshape(nx), np.diff(b), ref.ravel()]
         if npar:
             if stage_params is None:
-                raise ValueError(f"This problem has n_stage_params={npar}; pass `stage_params`.")
+                raise InvalidInputError(
+                    f"This problem has n_stage_params={npar}; pass `stage_params`."
+                )
             parts.append(_per_node(stage_params, times, npar, "stage_params").ravel())
         return np.concatenate(parts)
 
@@ -316,7 +318,7 @@ def _per_node(value: Any, times: np.ndarray, width: int, name: str) -> np.ndarra
     if arr.shape == (width,):
         arr = np.broadcast_to(arr, (times.size, width))
     if arr.shape != (times.size, width):
-        raise ValueError(
+        raise InvalidInputError(
             f"`{name}` must have shape ({width},) or ({times.size}, {width}) — one row per "
             f"reference node — but got {arr.shape}."
         )

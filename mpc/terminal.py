@@ -14,6 +14,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
+from ocptune.mpc.errors import InvalidProblemError
 from ocptune.mpc.models._model import Model
 
 __all__ = ["TerminalIngredients", "linearize", "lqr_terminal_ingredients", "sample_in_ellipsoid"]
@@ -60,16 +61,18 @@ def _vector(value: ArrayLike, n: int, name: str) -> np.ndarray:
         arr = np.full(n, float(arr))
     arr = arr.reshape(-1) if arr.shape in ((n, 1), (1, n)) else arr
     if arr.shape != (n,):
-        raise ValueError(f"`{name}` must have shape ({n},), but got {np.shape(value)}.")
+        raise InvalidProblemError(f"`{name}` must have shape ({n},), but got {np.shape(value)}.")
     return arr
 
 
 def _matrix(value: ArrayLike, n: int, name: str) -> np.ndarray:
     arr = np.atleast_2d(np.asarray(value, dtype=float))
     if arr.shape != (n, n):
-        raise ValueError(f"`{name}` must have shape ({n}, {n}), but got {np.shape(value)}.")
+        raise InvalidProblemError(
+            f"`{name}` must have shape ({n}, {n}), but got {np.shape(value)}."
+        )
     if not np.allclose(arr, arr.T):
-        raise ValueError(f"`{name}` must be symmetric.")
+        raise InvalidProblemError(f"`{name}` must be symmetric.")
     return 0.5 * (arr + arr.T)
 
 
@@ -105,7 +108,7 @@ def lqr_terminal_ingredients(
     norm, here ``qw`` at ``q = (1, 0, 0, 0)``) that no input can move. No choice
     of ``Q`` makes such a linearisation stabilisable; the caller must pass a
     reduced model (e.g. with the quaternion vector part as attitude error) or
-    otherwise regularised dynamics, and this function raises ``ValueError`` for
+    otherwise regularised dynamics, and this function raises ``InvalidProblemError`` for
     the full model.
 
     Parameters
@@ -131,7 +134,7 @@ def lqr_terminal_ingredients(
 
     Raises
     ------
-    ValueError
+    InvalidProblemError
         On wrong shapes, if ``u_eq`` is not strictly inside the bounds or if no
         stabilising Riccati solution exists (``(A, B)`` not stabilisable).
     """
@@ -143,17 +146,17 @@ def lqr_terminal_ingredients(
     u_max = _vector(u_max, nu, "u_max")
     u_min = -u_max if u_min is None else _vector(u_min, nu, "u_min")
     if np.linalg.eigvalsh(R).min() <= 0:
-        raise ValueError("`R` must be positive definite.")
+        raise InvalidProblemError("`R` must be positive definite.")
     if np.linalg.eigvalsh(Q).min() < -1e-12 * max(1.0, np.abs(Q).max()):
-        raise ValueError("`Q` must be positive semi-definite.")
+        raise InvalidProblemError("`Q` must be positive semi-definite.")
     margin = np.minimum(u_max - u_eq, u_eq - u_min)
     if np.any(~(margin > 0)):
-        raise ValueError(
+        raise InvalidProblemError(
             f"`u_eq` must lie strictly inside [u_min, u_max], but got margins {margin.tolist()}."
         )
 
     A, B = linearize(model, x_eq, u_eq)
-    not_stabilisable = ValueError(
+    not_stabilisable = InvalidProblemError(
         f"No stabilising solution of the Riccati equation for model {model.name!r}: "
         "the linearisation (A, B) is not stabilisable (or Q leaves an imaginary-axis "
         "mode unobservable)."
@@ -213,16 +216,16 @@ def sample_in_ellipsoid(
     P = np.atleast_2d(np.asarray(P, dtype=float))
     nx = P.shape[0]
     if P.shape != (nx, nx):
-        raise ValueError(f"`P` must be square, but got shape {P.shape}.")
+        raise InvalidProblemError(f"`P` must be square, but got shape {P.shape}.")
     center = _vector(center, nx, "center")
     if not (np.isfinite(alpha) and alpha > 0):
-        raise ValueError(f"`alpha` must be positive and finite, but got {alpha}.")
+        raise InvalidProblemError(f"`alpha` must be positive and finite, but got {alpha}.")
     if n < 0:
-        raise ValueError(f"`n` must be non-negative, but got {n}.")
+        raise InvalidProblemError(f"`n` must be non-negative, but got {n}.")
     try:
         L = np.linalg.cholesky(0.5 * (P + P.T) / alpha)
     except np.linalg.LinAlgError as exc:
-        raise ValueError("`P` must be positive definite.") from exc
+        raise InvalidProblemError("`P` must be positive definite.") from exc
     direction = rng.standard_normal((n, nx))
     direction /= np.linalg.norm(direction, axis=1, keepdims=True)
     w = direction * rng.random((n, 1)) ** (1.0 / nx)

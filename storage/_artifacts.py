@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 from optuna.artifacts import FileSystemArtifactStore
@@ -26,7 +27,8 @@ def default_artifact_dir(url: str | None = None) -> Path:
 def artifact_store(
     directory: str | Path | None = None, *, url: str | None = None
 ) -> FileSystemArtifactStore:
-    """A file-system artifact store in ``directory`` (created if missing).
+    """A file-system artifact store in ``directory`` (created if missing, and proven to take
+    a file, so a read-only place fails before any work).
 
     Parameters
     ----------
@@ -39,8 +41,10 @@ def artifact_store(
     path = Path(directory) if directory is not None else default_artifact_dir(url)
     try:
         path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".ocptune-probe-"):
+            pass
     except OSError as exc:
         raise StorageUnavailableError(
-            f"Cannot create the artifact directory {str(path)!r}: {exc}"
+            f"Cannot write into the artifact directory {str(path)!r}: {exc}"
         ) from exc
     return FileSystemArtifactStore(path)

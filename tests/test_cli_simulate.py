@@ -226,7 +226,7 @@ def test_unwritable_plot_dir_fails_before_the_run(capsys, tmp_path: Path) -> Non
         capsys, "simulate", "--scenario", "pendulum1", "--plot", str(blocker / "plots")
     )
     assert code == 2 and out == ""
-    assert err.startswith("error: cannot create the `--plot` directory")
+    assert err.startswith("error: cannot write into the `--plot` directory")
 
 
 def test_plant_option_is_found_by_asking_the_scenario() -> None:
@@ -291,6 +291,6 @@ def test_a_plant_that_cannot_start_is_an_error_not_a_traceback(capsys, monkeypat
 
     monkeypatch.setitem(SCENARIOS, "broken_plant", factory)
     code, out, err = run(capsys, "simulate", "--scenario", "broken_plant", "--sim-time", "0.1")
-    assert code == 2 and out == ""
+    assert code == 1 and out == ""  # an error of the environment, not bad input
     assert err.startswith("error: the plant of scenario 'broken_plant' cannot be started")
     assert "no C compiler found" in err and "--plant rk4" in err

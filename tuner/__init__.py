@@ -25,6 +25,7 @@ __all__ = [
     "Evaluation",
     "Evaluator",
     "InfeasibleCandidate",
+    "InvalidOptionError",
     "InvalidStudySpecError",
     "SearchSpace",
     "StudySpec",

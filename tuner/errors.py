@@ -2,7 +2,13 @@
 
 from __future__ import annotations
 
-__all__ = ["AnalysisError", "InfeasibleCandidate", "InvalidStudySpecError", "TunerError"]
+__all__ = [
+    "AnalysisError",
+    "InfeasibleCandidate",
+    "InvalidOptionError",
+    "InvalidStudySpecError",
+    "TunerError",
+]
 
 
 class TunerError(Exception):
@@ -11,6 +17,10 @@ class TunerError(Exception):
 
 class InvalidStudySpecError(TunerError, ValueError):
     """A study specification (search space, scenarios, budget) is invalid."""
+
+
+class InvalidOptionError(TunerError, ValueError):
+    """An option of a tuner function (worker count, trial limits) is invalid."""
 
 
 class InfeasibleCandidate(TunerError):

@@ -31,7 +31,7 @@ from ocptune.storage import (
     redact,
     resolve_url,
 )
-from ocptune.tuner.errors import InvalidStudySpecError, TunerError
+from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
     BASELINE_ATTR,
@@ -101,14 +101,14 @@ def tune(
     finished in this process (once their heartbeat is stale) so that the budget is met.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"`workers >= 1` must hold, but got {workers=}.")
+        raise InvalidOptionError(f"`workers >= 1` must hold, but got {workers=}.")
     t_start = time.perf_counter()
     url = resolve_url(storage_url)
     options = {k: v for k, v in dict(storage_options or {}).items() if k != "create_tables"}
+    artifact_store(artifact_dir, url=url)  # a bad directory fails before anything is created
     storage = make_storage(url, create_tables=True, **options)
     study, created = _create_or_resume(study_name, storage, url, spec)
     spec = study_spec(study)
-    artifact_store(artifact_dir, url=url)  # a bad directory fails before any work
     run_kwargs: dict[str, Any] = {"artifact_dir": artifact_dir, "storage_options": options}
 
     counts = study_counts(study)

@@ -46,7 +46,11 @@ import numpy as np
 from ocptune.mpc import SOLVERS
 from ocptune.tuner.errors import InvalidStudySpecError
 
-__all__ = ["Candidate", "SearchSpace"]
+__all__ = ["MAX_INTERVALS", "Candidate", "SearchSpace"]
+
+#: Upper bound of N_int: the seed samples 1..5; a study of 100 intervals per candidate is
+#: already far beyond an MPC's budget, and each interval count is one TPE group.
+MAX_INTERVALS = 100
 
 #: [s] how far a grid given from outside (``params_for``, ``contains``) may stray from a
 #: bound: lengths read back from rounded borders or summed in another order
@@ -135,6 +139,11 @@ class SearchSpace:
         if not 1 <= lo <= hi:
             raise InvalidStudySpecError(
                 f"`intervals` must be (min, max) with 1 <= min <= max, but got {self.intervals!r}."
+            )
+        if hi > MAX_INTERVALS:
+            raise InvalidStudySpecError(
+                f"`intervals` max <= {MAX_INTERVALS} must hold (an MPC horizon of more "
+                f"intervals is built and solved every trial), but got {self.intervals!r}."
             )
         object.__setattr__(self, "intervals", (lo, hi))
         lmin, lmax = (float(v) for v in self.length_bounds)

@@ -99,6 +99,13 @@ class StudySpec:
             )
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise InvalidStudySpecError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise InvalidStudySpecError(f"`seed` must be an integer, but got {self.seed!r}.")
+        if not 0 <= self.seed < 2**32:
+            raise InvalidStudySpecError(
+                f"`0 <= seed <= 2**32 - 1` must hold (the sampler's range), but got "
+                f"seed={self.seed}."
+            )
         if not isinstance(self.n1_as_shooting, bool):
             raise InvalidStudySpecError(
                 f"`n1_as_shooting` must be True or False, but got {self.n1_as_shooting!r}."

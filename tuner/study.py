@@ -66,6 +66,12 @@ def create_study(
         )
     period = periods.pop()
     spec.space.check(period)
+    if spec.sim_time is not None and spec.sim_time < 2 * period - 1e-9:
+        raise InvalidStudySpecError(
+            f"`sim_time >= 2 control periods` must hold ({2 * period:g} s here), but got "
+            f"sim_time={spec.sim_time:g} s: the first solve of a run is cold and not counted "
+            "in the solve-time quantiles, so a run needs a second one."
+        )
     try:
         study = optuna.create_study(
             study_name=name,
@@ -79,14 +85,24 @@ def create_study(
             f"A study named {name!r} exists already in this storage; join it with "
             "`ocptune worker`, or choose another name."
         ) from None
-    with warnings.catch_warnings():  # set_metric_names is "experimental"
-        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
-    study.set_user_attr(SPEC_ATTR, spec.as_dict())
-    study.set_user_attr(PERIOD_ATTR, period)
-    logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
-    baseline = _jsonable(evaluator.run_baseline())
-    study.set_user_attr(BASELINE_ATTR, baseline)
+    try:
+        with warnings.catch_warnings():  # set_metric_names is "experimental"
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
+        study.set_user_attr(SPEC_ATTR, spec.as_dict())
+        study.set_user_attr(PERIOD_ATTR, period)
+        logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
+        baseline = _jsonable(evaluator.run_baseline())
+        study.set_user_attr(BASELINE_ATTR, baseline)
+    except BaseException:
+        # a failed creation (a plant that does not start, an interrupt) leaves no study
+        # behind: a half-made one would hold a spec but no baseline
+        logger.info("study %s: creation failed; deleting it", name)
+        try:
+            optuna.delete_study(study_name=name, storage=storage)
+        except Exception:
+            logger.warning("study %s: could not delete the half-made study", name, exc_info=True)
+        raise
     evaluator.set_local_baseline(baseline)  # measured on this machine: no second run
     return study
 
@@ -117,7 +133,8 @@ def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> op
     study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(0))
     spec = study_spec(study)
     offset = os.getpid() if worker_seed is None else worker_seed
-    study.sampler = make_sampler(spec.seed + 1 + offset)
+    # modulo: TPE's seed must lie in 0..2**32 - 1 whatever the study seed and the offset
+    study.sampler = make_sampler((spec.seed + 1 + offset) % 2**32)
     return study
 
 

@@ -8,6 +8,8 @@ from collections.abc import Mapping
 
 import casadi
 
+from ocptune.mpc.errors import InvalidModelError
+
 __all__ = ["Model"]
 
 
@@ -36,7 +38,7 @@ class Model:
 
     Raises
     ------
-    ValueError
+    InvalidModelError
         If ``dynamics`` does not have the inputs ``('x', 'u')`` and output
         ``('xdot',)`` with shapes consistent with ``state_names`` and
         ``input_names``.
@@ -50,7 +52,7 @@ class Model:
 
     def __post_init__(self) -> None:
         if not isinstance(self.dynamics, casadi.Function):
-            raise ValueError(
+            raise InvalidModelError(
                 f"`dynamics` must be a casadi.Function, but got {type(self.dynamics).__name__}."
             )
         object.__setattr__(self, "state_names", tuple(self.state_names))
@@ -58,16 +60,16 @@ class Model:
         object.__setattr__(self, "parameters", types.MappingProxyType(dict(self.parameters)))
         for field, names in (("state_names", self.state_names), ("input_names", self.input_names)):
             if len(names) == 0:
-                raise ValueError(f"`{field}` must not be empty.")
+                raise InvalidModelError(f"`{field}` must not be empty.")
             if len(set(names)) != len(names):
-                raise ValueError(f"`{field}` must be unique, but got {names}.")
+                raise InvalidModelError(f"`{field}` must be unique, but got {names}.")
 
         in_names = tuple(self.dynamics.name_in())
         if in_names != ("x", "u"):
-            raise ValueError(f"`dynamics` must have inputs ('x', 'u'), but got {in_names}.")
+            raise InvalidModelError(f"`dynamics` must have inputs ('x', 'u'), but got {in_names}.")
         out_names = tuple(self.dynamics.name_out())
         if out_names != ("xdot",):
-            raise ValueError(f"`dynamics` must have outputs ('xdot',), but got {out_names}.")
+            raise InvalidModelError(f"`dynamics` must have outputs ('xdot',), but got {out_names}.")
 
         expected = {
             ("input", "x"): (self.nx, 1),
@@ -81,7 +83,7 @@ class Model:
         }
         for (kind, arg), shape in expected.items():
             if shapes[(kind, arg)] != shape:
-                raise ValueError(
+                raise InvalidModelError(
                     f"`dynamics` {kind} {arg!r} must have shape {shape} to match "
                     f"`state_names`/`input_names`, but got {shapes[(kind, arg)]}."
                 )

@@ -18,6 +18,7 @@ from __future__ import annotations
 import casadi
 import numpy as np
 
+from ocptune.mpc.errors import InvalidModelError
 from ocptune.mpc.models._model import Model
 
 __all__ = ["pendulum", "pendulum1", "pendulum3", "upright_equilibrium"]
@@ -26,7 +27,7 @@ __all__ = ["pendulum", "pendulum1", "pendulum3", "upright_equilibrium"]
 def _check_positive(**values: float) -> None:
     for key, value in values.items():
         if not (np.isfinite(value) and value > 0):
-            raise ValueError(f"`{key}` must be a positive finite number, but got {value}.")
+            raise InvalidModelError(f"`{key}` must be a positive finite number, but got {value}.")
 
 
 def pendulum1(*, mass: float = 2.5, length: float = 0.2, gravity: float = 9.81) -> Model:
@@ -98,11 +99,11 @@ def pendulum(
 
     Raises
     ------
-    ValueError
+    InvalidModelError
         If ``n_joints < 1`` or a physical parameter is not positive.
     """
     if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)) or n_joints < 1:
-        raise ValueError(f"`n_joints` must be an integer >= 1, but got {n_joints!r}.")
+        raise InvalidModelError(f"`n_joints` must be an integer >= 1, but got {n_joints!r}.")
     _check_positive(mass=mass, length=length, gravity=gravity)
     n = int(n_joints)
 
@@ -170,7 +171,7 @@ def upright_equilibrium(n_joints: int) -> tuple[np.ndarray, np.ndarray]:
         Zero torques [N m].
     """
     if isinstance(n_joints, bool) or not isinstance(n_joints, (int, np.integer)) or n_joints < 1:
-        raise ValueError(f"`n_joints` must be an integer >= 1, but got {n_joints!r}.")
+        raise InvalidModelError(f"`n_joints` must be an integer >= 1, but got {n_joints!r}.")
     x_eq = np.zeros(2 * n_joints)
     x_eq[0] = np.pi
     return x_eq, np.zeros(n_joints)

@@ -14,7 +14,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from ocptune.mpc.errors import InvalidDiscretizationError, UnknownModelError
+from ocptune.mpc.errors import InvalidDiscretizationError, InvalidModelError, UnknownModelError
 from ocptune.mpc.models._model import Model
 from ocptune.mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
 from ocptune.mpc.models.spacecraft import spacecraft
@@ -279,7 +279,7 @@ MODELS: dict[str, Callable[[], ModelSetup]] = {
 def register_model(name: str, factory: Callable[[], ModelSetup]) -> None:
     """Register a user's model set-up under ``name`` (refuses to overwrite)."""
     if name in MODELS:
-        raise ValueError(f"A model named {name!r} is already registered.")
+        raise InvalidModelError(f"A model named {name!r} is already registered.")
     MODELS[name] = factory
 
 

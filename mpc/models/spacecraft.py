@@ -27,6 +27,7 @@ import casadi
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ocptune.mpc.errors import InvalidModelError
 from ocptune.mpc.models._model import Model
 
 __all__ = [
@@ -48,11 +49,11 @@ def _inertia_matrix(inertia: Sequence[float] | ArrayLike) -> np.ndarray:
     if J.shape == (3,):
         J = np.diag(J)
     if J.shape != (3, 3):
-        raise ValueError(f"`inertia` must have shape (3,) or (3, 3), but got {J.shape}.")
+        raise InvalidModelError(f"`inertia` must have shape (3,) or (3, 3), but got {J.shape}.")
     if not np.allclose(J, J.T, rtol=0.0, atol=1e-12 * np.abs(J).max()):
-        raise ValueError("`inertia` must be symmetric.")
+        raise InvalidModelError("`inertia` must be symmetric.")
     if not np.all(np.isfinite(J)) or np.linalg.eigvalsh(J).min() <= 0:
-        raise ValueError(f"`inertia` must be positive definite, but got {J.tolist()}.")
+        raise InvalidModelError(f"`inertia` must be positive definite, but got {J.tolist()}.")
     return J
 
 
@@ -86,7 +87,7 @@ def spacecraft(
     renormalise or constrain ``|q| = 1``.
     """
     if not (np.isfinite(mass) and mass > 0):
-        raise ValueError(f"`mass` must be a positive finite number, but got {mass}.")
+        raise InvalidModelError(f"`mass` must be a positive finite number, but got {mass}.")
     J = _inertia_matrix(inertia)
 
     x = casadi.SX.sym("x", 13)

@@ -4,17 +4,19 @@ Commands: ``methods`` and ``scenarios`` list the registries, ``solve`` solves a 
 once, ``simulate`` runs a scenario in closed loop, ``plant export`` writes the servicer FMU,
 ``tune`` creates or resumes a study and runs it with local workers, ``worker`` joins one.
 
-Exit codes: 0 success; 1 a ``solve`` ran but did not converge; 2 bad input (unknown model,
-scenario, method or solver, an invalid grid, unparsable options) or a plant that cannot be
-provided (the FMU cannot be built or imported). Errors are reported on stderr as one line
-starting with ``error: ``, never as a traceback. A closed loop whose solves partly fail
-still exits 0: the failures are part of its metrics.
+Exit codes: 0 success; 1 a ``solve`` ran but did not converge, or an error of the
+environment (the FMU cannot be built or loaded, the database is down or refuses); 2 bad
+input (unknown model, scenario, method or solver, an invalid grid, unparsable options or
+URL); 130 / 143 interrupted (SIGINT / SIGTERM); 141 the reader of stdout went away. Errors
+are reported on stderr as one line starting with ``error: ``; a traceback means a bug. A
+closed loop whose solves partly fail still exits 0: the failures are part of its metrics.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from collections.abc import Sequence
 
@@ -22,14 +24,24 @@ from ocptune.mpc import MpcError
 from ocptune.service.cli import mpc_commands, sim_commands, tuner_commands
 from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
 from ocptune.service.cli._common import EXIT_OK as EXIT_OK
-from ocptune.service.cli._common import EXIT_USAGE, _error, _fill
+from ocptune.service.cli._common import EXIT_USAGE, UsageError, _env_error, _error, _fill
 from ocptune.service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
+from ocptune.sim.errors import SimError
+from ocptune.storage import StorageError
+from ocptune.tuner.errors import TunerError
 
 __all__ = ["build_parser", "main"]
 
 logger = logging.getLogger(__name__)
 
 _LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
+#: the roots of every error the packages raise on purpose
+PACKAGE_ERRORS = (MpcError, SimError, TunerError, StorageError)
+#: positional arguments (named without dashes in messages)
+_POSITIONALS = ("path",)
+#: 128 + SIGPIPE, what a shell reports for a writer whose reader went away
+EXIT_BROKEN_PIPE = 141
 
 _TOP_EPILOG = """\
 examples:
@@ -73,7 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run ``ocptune`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status."""
+    """Run ``ocptune`` with ``argv`` (default ``sys.argv[1:]``); returns the exit status.
+
+    The error contract: bad input (a :class:`UsageError` of the CLI, or an error of the
+    packages that is also a ``ValueError``: unknown names, invalid grids, specs, URLs) is one
+    ``error:`` line and exit 2; any other error the packages raise on purpose is an error of
+    the environment (an FMU that does not build or load, a database that is down or refuses)
+    — one ``error:`` line and exit 1; everything else is a bug and shows its traceback.
+    """
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -82,11 +101,27 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    empty = [name for name, value in vars(args).items() if isinstance(value, str) and not value]
+    if empty:  # an empty path would mean the working directory, an empty name nothing
+        flag = empty[0] if empty[0] in _POSITIONALS else "--" + empty[0].replace("_", "-")
+        return _error(f"`{flag}` must not be empty.")
     try:
-        return int(args.handler(args))
-    except (MpcError, ValueError) as exc:
+        status = int(args.handler(args))
+        sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
+        return status
+    except BrokenPipeError:  # `ocptune methods | head -1`: the reader is gone, quietly
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
+    except UsageError as exc:
         logger.debug("bad input", exc_info=True)
         return _error(str(exc))
+    except PACKAGE_ERRORS as exc:
+        if isinstance(exc, ValueError):
+            logger.debug("bad input", exc_info=True)
+            return _error(str(exc))
+        logger.debug("error of the environment", exc_info=True)
+        return _env_error(str(exc))
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -5,7 +5,9 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import tempfile
 import textwrap
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -13,8 +15,13 @@ import numpy as np
 # the name of the former single module, so log records read as before the split
 logger = logging.getLogger("ocptune.service.cli")
 
-EXIT_OK, EXIT_NOT_CONVERGED, EXIT_USAGE = 0, 1, 2
+#: exit codes: 1 is also "a solve ran but did not converge" (``ocptune solve``)
+EXIT_OK, EXIT_NOT_CONVERGED, EXIT_ENVIRONMENT, EXIT_USAGE = 0, 1, 1, 2
 _PLANTS = ("fmu", "rk4")
+
+
+class UsageError(ValueError):
+    """Bad command-line input found by the CLI itself (exit 2)."""
 
 
 def _fill(text: str) -> str:
@@ -23,8 +30,32 @@ def _fill(text: str) -> str:
 
 
 def _error(message: str) -> int:
+    """Report bad input: one ``error:`` line on stderr, exit 2."""
     print(f"error: {message}", file=sys.stderr)
     return EXIT_USAGE
+
+
+def _sentence(exc: BaseException) -> str:
+    """An exception's message ending in exactly one full stop, to continue a sentence."""
+    return str(exc).rstrip().rstrip(".") + "."
+
+
+def _env_error(message: str) -> int:
+    """Report an error of the environment (FMU build, database down): exit 1."""
+    print(f"error: {message}", file=sys.stderr)
+    return EXIT_ENVIRONMENT
+
+
+def check_writable_dir(flag: str, directory: Path) -> None:
+    """Create ``directory`` and prove it takes a file, before a long run writes into it."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=directory, prefix=".ocptune-probe-"):
+            pass
+    except OSError as exc:
+        raise UsageError(
+            f"cannot write into the `{flag}` directory {str(directory)!r}: {exc}"
+        ) from None
 
 
 def _parse_borders(text: str) -> tuple[float, ...]:
@@ -32,11 +63,11 @@ def _parse_borders(text: str) -> tuple[float, ...]:
     try:
         values = tuple(float(p) for p in parts)
     except ValueError:
-        raise ValueError(
+        raise UsageError(
             f"`--borders` must be comma-separated numbers such as 0,0.05,0.1, but got {text!r}."
         ) from None
     if not all(math.isfinite(v) for v in values):
-        raise ValueError(f"`--borders` must be finite numbers, but got {text!r}.")
+        raise UsageError(f"`--borders` must be finite numbers, but got {text!r}.")
     return values
 
 

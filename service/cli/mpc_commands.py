@@ -23,6 +23,7 @@ from ocptune.mpc.models.registry import MODELS, get_model
 from ocptune.service.cli._common import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
+    UsageError,
     _fill,
     _finite_or_none,
     _fmt_list,
@@ -213,7 +214,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         try:
             plot_jacobian_pattern(nlp, args.sparsity, title=f"{args.model}, {args.method}")
         except OSError as exc:
-            raise ValueError(f"cannot write `--sparsity` file {args.sparsity!r}: {exc}") from exc
+            raise UsageError(f"cannot write `--sparsity` file {args.sparsity!r}: {exc}") from exc
         logger.info("wrote the Jacobian pattern to %s", args.sparsity)
     t = time.perf_counter()
     solver = make_solver(nlp, args.solver, options)

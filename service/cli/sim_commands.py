@@ -16,12 +16,16 @@ from ocptune.mpc import SOLVERS, TRANSCRIPTIONS
 from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
+    UsageError,
+    _env_error,
     _error,
     _fill,
     _finite_or_none,
     _fmt_list,
     _parse_borders,
+    _sentence,
     add_no_progress,
+    check_writable_dir,
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
@@ -296,26 +300,19 @@ def _scenario_with_plant(name: str, plant: str | None) -> tuple[Scenario, str | 
 
 
 def _prepare_outputs(args: argparse.Namespace) -> None:
-    """Create the output directories before the (possibly long) run, so a typo fails fast."""
-    for flag, directory in (
-        ("--plot", None if args.plot is None else Path(args.plot)),
-        ("--save", None if args.save is None else Path(args.save).parent),
-    ):
-        if directory is None:
-            continue
-        try:
-            directory.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise ValueError(
-                f"cannot create the `{flag}` directory {str(directory)!r}: {exc}"
-            ) from exc
-    if args.save is not None and Path(args.save).is_dir():
-        raise ValueError(f"`--save` must be a file path, but {args.save!r} is a directory.")
+    """Create the output directories and prove they take files before the (possibly long)
+    run, so a typo or a read-only place fails fast."""
+    if args.plot is not None:
+        check_writable_dir("--plot", Path(args.plot))
+    if args.save is not None:
+        if Path(args.save).is_dir():
+            raise UsageError(f"`--save` must be a file path, but {args.save!r} is a directory.")
+        check_writable_dir("--save", Path(args.save).parent)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.sim_time is not None and not (math.isfinite(args.sim_time) and args.sim_time > 0):
-        raise ValueError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
+        raise UsageError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
     borders = None if args.borders is None else _parse_borders(args.borders)
     config = ControllerConfig(
         method=args.method,
@@ -335,7 +332,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
         hint = " Use `--plant rk4` to run without the FMU." if plant == "fmu" else ""
-        return _error(f"the plant of scenario {scenario.name!r} cannot be started: {exc}.{hint}")
+        return _env_error(
+            f"the plant of scenario {scenario.name!r} cannot be started: {_sentence(exc)}{hint}"
+        )
     report = _simulate_report(result, scenario, plant, disc.borders)
     write_error = None
     try:
@@ -480,11 +479,13 @@ def _cmd_plant_export(args: argparse.Namespace) -> int:
         from ocptune.sim.fmu import export_servicer_fmu
     except ImportError as exc:
         logger.debug("sim.fmu unavailable", exc_info=True)
-        return _error(f"the servicer FMU is not available in this installation: {exc}.")
+        return _env_error(
+            f"the servicer FMU is not available in this installation: {_sentence(exc)}"
+        )
     try:
         path = Path(export_servicer_fmu(args.path))
     except FmuBuildError as exc:
-        return _error(f"cannot build the servicer FMU: {exc}")
+        return _env_error(f"cannot build the servicer FMU: {exc}")
     except OSError as exc:
         return _error(f"cannot write the FMU to {args.path!r}: {exc}")
     print(f"wrote {path} ({path.stat().st_size} bytes)")

@@ -16,10 +16,13 @@ from ocptune.mpc import SOLVERS
 from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
+    UsageError,
+    _env_error,
     _error,
     _fill,
     _finite_or_none,
     _fmt_list,
+    _sentence,
     add_no_progress,
     logger,
 )
@@ -145,13 +148,13 @@ def _open_study(name: str, storage: str) -> Any:
         path = storage[len("sqlite:///") :].split("?", 1)[0]
         # optuna would create an empty database for a mistyped path
         if path and path != ":memory:" and not Path(path).is_file():
-            raise ValueError(f"`--storage` {storage!r}: no database file {path!r}.")
+            raise UsageError(f"`--storage` {storage!r}: no database file {path!r}.")
     try:
         return load_study(name, storage)
     except KeyError:  # optuna's answer for a storage without any study
-        raise ValueError(f"No study named {name!r} in {storage!r}: it holds no studies.") from None
+        raise UsageError(f"No study named {name!r} in {storage!r}: it holds no studies.") from None
     except sqlalchemy.exc.SQLAlchemyError as exc:
-        raise ValueError(f"cannot open the storage {storage!r}: {exc}") from None
+        raise UsageError(f"cannot open the storage {storage!r}: {exc}") from None
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
@@ -220,7 +223,7 @@ def _cmd_validate(args: argparse.Namespace) -> int:
         result = validate_trial(study, args.trial, **kwargs)
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
-        return _error(f"a plant of the validation scenarios cannot be started: {exc}")
+        return _env_error(f"a plant of the validation scenarios cannot be started: {exc}")
     if args.json:
         print(json.dumps(_finite_or_none(result), indent=2))
         return EXIT_OK
@@ -443,7 +446,7 @@ def _parse_csv(text: str, flag: str, kind: type, example: str, count: int | None
     parts = [p.strip() for p in text.split(",")]
     expected = f"{count} comma-separated" if count else "comma-separated"
     what = "integers" if kind is int else "numbers" if kind is float else "names"
-    bad = ValueError(f"`{flag}` must be {expected} {what} such as {example}, but got {text!r}.")
+    bad = UsageError(f"`{flag}` must be {expected} {what} such as {example}, but got {text!r}.")
     if not parts or any(not p for p in parts) or (count is not None and len(parts) != count):
         raise bad
     if kind is str:
@@ -464,16 +467,16 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
     are applied to a base spec by :func:`_tune_spec`.
     """
     if args.trials is not None and args.trials < 1:
-        raise ValueError(f"`--trials >= 1` must hold, but got {args.trials}.")
+        raise UsageError(f"`--trials >= 1` must hold, but got {args.trials}.")
     if args.sim_time is not None and not (math.isfinite(args.sim_time) and args.sim_time > 0):
-        raise ValueError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
+        raise UsageError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
     space: dict[str, Any] = {}
     if args.nodes is not None:
         space["nodes"] = _parse_csv(args.nodes, "--nodes", int, "1,2")
     if args.intervals is not None:
         intervals = _parse_csv(args.intervals, "--intervals", int, "1,5")
         if len(intervals) > 2:
-            raise ValueError(
+            raise UsageError(
                 f"`--intervals` must be MIN,MAX (or one number) such as 1,5, but got "
                 f"{args.intervals!r}."
             )
@@ -528,7 +531,7 @@ def _plant_options(scenarios: Sequence[str], plant: str | None) -> dict[str, dic
             continue  # the scenario has no choice of plant (UnknownScenarioError propagates)
         options[name] = {"plant": plant}
     if not options:
-        raise ValueError(
+        raise UsageError(
             f"`--plant` is only for scenarios with a choice of plant, and none of "
             f"{', '.join(scenarios)} has one; run without it."
         )
@@ -538,11 +541,10 @@ def _plant_options(scenarios: Sequence[str], plant: str | None) -> dict[str, dic
 def _cmd_tune(args: argparse.Namespace) -> int:
     import optuna
 
-    from ocptune.storage import StorageError
-    from ocptune.tuner.runner import WorkerError, existing_spec, tune
+    from ocptune.tuner.runner import existing_spec, tune
 
     if args.workers < 1:
-        raise ValueError(f"`--workers >= 1` must hold, but got {args.workers}.")
+        raise UsageError(f"`--workers >= 1` must hold, but got {args.workers}.")
     _spec_changes(args)  # malformed options fail before the storage is opened
     optuna.logging.set_verbosity(logging.WARNING)  # tuner.worker logs each trial
     progress = sys.stderr.isatty() and not args.no_progress and not args.json
@@ -559,16 +561,12 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             artifact_dir=args.artifacts,
             progress=progress,
         )
-    except StorageError as exc:
-        return _error(str(exc))
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
-        return _error(
-            f"a plant of the study's scenarios cannot be started: {exc}. Use `--plant rk4` to "
-            "run without the FMU."
+        return _env_error(
+            f"a plant of the study's scenarios cannot be started: {_sentence(exc)} Use "
+            "`--plant rk4` to run without the FMU."
         )
-    except WorkerError as exc:
-        return _error(str(exc))
     if args.json:
         print(json.dumps(_finite_or_none(summary), indent=2))
     else:
@@ -580,13 +578,13 @@ def _cmd_tune(args: argparse.Namespace) -> int:
 def _cmd_worker(args: argparse.Namespace) -> int:
     import optuna
 
-    from ocptune.storage import StorageError, make_storage
+    from ocptune.storage import make_storage
     from ocptune.tuner.runner import summarize_study
     from ocptune.tuner.study import load_study
     from ocptune.tuner.worker import run_worker
 
     if args.max_trials is not None and args.max_trials < 1:
-        raise ValueError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
+        raise UsageError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
     optuna.logging.set_verbosity(logging.WARNING)
     try:
         report = run_worker(
@@ -598,11 +596,9 @@ def _cmd_worker(args: argparse.Namespace) -> int:
         )
         study = load_study(args.study, make_storage(args.storage), worker_seed=0)
         summary = {**summarize_study(study), "worker": report.as_dict()}
-    except StorageError as exc:
-        return _error(str(exc))
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
-        return _error(f"a plant of the study's scenarios cannot be started: {exc}.")
+        return _env_error(f"a plant of the study's scenarios cannot be started: {_sentence(exc)}")
     if args.json:
         print(json.dumps(_finite_or_none(summary), indent=2))
     else:

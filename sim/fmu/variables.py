@@ -29,6 +29,8 @@ import uuid
 import xml.etree.ElementTree as ET
 from typing import Literal
 
+from ocptune.sim.errors import InvalidPlantError
+
 __all__ = [
     "FMI_VERSION",
     "HEADER_NAME",
@@ -350,11 +352,12 @@ _BY_NAME = {v.name: v for v in VARIABLES}
 
 
 def variable(name: str) -> Variable:
-    """The row of ``name``; ``KeyError`` naming the valid names otherwise."""
+    """The row of ``name``; :class:`~ocptune.sim.errors.InvalidPlantError` naming the valid
+    names otherwise."""
     try:
         return _BY_NAME[name]
     except KeyError:
-        raise KeyError(f"no FMU variable {name!r}; valid: {sorted(_BY_NAME)}") from None
+        raise InvalidPlantError(f"no FMU variable {name!r}; valid: {sorted(_BY_NAME)}") from None
 
 
 def _check_table(rows: tuple[Variable, ...]) -> None:

@@ -1,0 +1,283 @@
+"""The CLI's error contract, and the checks a command makes before it creates anything.
+
+* bad input → one ``error:`` line on stderr, exit 2;
+* an error of the environment (an FMU that does not build or load, a database that is down)
+  → one ``error:`` line, exit 1, no traceback;
+* a bug → its traceback, never disguised as bad input.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+
+from ocptune.service.cli import main
+from ocptune.sim.errors import FmuError
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import load_study
+
+ROOT = Path(__file__).resolve().parents[1]
+OCPTUNE = [sys.executable, "-m", "ocptune.service"]
+
+
+def run(
+    *args: str, env: dict[str, str] | None = None, timeout: float = 120
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [*OCPTUNE, *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, **(env or {})},
+    )
+
+
+def one_error_line(proc: subprocess.CompletedProcess) -> str:
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert "Traceback" not in proc.stderr, proc.stderr
+    assert len(lines) == 1 and lines[0].startswith("error: "), proc.stderr
+    return lines[0]
+
+
+# ---- every exception raised on purpose derives from its package's root -------------------
+
+#: internal invariants (a failure is a bug of ours and should show its traceback)
+_INVARIANTS = {
+    ("sim/fmu/variables.py", "RuntimeError"),
+    ("mpc/nlp.py", "RuntimeError"),
+}
+_BUILTINS = {"ValueError", "TypeError", "KeyError", "RuntimeError", "Exception", "OSError"}
+
+
+def test_no_package_raises_a_bare_builtin_on_purpose() -> None:
+    offenders = []
+    for folder in ("mpc", "sim", "tuner", "storage", "service"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            rel = str(path.relative_to(ROOT))
+            for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+                if not isinstance(node, ast.Raise) or node.exc is None:
+                    continue
+                call = node.exc.func if isinstance(node.exc, ast.Call) else node.exc
+                name = call.id if isinstance(call, ast.Name) else None
+                if name in _BUILTINS and (rel, name) not in _INVARIANTS:
+                    offenders.append(f"{rel}:{node.lineno}: raise {name}")
+    assert not offenders, "\n".join(offenders)
+
+
+# ---- bad input, environment, bug ----------------------------------------------------------
+
+
+def test_bad_input_exits_2() -> None:
+    proc = run("simulate", "--scenario", "nowhere")
+    assert proc.returncode == 2
+    assert "Unknown scenario 'nowhere'" in one_error_line(proc)
+
+
+def test_an_fmu_that_cannot_be_built_is_an_error_of_the_environment(tmp_path: Path) -> None:
+    # a fresh cache and no gcc on PATH: the servicer FMU cannot be built
+    env = {"PATH": str(tmp_path), "OCPTUNE_CACHE": str(tmp_path / "cache")}
+    proc = run("simulate", "--scenario", "oos_tracking", "--sim-time", "0.3", env=env)
+    assert proc.returncode == 1
+    assert "gcc" in one_error_line(proc)
+
+
+def test_an_fmu_error_mid_run_is_an_error_of_the_environment(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ocptune.sim.fmu import FmuPlant
+
+    real = FmuPlant.step
+    calls = []
+
+    def step(self, u, dt):
+        calls.append(1)
+        if len(calls) == 3:
+            raise FmuError("fmi2DoStep failed: the solver diverged")
+        return real(self, u, dt)
+
+    monkeypatch.setattr(FmuPlant, "step", step)
+    status = main(["simulate", "--scenario", "oos_tracking", "--sim-time", "0.5"])
+    err = capsys.readouterr().err
+    assert status == 1
+    assert err.strip() == "error: fmi2DoStep failed: the solver diverged"
+
+
+def test_a_database_that_is_down_is_an_error_of_the_environment() -> None:
+    proc = run("worker", "--study", "s", "--storage", "postgresql://postgres@127.0.0.1:1/test")
+    assert proc.returncode == 1
+    one_error_line(proc)
+
+
+def test_a_bug_shows_its_traceback(monkeypatch: pytest.MonkeyPatch) -> None:
+    # an internal ValueError is not bad input: it must not become "error: ..." with exit 2
+    from ocptune.service.cli import mpc_commands
+
+    def broken(args):
+        raise ValueError("an internal inconsistency")
+
+    monkeypatch.setattr(mpc_commands, "_cmd_methods", broken)
+    with pytest.raises(ValueError, match="internal inconsistency"):
+        main(["methods"])
+
+
+# ---- the rest of the contract -------------------------------------------------------------
+
+
+def test_a_closed_pipe_ends_quietly() -> None:
+    # `ocptune methods | head -1`: the reader is gone before the writer writes
+    read, write = os.pipe()
+    os.close(read)
+    try:
+        proc = subprocess.run(
+            [*OCPTUNE, "methods"], stdout=write, stderr=subprocess.PIPE, text=True, timeout=60
+        )
+    finally:
+        os.close(write)
+    assert proc.returncode == 141
+    assert proc.stderr == ""
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["tune", "--study", ""],
+        ["worker", "--study", "", "--storage", "sqlite:///x.db"],
+        ["simulate", "--scenario", "pendulum1", "--plot", ""],
+        ["simulate", "--scenario", "pendulum1", "--save", ""],
+        ["report", "--study", "s", "--storage", "sqlite:///x.db", "--out", ""],
+        ["plant", "export", ""],
+    ],
+    ids=lambda a: " ".join(a[:2]),
+)
+def test_empty_names_and_paths_are_refused(
+    args: list[str], capsys: pytest.CaptureFixture[str], tmp_path: Path, monkeypatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    assert main(args) == 2
+    assert "must not be empty" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # nothing created
+
+
+@pytest.mark.parametrize("flag", ["--plot", "--save"])
+def test_output_paths_are_checked_before_the_run(flag: str) -> None:
+    # /proc takes no new files (not even for root): refused before a single solve
+    target = "/proc/ocptune-out" if flag == "--plot" else "/proc/ocptune-out.npz"
+    t = time.perf_counter()
+    proc = run("simulate", "--scenario", "pendulum3", flag, target)  # 3 runs of 2 s otherwise
+    assert proc.returncode == 2
+    assert f"`{flag}`" in one_error_line(proc)
+    assert time.perf_counter() - t < 20
+
+
+# ---- check before creating ----------------------------------------------------------------
+
+
+def _studies(db: Path) -> list[str]:
+    if not db.exists():
+        return []
+    return [s.study_name for s in optuna.get_all_study_summaries(f"sqlite:///{db}")]
+
+
+def test_a_sim_time_shorter_than_two_periods_is_refused_and_leaves_no_study(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "s.db"
+    proc = run(
+        "tune",
+        "--study",
+        "short",
+        "--storage",
+        f"sqlite:///{db}",
+        "--scenarios",
+        "oos_tracking",
+        "--plant",
+        "rk4",
+        "--sim-time",
+        "0.15",
+        "--trials",
+        "2",
+        "--artifacts",
+        str(tmp_path / "a"),
+    )
+    assert proc.returncode == 2
+    assert "sim_time >= 2 control periods" in one_error_line(proc)
+    assert _studies(db) == []
+
+
+def test_a_failed_baseline_leaves_no_study(tmp_path: Path) -> None:
+    # no gcc: the FMU plant of the baseline cannot start once the study exists
+    db = tmp_path / "s.db"
+    env = {"PATH": str(tmp_path), "OCPTUNE_CACHE": str(tmp_path / "cache")}
+    proc = run(
+        "tune",
+        "--study",
+        "nofmu",
+        "--storage",
+        f"sqlite:///{db}",
+        "--scenarios",
+        "oos_tracking",
+        "--sim-time",
+        "0.3",
+        "--trials",
+        "2",
+        "--artifacts",
+        str(tmp_path / "a"),
+        env=env,
+    )
+    assert proc.returncode == 1
+    one_error_line(proc)
+    assert _studies(db) == []
+
+
+def test_seeds_are_checked_and_every_valid_seed_gives_workers_a_sampler() -> None:
+    with pytest.raises(InvalidStudySpecError, match="0 <= seed <= 2\\*\\*32 - 1"):
+        StudySpec(seed=2**32)
+    with pytest.raises(InvalidStudySpecError, match="0 <= seed"):
+        StudySpec(seed=-1)
+    # the largest seed plus a worker's offset must still seed TPE
+    spec = StudySpec(scenarios=("pendulum1",), seed=2**32 - 1)
+    storage = optuna.storages.InMemoryStorage()
+    study = optuna.create_study(storage=storage, study_name="s", directions=["minimize"] * 2)
+    study.set_user_attr("ocptune_spec", spec.as_dict())
+    loaded = load_study("s", storage, worker_seed=4_194_304)  # the largest Linux pid
+    loaded.sampler.reseed_rng()
+
+
+def test_an_unwritable_artifact_directory_fails_before_anything_is_created(
+    tmp_path: Path,
+) -> None:
+    db = tmp_path / "s.db"
+    proc = run(
+        "tune",
+        "--study",
+        "art",
+        "--storage",
+        f"sqlite:///{db}",
+        "--scenarios",
+        "pendulum1",
+        "--sim-time",
+        "0.2",
+        "--trials",
+        "2",
+        "--artifacts",
+        "/proc/ocptune-artifacts",
+    )
+    assert proc.returncode != 0
+    assert "artifact directory" in one_error_line(proc)
+    assert not db.exists()
+
+
+def test_an_interval_count_without_bound_is_refused_at_once() -> None:
+    t = time.perf_counter()
+    proc = run("tune", "--study", "x", "--intervals", "1,1000000000", timeout=30)
+    assert proc.returncode == 2
+    assert "intervals" in one_error_line(proc)
+    assert time.perf_counter() - t < 15
