@@ -12,7 +12,7 @@ extra service and dies with its holder:
 * MySQL/MariaDB: ``GET_LOCK(name)``, likewise per connection.
 * SQLite: ``fcntl.flock`` on ``<database file>.lock`` (one lock per database file, for all
   names; the kernel releases it when the holder dies). Local file systems only, as SQLite
-  itself. An in-memory database lives in one process: a thread lock suffices.
+  itself. (In-memory SQLite is refused by :func:`storage.parse_url`.)
 
 Within one process the lock is re-entrant per thread (nested ``with`` blocks on the same
 storage do not deadlock); other threads of the process wait like other processes do.
@@ -136,8 +136,7 @@ def _backend(url: URL, name: str) -> tuple[tuple[Any, ...], Any]:
     backend = url.get_backend_name()
     if backend == "sqlite":
         path = sqlite_path(url)
-        if path is None:  # in-memory: only this process sees the database
-            return ("memory", url.render_as_string(hide_password=False)), lambda _d: _noop
+        assert path is not None  # parse_url refuses in-memory databases
         lock_path = os.path.abspath(f"{path}.lock")
         return ("file", lock_path), functools.partial(_acquire_file, lock_path)
     text = url.render_as_string(hide_password=False)
@@ -195,7 +194,7 @@ def _connect(url: str) -> sqlalchemy.Connection:
         return _engine(url).connect()
     except sqlalchemy.exc.DBAPIError as exc:
         raise StorageUnavailableError(
-            f"Cannot connect to {redact(url)} for the budget lock: {first_line(exc)}"
+            f"Cannot connect to {redact(url)} for the budget lock: {first_line(exc, url)}"
         ) from exc
 
 
@@ -203,7 +202,13 @@ def _acquire_pg(url: str, key: int, deadline: float | None) -> Any:
     conn = _connect(url)
 
     def try_once() -> Any:
-        ok = conn.execute(sqlalchemy.text("SELECT pg_try_advisory_lock(:k)"), {"k": key}).scalar()
+        query = sqlalchemy.text("SELECT pg_try_advisory_lock(:k)")
+        try:
+            ok = conn.execute(query, {"k": key}).scalar()
+        except sqlalchemy.exc.DBAPIError as exc:
+            raise StorageUnavailableError(
+                f"The budget lock on {redact(url)} failed: {first_line(exc, url)}"
+            ) from exc
         return _noop if ok else None
 
     # polled rather than a blocking pg_advisory_lock(): a waiting worker stays interruptible

@@ -1,7 +1,15 @@
-"""Storage URLs: the default, parsing, the supported databases and their drivers."""
+"""Storage URLs: the default, parsing, the supported databases and their drivers, redaction.
+
+No message, log record or summary of ocptune shows a storage URL's password: they show
+:func:`redact`'s form, and driver messages pass through :func:`first_line`, which masks
+the password should a driver ever echo it.
+"""
 
 from __future__ import annotations
 
+import importlib
+import re
+import urllib.parse
 from pathlib import Path
 
 import sqlalchemy
@@ -26,7 +34,19 @@ DEFAULT_URL = "sqlite:///ocptune.db"
 #: databases whose locks :func:`storage.budget_lock` knows (and Optuna's RDBStorage supports)
 SUPPORTED_BACKENDS = ("sqlite", "postgresql", "mysql", "mariadb")
 
-_EXAMPLES = "sqlite:///ocptune.db or postgresql+psycopg2://user@host:5432/dbname"
+#: PostgreSQL drivers for a URL without one (``postgresql://``), in order of preference:
+#: psycopg 3 is the maintained one (and SQLAlchemy 2.1's default); psycopg2 is used where
+#: only it is installed (SQLAlchemy 2.0's default)
+_PG_DRIVERS = ("psycopg", "psycopg2")
+
+_EXAMPLES = "sqlite:///ocptune.db or postgresql://user@host:5432/dbname"
+_MASK = "***"
+#: query parameters that carry secrets (libpq's ``password``, ``sslpassword``, ...)
+_SECRET_KEY = re.compile(r"pass|secret|token", re.IGNORECASE)
+_SECRET_PARAM = re.compile(r"([?&][^=&#]*(?:pass|secret|token)[^=&#]*=)[^&#]*", re.IGNORECASE)
+#: a secret shorter than this is not searched for in driver messages: it would mask
+#: ordinary words, and no driver we know echoes passwords anyway
+_MIN_SCRUB = 3
 
 
 def resolve_url(url: str | None) -> str:
@@ -35,22 +55,28 @@ def resolve_url(url: str | None) -> str:
 
 
 def parse_url(url: str | None) -> URL:
-    """Parse and check a storage URL: known database, importable driver.
+    """Parse and check a storage URL: known database, importable driver, not in memory.
+
+    A PostgreSQL URL without a driver (``postgresql://``) gets the first installed of
+    psycopg (3) and psycopg2; ``postgresql+psycopg://`` and ``postgresql+psycopg2://``
+    name one.
 
     Raises :class:`~storage.errors.InvalidStorageUrlError` with what is wrong and an example
-    of a valid URL.
+    of a valid URL; no message shows the URL's password.
     """
     text = resolve_url(url)
     if not isinstance(text, str) or not text.strip():
         raise InvalidStorageUrlError(
-            f"A storage URL must be a non-empty string such as {_EXAMPLES}, but got {url!r}."
+            f"A storage URL must be a non-empty string such as {_EXAMPLES}, but got "
+            f"{type(url).__name__ if not isinstance(url, str) else repr(url)}."
         )
     try:
         parsed = make_url(text)
     except (sqlalchemy.exc.ArgumentError, ValueError) as exc:
+        reason = _scrub_text(str(exc), text)
         raise InvalidStorageUrlError(
-            f"Cannot parse the storage URL {text!r} ({exc}); expected a SQLAlchemy URL such "
-            f"as {_EXAMPLES}."
+            f"Cannot parse the storage URL {_redact_text(text)!r} ({reason}); expected a "
+            f"SQLAlchemy URL such as {_EXAMPLES}."
         ) from None
     backend = parsed.get_backend_name()
     if backend not in SUPPORTED_BACKENDS:
@@ -59,6 +85,14 @@ def parse_url(url: str | None) -> URL:
             f"needs one of {', '.join(SUPPORTED_BACKENDS)} (workers serialise the trial "
             "budget with the database's own locks)."
         )
+    if backend == "sqlite" and sqlite_path(parsed) is None:
+        raise InvalidStorageUrlError(
+            f"The storage {_redact_text(text)!r} is an in-memory SQLite database, which only the "
+            "process that opens it sees (ocptune's workers are other processes); name a "
+            "file, e.g. sqlite:///ocptune.db."
+        )
+    if parsed.drivername == "postgresql":
+        parsed = _with_installed_pg_driver(parsed)
     try:
         dialect = parsed.get_dialect()
     except sqlalchemy.exc.NoSuchModuleError:
@@ -71,19 +105,83 @@ def parse_url(url: str | None) -> URL:
     except ImportError as exc:
         raise InvalidStorageUrlError(
             f"The database driver of {parsed.drivername!r} is not installed ({exc}); install "
-            "it (e.g. psycopg2-binary for postgresql+psycopg2://, PyMySQL for "
-            "mysql+pymysql://) or name an installed driver in the URL."
+            "it (psycopg[binary] for postgresql:// and postgresql+psycopg://, psycopg2-binary "
+            "for postgresql+psycopg2://, PyMySQL for mysql+pymysql://) or name an installed "
+            "driver in the URL."
         ) from None
     return parsed
 
 
+def _with_installed_pg_driver(url: URL) -> URL:
+    """``url`` with the first importable of :data:`_PG_DRIVERS` (unchanged if none is)."""
+    for driver in _PG_DRIVERS:
+        try:
+            importlib.import_module(driver)
+        except ImportError:
+            continue
+        return url.set(drivername=f"postgresql+{driver}")
+    return url  # SQLAlchemy's default; its import error names what to install
+
+
 def redact(url: str | URL) -> str:
-    """The URL with its password masked, for messages and summaries."""
-    try:
-        parsed = make_url(url) if isinstance(url, str) else url
-    except (sqlalchemy.exc.ArgumentError, ValueError):
-        return "<unparsable URL>"
-    return parsed.render_as_string(hide_password=True)
+    """The URL with its password (and secret query parameters) masked, for messages."""
+    if isinstance(url, str):
+        try:
+            parsed = make_url(url)
+        except (sqlalchemy.exc.ArgumentError, ValueError):
+            return _redact_text(url)
+    else:
+        parsed = url
+    return _SECRET_PARAM.sub(rf"\1{_MASK}", parsed.render_as_string(hide_password=True))
+
+
+def _split_userinfo(text: str) -> tuple[int, int, str | None]:
+    """Where the userinfo of URL text starts and ends, and its password (None: none)."""
+    start, at = text.find("://"), text.rfind("@")
+    if start < 0 or at <= start:
+        return start, at, None
+    userinfo = text[start + 3 : at]
+    return start + 3, at, userinfo.split(":", 1)[1] if ":" in userinfo else None
+
+
+def _redact_text(text: str) -> str:
+    """:func:`redact` for a URL that does not parse: mask what may be a password."""
+    start, at, password = _split_userinfo(text)
+    if password is not None:
+        user = text[start:at].split(":", 1)[0]
+        text = f"{text[:start]}{user}:{_MASK}{text[at:]}"
+    return _SECRET_PARAM.sub(rf"\1{_MASK}", text)
+
+
+def _secrets(url: str | URL) -> list[str]:
+    """The password and secret query values of ``url``, decoded and as they may be quoted."""
+    values: list[str] = []
+    parsed: URL | None = None
+    if isinstance(url, str):
+        try:
+            parsed = make_url(url)
+        except (sqlalchemy.exc.ArgumentError, ValueError):
+            password = _split_userinfo(url)[2]
+            if password is not None:
+                values += [password, urllib.parse.unquote(password)]
+    else:
+        parsed = url
+    if parsed is not None:
+        if parsed.password is not None:
+            values.append(str(parsed.password))
+        for key, value in parsed.query.items():
+            if _SECRET_KEY.search(key):
+                values.extend([value] if isinstance(value, str) else list(value))
+    forms = set()
+    for v in values:
+        forms.update({v, urllib.parse.quote(v, safe=""), urllib.parse.quote_plus(v)})
+    return sorted((f for f in forms if len(f) >= _MIN_SCRUB), key=len, reverse=True)
+
+
+def _scrub_text(text: str, url: str | URL) -> str:
+    for secret in _secrets(url):
+        text = text.replace(secret, _MASK)
+    return text
 
 
 def sqlite_path(url: URL) -> Path | None:
@@ -92,7 +190,7 @@ def sqlite_path(url: URL) -> Path | None:
         return None
     database = url.database
     if database and database.startswith("file:"):  # URI filename (``?uri=true``)
-        if "mode=memory" in database:
+        if "mode=memory" in database or url.query.get("mode") == "memory":
             return None
         database = database[len("file:") :].split("?", 1)[0]
     if not database or database == ":memory:":
@@ -100,7 +198,13 @@ def sqlite_path(url: URL) -> Path | None:
     return Path(database)
 
 
-def first_line(exc: sqlalchemy.exc.DBAPIError) -> str:
-    """The driver's own message of a database error, without SQLAlchemy's background link."""
-    text = str(exc.orig if exc.orig is not None else exc).strip()
-    return text.splitlines()[0] if text else type(exc).__name__
+def first_line(exc: BaseException, url: str | URL) -> str:
+    """The driver's own message of a database error: its first line, the password masked.
+
+    SQLAlchemy's wrapper adds the statement, its parameters and a link; the driver's
+    message says what went wrong.
+    """
+    orig = getattr(exc, "orig", None)
+    text = str(orig if orig is not None else exc).strip()
+    line = text.splitlines()[0].strip() if text else type(exc).__name__
+    return _scrub_text(line, url)

@@ -52,7 +52,7 @@ def lq() -> tuple[OcpProblem, np.ndarray]:
     return lq_problem()
 
 
-PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql+psycopg2://postgres@127.0.0.1:5432/test")
+PG_URL = os.environ.get("OCPTUNE_TEST_PG_URL", "postgresql://postgres@127.0.0.1:5432/test")
 
 
 @pytest.fixture(scope="module")

@@ -1,7 +1,7 @@
 """``storage``: RDB storages on SQLite and PostgreSQL, URL errors, the cross-process lock.
 
 The PostgreSQL tests use ``$OCPTUNE_TEST_PG_URL`` (default: the local trust-auth server,
-database ``test``) and are skipped if it cannot be reached.
+database ``test``, as ``postgresql://``); its absence fails them.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import importlib.util
 import multiprocessing
 import os
 import signal
+import sys
 import threading
 import time
 import uuid
@@ -17,20 +18,27 @@ from pathlib import Path
 
 import optuna
 import pytest
+import sqlalchemy.exc
 from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 
 from ocptune.storage import (
     DEFAULT_URL,
+    InvalidStorageOptionError,
     InvalidStorageUrlError,
     LockTimeoutError,
+    NotAStudyDatabaseError,
+    StorageError,
     StorageUnavailableError,
     artifact_store,
     budget_lock,
     default_artifact_dir,
     has_schema,
+    lock_key,
     make_storage,
+    redact,
 )
+from ocptune.storage._url import first_line
 from tests.conftest import PG_URL
 
 pytestmark = pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning")
@@ -46,8 +54,9 @@ def sqlite_url(tmp_path: Path) -> str:
 
 def test_sqlite_storage_is_configured_for_workers(tmp_path: Path, sqlite_url: str) -> None:
     path = tmp_path / "studies.db"
-    with pytest.raises(StorageUnavailableError, match="create the study first"):
+    with pytest.raises(NotAStudyDatabaseError, match="create the study first") as info:
         make_storage(sqlite_url)  # a worker never creates a database
+    assert isinstance(info.value, ValueError)  # bad input: the URL names no study database
     assert not path.exists()
     assert not has_schema(sqlite_url)
 
@@ -97,6 +106,9 @@ def test_default_url_is_a_sqlite_file_in_the_working_directory(
         ("postgresql+nosuchdriver://u@h/db", "no driver 'postgresql\\+nosuchdriver'"),
         ("mysql+mysqldb://u@localhost/db", "driver of 'mysql\\+mysqldb' is not installed"),
         ("", "non-empty string"),
+        ("sqlite://", "in-memory SQLite"),
+        ("sqlite:///:memory:", "in-memory SQLite"),
+        ("sqlite:///file:studies?mode=memory&uri=true", "in-memory SQLite"),
     ],
 )
 def test_bad_urls_are_refused_with_a_clear_message(url: str, message: str) -> None:
@@ -107,9 +119,34 @@ def test_bad_urls_are_refused_with_a_clear_message(url: str, message: str) -> No
     assert isinstance(info.value, ValueError)  # the CLI reports it as bad input
 
 
-def test_unreachable_database_is_a_storage_error() -> None:
-    with pytest.raises(StorageUnavailableError, match="Cannot use the storage"):
-        make_storage("postgresql+psycopg2://postgres@127.0.0.1:1/none")
+def test_in_memory_sqlite_is_refused_before_anything_is_created(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    for url in ("sqlite://", "sqlite:///:memory:"):
+        with pytest.raises(InvalidStorageUrlError, match="only the process that opens it"):
+            make_storage(url, create_tables=True)
+        with pytest.raises(InvalidStorageUrlError, match="only the process that opens it"):
+            with budget_lock(url):
+                pass
+        with pytest.raises(InvalidStorageUrlError, match="only the process that opens it"):
+            has_schema(url)
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    "url",
+    [
+        "postgresql://postgres@127.0.0.1:1/none",  # a closed port
+        "postgresql+psycopg2://postgres@127.0.0.1:1/none",
+        "postgresql://postgres@127.0.0.1:5432/ocptune_no_such_database",  # refused
+    ],
+)
+def test_unreachable_database_is_an_environment_error(url: str) -> None:
+    with pytest.raises(StorageUnavailableError, match="Cannot use the storage") as info:
+        make_storage(url)
+    assert not isinstance(info.value, ValueError)
+    assert len(str(info.value).splitlines()) == 1  # the driver's first line, no SQL, no link
 
 
 @pytest.mark.parametrize(
@@ -121,8 +158,85 @@ def test_unreachable_database_is_a_storage_error() -> None:
     ],
 )
 def test_bad_heartbeat_options(sqlite_url: str, options: dict, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(InvalidStorageOptionError, match=message) as info:
         make_storage(sqlite_url, create_tables=True, **options)
+    assert isinstance(info.value, StorageError) and isinstance(info.value, ValueError)
+
+
+# ---- PostgreSQL drivers --------------------------------------------------------------------
+
+
+def _held_elsewhere(key: int) -> bool:
+    """Whether another session holds advisory lock ``key`` (asked on a connection of its own)."""
+    import psycopg
+
+    with psycopg.connect("host=127.0.0.1 port=5432 user=postgres dbname=test") as conn:
+        got = conn.execute("SELECT pg_try_advisory_lock(%s::bigint)", (key,)).fetchone()[0]
+        if got:
+            conn.execute("SELECT pg_advisory_unlock(%s::bigint)", (key,))
+        return not got
+
+
+@pytest.mark.parametrize(
+    ("scheme", "driver"),
+    [
+        ("postgresql", "psycopg"),
+        ("postgresql+psycopg", "psycopg"),
+        ("postgresql+psycopg2", "psycopg2"),
+    ],
+)
+def test_each_postgresql_url_form_opens_a_storage_and_takes_the_lock(
+    pg_url: str, scheme: str, driver: str
+) -> None:
+    url = pg_url.replace("postgresql://", f"{scheme}://", 1)
+    storage = make_storage(url)
+    assert storage.engine.dialect.driver == driver
+    assert isinstance(storage.get_all_studies(), list)  # a real query through the driver
+    name = f"lock-{uuid.uuid4().hex}"
+    with budget_lock(url, name, timeout=5):
+        assert _held_elsewhere(lock_key(name))
+    assert not _held_elsewhere(lock_key(name))
+
+
+def test_plain_postgresql_url_takes_the_installed_driver(
+    pg_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setitem(sys.modules, "psycopg", None)  # psycopg 3 "not installed"
+    assert make_storage(pg_url).engine.dialect.driver == "psycopg2"
+    monkeypatch.setitem(sys.modules, "psycopg2", None)
+    with pytest.raises(InvalidStorageUrlError, match=r"not installed .*psycopg\[binary\]"):
+        make_storage(pg_url)
+
+
+# ---- redaction -----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("url", "shown"),
+    [
+        ("postgresql://u:SECRET@h:5432/db", "postgresql://u:***@h:5432/db"),
+        ("postgresql://u:SE%40CRET@h/db", "postgresql://u:***@h/db"),
+        ("postgresql://u@h/db?password=SECRET&a=1", "postgresql://u@h/db?a=1&password=***"),
+        ("postgresql://u:SECRET@h:notaport/db", "postgresql://u:***@h:notaport/db"),
+        ("sqlite:////tmp/a b.db", "sqlite:////tmp/a b.db"),
+    ],
+)
+def test_redact_masks_passwords(url: str, shown: str) -> None:
+    assert redact(url) == shown
+
+
+def test_driver_messages_are_scrubbed_of_the_password() -> None:
+    # no driver we know echoes the password; should one ever do, first_line masks it
+    url = "postgresql://u:SE%40CRET@h/db?sslpassword=OTHERSECRET"
+    orig = Exception("auth failed for SE@CRET, SE%40CRET, OTHERSECRET\nsecond line")
+    exc = sqlalchemy.exc.OperationalError("SELECT 1", {}, orig)
+    assert first_line(exc, url) == "auth failed for ***, ***, ***"
+
+
+def test_unparsable_url_error_shows_no_password() -> None:
+    with pytest.raises(InvalidStorageUrlError, match="Cannot parse") as info:
+        make_storage("postgresql://u:SECRET@h:notaport/db")
+    assert "SECRET" not in str(info.value) and "u:***@h:notaport" in str(info.value)
 
 
 # ---- artifact_store ------------------------------------------------------------------------
