@@ -39,6 +39,7 @@ from ocptune.tuner.study import (
     _jsonable,
     create_study,
     load_study,
+    spec_from_attrs,
     study_spec,
 )
 from ocptune.tuner.worker import WorkerReport, fail_stale_trials, run_worker
@@ -64,6 +65,7 @@ def tune(
     artifact_dir: str | Path | None = None,
     progress: bool = True,
     storage_options: Mapping[str, Any] | None = None,
+    force: bool = False,
 ) -> dict[str, Any]:
     """Create (or resume) a study and evaluate it to its budget with local worker processes.
 
@@ -88,6 +90,9 @@ def tune(
     storage_options : mapping or None
         ``heartbeat_interval``, ``grace_period``, ``max_retry`` (see
         :func:`storage.make_storage`), used by this process and every worker.
+    force : bool
+        Create the Optuna schema also in a database that holds other tables and no schema
+        (refused by default: :class:`~storage.NotAStudyDatabaseError`).
 
     Returns
     -------
@@ -105,7 +110,7 @@ def tune(
     t_start = time.perf_counter()
     url = resolve_url(storage_url)
     options = {k: v for k, v in dict(storage_options or {}).items() if k != "create_tables"}
-    storage = make_storage(url, create_tables=True, **options)
+    storage = make_storage(url, create_tables=True, force=force, **options)
     study, created = _create_or_resume(study_name, storage, url, spec)
     spec = study_spec(study)
     artifact_store(artifact_dir, url=url)  # a bad directory fails before any work
@@ -158,6 +163,8 @@ def existing_spec(study_name: str, storage_url: str | None = None) -> StudySpec 
     """The stored spec of study ``study_name``, or None if the storage has no such study.
 
     A missing database file or schema counts as "no such study" (nothing is created).
+    Raises :class:`~tuner.errors.InvalidStudySpecError` for a study of that name without
+    a spec (not created by ocptune) or with a malformed one.
     """
     if not has_schema(storage_url):
         return None
@@ -166,12 +173,7 @@ def existing_spec(study_name: str, storage_url: str | None = None) -> StudySpec 
         study_id = storage.get_study_id_from_name(study_name)
     except KeyError:
         return None
-    attrs = storage.get_study_user_attrs(study_id)
-    if SPEC_ATTR not in attrs:
-        raise InvalidStudySpecError(
-            f"Study {study_name!r} was not created by ocptune (no {SPEC_ATTR!r})."
-        )
-    return StudySpec.from_dict(attrs[SPEC_ATTR])
+    return spec_from_attrs(study_name, storage.get_study_user_attrs(study_id))
 
 
 def study_counts(study: optuna.Study) -> dict[str, int]:

@@ -20,15 +20,17 @@ import json
 import logging
 import os
 import warnings
+from collections.abc import Mapping
 from typing import Any
 
 import optuna
 
+from ocptune.storage import make_storage
 from ocptune.tuner.errors import InvalidStudySpecError
 from ocptune.tuner.objective import Evaluator
 from ocptune.tuner.spec import StudySpec
 
-__all__ = ["create_study", "load_study", "make_sampler", "study_spec"]
+__all__ = ["create_study", "load_study", "make_sampler", "spec_from_attrs", "study_spec"]
 
 logger = logging.getLogger(__name__)
 
@@ -92,12 +94,38 @@ def create_study(
 
 
 def study_spec(study: optuna.Study) -> StudySpec:
-    attrs = study.user_attrs
+    """The stored spec of ``study``.
+
+    Raises :class:`~tuner.errors.InvalidStudySpecError` naming the study if it has none
+    (it was not created by ocptune) or if the stored one is malformed.
+    """
+    return spec_from_attrs(study.study_name, study.user_attrs)
+
+
+def spec_from_attrs(name: str, attrs: Mapping[str, Any]) -> StudySpec:
+    """The :class:`StudySpec` stored in the user attributes ``attrs`` of study ``name``.
+
+    The attributes are data from a database that anything can have written: every way
+    they can be wrong is one :class:`~tuner.errors.InvalidStudySpecError` naming the study
+    and what is wrong.
+    """
     if SPEC_ATTR not in attrs:
         raise InvalidStudySpecError(
-            f"Study {study.study_name!r} was not created by ocptune (no {SPEC_ATTR!r})."
+            f"Study {name!r} exists but was not created by ocptune (it has no {SPEC_ATTR!r} "
+            "attribute); ocptune cannot run or analyse it. Choose another study name."
         )
-    return StudySpec.from_dict(attrs[SPEC_ATTR])
+    stored = attrs[SPEC_ATTR]
+    try:
+        return StudySpec.from_dict(stored)
+    except KeyError as exc:
+        reason = f"the key {exc.args[0]!r} is missing"
+    except (InvalidStudySpecError, TypeError, ValueError, AttributeError) as exc:
+        reason = str(exc).rstrip(".") or type(exc).__name__
+    raise InvalidStudySpecError(
+        f"Study {name!r} has a malformed stored spec (its {SPEC_ATTR!r} attribute is "
+        f"{_shorten(repr(stored), 120)}): {_shorten(reason, 300)}. It was changed outside "
+        "ocptune; restore it, or create the study anew under another name."
+    )
 
 
 def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> optuna.Study:
@@ -106,19 +134,30 @@ def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> op
     Every worker process needs its own sampler seed (``spec.seed + worker_seed``; default
     the process id): two workers with one seed asking at the same moment would sample the
     same point.
+
+    Raises :class:`~tuner.errors.InvalidStudySpecError` if the storage has no study
+    ``name`` (listing those it has), or the study was not created by ocptune, or its stored
+    spec is malformed.
     """
-    summaries = optuna.get_all_study_summaries(storage)
-    if name not in {s.study_name for s in summaries}:
+    if isinstance(storage, str):
+        storage = make_storage(storage)  # opens the study database, creates nothing
+    try:
+        study_id = storage.get_study_id_from_name(name)
+    except KeyError:
+        names = sorted(s.study_name for s in storage.get_all_studies())
         raise InvalidStudySpecError(
-            f"No study named {name!r} in this storage; studies: "
-            f"{', '.join(sorted(s.study_name for s in summaries)) or 'none'}. Create it with "
-            "`ocptune tune`."
-        )
+            f"No study named {name!r} in this storage; studies: {', '.join(names) or 'none'}. "
+            "Create it with `ocptune tune`."
+        ) from None
+    spec = spec_from_attrs(name, storage.get_study_user_attrs(study_id))
     study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(0))
-    spec = study_spec(study)
     offset = os.getpid() if worker_seed is None else worker_seed
     study.sampler = make_sampler(spec.seed + 1 + offset)
     return study
+
+
+def _shorten(text: str, limit: int) -> str:
+    return text if len(text) <= limit else f"{text[: limit - 4]} ..."
 
 
 def _jsonable(value: Any) -> Any:
