@@ -371,7 +371,7 @@ def test_cli_report_table(built, tmp_path: Path, capsys) -> None:
     ("study", "storage", "out", "extra", "message"),
     [
         ("nope", None, None, (), "No study named 'nope'"),
-        (STUDY, "sqlite:///{tmp}/missing.db", None, (), "no database file"),
+        (STUDY, "sqlite:///{tmp}/missing.db", None, (), "No database file"),
         (STUDY, None, "{tmp}/file.txt/sub", (), "cannot write to the `--out` directory"),
         (STUDY, None, None, ("--filter-scenario", "pendulum1"), "filter_scenario"),
     ],

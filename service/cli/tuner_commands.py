@@ -136,30 +136,28 @@ def _add_validate(commands: Any) -> None:
 
 
 def _open_study(name: str, storage: str) -> Any:
-    """Load study ``name`` for analysis; a missing study or storage raises ValueError."""
-    import sqlalchemy.exc
+    """Load study ``name`` for analysis from an existing study database (creates nothing).
 
+    Raises :class:`~storage.StorageError` for a storage that cannot be used (bad URL, not
+    a study database, unreachable) and InvalidStudySpecError for an unknown study or one
+    whose stored spec is malformed.
+    """
+    from ocptune.storage import make_storage
     from ocptune.tuner.study import load_study
 
-    if storage.startswith("sqlite:///"):
-        path = storage[len("sqlite:///") :].split("?", 1)[0]
-        # optuna would create an empty database for a mistyped path
-        if path and path != ":memory:" and not Path(path).is_file():
-            raise ValueError(f"`--storage` {storage!r}: no database file {path!r}.")
-    try:
-        return load_study(name, storage)
-    except KeyError:  # optuna's answer for a storage without any study
-        raise ValueError(f"No study named {name!r} in {storage!r}: it holds no studies.") from None
-    except sqlalchemy.exc.SQLAlchemyError as exc:
-        raise ValueError(f"cannot open the storage {storage!r}: {exc}") from None
+    return load_study(name, make_storage(storage))
 
 
 def _cmd_report(args: argparse.Namespace) -> int:
     import tempfile
 
+    from ocptune.storage import StorageError
     from ocptune.tuner.report import write_report
 
-    study = _open_study(args.study, args.storage)
+    try:
+        study = _open_study(args.study, args.storage)
+    except StorageError as exc:
+        return _error(str(exc))
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -210,9 +208,13 @@ def _cmd_report(args: argparse.Namespace) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
+    from ocptune.storage import StorageError
     from ocptune.tuner.validate import format_table, validate_trial
 
-    study = _open_study(args.study, args.storage)
+    try:
+        study = _open_study(args.study, args.storage)
+    except StorageError as exc:
+        return _error(str(exc))
     kwargs: dict[str, Any] = {"sim_time": args.sim_time}
     if args.scenarios is not None:
         kwargs["scenarios"] = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
@@ -264,15 +266,16 @@ exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
   1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
   2  bad input: malformed or inconsistent options, unknown scenario, a study of that name
-     with another spec, an unusable storage URL or database; or the FMU plant cannot be
-     provided (--plant rk4 runs without it)
+     with another spec, an unusable storage URL or database, a database of another
+     application (its tables but no study schema: see --force); or the FMU plant cannot
+     be provided (--plant rk4 runs without it)
 
 examples:
   ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
   ocptune tune --study oos --storage sqlite:///studies.db --scenarios oos_tracking,oos_hybrid \\
       --plant rk4 --sim-time 30 --trials 200 --workers 4 --json
   ocptune tune --study oos --storage sqlite:///studies.db      # resume it
-  ocptune tune --study big --storage postgresql+psycopg2://user@db:5432/ocptune \\
+  ocptune tune --study big --storage postgresql://user@db:5432/ocptune \\
       --artifacts /shared/ocptune-artifacts --nodes 1,2 --intervals 1,5 --solvers fatrop,sqp
 
 scenarios: {", ".join(SCENARIOS)}
@@ -291,7 +294,7 @@ exit status:
   2  bad input: unknown study, an unusable storage URL or database
 
 examples:
-  ocptune worker --study oos --storage postgresql+psycopg2://user@db:5432/ocptune \\
+  ocptune worker --study oos --storage postgresql://user@db:5432/ocptune \\
       --artifacts /shared/ocptune-artifacts
   ocptune worker --study quick --storage sqlite:///ocptune.db --max-trials 5 --json
 """
@@ -336,6 +339,12 @@ def _add_tune(commands: Any) -> None:
         metavar="DIR",
         help="directory of the trials' trajectory files (default: ocptune-artifacts/ next to "
         "a SQLite database, else in the working directory)",
+    )
+    tune.add_argument(
+        "--force",
+        action="store_true",
+        help="create the study's tables also in a database that holds other tables (by "
+        "default refused: it is likely another application's database)",
     )
     group = tune.add_argument_group("search space")
     group.add_argument(
@@ -558,6 +567,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             workers=args.workers,
             artifact_dir=args.artifacts,
             progress=progress,
+            force=args.force,
         )
     except StorageError as exc:
         return _error(str(exc))
