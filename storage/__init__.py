@@ -13,7 +13,12 @@ Every exception raised here derives from :class:`StorageError`; bad input (the U
 option, a database that is not a study database) also from ``ValueError``.
 """
 
-from ocptune.storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
+from ocptune.storage._artifacts import (
+    DEFAULT_ARTIFACT_DIR,
+    artifact_store,
+    check_artifact_dir,
+    default_artifact_dir,
+)
 from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._rdb import has_schema, make_storage
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
@@ -38,6 +43,7 @@ __all__ = [
     "StorageUnavailableError",
     "artifact_store",
     "budget_lock",
+    "check_artifact_dir",
     "default_artifact_dir",
     "has_schema",
     "lock_key",

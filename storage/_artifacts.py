@@ -10,7 +10,7 @@ from optuna.artifacts import FileSystemArtifactStore
 from ocptune.storage._url import parse_url, sqlite_path
 from ocptune.storage.errors import StorageUnavailableError
 
-__all__ = ["DEFAULT_ARTIFACT_DIR", "artifact_store", "default_artifact_dir"]
+__all__ = ["DEFAULT_ARTIFACT_DIR", "artifact_store", "check_artifact_dir", "default_artifact_dir"]
 
 DEFAULT_ARTIFACT_DIR = "ocptune-artifacts"
 
@@ -22,6 +22,32 @@ def default_artifact_dir(url: str | None = None) -> Path:
         if path is not None:
             return path.parent / DEFAULT_ARTIFACT_DIR
     return Path(DEFAULT_ARTIFACT_DIR)
+
+
+def check_artifact_dir(directory: str | Path | None = None, *, url: str | None = None) -> Path:
+    """Prove that the artifact directory can be created and takes files, leaving no trace.
+
+    For checks before anything is created (``ocptune tune`` refuses a read-only place before
+    it writes a study): the directories this creates for the probe are removed again.
+    Returns the directory; raises :class:`~storage.StorageUnavailableError`.
+    """
+    path = Path(directory) if directory is not None else default_artifact_dir(url)
+    missing = [p for p in (path, *path.parents) if not p.exists()]
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".ocptune-probe-"):
+            pass
+    except OSError as exc:
+        raise StorageUnavailableError(
+            f"Cannot write into the artifact directory {str(path)!r}: {exc}"
+        ) from exc
+    finally:
+        for created in missing:  # deepest first
+            try:
+                created.rmdir()
+            except OSError:
+                pass
+    return path
 
 
 def artifact_store(

@@ -26,6 +26,7 @@ from tqdm import tqdm
 from ocptune.storage import (
     artifact_store,
     budget_lock,
+    check_artifact_dir,
     has_schema,
     make_storage,
     redact,
@@ -110,10 +111,11 @@ def tune(
     t_start = time.perf_counter()
     url = resolve_url(storage_url)
     options = {k: v for k, v in dict(storage_options or {}).items() if k != "create_tables"}
-    artifact_store(artifact_dir, url=url)  # a bad directory fails before anything is created
+    check_artifact_dir(artifact_dir, url=url)  # a bad directory fails before anything is made
     storage = make_storage(url, create_tables=True, force=force, **options)
     study, created = _create_or_resume(study_name, storage, url, spec)
     spec = study_spec(study)
+    artifact_store(artifact_dir, url=url)
     run_kwargs: dict[str, Any] = {"artifact_dir": artifact_dir, "storage_options": options}
 
     counts = study_counts(study)
