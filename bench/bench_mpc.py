@@ -574,7 +574,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 @contextlib.contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
+def stdout_to_stderr() -> Iterator[None]:
     """Send fd 1 (also C-level prints of solver plugins) to stderr, so ``--json`` is clean."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -712,7 +712,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     setup = get_model("spacecraft")
     args, chosen = _parse(argv, setup)
     if args.json:
-        with _stdout_to_stderr():
+        with stdout_to_stderr():
             rows, info = run(args, setup, chosen)
         print(json.dumps(rows, indent=1))
         return 0
