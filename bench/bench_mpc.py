@@ -3,7 +3,8 @@
 Run from the repository root::
 
     python bench/bench_mpc.py [--json] [--solves 600] [--methods a,b] \
-        [--solvers fatrop,ipopt,sqp] [--jit] [--max-iter 15]
+        [--solvers fatrop,ipopt,sqp] [--jit] [--max-iter 15] [--solver-defaults] \
+        [--warmup 20] [--budget 60]
 
 1. **Record.** The spacecraft servicer (``get_model("spacecraft")``) starts farther from its
    reference than the set-up's ``x0`` (position offset (0.5, -0.3, 0.2) m, 20° attitude
@@ -17,11 +18,16 @@ Run from the repository root::
    over the warm-started solves ``k = 1 .. n-1``. Before timing, each combination runs
    ``--warmup`` untimed solves along the start of the sequence.
 
-The time of a solve is :attr:`mpc.SolveResult.wall_time` (the CasADi call including the
-conversion of guess and parameters to ``DM``). ``call_ms`` is the median of the whole
-``Solver.solve`` round trip (parameter assembly, shifted guess, result and trajectory
-construction); the "raw nlpsol" line is the floor, the CasADi function called with
-prebuilt ``DM`` arguments on the same guesses and parameters.
+The time of a solve is :attr:`mpc.SolveResult.wall_time`, which the adapter measures
+around its whole ``Solver.solve`` call (parameters, shifted guess, the CasADi call, the
+result). ``call_ms`` is the median of the same round trip timed from outside (it adds the
+call itself). The "raw nlpsol" line times the adapter's CasADi function called with
+prebuilt ``DM`` arguments on the same guesses and parameters as the baseline replay,
+interleaved with ``Solver.solve``: their difference is what the adapter adds per solve.
+
+Solver options are the closed loop's (``sim.ControllerConfig().solver_options()``: the
+real-time settings) with ``--max-iter`` and ``--jit``; ``--solver-defaults`` gives the
+solvers' own tolerance and interior-point start instead.
 
 Ratios are relative to ``ms_euler``/``fatrop`` measured in the same run (always measured,
 whatever ``--methods``/``--solvers`` select).
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -55,6 +62,7 @@ from ocptune.mpc import (
     transcribe,
 )
 from ocptune.mpc.models.registry import ModelSetup, get_model
+from ocptune.sim.scenario import ControllerConfig
 
 try:
     from tqdm import tqdm
@@ -377,7 +385,7 @@ def replay(
     )
 
 
-def raw_nlpsol_floor(
+def raw_nlpsol_vs_adapter(
     solver: Solver, first: SolveResult, results: list[SolveResult], warmup: int
 ) -> dict[str, float]:
     """Time the bare CasADi ``nlpsol`` against the adapter on the same solves.
@@ -621,7 +629,7 @@ def _parse(
         "--solver-defaults",
         action="store_true",
         help="the solvers' own tol/mu_init/bound_push instead of the real-time "
-        "settings the closed loop uses (tol 1e-4, mu_init 1e-3, bound_push 1e-6)",
+        "settings the closed loop uses (sim.ControllerConfig)",
     )
     parser.add_argument(
         "--warmup",
@@ -667,9 +675,9 @@ def run(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     if args.solver_defaults:
         options = SolverOptions(max_iter=args.max_iter, jit=args.jit)
-    else:  # what sim.ControllerConfig uses for warm-started real-time solves
-        options = SolverOptions(
-            max_iter=args.max_iter, jit=args.jit, tol=1e-4, mu_init=1e-3, bound_push=1e-6
+    else:  # what the closed loop uses for warm-started real-time solves
+        options = dataclasses.replace(
+            ControllerConfig().solver_options(), max_iter=args.max_iter, jit=args.jit
         )
     reference = MovingReference()
     t_start = time.perf_counter()
@@ -679,7 +687,11 @@ def run(
     if (baseline_variant, BASELINE[1]) not in combos:
         combos.insert(0, (baseline_variant, BASELINE[1]))
     rows: list[dict[str, Any]] = []
-    info: dict[str, Any] = {"recording_failures": recording.failures}
+    info: dict[str, Any] = {
+        "recording_failures": recording.failures,
+        "settings": f"tol {options.tol:g}, mu_init {options.mu_init}, bound_push "
+        f"{options.bound_push}" + (" (solver defaults)" if args.solver_defaults else ""),
+    }
     for variant, solver_name in combos:
         is_base = (variant.label, solver_name) == BASELINE
         row, extra = bench_combination(
@@ -697,7 +709,7 @@ def run(
         rows.append(row)
         if is_base and extra is not None and not args.json:
             solver, rep = extra
-            info.update(raw_nlpsol_floor(solver, rep.first, rep.results, args.warmup))
+            info.update(raw_nlpsol_vs_adapter(solver, rep.first, rep.results, args.warmup))
     base = next((r for r in rows if (r["method"], r["solver"]) == BASELINE), None)
     if base is not None and base["median_ms"]:
         for r in rows:
@@ -720,7 +732,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"# bench_mpc: spacecraft, {args.solves} recorded steps (Δt = "
         f"{setup.control_period} s), max_iter = {args.max_iter}, jit = {args.jit}, "
-        f"warm-up {args.warmup}, budget {args.budget:g} s"
+        f"warm-up {args.warmup}, budget {args.budget:g} s; {info['settings']}"
     )
     print(
         f"# casadi {ca.CasadiMeta.version()}, numpy {np.__version__}, Python "
@@ -731,16 +743,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     print(format_table(rows))
     print(
-        "# times: SolveResult.wall_time over warm-started solves k = 1..n-1; call_ms: "
-        "whole Solver.solve; '*' cold first solve failed; '+' cut short by --budget"
+        "# times: SolveResult.wall_time (the whole Solver.solve) over warm-started solves "
+        "k = 1..n-1; call_ms: the same call timed from outside; '*' cold first solve failed; "
+        "'+' cut short by --budget"
     )
     if "raw_median_ms" in info:
         print(
             f"ms_euler/fatrop raw nlpsol: median {info['raw_median_ms']:.2f} ms "
             f"(q95 {info['raw_q95_ms']:.2f} ms, iterations mean "
             f"{info['raw_iterations_mean']:.1f}); interleaved on the same solves: "
-            f"SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
-            f"whole Solver.solve median {info['adapter_call_median_ms']:.2f} ms"
+            f"Solver.solve: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
+            f"timed from outside {info['adapter_call_median_ms']:.2f} ms"
         )
     print(f"# total {info['total_s']:.0f} s")
     return 0
