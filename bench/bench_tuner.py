@@ -1,46 +1,131 @@
-"""Study throughput: trials per minute for 1 and 2 local workers, storage overhead per trial.
+"""Study throughput: trials per minute for 1 and 2 local workers, and where a trial's time goes.
 
-Run ``python bench/bench_tuner.py [--trials 20] [--sim-time 20] [--plant fmu|rk4]
-[--storage sqlite|postgresql] [--json]``. Each worker count runs a fresh study of the same
-spec (seed's space, ``oos_tracking`` + ``oos_hybrid``) in a temporary directory and reports:
+Run ``python bench/bench_tuner.py [--trials 20] [--sim-time 20|full] [--plant fmu|rk4]
+[--storage sqlite|postgresql] [--pg-url URL] [--json]`` from the repository root (as a
+script: see "Timers" below). Each worker count runs a fresh study of the same spec (the
+seed's space, ``oos_tracking`` + ``oos_hybrid``) through ``tuner.runner.tune`` and reports:
 
-* trials per minute from the first trial's start to the last trial's end (baseline
-  measurement excluded — it runs once per study, at creation). Both worker counts evaluate
-  the same candidates (sampled once with a seeded random sampler and enqueued), so the
-  ratio compares equal work — with TPE sampling each run would pick other candidates of
-  other cost (measured: a 1.67× and a 2.37× "scaling" from two such runs),
-* the 1 → 2 worker scaling ratio,
-* storage overhead per trial: a trial's duration in the database (start → complete) minus
-  the closed-loop time its scenarios report (loop and solver build), i.e. sampling, lock,
-  heartbeats, writing attributes and artifacts.
+* trials per minute from the first trial's start to the last trial's end. The study's
+  baseline (measured once, at creation) is outside that span; each worker's *own* baseline
+  (a worker measures one for J1 before its first candidate) and the building of its
+  scenarios are inside it, in the worker's first trial, so the line also gives the rate
+  without them (the span less the longest such one-off time of a worker: the workers
+  start together). Both worker counts evaluate the same candidates (sampled once with a
+  seeded random sampler and enqueued), so the ratio compares equal work — with TPE each
+  run would pick other candidates of other cost;
+* the 1 → 2 worker scaling ratio (measured, and without the one-off times);
+* per trial (medians): its duration in the database (start → complete) split into the
+  evaluation — the closed loops, the solver builds the evaluator does lazily for a new
+  (scenario, N_l, N_int), and the rest (plant start, metrics; the first trial also the
+  worker's baseline and scenarios) — and the **storage overhead**: duration minus the
+  whole evaluation, i.e. claiming the trial under the budget lock, sampling, heartbeats,
+  writing attributes and the trajectory artifacts, and ``tell``.
 
-Extrapolation to the seed's 600 trials uses the full-length rate: run with ``--sim-time``
-unset for that (a trial then simulates 120 s + 150 s).
+Timers: the trial attributes hold the closed-loop time per scenario (``loop_time_s``) but
+not how long the evaluation took, so this script wraps ``tuner.objective.Evaluator``'s
+``__init__``, ``_solver``, ``run_baseline`` and ``evaluate`` with timers that store their
+seconds on the trial (attribute ``bench_seconds``). ``tune`` starts its workers with
+``spawn``, and a spawned child runs the parent's main script again (as ``__mp_main__``)
+before it starts, so the wrappers reach the workers only when this file is run as the
+main script; without them the bench stops with an error.
+
+``--sim-time full`` simulates the whole scenarios (120 s + 150 s per trial) and adds the
+time of a 600-trial study with 2 workers (the seed's budget).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import tempfile
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import optuna
-from optuna.trial import TrialState
+from optuna.trial import FrozenTrial, TrialState
 
 from ocptune.storage import make_storage
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.objective import Evaluator
 from ocptune.tuner.runner import tune
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import create_study
 
-PG_URL = "postgresql+psycopg2://postgres@127.0.0.1:5432/test"
+PG_URL = "postgresql://postgres@127.0.0.1:5432/test"
+TIMER_ATTR = "bench_seconds"
+
+# ------------------------------------------------------------------------------------------
+# Timers (installed at import: see the module docstring)
+# ------------------------------------------------------------------------------------------
+
+_clock = {"init": 0.0, "builds": 0.0, "baseline": 0.0}
 
 
-def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict:
+def _timed(key: str, method: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(method)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        t0 = time.perf_counter()
+        try:
+            return method(*args, **kwargs)
+        finally:
+            _clock[key] += time.perf_counter() - t0
+
+    return wrapper
+
+
+def _timed_evaluate(method: Callable[..., Any]) -> Callable[..., Any]:
+    @functools.wraps(method)
+    def evaluate(self: Evaluator, *args: Any, **kwargs: Any) -> Any:
+        # the Evaluator is built just before its first evaluate (worker.py's lazy property)
+        _clock["builds"] = _clock["baseline"] = 0.0
+        t0 = time.perf_counter()
+        try:
+            evaluation = method(self, *args, **kwargs)
+        except InfeasibleCandidate as exc:  # pruned: its attrs are stored all the same
+            exc.attrs[TIMER_ATTR] = _seconds(time.perf_counter() - t0)
+            raise
+        evaluation.attrs[TIMER_ATTR] = _seconds(time.perf_counter() - t0)
+        return evaluation
+
+    return evaluate
+
+
+def _seconds(evaluate_s: float) -> dict[str, float]:
+    out = {
+        "evaluation": evaluate_s + _clock["init"],
+        "evaluator_init": _clock["init"],
+        "solver_builds": _clock["builds"],
+        "baseline": _clock["baseline"],
+    }
+    _clock["init"] = 0.0
+    return out
+
+
+def _install_timers() -> None:
+    if getattr(Evaluator.evaluate, "_bench_timer", False):
+        return
+    Evaluator.__init__ = _timed("init", Evaluator.__init__)  # type: ignore[method-assign]
+    Evaluator._solver = _timed("builds", Evaluator._solver)  # type: ignore[method-assign]
+    Evaluator.run_baseline = _timed("baseline", Evaluator.run_baseline)  # type: ignore[method-assign]
+    Evaluator.evaluate = _timed_evaluate(Evaluator.evaluate)  # type: ignore[method-assign]
+    Evaluator.evaluate._bench_timer = True  # type: ignore[attr-defined]
+
+
+_install_timers()
+
+
+# ------------------------------------------------------------------------------------------
+# One study
+# ------------------------------------------------------------------------------------------
+
+
+def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
     opts = {"plant": args.plant}
     spec = StudySpec(
         scenarios=("oos_tracking", "oos_hybrid"),
@@ -49,40 +134,80 @@ def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict:
         n_trials=args.trials,
         seed=1,
     )
-    url = f"sqlite:///{tmp}/bench_{workers}.db" if args.storage == "sqlite" else PG_URL
+    url = f"sqlite:///{tmp}/bench_{workers}.db" if args.storage == "sqlite" else args.pg_url
     name = f"bench-{workers}-{uuid.uuid4().hex[:8]}"
+    print(f"bench_tuner: {workers} worker(s), study {name}", file=sys.stderr, flush=True)
     study = create_study(name, make_storage(url, create_tables=True), spec)
-    for params in _candidates(spec, args.trials):
-        study.enqueue_trial(params)
-    t0 = time.perf_counter()
-    tune(name, url, spec, workers=workers, artifact_dir=tmp / f"art_{workers}", progress=False)
-    wall = time.perf_counter() - t0
-    study = optuna.load_study(study_name=name, storage=url)
-    done = [t for t in study.trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
-    starts = [t.datetime_start for t in done]
-    ends = [t.datetime_complete for t in done]
-    span = (max(ends) - min(starts)).total_seconds()
-    overhead = []
+    try:
+        for params in _candidates(spec, args.trials):
+            study.enqueue_trial(params)
+        t0 = time.perf_counter()
+        tune(name, url, spec, workers=workers, artifact_dir=tmp / f"art_{workers}", progress=False)
+        wall = time.perf_counter() - t0
+        trials = optuna.load_study(study_name=name, storage=url).trials
+    finally:
+        if args.storage != "sqlite":  # leave the shared database as it was
+            optuna.delete_study(study_name=name, storage=url)
+    return {"workers": workers, "wall_s": wall, "storage": args.storage, **figures(trials, spec)}
+
+
+def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
+    """Throughput and the split of a trial's time, from a finished study's trials."""
+    done = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
+    missing = [t.number for t in done if TIMER_ATTR not in t.user_attrs]
+    if missing:
+        raise RuntimeError(
+            f"trials {missing} carry no {TIMER_ATTR!r}: the timers did not reach the workers "
+            "(run this file as a script: python bench/bench_tuner.py)"
+        )
+    start = min(t.datetime_start for t in done)
+    span = (max(t.datetime_complete for t in done) - start).total_seconds()
+    one_off: dict[str, float] = {}  # per worker: its own baseline and scenarios
+    rows = []
     for t in done:
-        dur = (t.datetime_complete - t.datetime_start).total_seconds()
-        inner = sum(
-            float(t.user_attrs[s]["loop_time_s"] or 0.0)
+        sec = t.user_attrs[TIMER_ATTR]
+        duration = (t.datetime_complete - t.datetime_start).total_seconds()
+        loops = sum(
+            float(t.user_attrs[s].get("loop_time_s") or 0.0)
             for s in spec.scenarios
             if isinstance(t.user_attrs.get(s), dict)
         )
-        if inner > 0:
-            overhead.append(dur - inner)
+        once = sec["baseline"] + sec["evaluator_init"]
+        if once > 0:
+            worker = t.user_attrs.get("worker", "?")
+            one_off[worker] = one_off.get(worker, 0.0) + once
+        rows.append(
+            {
+                "first": once > 0,
+                "duration": duration,
+                "evaluation": sec["evaluation"],
+                "loops": loops,
+                "solver_builds": sec["solver_builds"],
+                "rest": sec["evaluation"] - loops - sec["solver_builds"] - once,
+                "storage": duration - sec["evaluation"],
+            }
+        )
+    steady = span - max(one_off.values(), default=0.0)
+    later = [r for r in rows if not r["first"]] or rows
+
+    def med(key: str, among: list[dict[str, Any]] = later) -> float:
+        return float(np.median([r[key] for r in among]))
+
     return {
-        "workers": workers,
         "trials": len(done),
+        "pruned": sum(t.state == TrialState.PRUNED for t in done),
         "span_s": span,
-        "wall_s": wall,
         "trials_per_min": 60.0 * len(done) / span if span > 0 else None,
-        "trial_s_median": float(
-            np.median([(e - s).total_seconds() for s, e in zip(starts, ends, strict=True)])
-        ),
-        "overhead_per_trial_s_median": float(np.median(overhead)) if overhead else None,
-        "storage": args.storage,
+        "one_off_s_per_worker": one_off,
+        "trials_per_min_without_one_off": 60.0 * len(done) / steady if steady > 0 else None,
+        "trial_s_median": med("duration"),
+        "evaluation_s_median": med("evaluation"),
+        "loops_s_median": med("loops"),
+        "solver_builds_s_median": med("solver_builds"),
+        "rest_s_median": med("rest"),
+        "split_over_trials": len(later),
+        "storage_overhead_s_median": med("storage", rows),
+        "storage_overhead_s_max": float(max(r["storage"] for r in rows)),
     }
 
 
@@ -99,36 +224,86 @@ def _candidates(spec: StudySpec, n: int) -> list[dict]:
     return out
 
 
+# ------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------
+
+
+def _sim_time(text: str) -> float | None:
+    if text == "full":
+        return None
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"`--sim-time > 0` must hold, but got {text}.")
+    return value
+
+
+def _line(r: dict[str, Any]) -> str:
+    one_off = r["one_off_s_per_worker"]
+    once = f"{max(one_off.values()):.1f} s" if one_off else "none"
+    return (
+        f"{r['workers']} worker(s): {r['trials']} trials ({r['pruned']} pruned) in "
+        f"{r['span_s']:.1f} s = {r['trials_per_min']:.1f} trials/min "
+        f"({r['trials_per_min_without_one_off']:.1f} without the workers' own baseline and "
+        f"scenarios, {once} per worker)\n"
+        f"  medians of the {r['split_over_trials']} trials after each worker's first: trial "
+        f"{r['trial_s_median']:.2f} s, evaluation {r['evaluation_s_median']:.2f} s "
+        f"(closed loops {r['loops_s_median']:.2f}, solver builds "
+        f"{r['solver_builds_s_median']:.3f}, rest {r['rest_s_median']:.3f})\n"
+        f"  storage overhead per trial (all trials): median "
+        f"{r['storage_overhead_s_median']:.3f} s, max {r['storage_overhead_s_max']:.3f} s"
+    )
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--trials", type=int, default=20)
-    ap.add_argument("--sim-time", type=float, default=20.0)
+    ap.add_argument("--trials", type=int, default=20, help="trials per study (default 20)")
+    ap.add_argument(
+        "--sim-time",
+        type=_sim_time,
+        default=20.0,
+        help="simulated seconds per scenario run, or 'full' (default 20)",
+    )
     ap.add_argument("--plant", default="fmu", choices=("fmu", "rk4"))
     ap.add_argument("--storage", default="sqlite", choices=("sqlite", "postgresql"))
-    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--pg-url", default=PG_URL, help=f"with --storage postgresql ({PG_URL})")
+    ap.add_argument("--json", action="store_true", help="print one JSON object only")
     args = ap.parse_args(argv)
+    if args.trials < 2:
+        ap.error(f"`--trials >= 2` must hold, but got {args.trials}.")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     rows = []
     with tempfile.TemporaryDirectory() as d:
         for workers in (1, 2):
             rows.append(_one(workers, args, Path(d)))
             if not args.json:
-                r = rows[-1]
-                print(
-                    f"{workers} worker(s): {r['trials']} trials in {r['span_s']:.1f} s = "
-                    f"{r['trials_per_min']:.1f} trials/min; trial median "
-                    f"{r['trial_s_median']:.2f} s,"
-                    f" storage overhead per trial {r['overhead_per_trial_s_median']:.3f} s",
-                    flush=True,
-                )
-    scaling = rows[1]["trials_per_min"] / rows[0]["trials_per_min"]
+                print(_line(rows[-1]), flush=True)
+    out: dict[str, Any] = {
+        "rows": rows,
+        "scaling_1_to_2": rows[1]["trials_per_min"] / rows[0]["trials_per_min"],
+        "scaling_1_to_2_without_one_off": rows[1]["trials_per_min_without_one_off"]
+        / rows[0]["trials_per_min_without_one_off"],
+    }
+    if args.sim_time is None:
+        two = rows[1]
+        out["minutes_600_trials_2_workers"] = (
+            max(two["one_off_s_per_worker"].values(), default=0.0) / 60.0
+            + 600 / two["trials_per_min_without_one_off"]
+        )
     if args.json:
-        json.dump({"rows": rows, "scaling_1_to_2": scaling}, sys.stdout, indent=2)
+        json.dump(out, sys.stdout, indent=2)
         print()
-    else:
-        print(f"scaling 1 -> 2 workers: {scaling:.2f}x")
-        if args.sim_time is None:
-            print(f"600 trials with 2 workers: {600 / rows[1]['trials_per_min']:.1f} min")
+        return 0
+    print(
+        f"scaling 1 -> 2 workers: {out['scaling_1_to_2']:.2f}x "
+        f"({out['scaling_1_to_2_without_one_off']:.2f}x without the one-off times)"
+    )
+    if "minutes_600_trials_2_workers" in out:
+        print(
+            f"600 trials with 2 workers: {out['minutes_600_trials_2_workers']:.0f} min "
+            "(the workers' one-off time + 600 at the rate without it; the study's own "
+            "baseline at creation not included)"
+        )
     return 0
 
 
