@@ -5,8 +5,11 @@ scenario × controller it runs the whole closed loop and prints:
 
 * wall time of the loop per simulated second,
 * solve-time quantiles (median, 95 %, max; wall and CPU; the cold first solve apart),
-* the share of loop time spent outside the solver call (plant, reference, bookkeeping and
-  the Python side of the adapter),
+* the share of loop time spent outside the numerical solver (plant, reference, bookkeeping
+  and the Python side of the adapter), and per control step the loop time split into the
+  numerical solver (``SolveResult.solver_time``), the rest of ``Solver.solve`` (parameters,
+  warm start, result: ``wall_time - solver_time``) and everything outside ``Solver.solve``
+  (plant step, runner),
 * Π and the ratios of q95 and Π to the baseline measured in the same run.
 
 Machines are shared and noisy: compare ratios, not absolute numbers; ``--repeat`` keeps the
@@ -19,6 +22,8 @@ import argparse
 import json
 import sys
 import time
+
+import numpy as np
 
 from ocptune.sim.runner import simulate
 from ocptune.sim.scenario import ControllerConfig
@@ -52,6 +57,10 @@ def main(argv: list[str] | None = None) -> int:
                     best = (res, elapsed)
             assert best is not None
             s = best[0].summary()
+            runs = best[0].runs
+            steps = sum(r.t.size for r in runs)
+            solver_s = sum(float(np.sum(r.solver_time)) for r in runs)
+            call_s = sum(float(np.sum(r.solve_wall)) for r in runs)
             row = {
                 "scenario": name,
                 "config": label,
@@ -67,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
                 "closed_loop_cost": s["closed_loop_cost"],
                 "failures": s["failures"],
                 "iteration_limit": s["iteration_limit"],
+                "step_us": 1e6 * s["loop_time_s"] / steps,
+                "step_solver_us": 1e6 * solver_s / steps,
+                "step_adapter_us": 1e6 * (call_s - solver_s) / steps,
+                "step_outside_us": 1e6 * (s["loop_time_s"] - call_s) / steps,
             }
             if base is None:
                 base = row
@@ -82,7 +95,11 @@ def main(argv: list[str] | None = None) -> int:
                     f"{row['median_ms']:.3f} q95 {row['q95_ms']:.3f} max {row['max_ms']:.2f} "
                     f"ms  it {row['iterations_mean']:.2f}  Π {row['closed_loop_cost']:.4g}  "
                     f"q95/base {row['ratio_q95']:.2f}  Π/base {row['ratio_cost']:.2f}  "
-                    f"fail {row['failures']} itlim {row['iteration_limit']}",
+                    f"fail {row['failures']} itlim {row['iteration_limit']}\n"
+                    f"{'':13s} {'':30s} per step {row['step_us']:.0f} µs = solver "
+                    f"{row['step_solver_us']:.0f} + rest of Solver.solve "
+                    f"{row['step_adapter_us']:.0f} + plant and runner "
+                    f"{row['step_outside_us']:.0f} µs",
                     flush=True,
                 )
     if args.json:
