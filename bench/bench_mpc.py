@@ -62,6 +62,7 @@ from ocptune.mpc import (
     transcribe,
 )
 from ocptune.mpc.models.registry import ModelSetup, get_model
+from ocptune.mpc.models.spacecraft import quat_error_angle
 from ocptune.sim.scenario import ControllerConfig
 
 try:
@@ -181,11 +182,30 @@ class Recording:
         Measured states ``x_k``.
     failures : int
         Baseline solves that did not report success while recording.
+    position_error, attitude_error : ndarray, shape (n,)
+        Distance [m] and rotation angle [deg] of ``x_k`` from the reference at ``t_k``.
     """
 
     times: np.ndarray
     states: np.ndarray
     failures: int
+    position_error: np.ndarray
+    attitude_error: np.ndarray
+
+    def tracking(self, transient: float = 5.0) -> dict[str, float]:
+        """Tracking error at ``t = transient`` [s], and its median (position also its
+        maximum) after it."""
+        k = int(np.searchsorted(self.times, transient))
+        if k >= self.times.size:
+            return {}
+        return {
+            "transient_s": float(self.times[k]),
+            "position_mm_at": 1e3 * float(self.position_error[k]),
+            "attitude_deg_at": float(self.attitude_error[k]),
+            "position_mm_median_after": 1e3 * float(np.median(self.position_error[k:])),
+            "attitude_deg_median_after": float(np.median(self.attitude_error[k:])),
+            "position_mm_max_after": 1e3 * float(self.position_error[k:].max()),
+        }
 
     def reference_at(self, reference: MovingReference, k: int) -> Callable[[Any], np.ndarray]:
         return reference.aligned(self.states[k, 3:7])
@@ -236,7 +256,14 @@ def record(
             file=sys.stderr,
             flush=True,
         )
-    return Recording(times=times, states=states, failures=failures)
+    refs = reference(times)
+    return Recording(
+        times=times,
+        states=states,
+        failures=failures,
+        position_error=np.linalg.norm(states[:, 0:3] - refs[:, 0:3], axis=1),
+        attitude_error=np.degrees(quat_error_angle(states[:, 3:7], refs[:, 3:7])),
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -689,6 +716,7 @@ def run(
     rows: list[dict[str, Any]] = []
     info: dict[str, Any] = {
         "recording_failures": recording.failures,
+        "recording_tracking": recording.tracking(),
         "settings": f"tol {options.tol:g}, mu_init {options.mu_init}, bound_push "
         f"{options.bound_push}" + (" (solver defaults)" if args.solver_defaults else ""),
     }
@@ -738,8 +766,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"# casadi {ca.CasadiMeta.version()}, numpy {np.__version__}, Python "
         f"{platform.python_version()}, {os.cpu_count()} CPUs"
     )
+    tr = info["recording_tracking"]
+    tracking = (
+        f"; error at t = {tr['transient_s']:g} s {tr['position_mm_at']:.1f} mm / "
+        f"{tr['attitude_deg_at']:.2f}°, after it median {tr['position_mm_median_after']:.1f} mm "
+        f"/ {tr['attitude_deg_median_after']:.2g}° (position at most "
+        f"{tr['position_mm_max_after']:.1f} mm)"
+        if tr
+        else ""
+    )
     print(
-        f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}/{args.solves}"
+        f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}/"
+        f"{args.solves}{tracking}"
     )
     print(format_table(rows))
     print(
