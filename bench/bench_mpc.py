@@ -789,8 +789,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(
             f"ms_euler/fatrop raw nlpsol: median {info['raw_median_ms']:.2f} ms "
             f"(q95 {info['raw_q95_ms']:.2f} ms, iterations mean "
-            f"{info['raw_iterations_mean']:.1f}); interleaved on the same solves: "
-            f"Solver.solve: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
+            f"{info['raw_iterations_mean']:.1f}); Solver.solve interleaved with it on the same "
+            f"solves: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
             f"timed from outside {info['adapter_call_median_ms']:.2f} ms"
         )
     print(f"# total {info['total_s']:.0f} s")
