@@ -36,6 +36,7 @@ time of a 600-trial study with 2 workers (the seed's budget).
 from __future__ import annotations
 
 import argparse
+import datetime
 import functools
 import json
 import sys
@@ -160,13 +161,14 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
             f"trials {missing} carry no {TIMER_ATTR!r}: the timers did not reach the workers "
             "(run this file as a script: python bench/bench_tuner.py)"
         )
-    start = min(t.datetime_start for t in done)
-    span = (max(t.datetime_complete for t in done) - start).total_seconds()
+    times = {t.number: _start_end(t) for t in done}
+    start = min(a for a, _ in times.values())
+    span = (max(b for _, b in times.values()) - start).total_seconds()
     one_off: dict[str, float] = {}  # per worker: its own baseline and scenarios
     rows = []
     for t in done:
         sec = t.user_attrs[TIMER_ATTR]
-        duration = (t.datetime_complete - t.datetime_start).total_seconds()
+        duration = (times[t.number][1] - times[t.number][0]).total_seconds()
         loops = sum(
             float(t.user_attrs[s].get("loop_time_s") or 0.0)
             for s in spec.scenarios
@@ -209,6 +211,13 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
         "storage_overhead_s_median": med("storage", rows),
         "storage_overhead_s_max": float(max(r["storage"] for r in rows)),
     }
+
+
+def _start_end(trial: FrozenTrial) -> tuple[datetime.datetime, datetime.datetime]:
+    start, end = trial.datetime_start, trial.datetime_complete
+    if start is None or end is None:  # a finished trial has both
+        raise RuntimeError(f"trial {trial.number} has no start or completion time")
+    return start, end
 
 
 def _candidates(spec: StudySpec, n: int) -> list[dict]:

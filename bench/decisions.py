@@ -180,7 +180,7 @@ def cmd_structure(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     _log(f"structure: {len(steps) - 1} interleaved solves with and without the structure")
     a, b = interleaved([with_structure, without], steps, "structure")
     det = with_structure.detected_structure
-    fig = {
+    fig: dict[str, Any] = {
         "n_x": nlp.n_x,
         "n_g": nlp.n_g,
         "solves": len(a["wall"]),
@@ -457,7 +457,7 @@ def cmd_n1(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         _log(f"n1: grid with {len(grid) - 1} intervals")
         a, b = interleaved(solvers, steps, f"n1 {len(grid) - 1} intervals")
         du = np.max(np.abs(np.asarray(a["u0"]) - np.asarray(b["u0"])), axis=1)
-        row = {
+        row: dict[str, Any] = {
             "borders": list(grid),
             "ms_euler": _form(solvers[0], a),
             "lgr_loc_star_n1": _form(solvers[1], b),
