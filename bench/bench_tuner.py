@@ -190,7 +190,9 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
             }
         )
     steady = span - max(one_off.values(), default=0.0)
-    later = [r for r in rows if not r["first"]] or rows
+    later = [r for r in rows if not r["first"]]
+    among_first = not later  # every trial was a worker's first: split those
+    later = later or rows
 
     def med(key: str, among: list[dict[str, Any]] = later) -> float:
         return float(np.median([r[key] for r in among]))
@@ -208,6 +210,7 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
         "solver_builds_s_median": med("solver_builds"),
         "rest_s_median": med("rest"),
         "split_over_trials": len(later),
+        "split_includes_first_trials": among_first,
         "storage_overhead_s_median": med("storage", rows),
         "storage_overhead_s_max": float(max(r["storage"] for r in rows)),
     }
@@ -255,7 +258,13 @@ def _line(r: dict[str, Any]) -> str:
         f"{r['span_s']:.1f} s = {r['trials_per_min']:.1f} trials/min "
         f"({r['trials_per_min_without_one_off']:.1f} without the workers' own baseline and "
         f"scenarios, {once} per worker)\n"
-        f"  medians of the {r['split_over_trials']} trials after each worker's first: trial "
+        f"  medians of the {r['split_over_trials']} trials "
+        + (
+            "(each a worker's first)"
+            if r["split_includes_first_trials"]
+            else "after each worker's first"
+        )
+        + f": trial "
         f"{r['trial_s_median']:.2f} s, evaluation {r['evaluation_s_median']:.2f} s "
         f"(closed loops {r['loops_s_median']:.2f}, solver builds "
         f"{r['solver_builds_s_median']:.3f}, rest {r['rest_s_median']:.3f})\n"
