@@ -3,7 +3,8 @@
 Run from the repository root::
 
     python bench/bench_mpc.py [--json] [--solves 600] [--methods a,b] \
-        [--solvers fatrop,ipopt,sqp] [--jit] [--max-iter 15]
+        [--solvers fatrop,ipopt,sqp] [--jit] [--max-iter 15] [--solver-defaults] \
+        [--warmup 20] [--budget 60]
 
 1. **Record.** The spacecraft servicer (``get_model("spacecraft")``) starts farther from its
    reference than the set-up's ``x0`` (position offset (0.5, -0.3, 0.2) m, 20° attitude
@@ -17,11 +18,16 @@ Run from the repository root::
    over the warm-started solves ``k = 1 .. n-1``. Before timing, each combination runs
    ``--warmup`` untimed solves along the start of the sequence.
 
-The time of a solve is :attr:`mpc.SolveResult.wall_time` (the CasADi call including the
-conversion of guess and parameters to ``DM``). ``call_ms`` is the median of the whole
-``Solver.solve`` round trip (parameter assembly, shifted guess, result and trajectory
-construction); the "raw nlpsol" line is the floor, the CasADi function called with
-prebuilt ``DM`` arguments on the same guesses and parameters.
+The time of a solve is :attr:`mpc.SolveResult.wall_time`, which the adapter measures
+around its whole ``Solver.solve`` call (parameters, shifted guess, the CasADi call, the
+result). ``call_ms`` is the median of the same round trip timed from outside (it adds the
+call itself). The "raw nlpsol" line times the adapter's CasADi function called with
+prebuilt ``DM`` arguments on the same guesses and parameters as the baseline replay,
+interleaved with ``Solver.solve``: their difference is what the adapter adds per solve.
+
+Solver options are the closed loop's (``sim.ControllerConfig().solver_options()``: the
+real-time settings) with ``--max-iter`` and ``--jit``; ``--solver-defaults`` gives the
+solvers' own tolerance and interior-point start instead.
 
 Ratios are relative to ``ms_euler``/``fatrop`` measured in the same run (always measured,
 whatever ``--methods``/``--solvers`` select).
@@ -31,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import json
 import os
 import platform
@@ -55,6 +62,8 @@ from ocptune.mpc import (
     transcribe,
 )
 from ocptune.mpc.models.registry import ModelSetup, get_model
+from ocptune.mpc.models.spacecraft import quat_error_angle
+from ocptune.sim.scenario import ControllerConfig
 
 try:
     from tqdm import tqdm
@@ -173,11 +182,30 @@ class Recording:
         Measured states ``x_k``.
     failures : int
         Baseline solves that did not report success while recording.
+    position_error, attitude_error : ndarray, shape (n,)
+        Distance [m] and rotation angle [deg] of ``x_k`` from the reference at ``t_k``.
     """
 
     times: np.ndarray
     states: np.ndarray
     failures: int
+    position_error: np.ndarray
+    attitude_error: np.ndarray
+
+    def tracking(self, transient: float = 5.0) -> dict[str, float]:
+        """Tracking error at ``t = transient`` [s], and its median (position also its
+        maximum) after it."""
+        k = int(np.searchsorted(self.times, transient))
+        if k >= self.times.size:
+            return {}
+        return {
+            "transient_s": float(self.times[k]),
+            "position_mm_at": 1e3 * float(self.position_error[k]),
+            "attitude_deg_at": float(self.attitude_error[k]),
+            "position_mm_median_after": 1e3 * float(np.median(self.position_error[k:])),
+            "attitude_deg_median_after": float(np.median(self.attitude_error[k:])),
+            "position_mm_max_after": 1e3 * float(self.position_error[k:].max()),
+        }
 
     def reference_at(self, reference: MovingReference, k: int) -> Callable[[Any], np.ndarray]:
         return reference.aligned(self.states[k, 3:7])
@@ -228,7 +256,14 @@ def record(
             file=sys.stderr,
             flush=True,
         )
-    return Recording(times=times, states=states, failures=failures)
+    refs = reference(times)
+    return Recording(
+        times=times,
+        states=states,
+        failures=failures,
+        position_error=np.linalg.norm(states[:, 0:3] - refs[:, 0:3], axis=1),
+        attitude_error=np.degrees(quat_error_angle(states[:, 3:7], refs[:, 3:7])),
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -377,7 +412,7 @@ def replay(
     )
 
 
-def raw_nlpsol_floor(
+def raw_nlpsol_vs_adapter(
     solver: Solver, first: SolveResult, results: list[SolveResult], warmup: int
 ) -> dict[str, float]:
     """Time the bare CasADi ``nlpsol`` against the adapter on the same solves.
@@ -574,7 +609,7 @@ def format_table(rows: list[dict[str, Any]]) -> str:
 
 
 @contextlib.contextmanager
-def _stdout_to_stderr() -> Iterator[None]:
+def stdout_to_stderr() -> Iterator[None]:
     """Send fd 1 (also C-level prints of solver plugins) to stderr, so ``--json`` is clean."""
     sys.stdout.flush()
     saved = os.dup(1)
@@ -621,7 +656,7 @@ def _parse(
         "--solver-defaults",
         action="store_true",
         help="the solvers' own tol/mu_init/bound_push instead of the real-time "
-        "settings the closed loop uses (tol 1e-4, mu_init 1e-3, bound_push 1e-6)",
+        "settings the closed loop uses (sim.ControllerConfig)",
     )
     parser.add_argument(
         "--warmup",
@@ -667,9 +702,9 @@ def run(
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
     if args.solver_defaults:
         options = SolverOptions(max_iter=args.max_iter, jit=args.jit)
-    else:  # what sim.ControllerConfig uses for warm-started real-time solves
-        options = SolverOptions(
-            max_iter=args.max_iter, jit=args.jit, tol=1e-4, mu_init=1e-3, bound_push=1e-6
+    else:  # what the closed loop uses for warm-started real-time solves
+        options = dataclasses.replace(
+            ControllerConfig().solver_options(), max_iter=args.max_iter, jit=args.jit
         )
     reference = MovingReference()
     t_start = time.perf_counter()
@@ -679,7 +714,12 @@ def run(
     if (baseline_variant, BASELINE[1]) not in combos:
         combos.insert(0, (baseline_variant, BASELINE[1]))
     rows: list[dict[str, Any]] = []
-    info: dict[str, Any] = {"recording_failures": recording.failures}
+    info: dict[str, Any] = {
+        "recording_failures": recording.failures,
+        "recording_tracking": recording.tracking(),
+        "settings": f"tol {options.tol:g}, mu_init {options.mu_init}, bound_push "
+        f"{options.bound_push}" + (" (solver defaults)" if args.solver_defaults else ""),
+    }
     for variant, solver_name in combos:
         is_base = (variant.label, solver_name) == BASELINE
         row, extra = bench_combination(
@@ -697,7 +737,7 @@ def run(
         rows.append(row)
         if is_base and extra is not None and not args.json:
             solver, rep = extra
-            info.update(raw_nlpsol_floor(solver, rep.first, rep.results, args.warmup))
+            info.update(raw_nlpsol_vs_adapter(solver, rep.first, rep.results, args.warmup))
     base = next((r for r in rows if (r["method"], r["solver"]) == BASELINE), None)
     if base is not None and base["median_ms"]:
         for r in rows:
@@ -712,7 +752,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     setup = get_model("spacecraft")
     args, chosen = _parse(argv, setup)
     if args.json:
-        with _stdout_to_stderr():
+        with stdout_to_stderr():
             rows, info = run(args, setup, chosen)
         print(json.dumps(rows, indent=1))
         return 0
@@ -720,27 +760,38 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(
         f"# bench_mpc: spacecraft, {args.solves} recorded steps (Δt = "
         f"{setup.control_period} s), max_iter = {args.max_iter}, jit = {args.jit}, "
-        f"warm-up {args.warmup}, budget {args.budget:g} s"
+        f"warm-up {args.warmup}, budget {args.budget:g} s; {info['settings']}"
     )
     print(
         f"# casadi {ca.CasadiMeta.version()}, numpy {np.__version__}, Python "
         f"{platform.python_version()}, {os.cpu_count()} CPUs"
     )
+    tr = info["recording_tracking"]
+    tracking = (
+        f"; error at t = {tr['transient_s']:g} s {tr['position_mm_at']:.1f} mm / "
+        f"{tr['attitude_deg_at']:.2f}°, after it median {tr['position_mm_median_after']:.1f} mm "
+        f"/ {tr['attitude_deg_median_after']:.2g}° (position at most "
+        f"{tr['position_mm_max_after']:.1f} mm)"
+        if tr
+        else ""
+    )
     print(
-        f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}/{args.solves}"
+        f"# recording: baseline ms_euler/fatrop failures {info['recording_failures']}/"
+        f"{args.solves}{tracking}"
     )
     print(format_table(rows))
     print(
-        "# times: SolveResult.wall_time over warm-started solves k = 1..n-1; call_ms: "
-        "whole Solver.solve; '*' cold first solve failed; '+' cut short by --budget"
+        "# times: SolveResult.wall_time (the whole Solver.solve) over warm-started solves "
+        "k = 1..n-1; call_ms: the same call timed from outside; '*' cold first solve failed; "
+        "'+' cut short by --budget"
     )
     if "raw_median_ms" in info:
         print(
             f"ms_euler/fatrop raw nlpsol: median {info['raw_median_ms']:.2f} ms "
             f"(q95 {info['raw_q95_ms']:.2f} ms, iterations mean "
-            f"{info['raw_iterations_mean']:.1f}); interleaved on the same solves: "
-            f"SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
-            f"whole Solver.solve median {info['adapter_call_median_ms']:.2f} ms"
+            f"{info['raw_iterations_mean']:.1f}); Solver.solve interleaved with it on the same "
+            f"solves: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
+            f"timed from outside {info['adapter_call_median_ms']:.2f} ms"
         )
     print(f"# total {info['total_s']:.0f} s")
     return 0
