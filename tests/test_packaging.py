@@ -9,6 +9,7 @@ environment next to a foreign top-level ``mpc``.
 from __future__ import annotations
 
 import ast
+import os
 import subprocess
 import sys
 import sysconfig
@@ -79,7 +80,10 @@ def test_it_installs_beside_a_foreign_top_level_mpc(wheel: Path, tmp_path: Path)
         "assert C_SOURCE.is_file(), C_SOURCE\n"
     )
     # from an empty directory: `python -c` puts the working directory first on sys.path
-    proc = subprocess.run([str(python), "-c", code], capture_output=True, text=True, cwd=tmp_path)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}  # only the venv's paths
+    proc = subprocess.run(
+        [str(python), "-c", code], capture_output=True, text=True, cwd=tmp_path, env=env
+    )
     assert proc.returncode == 0, proc.stderr
 
 
