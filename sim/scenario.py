@@ -106,9 +106,10 @@ class ControllerConfig:
     ``horizon`` (defaults: the scenario's baseline grid).
 
     Solver defaults are for warm-started real-time solves: 15 iterations (seed 4.1.3),
-    tolerance 1e-4, interior-point start ``mu_init=1e-3``, ``bound_push=1e-6``. Measured on
-    the 120 s ``oos_tracking`` baseline (FATROP, RK4 plant): solver defaults 1e-6/None gave
-    10 non-converged solves and 13.2 iterations on average; these give 2 and 4.2.
+    tolerance 1e-4, interior-point start ``mu_init=1e-3``, ``bound_push=1e-6``. On the 120 s
+    ``oos_tracking`` baseline (FATROP, RK4 plant) they stop 2 instead of 13 of 1200 solves at
+    the iteration cap, with 4.2 instead of 13.1 iterations on average, against the solvers'
+    defaults (``python bench/decisions.py settings``, 2026-12-15).
     """
 
     method: str = "ms_euler"
