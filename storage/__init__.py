@@ -5,11 +5,13 @@
 * :func:`budget_lock` — a lock across processes and machines, taken around "count the
   trials and create one" so that a study's trial budget is exact.
 * :func:`artifact_store` — where each trial's closed-loop trajectories (``.npz``) go.
+* :class:`StorageRetry` — storage calls retried with back-off across an outage.
 """
 
 from ocptune.storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
 from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._rdb import has_schema, make_storage
+from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
 from ocptune.storage.errors import (
     InvalidStorageUrlError,
@@ -20,16 +22,19 @@ from ocptune.storage.errors import (
 
 __all__ = [
     "DEFAULT_ARTIFACT_DIR",
+    "DEFAULT_RETRY_WINDOW",
     "DEFAULT_URL",
     "SUPPORTED_BACKENDS",
     "InvalidStorageUrlError",
     "LockTimeoutError",
     "StorageError",
+    "StorageRetry",
     "StorageUnavailableError",
     "artifact_store",
     "budget_lock",
     "default_artifact_dir",
     "has_schema",
+    "is_transient",
     "lock_key",
     "make_storage",
     "parse_url",

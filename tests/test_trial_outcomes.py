@@ -1,5 +1,8 @@
 """What becomes of a trial: numerical infeasibility is PRUNED, a fault is FAIL.
 
+The workers here evaluate in their own process (``trial_timeout=None``): the tests patch
+``objective.simulate``, which an evaluation process would not see.
+
 A PRUNED trial tells the sampler "this region of the space is bad"; a structure mismatch,
 an FMU that does not load or a bug says nothing about the candidate, so it must not be
 recorded as one. Cheap studies on ``pendulum1`` (a fraction of a second per trial) in a
@@ -109,7 +112,9 @@ def test_a_structure_mismatch_fails_the_trial_with_its_error(
         return real(*args, **kwargs)
 
     monkeypatch.setattr(objective, "simulate", simulate)
-    report = run_worker("mismatch", url, artifact_dir=tmp_path / "a", storage_options=FAST)
+    report = run_worker(
+        "mismatch", url, artifact_dir=tmp_path / "a", storage_options=FAST, trial_timeout=None
+    )
     first = _trials("mismatch", url)[0]
     assert first.state == TrialState.FAIL
     assert first.user_attrs["fail_reason"] == (
@@ -131,7 +136,12 @@ def test_a_worker_stops_after_the_same_error_in_a_row_and_says_which(
 
     monkeypatch.setattr(objective, "simulate", simulate)
     report = run_worker(
-        "same", url, artifact_dir=tmp_path / "a", storage_options=FAST, max_consecutive_failures=3
+        "same",
+        url,
+        artifact_dir=tmp_path / "a",
+        storage_options=FAST,
+        max_consecutive_failures=3,
+        trial_timeout=None,
     )
     assert (report.evaluated, report.failed) == (3, 3) and report.gave_up
     assert report.stop_reason.startswith("3 trials in a row failed with FmuError: fmi2DoStep")
@@ -157,6 +167,7 @@ def test_different_errors_in_a_row_do_not_stop_a_worker(
         artifact_dir=tmp_path / "a",
         storage_options=FAST,
         max_consecutive_failures=2,
+        trial_timeout=None,
     )
     assert not report.gave_up and report.stop_reason == "budget met"
     assert report.failed == 3 and report.completed + report.pruned == 3

@@ -255,7 +255,9 @@ def test_infeasible_and_failing_trials_are_recorded_and_the_study_goes_on(
         return real(self, candidate, baseline)
 
     monkeypatch.setattr(Evaluator, "evaluate", evaluate)
-    report = run_worker(study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST)
+    report = run_worker(  # in this process: the patched evaluator is used
+        study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST, trial_timeout=None
+    )
 
     trials = {t.number: t for t in trials_of(study_name, pg_url)}
     assert trials[0].state == TrialState.PRUNED
@@ -292,7 +294,12 @@ def test_a_worker_whose_trials_keep_failing_stops(
 
     monkeypatch.setattr(Evaluator, "evaluate", evaluate)
     report = run_worker(
-        study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST, max_consecutive_failures=2
+        study_name,
+        pg_url,
+        artifact_dir=tmp_path,
+        storage_options=FAST,
+        max_consecutive_failures=2,
+        trial_timeout=None,  # in this process: the patched evaluator is used
     )
     assert (report.evaluated, report.failed) == (2, 2)
     assert report.stop_reason == "2 trials in a row failed with OSError: disk full"

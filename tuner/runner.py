@@ -6,17 +6,20 @@ with :func:`tuner.worker.run_worker` (``ocptune worker``); nothing here is neede
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import multiprocessing.connection
+import os
 import queue as queue_module
 import signal
 import sys
+import threading
 import time
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import optuna
 from optuna.storages import RDBStorage
@@ -24,6 +27,8 @@ from optuna.trial import TrialState
 from tqdm import tqdm
 
 from ocptune.storage import (
+    DEFAULT_RETRY_WINDOW,
+    StorageRetry,
     artifact_store,
     budget_lock,
     has_schema,
@@ -41,7 +46,7 @@ from ocptune.tuner.study import (
     load_study,
     study_spec,
 )
-from ocptune.tuner.worker import WorkerReport, fail_stale_trials, run_worker
+from ocptune.tuner.worker import Interrupted, WorkerReport, fail_stale_trials, run_worker
 
 __all__ = ["WorkerError", "existing_spec", "study_counts", "summarize_study", "tune"]
 
@@ -64,6 +69,8 @@ def tune(
     artifact_dir: str | Path | None = None,
     progress: bool = True,
     storage_options: Mapping[str, Any] | None = None,
+    trial_timeout: float | Literal["auto"] | None = "auto",
+    storage_retry: float = DEFAULT_RETRY_WINDOW,
 ) -> dict[str, Any]:
     """Create (or resume) a study and evaluate it to its budget with local worker processes.
 
@@ -88,6 +95,9 @@ def tune(
     storage_options : mapping or None
         ``heartbeat_interval``, ``grace_period``, ``max_retry`` (see
         :func:`storage.make_storage`), used by this process and every worker.
+    trial_timeout, storage_retry
+        Time limit of one trial [s] and how long a storage call is retried across an
+        outage [s]: see :func:`tuner.worker.run_worker`.
 
     Returns
     -------
@@ -99,6 +109,10 @@ def tune(
 
     After the workers exit, trials left WAITING (retries) or RUNNING in a dead worker are
     finished in this process (once their heartbeat is stale) so that the budget is met.
+
+    SIGINT or SIGTERM while the workers run stops them all (each records its running trial
+    FAIL ``"interrupted"`` and re-enqueues it) and raises
+    :class:`~tuner.worker.Interrupted` with the signal: nothing new is claimed.
     """
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ValueError(f"`workers >= 1` must hold, but got {workers=}.")
@@ -109,7 +123,12 @@ def tune(
     study, created = _create_or_resume(study_name, storage, url, spec)
     spec = study_spec(study)
     artifact_store(artifact_dir, url=url)  # a bad directory fails before any work
-    run_kwargs: dict[str, Any] = {"artifact_dir": artifact_dir, "storage_options": options}
+    run_kwargs: dict[str, Any] = {
+        "artifact_dir": artifact_dir,
+        "storage_options": options,
+        "trial_timeout": trial_timeout,
+        "storage_retry": storage_retry,
+    }
 
     counts = study_counts(study)
     remaining = spec.n_trials - counts["complete"] - counts["pruned"]
@@ -126,17 +145,8 @@ def tune(
     )
     try:
         _show(bar, study)
-        if n_procs > 0:
-            reports += _run_processes(study_name, url, run_kwargs, n_procs, study, bar)
-            if any("error" in r for r in reports) and not any(r.get("evaluated") for r in reports):
-                errors = sorted({r["error"] for r in reports if "error" in r})
-                raise WorkerError(
-                    f"The workers of study {study_name!r} failed: {'; '.join(errors)}"
-                )
-        if not any(r.get("gave_up") for r in reports):  # else the leftovers would fail too
-            reports += [
-                r.as_dict() for r in _finish_leftovers(study, url, spec, options, run_kwargs, bar)
-            ]
+        with _interrupt_on_signals():
+            reports += _run_workers(study, url, spec, options, run_kwargs, n_procs, bar)
         _show(bar, study)
     finally:
         bar.close()
@@ -298,6 +308,52 @@ def _show(bar: tqdm, study: optuna.Study) -> None:
     )
 
 
+def _run_workers(
+    study: optuna.Study,
+    url: str,
+    spec: StudySpec,
+    options: Mapping[str, Any],
+    run_kwargs: dict[str, Any],
+    n_procs: int,
+    bar: tqdm,
+) -> list[dict[str, Any]]:
+    """The worker phase of :func:`tune`: ``n_procs`` processes, then the leftovers here."""
+    name = study.study_name
+    reports: list[dict[str, Any]] = []
+    if n_procs > 0:
+        reports += _run_processes(name, url, run_kwargs, n_procs, study, bar)
+        if any("error" in r for r in reports) and not any(r.get("evaluated") for r in reports):
+            errors = sorted({r["error"] for r in reports if "error" in r})
+            raise WorkerError(f"The workers of study {name!r} failed: {'; '.join(errors)}")
+    if not any(r.get("gave_up") for r in reports):  # else the leftovers would fail too
+        reports += [
+            r.as_dict() for r in _finish_leftovers(study, url, spec, options, run_kwargs, bar)
+        ]
+    return reports
+
+
+@contextlib.contextmanager
+def _interrupt_on_signals() -> Iterator[None]:
+    """SIGINT and SIGTERM raise :class:`~tuner.worker.Interrupted` (in the main thread).
+
+    Without it SIGTERM would end ``tune`` at once and leave its workers running the study
+    unattended; with it :func:`_run_processes` stops them first.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def interrupt(signum: int, frame: Any) -> None:
+        raise Interrupted(signum)
+
+    previous = {s: signal.signal(s, interrupt) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
 def _run_processes(
     name: str,
     url: str,
@@ -326,8 +382,8 @@ def _run_processes(
             multiprocessing.connection.wait([p.sentinel for p in procs], timeout=_POLL_S)
             _drain(results, reports)
             _show(bar, study)
-    except BaseException:
-        _stop(procs)
+    except BaseException as exc:
+        _stop(procs, getattr(exc, "signum", signal.SIGINT))
         raise
     finally:
         for p in procs:
@@ -353,18 +409,29 @@ def _drain(results: Any, into: list[dict[str, Any]]) -> None:
             return
 
 
-def _stop(procs: list[Any]) -> None:
-    """Interrupted: give the workers time to record their trials (they got the SIGINT too)."""
+def _stop(procs: list[Any], signum: int = signal.SIGINT) -> None:
+    """Interrupted: pass the signal on to every worker and give them time to record their
+    trials (FAIL "interrupted", re-enqueued); kill those that do not stop.
+
+    A terminal's Ctrl-C reached the workers already (one process group); a SIGTERM to
+    ``tune`` alone did not. Killed workers' evaluation processes die with them
+    (``PR_SET_PDEATHSIG``), and their trials are retried once their heartbeat is stale.
+    """
+    for p in procs:
+        if p.is_alive() and p.pid is not None:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(p.pid, signum)
     deadline = time.monotonic() + _STOP_WAIT_S
     for p in procs:
         p.join(timeout=max(0.0, deadline - time.monotonic()))
     for p in procs:
         if p.is_alive():
-            p.terminate()  # SIGTERM: _worker_main turns it into SystemExit, the trial FAILs
+            logger.warning(
+                "%s (pid %s) did not stop in %.0f s: killed", p.name, p.pid, _STOP_WAIT_S
+            )
+            p.kill()
     for p in procs:
         p.join(timeout=5)
-        if p.is_alive():
-            p.kill()
 
 
 def _worker_main(
@@ -378,8 +445,8 @@ def _worker_main(
     signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         report = run_worker(name, url, **run_kwargs)
-    except KeyboardInterrupt:
-        raise SystemExit(130) from None
+    except KeyboardInterrupt as exc:  # Interrupted (SIGINT, SIGTERM) or a bare Ctrl-C
+        raise SystemExit(128 + getattr(exc, "signum", signal.SIGINT)) from None
     except Exception as exc:
         logger.exception("worker of study %s stopped", name)
         results.put({"error": f"{type(exc).__name__}: {exc}"})
@@ -388,6 +455,7 @@ def _worker_main(
 
 
 def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    # before and after run_worker, which handles SIGTERM itself while it runs
     raise SystemExit(128 + signum)
 
 
@@ -408,11 +476,18 @@ def _finish_leftovers(
     grace = float(options.get("grace_period", 20))
     interval = float(options.get("heartbeat_interval", 5))
     deadline = time.monotonic() + grace + 2 * interval + 2.0
+    retry = StorageRetry(url, float(run_kwargs.get("storage_retry", DEFAULT_RETRY_WINDOW)))
     reports: list[WorkerReport] = []
+
+    def fail_stale() -> None:
+        # after an outage, other machines' heartbeats may be late for the same reason
+        if retry.quiet_for() >= grace + 2 * interval:
+            with budget_lock(url, study.study_name):
+                fail_stale_trials(study)
+
     while True:
-        with budget_lock(url, study.study_name):
-            fail_stale_trials(study)
-        counts = study_counts(study)
+        retry.call(fail_stale, what="fail stale trials")
+        counts = retry.call(study_counts, study, what="count the trials")
         taken = counts["complete"] + counts["pruned"] + counts["running"] + counts["waiting"]
         if counts["waiting"] or taken < spec.n_trials:
             logger.warning(
@@ -422,7 +497,11 @@ def _finish_leftovers(
                 counts["waiting"],
                 max(0, spec.n_trials - taken),
             )
-            report = run_worker(study.study_name, url, worker_seed=0, **run_kwargs)
+            # its start is not retried by run_worker (a bad URL fails at once): here the
+            # storage answered a moment ago, so an outage is waited out
+            report = retry.call(
+                run_worker, study.study_name, url, worker_seed=0, **run_kwargs, what="run a worker"
+            )
             reports.append(report)
             _show(bar, study)
             if report.evaluated == 0 or report.gave_up:

@@ -11,7 +11,8 @@ the storage. Each iteration of :func:`run_worker`
    waits; else claims a trial with ``study.ask()`` (a WAITING retry first), starts its
    heartbeat and samples the candidate (under the lock, so that TPE's constant liar sees
    the parameters of every running trial);
-2. without the lock: simulates the candidate on every scenario, stores its attrs and
+2. without the lock: evaluates the candidate on every scenario in the worker's evaluation
+   process (:mod:`tuner._sandbox`) within the trial's time limit, stores its attrs and
    trajectories and tells the objectives — or PRUNED with ``prune_reason`` if the
    candidate is infeasible, or FAIL with ``fail_reason`` if anything else went wrong.
 
@@ -19,49 +20,106 @@ So no trial is created beyond the budget except to replace failed ones: a study 
 ``n_trials`` ends with exactly ``n_trials`` COMPLETE + PRUNED trials, numbered 0..n-1
 unless some failed.
 
+Faults the worker rides out:
+
+* **A trial that does not return** (a native solver loop that ignores ``max_iter`` and
+  signals): its evaluation process is killed after ``trial_timeout`` seconds, the trial is
+  FAIL with ``fail_reason`` ``"timed out after N s"`` and re-enqueued once (system attr
+  ``ocptune_timeouts`` counts its timeouts; a retry that times out again is not retried).
+* **A storage outage** (server restart, network cut): every storage call is retried with
+  back-off for ``storage_retry`` seconds (:class:`storage.StorageRetry`); an evaluated
+  result waits in memory meanwhile, heartbeats are recorded again as soon as the database
+  answers. After an outage the worker does not fail stale trials for a grace period plus two
+  heartbeats: other workers' heartbeats are late only because of the same outage. Only
+  after the window does the worker give up, with
+  :class:`~storage.errors.StorageUnavailableError` saying how long it tried.
+* **SIGINT and SIGTERM** (Ctrl-C reaches the whole process group): the worker claims
+  nothing new, kills its evaluation, records the running trial FAIL with ``fail_reason``
+  ``"interrupted"``, re-enqueues it (a resumed study retries it) and raises
+  :class:`Interrupted` (exit status 128 + signal number).
+
 Trial user attrs written here besides :attr:`tuner.objective.Evaluation.attrs`:
 ``worker`` (``host:pid``), ``seconds`` (evaluation time [s]), ``artifacts`` (scenario →
 artifact id of its ``.npz`` trajectories, see :func:`storage.artifact_store`) and either
-``prune_reason`` or ``fail_reason``.
+``prune_reason`` or ``fail_reason`` (and ``interrupt_signal`` for an interrupted trial).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import math
 import os
 import re
+import shutil
+import signal
 import socket
 import tempfile
 import threading
 import time
 import warnings
-from collections.abc import Mapping
-from contextlib import ExitStack
-from dataclasses import asdict, dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from types import TracebackType
-from typing import Any
+from typing import Any, Literal
 
 import optuna
 from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
-from ocptune.sim.runner import ClosedLoopResult
-from ocptune.storage import artifact_store, budget_lock, make_storage
-from ocptune.tuner.errors import InfeasibleCandidate, InvalidStudySpecError
-from ocptune.tuner.objective import Evaluation, Evaluator
+from ocptune.storage import (
+    DEFAULT_RETRY_WINDOW,
+    LockTimeoutError,
+    StorageRetry,
+    artifact_store,
+    budget_lock,
+    is_transient,
+    make_storage,
+)
+from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
+from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import BASELINE_ATTR, PERIOD_ATTR, _jsonable, load_study, study_spec
 
-__all__ = ["BUDGET_STATES", "WorkerReport", "fail_stale_trials", "run_worker"]
+__all__ = [
+    "BUDGET_STATES",
+    "INTERRUPTED",
+    "TIMEOUTS_ATTR",
+    "Interrupted",
+    "WorkerReport",
+    "default_trial_timeout",
+    "fail_stale_trials",
+    "run_worker",
+]
 
 logger = logging.getLogger(__name__)
 
 #: states of trials that hold a share of the study's budget
 BUDGET_STATES = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.RUNNING, TrialState.WAITING)
+#: ``fail_reason`` of a trial whose worker was interrupted (SIGINT, SIGTERM)
+INTERRUPTED = "interrupted"
+#: system attr: how often this trial's parameters timed out (its retries carry it on)
+TIMEOUTS_ATTR = "ocptune_timeouts"
 
 _COMPLETE, _PRUNED, _FAILED = "complete", "pruned", "failed"
+_MIN_TRIAL_TIMEOUT_S = 60.0
+_TRIAL_TIMEOUT_FACTOR = 20.0
+_STOP_RETRY_S = 5.0  # an interrupted worker's storage window to record its trial [s]
+
+
+class Interrupted(KeyboardInterrupt):
+    """A worker stopped by a signal; ``signum`` is SIGINT or SIGTERM.
+
+    A ``KeyboardInterrupt`` (not a :class:`~tuner.errors.TunerError`): like Ctrl-C it must
+    pass through ``except Exception``. Exit status by convention: ``128 + signum``.
+    """
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = int(signum)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -90,6 +148,18 @@ class WorkerReport:
         return d
 
 
+def default_trial_timeout(baseline: Mapping[str, Mapping[str, Any]]) -> float:
+    """The time limit of a trial when none is given: 20 × the baseline's closed loops, ≥ 60 s.
+
+    ``baseline`` is the study's stored baseline (per scenario its figures, with
+    ``loop_time_s`` [s]); a trial runs one closed loop per scenario, like the baseline.
+    Measured on pendulum and OOS studies: trials took 0.2-3.4× the baseline's loop time
+    (see ARCHITECTURE.md), so 20× leaves room for slow candidates and a slower machine.
+    """
+    loops = sum(float(b.get("loop_time_s") or 0.0) for b in baseline.values())
+    return max(_MIN_TRIAL_TIMEOUT_S, _TRIAL_TIMEOUT_FACTOR * loops)
+
+
 def run_worker(
     study_name: str,
     storage_url: str | None,
@@ -99,6 +169,8 @@ def run_worker(
     stop_after: int | None = None,
     storage_options: Mapping[str, Any] | None = None,
     max_consecutive_failures: int = 5,
+    trial_timeout: float | Literal["auto"] | None = "auto",
+    storage_retry: float = DEFAULT_RETRY_WINDOW,
 ) -> WorkerReport:
     """Evaluate trials of the existing study ``study_name`` until its budget is met.
 
@@ -122,6 +194,13 @@ def run_worker(
         Stop after this many trials in a row FAILED (not pruned) with the same error (its
         type and message, numbers aside): something is wrong with this worker, its machine
         or the code, not with the candidates. Different errors in a row do not stop it.
+    trial_timeout : float, "auto" or None
+        Time limit of one trial [s], enforced by evaluating in a child process that is
+        killed when it passes; ``"auto"``: :func:`default_trial_timeout` of the study's
+        baseline. None: no limit, and the trials are evaluated in this process (for
+        debugging, and tests that patch the evaluator).
+    storage_retry : float
+        How long a storage call is retried across an outage before the worker gives up [s].
 
     Returns
     -------
@@ -129,9 +208,16 @@ def run_worker(
         Counts of what this worker evaluated. It returns at once, having evaluated nothing,
         if the budget is already taken.
 
+    Raises
+    ------
+    Interrupted
+        On SIGINT or SIGTERM (caught while this runs in the main thread): the running trial
+        is recorded FAIL ``"interrupted"`` and re-enqueued first.
+    StorageUnavailableError
+        The storage stayed out of reach for ``storage_retry`` seconds.
+
     A failing trial never stops the worker (it is recorded FAIL with ``fail_reason`` and the
-    next one is claimed); ``KeyboardInterrupt``/``SystemExit`` record the running trial as
-    FAIL and propagate.
+    next one is claimed).
     """
     if stop_after is not None and (not isinstance(stop_after, int) or stop_after < 1):
         raise ValueError(f"`stop_after >= 1` must hold (or None), but got {stop_after=}.")
@@ -139,13 +225,57 @@ def run_worker(
         raise ValueError(
             f"`max_consecutive_failures >= 1` must hold, but got {max_consecutive_failures=}."
         )
+    if not (
+        trial_timeout is None
+        or trial_timeout == "auto"
+        or (
+            isinstance(trial_timeout, int | float)
+            and not isinstance(trial_timeout, bool)
+            and math.isfinite(trial_timeout)
+            and trial_timeout > 0
+        )
+    ):
+        raise ValueError(
+            f'`trial_timeout > 0` must hold (seconds, "auto" or None), but got {trial_timeout=}.'
+        )
+    if not (isinstance(storage_retry, int | float) and storage_retry >= 0):
+        raise ValueError(f"`storage_retry >= 0` must hold, but got {storage_retry=}.")
     t_start = time.perf_counter()
     options = dict(storage_options or {})
     options.pop("create_tables", None)
-    storage = make_storage(storage_url, create_tables=False, **options)
-    with budget_lock(storage_url, study_name):  # the creator holds it until the baseline is in
-        study = load_study(study_name, storage, worker_seed=worker_seed)
-    worker = _Worker(study, storage, storage_url, artifact_store(artifact_dir, url=storage_url))
+    with _StopOnSignals() as stop:
+        storage = make_storage(storage_url, create_tables=False, **options)
+        with budget_lock(storage_url, study_name):  # the creator holds it until the baseline
+            study = load_study(study_name, storage, worker_seed=worker_seed)
+        retry = StorageRetry(storage_url, storage_retry, stop=stop.event)
+        worker = _Worker(
+            study,
+            storage,
+            storage_url,
+            artifact_store(artifact_dir, url=storage_url),
+            retry=retry,
+            stop=stop,
+            trial_timeout=trial_timeout,
+        )
+        with worker:
+            report = _loop(worker, study_name, stop_after, max_consecutive_failures)
+    report = WorkerReport(**{**report.as_dict(), "seconds": time.perf_counter() - t_start})
+    logger.info(
+        "study %s: worker stops (%s) after %d trials (%d complete, %d pruned, %d failed) in %.1f s",
+        study_name,
+        report.stop_reason,
+        report.evaluated,
+        report.completed,
+        report.pruned,
+        report.failed,
+        report.seconds,
+    )
+    return report
+
+
+def _loop(
+    worker: _Worker, study_name: str, stop_after: int | None, max_consecutive_failures: int
+) -> WorkerReport:
     counts = {_COMPLETE: 0, _PRUNED: 0, _FAILED: 0}
     numbers: list[int] = []
     stop_reason = "budget met"
@@ -175,28 +305,17 @@ def run_worker(
                 stop_reason,
             )
             break
-    report = WorkerReport(
+    return WorkerReport(
         study=study_name,
         evaluated=len(numbers),
         completed=counts[_COMPLETE],
         pruned=counts[_PRUNED],
         failed=counts[_FAILED],
-        seconds=time.perf_counter() - t_start,
+        seconds=0.0,
         trials=tuple(numbers),
         stop_reason=stop_reason,
         gave_up=failures_in_a_row >= max_consecutive_failures,
     )
-    logger.info(
-        "study %s: worker stops (%s) after %d trials (%d complete, %d pruned, %d failed) in %.1f s",
-        study_name,
-        stop_reason,
-        report.evaluated,
-        report.completed,
-        report.pruned,
-        report.failed,
-        report.seconds,
-    )
-    return report
 
 
 def fail_stale_trials(study: optuna.Study) -> None:
@@ -206,46 +325,122 @@ def fail_stale_trials(study: optuna.Study) -> None:
         optuna.storages.fail_stale_trials(study)
 
 
-class _Heartbeat:
-    """Records a trial's heartbeat now and then every ``interval`` seconds until exit.
+# ---- signals ---------------------------------------------------------------------------------
 
-    With ask/tell Optuna starts none. The first one is recorded synchronously: a RUNNING
-    trial without any heartbeat is never taken for stale.
+
+class _StopOnSignals:
+    """While entered (in the main thread): SIGINT and SIGTERM set :attr:`event`.
+
+    Nothing is raised where the signal lands — an exception inside a CasADi call comes out
+    as ``SystemError`` and would be recorded as a fault — except while :attr:`raise_now` is
+    set (a trial evaluated in this process). Outside the main thread nothing is installed.
     """
 
-    def __init__(self, storage: RDBStorage, trial_id: int, interval: float) -> None:
+    def __init__(self) -> None:
+        self.event = threading.Event()
+        self.signum: int | None = None
+        self.raise_now = False
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopOnSignals:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous.clear()
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self.signum is None:
+            self.signum = signum
+        self.event.set()
+        if self.raise_now:
+            self.raise_now = False
+            raise KeyboardInterrupt
+
+    def interrupted(self) -> Interrupted:
+        return Interrupted(self.signum or signal.SIGINT)
+
+
+# ---- heartbeats ------------------------------------------------------------------------------
+
+
+class _Heartbeat:
+    """Records a trial's heartbeat now and then every ``interval`` seconds until stopped.
+
+    With ask/tell Optuna starts none. The first one is recorded synchronously (an outage
+    raises): a RUNNING trial without any heartbeat is never taken for stale. A beat that
+    fails is tried again every second, so that the heartbeat is recorded again as soon as
+    the database answers after an outage.
+    """
+
+    def __init__(
+        self, storage: RDBStorage, trial_id: int, interval: float, retry: StorageRetry
+    ) -> None:
         self._storage = storage
         self._trial_id = trial_id
         self._interval = interval
+        self._retry = retry
         self._stop = threading.Event()
         self._thread = threading.Thread(
             target=self._beat, name=f"heartbeat-trial-{trial_id}", daemon=True
         )
 
-    def __enter__(self) -> _Heartbeat:
+    def start(self) -> None:
         self._storage.record_heartbeat(self._trial_id)
         self._thread.start()
-        return self
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def stop(self) -> None:
         self._stop.set()
-        self._thread.join()
+        if self._thread.is_alive():
+            self._thread.join()
 
     def _beat(self) -> None:
-        while not self._stop.wait(self._interval):
+        failing_since: float | None = None
+        pause = min(1.0, self._interval)
+        while not self._stop.wait(self._interval if failing_since is None else pause):
             try:
                 self._storage.record_heartbeat(self._trial_id)
-            except Exception:  # a hiccup of the database; the next beat may pass
-                logger.warning("heartbeat of trial id %d failed", self._trial_id, exc_info=True)
+            except Exception as exc:
+                self._retry.note_failure()
+                if failing_since is None:
+                    failing_since = time.monotonic()
+                    logger.warning(
+                        "heartbeat of trial id %d failed (%s); retrying every %.0f s",
+                        self._trial_id,
+                        type(exc).__name__,
+                        pause,
+                        exc_info=not is_transient(exc),
+                    )
+                continue
+            if failing_since is not None:
+                logger.warning(
+                    "heartbeat of trial id %d recorded again after %.1f s",
+                    self._trial_id,
+                    time.monotonic() - failing_since,
+                )
+                failing_since = None
+
+
+# ---- the worker ------------------------------------------------------------------------------
+
+
+@dataclass
+class _Claim:
+    """A trial this worker holds: its heartbeat, candidate (or the error sampling it)."""
+
+    trial: optuna.Trial
+    heartbeat: _Heartbeat
+    t0: float = field(default_factory=time.perf_counter)
+    candidate: Candidate | None = None
+    error: Exception | None = None
 
 
 class _Worker:
-    """The state of one worker process: its study, storage, evaluator and baseline."""
+    """The state of one worker process: its study, storage, evaluation process, signals."""
 
     def __init__(
         self,
@@ -253,11 +448,17 @@ class _Worker:
         storage: RDBStorage,
         url: str | None,
         artifacts: FileSystemArtifactStore,
+        *,
+        retry: StorageRetry,
+        stop: _StopOnSignals,
+        trial_timeout: float | Literal["auto"] | None,
     ) -> None:
         self.study = study
         self.storage = storage
         self.url = url
         self.artifacts = artifacts
+        self.retry = retry
+        self.signals = stop
         self.spec: StudySpec = study_spec(study)
         attrs = study.user_attrs
         missing = [k for k in (BASELINE_ATTR, PERIOD_ATTR) if k not in attrs]
@@ -269,59 +470,141 @@ class _Worker:
         self.baseline: dict[str, dict[str, Any]] = attrs[BASELINE_ATTR]
         self.period = float(attrs[PERIOD_ATTR])
         self.interval = float(storage.heartbeat_interval or 5)
+        # after an outage, others' heartbeats may be late by up to this much [s]
+        self.stale_quiet = float(storage.grace_period or 2 * self.interval) + 2 * self.interval
         self.name = f"{socket.gethostname()}:{os.getpid()}"
+        self.timeout = (
+            default_trial_timeout(self.baseline) if trial_timeout == "auto" else (trial_timeout)
+        )
+        self.sandbox = (
+            None
+            if self.timeout is None
+            else Sandbox(self.spec, timeout=float(self.timeout), stop=stop.event)
+        )
         self._evaluator: Evaluator | None = None
+        self._abandoned: list[optuna.Trial] = []
+        self._out_dirs: list[Path] = []
+
+    def __enter__(self) -> _Worker:
+        if self.timeout is not None:
+            logger.info("study %s: trials time out after %g s", self.study.study_name, self.timeout)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.sandbox is not None:
+            self.sandbox.close()
 
     @property
     def evaluator(self) -> Evaluator:
-        # built at the first trial: a worker that finds the budget met builds nothing
+        # in-process evaluation, built at the first trial
         if self._evaluator is None:
             self._evaluator = Evaluator(self.spec)
         return self._evaluator
 
+    def _call(self, fn: Callable[..., Any], *args: Any, what: str, **kwargs: Any) -> Any:
+        return self.retry.call(fn, *args, what=what, **kwargs)
+
     # ---- one trial -----------------------------------------------------------------------
     def run_one(self) -> tuple[int, str, str] | None:
         """Claim, evaluate and record one trial: ``(number, outcome, fail reason or "")``;
-        None: budget met."""
-        study = self.study
-        with ExitStack() as trial_scope:
-            locked = trial_scope.enter_context(ExitStack())
-            locked.enter_context(budget_lock(self.url, study.study_name))
-            fail_stale_trials(study)
+        None: budget met. Raises :class:`Interrupted` after a signal."""
+        if self.signals.event.is_set():
+            raise self.signals.interrupted()
+        try:
+            claim = self._call(self._claim_once, what="claim a trial")
+        except Exception:
+            if self.signals.event.is_set():
+                raise self.signals.interrupted() from None
+            raise
+        if claim is None:
+            return None
+        trial = claim.trial
+        outcome: Outcome | None
+        try:
+            if claim.error is not None:
+                exc = claim.error
+                outcome = Outcome(kind="failed", reason=f"{type(exc).__name__}: {exc}")
+                logger.error("trial %d failed while sampling", trial.number, exc_info=exc)
+            else:
+                self._call(trial.set_user_attr, "worker", self.name, what="store the worker")
+                assert claim.candidate is not None
+                outcome = self._evaluate(trial, claim.candidate)
+            if outcome is None or (outcome.kind == _FAILED and self.signals.event.is_set()):
+                # a finished result is kept; a failure after the signal is the interrupt's
+                # (CasADi turns a KeyboardInterrupt into SystemError)
+                raise self._end_interrupted(claim) from None
+            kind = self._record(trial, outcome, time.perf_counter() - claim.t0)
+            return trial.number, kind, outcome.reason if kind == _FAILED else ""
+        except optuna.exceptions.UpdateFinishedTrialError:
+            logger.warning(
+                "trial %d was finished by another process while this worker evaluated it "
+                "(taken for stale: were its heartbeats late?); its result is dropped, a "
+                "retry carries on",
+                trial.number,
+            )
+            return trial.number, _FAILED, "finished by another process"
+        except Interrupted:
+            raise
+        except KeyboardInterrupt:  # in-process evaluation only
+            raise self._end_interrupted(claim) from None
+        except Exception:
+            if self.signals.event.is_set():
+                raise self._end_interrupted(claim) from None
+            raise
+        finally:
+            claim.heartbeat.stop()
+
+    def _claim_once(self) -> _Claim | None:
+        """Under the budget lock: fail stale trials, count, ask, first heartbeat, sample.
+
+        Retried as a whole across an outage: the lock is gone with its connection, so the
+        count is redone. A trial claimed before the outage struck is failed first (it has no
+        usable parameters; the budget it held is free again).
+        """
+        self._fail_abandoned()
+        with budget_lock(self.url, self.study.study_name):
+            if self.signals.event.is_set():
+                raise self.signals.interrupted()
+            self._fail_stale_trials()
             trial = self._ask_within_budget()
             if trial is None:
                 return None
-            t0 = time.perf_counter()
+            claim = _Claim(
+                trial=trial,
+                heartbeat=_Heartbeat(self.storage, trial._trial_id, self.interval, self.retry),
+            )
             try:
-                trial_scope.enter_context(_Heartbeat(self.storage, trial._trial_id, self.interval))
+                claim.heartbeat.start()
                 self._log_retry(trial)
-                try:
-                    candidate = self.spec.space.suggest(trial, self.period)
-                finally:
-                    locked.close()  # claimed and sampled: other workers may go on
-                trial.set_user_attr("worker", self.name)
-                return trial.number, self._evaluate(trial, candidate, t0), ""
-            except optuna.exceptions.UpdateFinishedTrialError:
-                logger.warning(
-                    "trial %d was finished by another process while this worker evaluated it "
-                    "(taken for stale: were its heartbeats late?); its result is dropped, a "
-                    "retry carries on",
-                    trial.number,
-                )
-                return trial.number, _FAILED, "finished by another process"
-            except (KeyboardInterrupt, SystemExit) as exc:
-                self._tell_failed(trial, f"interrupted ({type(exc).__name__})", t0)
-                raise
+                claim.candidate = self.spec.space.suggest(trial, self.period)
             except Exception as exc:
-                logger.exception(
-                    "trial %d failed after %.1f s; params %s",
-                    trial.number,
-                    time.perf_counter() - t0,
-                    _fmt_params(trial.params),
-                )
-                reason = f"{type(exc).__name__}: {exc}"
-                self._tell_failed(trial, reason, t0)
-                return trial.number, _FAILED, reason
+                if not is_transient(exc):
+                    claim.error = exc  # recorded as the trial's failure
+                    return claim
+                claim.heartbeat.stop()
+                self._abandoned.append(trial)
+                raise
+            return claim
+
+    def _fail_abandoned(self) -> None:
+        while self._abandoned:
+            trial = self._abandoned[0]
+            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
+                trial.set_user_attr("fail_reason", "storage unreachable while claiming it")
+                self.study.tell(trial, state=TrialState.FAIL)
+            self._abandoned.pop(0)
+
+    def _fail_stale_trials(self) -> None:
+        quiet = self.retry.quiet_for()
+        if quiet < self.stale_quiet:
+            logger.info(
+                "not failing stale trials for %.0f s more: this worker's storage was "
+                "unreachable %.0f s ago, others' heartbeats may be late for the same reason",
+                self.stale_quiet - quiet,
+                quiet,
+            )
+            return
+        fail_stale_trials(self.study)
 
     def _ask_within_budget(self) -> optuna.Trial | None:
         study = self.study
@@ -341,77 +624,207 @@ class _Worker:
             original = RetryHeartbeatStaleTrialCallback.retried_trial_number(frozen)
         if original is not None:
             logger.info(
-                "trial %d retries trial %d (its worker stopped sending heartbeats); params %s",
+                "trial %d retries trial %d; params %s",
                 trial.number,
                 original,
                 _fmt_params(frozen.params),
             )
 
-    def _evaluate(self, trial: optuna.Trial, candidate: Any, t0: float) -> str:
-        study = self.study
+    # ---- evaluation ----------------------------------------------------------------------
+    def _evaluate(self, trial: optuna.Trial, candidate: Candidate) -> Outcome | None:
+        """The candidate's outcome; None if interrupted. Trajectories go to a temp dir that
+        :meth:`_record` uploads and removes."""
+        out_dir = Path(tempfile.mkdtemp(prefix="ocptune-trial-"))
+        self._out_dirs.append(out_dir)
+        stem = f"trial{trial.number}"
+        if self.sandbox is not None:
+            return self.sandbox.evaluate(candidate, self.baseline, out_dir, stem)
+        self.signals.raise_now = True
         try:
-            evaluation = self.evaluator.evaluate(candidate, self.baseline)
-        except InfeasibleCandidate as exc:
-            seconds = time.perf_counter() - t0
-            self._set_attrs(trial, {**exc.attrs, "prune_reason": exc.reason, "seconds": seconds})
-            study.tell(trial, state=TrialState.PRUNED)
-            logger.info(
-                "trial %d pruned in %.1f s: %s; params %s",
+            if self.signals.event.is_set():
+                return None
+            return evaluate_candidate(self.evaluator, candidate, self.baseline, out_dir, stem)
+        finally:
+            self.signals.raise_now = False
+
+    def _record(self, trial: optuna.Trial, outcome: Outcome, seconds: float) -> str:
+        """Store the outcome (retried across an outage) and return its kind."""
+        try:
+            if outcome.kind == "pruned":
+                self._set_attrs(
+                    trial, {**outcome.attrs, "prune_reason": outcome.reason, "seconds": seconds}
+                )
+                self._tell(trial, TrialState.PRUNED)
+                logger.info(
+                    "trial %d pruned in %.1f s: %s; params %s",
+                    trial.number,
+                    seconds,
+                    outcome.reason,
+                    _fmt_params(trial.params),
+                )
+                return _PRUNED
+            if outcome.kind == "complete":
+                assert outcome.values is not None
+                self._set_attrs(trial, {**outcome.attrs, "seconds": seconds})
+                self._store_artifacts(trial, outcome)
+                self._tell(trial, TrialState.COMPLETE, list(outcome.values))
+                logger.info(
+                    "trial %d complete in %.1f s: J1 %.4g, J2 %.4g; params %s",
+                    trial.number,
+                    seconds,
+                    *outcome.values,
+                    _fmt_params(trial.params),
+                )
+                return _COMPLETE
+            logger.error(
+                "trial %d failed after %.1f s: %s; params %s%s",
                 trial.number,
                 seconds,
-                exc.reason,
+                outcome.reason,
                 _fmt_params(trial.params),
+                f"\n{outcome.error.rstrip()}" if outcome.error else "",
             )
-            return _PRUNED
-        seconds = time.perf_counter() - t0
-        self._set_attrs(trial, {**evaluation.attrs, "seconds": seconds})
-        self._store_artifacts(trial, evaluation)
-        study.tell(trial, list(evaluation.values))
-        logger.info(
-            "trial %d complete in %.1f s: J1 %.4g, J2 %.4g; params %s",
-            trial.number,
-            seconds,
-            *evaluation.values,
-            _fmt_params(trial.params),
-        )
-        return _COMPLETE
+            attrs: dict[str, Any] = {**outcome.attrs, "fail_reason": outcome.reason}
+            self._set_attrs(trial, {**attrs, "seconds": seconds})
+            if outcome.timed_out:
+                self._call(self._fail_and_retry, trial, "timeout", what="fail a timed-out trial")
+            else:
+                self._tell(trial, TrialState.FAIL)
+            return _FAILED
+        finally:
+            self._remove_out_dirs()
 
-    @staticmethod
-    def _set_attrs(trial: optuna.Trial, attrs: Mapping[str, Any]) -> None:
+    def _remove_out_dirs(self) -> None:
+        for path in self._out_dirs:
+            shutil.rmtree(path, ignore_errors=True)
+        self._out_dirs.clear()
+
+    def _set_attrs(self, trial: optuna.Trial, attrs: Mapping[str, Any]) -> None:
         for key, value in _jsonable(dict(attrs)).items():
-            trial.set_user_attr(key, value)
+            self._call(trial.set_user_attr, key, value, what=f"store attrs of trial {trial.number}")
 
-    def _store_artifacts(self, trial: optuna.Trial, evaluation: Evaluation) -> None:
-        """Upload each scenario's trajectories; a failure is logged, the values still count."""
-        try:
-            ids = self._upload(trial, evaluation.results)
-        except Exception as exc:
-            logger.exception("trial %d: storing the trajectories failed", trial.number)
-            trial.set_user_attr("artifact_error", f"{type(exc).__name__}: {exc}")
-            return
-        trial.set_user_attr("artifacts", ids)
+    def _tell(
+        self, trial: optuna.Trial, state: TrialState, values: list[float] | None = None
+    ) -> None:
+        """``study.tell``, retried; a retry finds the trial finished in ``state`` if the
+        earlier attempt committed but its answer was lost."""
+        attempts = 0
 
-    def _upload(self, trial: optuna.Trial, results: Mapping[str, ClosedLoopResult]) -> dict:
-        ids = {}
-        with tempfile.TemporaryDirectory(prefix="ocptune-trial-") as tmp:
-            for name, result in results.items():
-                npz = result.save(Path(tmp) / f"trial{trial.number}_{name}")
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                    ids[name] = optuna.artifacts.upload_artifact(
-                        artifact_store=self.artifacts, file_path=str(npz), study_or_trial=trial
-                    )
-        return ids
+        def once() -> None:
+            nonlocal attempts
+            attempts += 1
+            if attempts > 1 and self.storage.get_trial(trial._trial_id).state == state:
+                return
+            if self.storage.get_trial(trial._trial_id).state.is_finished():
+                raise optuna.exceptions.UpdateFinishedTrialError(
+                    f"trial {trial.number} is finished already"
+                )
+            self.study.tell(trial, values, state=state)
 
-    def _tell_failed(self, trial: optuna.Trial, reason: str, t0: float) -> None:
-        try:
-            trial.set_user_attr("fail_reason", reason)
-            trial.set_user_attr("seconds", time.perf_counter() - t0)
+        self._call(once, what=f"tell trial {trial.number}")
+
+    def _fail_and_retry(self, trial: optuna.Trial, why: Literal["timeout", "interrupt"]) -> None:
+        """Under the budget lock (like stale trials): FAIL the trial and re-enqueue its
+        parameters as WAITING — once for a timeout, always for an interrupt."""
+        with budget_lock(self.url, self.study.study_name, timeout=_STOP_RETRY_S):
+            self._fail_and_enqueue(trial, why)
+
+    def _fail_and_enqueue(self, trial: optuna.Trial, why: Literal["timeout", "interrupt"]) -> None:
+        frozen = self.storage.get_trial(trial._trial_id)
+        if frozen.state != TrialState.FAIL:
+            if frozen.state.is_finished():
+                raise optuna.exceptions.UpdateFinishedTrialError(
+                    f"trial {trial.number} is finished already"
+                )
             self.study.tell(trial, state=TrialState.FAIL)
+        system_attrs = {
+            k: v for k, v in frozen.system_attrs.items() if not k.startswith("artifacts:")
+        }
+        history = [*system_attrs.get("retry_history", []), frozen.number]
+        timeouts = int(system_attrs.get(TIMEOUTS_ATTR, 0)) + (why == "timeout")
+        if why == "timeout" and timeouts > 1:
+            logger.warning(
+                "trial %d timed out again (a retry of trial %s): not retried",
+                frozen.number,
+                system_attrs.get("failed_trial"),
+            )
+            return
+        if not frozen.params:
+            return  # nothing sampled: nothing to repeat
+        system_attrs.update(
+            failed_trial=system_attrs.get("failed_trial", frozen.number),
+            retry_history=history,
+            **{TIMEOUTS_ATTR: timeouts},
+        )
+        self.study.add_trial(
+            optuna.create_trial(
+                state=TrialState.WAITING,
+                params=frozen.params,
+                distributions=frozen.distributions,
+                system_attrs=system_attrs,
+            )
+        )
+        logger.info("trial %d (%s) is enqueued again", frozen.number, why)
+
+    def _end_interrupted(self, claim: _Claim) -> Interrupted:
+        """Record the held trial FAIL "interrupted" and re-enqueue it; the exception to
+        raise."""
+        trial = claim.trial
+        signum = self.signals.signum or signal.SIGINT
+        if self.sandbox is not None:
+            self.sandbox.kill()
+        self._remove_out_dirs()
+        # a short window of its own: a stopping worker does not wait out an outage
+        retry = StorageRetry(self.url, _STOP_RETRY_S)
+        try:
+            for key, value in (
+                ("fail_reason", INTERRUPTED),
+                ("interrupt_signal", signal.Signals(signum).name),
+                ("seconds", time.perf_counter() - claim.t0),
+            ):
+                retry.call(trial.set_user_attr, key, value, what="record the interrupt")
+            try:
+                retry.call(self._fail_and_retry, trial, "interrupt", what="fail the trial")
+            except LockTimeoutError:
+                retry.call(self._fail_and_enqueue, trial, "interrupt", what="fail the trial")
+            logger.warning("trial %d interrupted (%s)", trial.number, signal.Signals(signum).name)
         except optuna.exceptions.UpdateFinishedTrialError:
-            pass  # already finished by another process
+            pass  # finished by another process meanwhile
         except Exception:
-            logger.warning("could not record trial %d as failed", trial.number, exc_info=True)
+            logger.warning(
+                "could not record trial %d as interrupted; it is retried once its heartbeat "
+                "is stale",
+                trial.number,
+                exc_info=True,
+            )
+        return Interrupted(signum)
+
+    def _store_artifacts(self, trial: optuna.Trial, outcome: Outcome) -> None:
+        """Upload each scenario's trajectories; a failure is logged, the values still count."""
+        error = outcome.artifact_error
+        ids: dict[str, str] = {}
+        if not error:
+            try:
+                for name, path in outcome.files.items():
+                    ids[name] = self._call(
+                        self._upload, trial, path, what=f"store the trajectories of {name}"
+                    )
+            except Exception as exc:
+                if is_transient(exc):
+                    raise
+                logger.exception("trial %d: storing the trajectories failed", trial.number)
+                error = f"{type(exc).__name__}: {exc}"
+        if error:
+            self._call(trial.set_user_attr, "artifact_error", error, what="store attrs")
+            return
+        self._call(trial.set_user_attr, "artifacts", ids, what="store attrs")
+
+    def _upload(self, trial: optuna.Trial, path: str) -> str:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            return optuna.artifacts.upload_artifact(
+                artifact_store=self.artifacts, file_path=path, study_or_trial=trial
+            )
 
 
 def _error_key(reason: str) -> str:
