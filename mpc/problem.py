@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import casadi as ca
 import numpy as np
@@ -303,7 +303,15 @@ class Discretization:
         Sampling period ``Δt`` of the MPC loop [s]. Control nodes inside ``(0, Δt)`` are tied
         to the first input (seed eq. 3.9) or, where that would break the stage structure, the
         grid is refused.
+
+    A horizon beyond :attr:`MAX_HORIZON` (10⁶ s, 11.6 days) is refused: no MPC looks that far,
+    and in double precision the NLP's numbers overflow. Measured with CasADi 3.8.2 (FATROP
+    1.1.8, ``ocptune solve``, pendulum3 and spacecraft, ``ms_euler``): borders ``0,1e200``
+    never return, ``0,1e20`` and ``0,1e6`` do.
     """
+
+    #: the longest horizon accepted [s]
+    MAX_HORIZON: ClassVar[float] = 1e6
 
     method: str
     borders: Sequence[float]
@@ -328,6 +336,11 @@ class Discretization:
             )
         if not np.all(np.isfinite(b)):
             raise InvalidDiscretizationError(f"`borders` must be finite, but got {list(b)}.")
+        if b[-1] > self.MAX_HORIZON:
+            raise InvalidDiscretizationError(
+                f"`borders[-1] <= {self.MAX_HORIZON:g}` must hold (the horizon [s]), but got "
+                f"borders[-1]={b[-1]:g}."
+            )
         object.__setattr__(self, "borders", tuple(float(v) for v in b))
         if not self.control_period > 0:
             raise InvalidDiscretizationError(

@@ -114,6 +114,11 @@ def _ip_start(opts: SolverOptions) -> dict[str, float]:
 
 def _plugin_options(name: str, nlp: Nlp, opts: SolverOptions) -> tuple[str, dict[str, Any]]:
     if name == "fatrop":
+        # No option bounds FATROP 1.1.8's inertia correction: in the restoration phase it
+        # can factorise forever (dpotrf on a regularised KKT matrix that stays "indefinite",
+        # ignoring max_iter and signals; ARCHITECTURE.md has the reproducer). Its options
+        # (delta_w0, kappa_wplus, ..., max_soft_resto_iters, linsol_perturbed_mode) were
+        # tried on it; none returns. The tuner's trial time limit ends such a solve.
         structured = nlp.structure is not None
         o: dict[str, Any] = {
             "structure_detection": "auto" if structured else "none",

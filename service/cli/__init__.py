@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -87,6 +88,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (MpcError, ValueError) as exc:
         logger.debug("bad input", exc_info=True)
         return _error(str(exc))
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # SIGINT; `tune`/`worker` raise it for SIGTERM too
+        signum = int(getattr(exc, "signum", signal.SIGINT))
+        print(f"interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum

@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from ocptune.mpc import Discretization
+
 # the name of the former single module, so log records read as before the split
 logger = logging.getLogger("ocptune.service.cli")
 
@@ -37,6 +39,11 @@ def _parse_borders(text: str) -> tuple[float, ...]:
         ) from None
     if not all(math.isfinite(v) for v in values):
         raise ValueError(f"`--borders` must be finite numbers, but got {text!r}.")
+    if max(values) > Discretization.MAX_HORIZON:
+        raise ValueError(
+            f"`--borders` must lie within [0, {Discretization.MAX_HORIZON:g}] s (the longest "
+            f"horizon accepted), but got {text!r}."
+        )
     return values
 
 

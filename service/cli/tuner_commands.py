@@ -264,8 +264,11 @@ exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
   1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
   2  bad input: malformed or inconsistent options, unknown scenario, a study of that name
-     with another spec, an unusable storage URL or database; or the FMU plant cannot be
-     provided (--plant rk4 runs without it)
+     with another spec, an unusable storage URL or database (also one that stayed
+     unreachable for --storage-retry seconds); or the FMU plant cannot be provided
+     (--plant rk4 runs without it)
+  130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: every worker stopped, their running
+     trials are FAIL "interrupted" and retried when the study is resumed
 
 examples:
   ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
@@ -288,7 +291,10 @@ many as you like, on as many machines as share the storage (and --artifacts dire
 exit status:
   0  the budget is met, or --max-trials were evaluated
   1  the worker stopped early: trials failed repeatedly (the log has the tracebacks)
-  2  bad input: unknown study, an unusable storage URL or database
+  2  bad input: unknown study, an unusable storage URL or database (also one that stayed
+     unreachable for --storage-retry seconds)
+  130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: the running trial is FAIL
+     "interrupted" and enqueued again
 
 examples:
   ocptune worker --study oos --storage postgresql+psycopg2://user@db:5432/ocptune \\
@@ -387,6 +393,7 @@ def _add_tune(commands: Any) -> None:
         help=f"solve time of J1: CPU or wall-clock time [{spec.clock}]",
     )
     group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
+    _add_fault_options(tune)
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
     )
@@ -429,10 +436,43 @@ def _add_worker(commands: Any) -> None:
         help="offset of this worker's sampler seed (default: the process id); every "
         "concurrent worker needs its own",
     )
+    _add_fault_options(worker)
     worker.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
     )
     worker.set_defaults(handler=_cmd_worker)
+
+
+def _add_fault_options(parser: Any) -> None:
+    """``--trial-timeout`` and ``--storage-retry`` of ``tune`` and ``worker``."""
+    parser.add_argument(
+        "--trial-timeout",
+        type=float,
+        metavar="SECONDS",
+        help="end a trial that runs longer (FAIL 'timed out after N s', retried once) "
+        "[20 × the baseline's closed-loop time, at least 60 s]",
+    )
+    parser.add_argument(
+        "--storage-retry",
+        type=float,
+        default=600.0,
+        metavar="SECONDS",
+        help="keep retrying the storage this long when it is unreachable before giving up "
+        "(default: %(default)g)",
+    )
+
+
+def _fault_kwargs(args: argparse.Namespace) -> dict[str, Any]:
+    if args.trial_timeout is not None and not (
+        math.isfinite(args.trial_timeout) and args.trial_timeout > 0
+    ):
+        raise ValueError(f"`--trial-timeout > 0` must hold, but got {args.trial_timeout}.")
+    if not (math.isfinite(args.storage_retry) and args.storage_retry >= 0):
+        raise ValueError(f"`--storage-retry >= 0` must hold, but got {args.storage_retry}.")
+    return {
+        "trial_timeout": "auto" if args.trial_timeout is None else args.trial_timeout,
+        "storage_retry": args.storage_retry,
+    }
 
 
 def _csv(values: Sequence[Any]) -> str:
@@ -544,6 +584,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise ValueError(f"`--workers >= 1` must hold, but got {args.workers}.")
     _spec_changes(args)  # malformed options fail before the storage is opened
+    faults = _fault_kwargs(args)
     optuna.logging.set_verbosity(logging.WARNING)  # tuner.worker logs each trial
     progress = sys.stderr.isatty() and not args.no_progress and not args.json
     try:
@@ -558,6 +599,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             workers=args.workers,
             artifact_dir=args.artifacts,
             progress=progress,
+            **faults,
         )
     except StorageError as exc:
         return _error(str(exc))
@@ -587,6 +629,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     if args.max_trials is not None and args.max_trials < 1:
         raise ValueError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
+    faults = _fault_kwargs(args)
     optuna.logging.set_verbosity(logging.WARNING)
     try:
         report = run_worker(
@@ -595,6 +638,7 @@ def _cmd_worker(args: argparse.Namespace) -> int:
             artifact_dir=args.artifacts,
             worker_seed=args.worker_seed,
             stop_after=args.max_trials,
+            **faults,
         )
         study = load_study(args.study, make_storage(args.storage), worker_seed=0)
         summary = {**summarize_study(study), "worker": report.as_dict()}
