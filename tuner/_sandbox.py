@@ -10,8 +10,9 @@ to a child process (``spawn``) that evaluates it:
   (built solvers, the worker's own baseline), replaced only when it was killed or died; the
   replacement gets the first child's baseline, so J1 stays normalised by one measurement;
 * a trial that does not return within ``timeout`` seconds: the child is killed (SIGKILL)
-  and the outcome is FAIL with reason ``"timed out after N s"``; starting a child (imports,
-  scenarios, the baseline) is bounded by the same limit;
+  and the outcome is FAIL with reason ``"timed out after N s"``. Starting a child (imports,
+  scenarios, its baseline: 2-5 s on this machine, more under load) is not part of a trial's
+  time; it is bounded by ``max(timeout, 300 s)``;
 * the child ignores SIGINT (a Ctrl-C reaches the whole process group): an interrupt must not
   surface inside CasADi as ``SystemError`` and be recorded as a fault. The worker decides and
   kills the child. A child whose worker dies gets SIGKILL from the kernel
@@ -50,6 +51,7 @@ __all__ = ["Outcome", "Sandbox", "evaluate_candidate", "timed_out_reason"]
 logger = logging.getLogger(__name__)
 
 _POLL_S = 0.2  # how often a waiting worker looks at its stop flag [s]
+_MIN_START_TIMEOUT_S = 300.0  # starting a child: imports, scenarios, the baseline [s]
 _CLOSE_WAIT_S = 5.0  # how long a child gets to exit when asked [s]
 _PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
@@ -166,11 +168,25 @@ class Sandbox:
             name=f"{multiprocessing.current_process().name}-evaluator",
             daemon=True,
         )
-        self._proc.start()
+        # started with SIGINT ignored, which exec keeps (a blocked mask it does not): a
+        # Ctrl-C while the child imports would print a KeyboardInterrupt traceback. The
+        # worker misses a SIGINT in these few milliseconds; `tune` passes it on again.
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+        try:
+            self._proc.start()
+        finally:
+            if main:
+                signal.signal(signal.SIGINT, previous)
         child.close()
         self._conn = parent
         t0 = time.perf_counter()
-        message = self._receive(t0 + self.timeout)
+        limit = max(self.timeout, _MIN_START_TIMEOUT_S)
+        message = self._receive(t0 + limit)
+        if isinstance(message, Outcome) and message.timed_out:
+            return Outcome(  # not the candidate's fault: no retry of its own
+                kind="failed", reason=f"the evaluation process did not start within {limit:g} s"
+            )
         if message is None or isinstance(message, Outcome):
             return message
         if message[0] == "error":

@@ -1,0 +1,143 @@
+"""Ctrl-C and SIGTERM stop every worker of a `tune`; the interrupted trials are retried.
+
+`ocptune tune --workers 2` runs as a real subprocess in its own process group on a SQLite
+study of ``pendulum1`` (8 s simulated with N_l = 2: trials of 2-3 s, so that the signal
+lands while both workers evaluate). SIGTERM goes to `tune` alone (as a service manager sends it),
+SIGINT to the whole group (as a terminal sends Ctrl-C); then `tune` resumes the study to
+its budget. Every run has its own timeout and its group is killed in a ``finally``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import os
+import signal
+import time
+import uuid
+from pathlib import Path
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from ocptune.storage import StorageError, make_storage
+from tests._procs import left_in_group, run, started
+
+pytestmark = [
+    pytest.mark.hang,
+    pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
+]
+
+N_TRIALS = 4
+DONE = (TrialState.COMPLETE, TrialState.PRUNED)
+
+
+def tune_args(name: str, url: str, tmp: Path) -> list[str]:
+    return [
+        "--log-level", "INFO", "tune", "--study", name, "--storage", url,
+        "--trials", str(N_TRIALS), "--workers", "2", "--scenarios", "pendulum1",
+        "--sim-time", "8", "--nodes", "2", "--intervals", "1,3",
+        "--length-bounds", "0.1,1", "--horizon-bounds", "0.3,2",
+        "--artifacts", str(tmp / "art"),
+    ]  # fmt: skip
+
+
+def trials_of(name: str, url: str) -> list[optuna.trial.FrozenTrial]:
+    return optuna.load_study(study_name=name, storage=make_storage(url)).get_trials()
+
+
+def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 120):
+    """The trials both workers evaluate (RUNNING with their worker stored)."""
+    deadline = time.monotonic() + timeout
+    # a reader during the schema's creation makes it fail (UNIQUE alembic_version), and
+    # the signal is to land while the evaluation processes compute: wait for both
+    while log.read_text().count("evaluation process") < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    while time.monotonic() < deadline and proc.poll() is None:
+        try:
+            running = [
+                t
+                for t in trials_of(name, url)
+                if t.state == TrialState.RUNNING and "worker" in t.user_attrs
+            ]
+        except (KeyError, StorageError, optuna.exceptions.StorageInternalError):  # not yet
+            running = []
+        if len({t.user_attrs["worker"] for t in running}) == 2:
+            return running
+        time.sleep(0.05)
+    pytest.fail("the two workers were never both evaluating a trial")
+
+
+def interrupt(name: str, url: str, tmp: Path, signum: int, *, group: bool):
+    """Start `tune`, signal it mid-trial; return (exit status, seconds to exit, trials
+    RUNNING at the signal, the signal's time)."""
+    log = tmp / f"tune-{signal.Signals(signum).name}.log"
+    with started(tune_args(name, url, tmp), log=log) as proc:
+        running = wait_for_two_running(name, url, proc, log)
+        sent = datetime.datetime.now()
+        t0 = time.monotonic()
+        if group:
+            os.killpg(proc.pid, signum)
+        else:
+            os.kill(proc.pid, signum)
+        code = proc.wait(timeout=30)
+        seconds = time.monotonic() - t0
+        left = left_in_group(proc.pid)
+    assert not left, f"processes left behind: {left}"
+    assert code == 128 + signum, log.read_text()[-3000:]
+    return seconds, running, sent
+
+
+def retries_of(trials, number: int) -> list[optuna.trial.FrozenTrial]:
+    """Trials enqueued again from trial ``number`` (the last entry of their history)."""
+    return [t for t in trials if t.system_attrs.get("retry_history", [])[-1:] == [number]]
+
+
+def check_interrupted(name: str, url: str, running, sent, signum: int) -> None:
+    trials = trials_of(name, url)
+    by_number = {t.number: t for t in trials}
+    assert not [t for t in trials if t.state == TrialState.RUNNING]
+    interrupted = [
+        t
+        for t in trials
+        if t.user_attrs.get("fail_reason") == "interrupted"
+        and t.user_attrs["interrupt_signal"] == signal.Signals(signum).name
+    ]
+    # each trial running at the signal ended FAIL "interrupted" (or had just finished)
+    assert interrupted
+    for t in running:
+        now = by_number[t.number]
+        assert now.state in DONE or now.user_attrs["fail_reason"] == "interrupted"
+    for t in interrupted:
+        assert t.state == TrialState.FAIL
+        (retry,) = retries_of(trials, t.number)
+        assert retry.params == t.params
+    # nothing was claimed after the signal: the only newer trials are the retries, WAITING
+    late = [t for t in trials if t.datetime_start and t.datetime_start > sent]
+    assert late == [], [(t.number, t.datetime_start, sent) for t in late]
+
+
+def test_sigterm_and_ctrl_c_stop_the_workers_and_the_study_resumes(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    name = f"interrupt-{uuid.uuid4().hex[:8]}"
+
+    # SIGTERM to `tune` alone: it stops its workers too, and exits 143
+    seconds, running, sent = interrupt(name, url, tmp_path, signal.SIGTERM, group=False)
+    assert seconds < 10
+    check_interrupted(name, url, running, sent, signal.SIGTERM)
+
+    # Ctrl-C (SIGINT to the group) on the resumed study: exit 130
+    seconds, running, sent = interrupt(name, url, tmp_path, signal.SIGINT, group=True)
+    assert seconds < 10
+    check_interrupted(name, url, running, sent, signal.SIGINT)
+
+    # resumed once more, the study meets its budget; the interrupted trials were retried
+    code, _ = run(tune_args(name, url, tmp_path), timeout=180, log=tmp_path / "resume.log")
+    assert code == 0, (tmp_path / "resume.log").read_text()[-3000:]
+    trials = trials_of(name, url)
+    assert sum(t.state in DONE for t in trials) == N_TRIALS
+    assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
+    for t in trials:
+        if t.user_attrs.get("fail_reason") == "interrupted":
+            (retry,) = retries_of(trials, t.number)
+            assert retry.state in DONE or retry.user_attrs["fail_reason"] == "interrupted"
