@@ -5,11 +5,13 @@
 * :func:`budget_lock` — a lock across processes and machines, taken around "count the
   trials and create one" so that a study's trial budget is exact.
 * :func:`artifact_store` — where each trial's closed-loop trajectories (``.npz``) go.
-* :class:`StorageRetry` — storage calls retried with back-off across an outage.
+* :class:`StorageRetry` — storage calls retried with back-off across an outage;
+  :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
 """
 
 from ocptune.storage._artifacts import DEFAULT_ARTIFACT_DIR, artifact_store, default_artifact_dir
 from ocptune.storage._lock import budget_lock, lock_key
+from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
 from ocptune.storage._rdb import has_schema, make_storage
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
@@ -24,6 +26,7 @@ __all__ = [
     "DEFAULT_ARTIFACT_DIR",
     "DEFAULT_RETRY_WINDOW",
     "DEFAULT_URL",
+    "ORPHAN_REASON",
     "SUPPORTED_BACKENDS",
     "InvalidStorageUrlError",
     "LockTimeoutError",
@@ -33,6 +36,7 @@ __all__ = [
     "artifact_store",
     "budget_lock",
     "default_artifact_dir",
+    "fail_orphaned_trials",
     "has_schema",
     "is_transient",
     "lock_key",

@@ -3,7 +3,7 @@
 A worker that loses its database (server restart, network cut) must not lose the trial it
 has evaluated, nor exit: each of its storage calls goes through :meth:`StorageRetry.call`,
 which retries *transient* failures (the connection was refused, closed or reset) with
-exponential back-off — 0.5 s, 1 s, 2 s, ... at most 10 s apart, each pause ±20 % at random
+exponential back-off — 0.5 s, 1 s, 2 s, ... at most 5 s apart, each pause ±20 % at random
 so that workers that lost the same server do not reconnect in lockstep — until the call
 passes or ``window`` seconds have gone by since its first failure. Then it raises
 :class:`~storage.errors.StorageUnavailableError` saying how long it tried and the last
@@ -105,7 +105,7 @@ class StorageRetry:
         *,
         stop: threading.Event | None = None,
         first_pause: float = 0.5,
-        max_pause: float = 10.0,
+        max_pause: float = 5.0,
     ) -> None:
         if not (window >= 0):
             raise ValueError(f"`window >= 0` must hold, but got {window=}.")

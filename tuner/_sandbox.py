@@ -11,8 +11,8 @@ to a child process (``spawn``) that evaluates it:
   replacement gets the first child's baseline, so J1 stays normalised by one measurement;
 * a trial that does not return within ``timeout`` seconds: the child is killed (SIGKILL)
   and the outcome is FAIL with reason ``"timed out after N s"``. Starting a child (imports,
-  scenarios, its baseline: 2-5 s on this machine, more under load) is not part of a trial's
-  time; it is bounded by ``max(timeout, 300 s)``;
+  scenarios, its baseline: 0.6-5.6 s on this machine) is not counted against a trial's
+  limit; it is bounded by ``max(timeout, 300 s)``;
 * the child ignores SIGINT (a Ctrl-C reaches the whole process group): an interrupt must not
   surface inside CasADi as ``SystemError`` and be recorded as a fault. The worker decides and
   kills the child. A child whose worker dies gets SIGKILL from the kernel
@@ -20,10 +20,12 @@ to a child process (``spawn``) that evaluates it:
 * the child writes each scenario's trajectories (``.npz``) into a directory of the worker's
   choice and returns only the objectives, attrs and file names: the worker uploads them.
 
-Measured (pendulum1, 0.3 s simulated, 20 trials, this 2-core machine under load): the hop
-— pickling the candidate and the outcome through a pipe — adds 1-2 ms to trials of
-80-400 ms; starting a child costs 1.5-2.5 s once per worker (imports and scenario set-up)
-before its baseline.
+Measured (``ocptune --log-level DEBUG tune`` on pendulum1, 0.3 s simulated, 20 trials of
+30-90 ms; the log line "N s in the evaluator, M s in the worker"): the hop — pickling the
+candidate and the outcome through a pipe, plus writing the ``.npz`` in the child, which the
+worker did itself before — costs 3.9 ms per trial on average, 6 ms at most. Starting a
+child costs 0.6-5.6 s once per worker on this loaded 2-core machine (imports, scenarios,
+the baseline), about what the worker spent on its baseline before.
 """
 
 from __future__ import annotations
@@ -252,7 +254,7 @@ class Sandbox:
             return message
         outcome: Outcome = message[1]
         logger.debug(
-            "trial %s: %.3f s in the evaluator, %.3f s in the worker",
+            "%s: %.3f s in the evaluator, %.3f s in the worker",
             stem,
             outcome.seconds,
             time.perf_counter() - t0,

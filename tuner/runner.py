@@ -31,6 +31,7 @@ from ocptune.storage import (
     StorageRetry,
     artifact_store,
     budget_lock,
+    fail_orphaned_trials,
     has_schema,
     make_storage,
     redact,
@@ -146,7 +147,7 @@ def tune(
     try:
         _show(bar, study)
         with _interrupt_on_signals():
-            reports += _run_workers(study, url, spec, options, run_kwargs, n_procs, bar)
+            reports += _run_workers(study, storage, url, spec, run_kwargs, n_procs, bar)
         _show(bar, study)
     finally:
         bar.close()
@@ -310,9 +311,9 @@ def _show(bar: tqdm, study: optuna.Study) -> None:
 
 def _run_workers(
     study: optuna.Study,
+    storage: RDBStorage,
     url: str,
     spec: StudySpec,
-    options: Mapping[str, Any],
     run_kwargs: dict[str, Any],
     n_procs: int,
     bar: tqdm,
@@ -327,7 +328,7 @@ def _run_workers(
             raise WorkerError(f"The workers of study {name!r} failed: {'; '.join(errors)}")
     if not any(r.get("gave_up") for r in reports):  # else the leftovers would fail too
         reports += [
-            r.as_dict() for r in _finish_leftovers(study, url, spec, options, run_kwargs, bar)
+            r.as_dict() for r in _finish_leftovers(study, storage, url, spec, run_kwargs, bar)
         ]
     return reports
 
@@ -461,9 +462,9 @@ def _exit_on_sigterm(signum: int, frame: Any) -> None:
 
 def _finish_leftovers(
     study: optuna.Study,
+    storage: RDBStorage,
     url: str,
     spec: StudySpec,
-    options: Mapping[str, Any],
     run_kwargs: dict[str, Any],
     bar: tqdm,
 ) -> list[WorkerReport]:
@@ -473,16 +474,20 @@ def _finish_leftovers(
     or they finish — at most a grace period and two heartbeats: a trial still running
     after that belongs to a live worker elsewhere.
     """
+    options = run_kwargs["storage_options"]
     grace = float(options.get("grace_period", 20))
     interval = float(options.get("heartbeat_interval", 5))
     deadline = time.monotonic() + grace + 2 * interval + 2.0
     retry = StorageRetry(url, float(run_kwargs.get("storage_retry", DEFAULT_RETRY_WINDOW)))
     reports: list[WorkerReport] = []
 
+    study_id = storage.get_study_id_from_name(study.study_name)
+
     def fail_stale() -> None:
-        # after an outage, other machines' heartbeats may be late for the same reason
-        if retry.quiet_for() >= grace + 2 * interval:
-            with budget_lock(url, study.study_name):
+        with budget_lock(url, study.study_name):
+            fail_orphaned_trials(storage, study_id)
+            # after an outage, other machines' heartbeats may be late for the same reason
+            if retry.quiet_for() >= grace + 2 * interval:
                 fail_stale_trials(study)
 
     while True:

@@ -74,6 +74,7 @@ from ocptune.storage import (
     StorageRetry,
     artifact_store,
     budget_lock,
+    fail_orphaned_trials,
     is_transient,
     make_storage,
 )
@@ -106,7 +107,7 @@ TIMEOUTS_ATTR = "ocptune_timeouts"
 
 _COMPLETE, _PRUNED, _FAILED = "complete", "pruned", "failed"
 _MIN_TRIAL_TIMEOUT_S = 60.0
-_TRIAL_TIMEOUT_FACTOR = 20.0
+_TRIAL_TIMEOUT_FACTOR = 30.0
 _STOP_RETRY_S = 5.0  # an interrupted worker's storage window to record its trial [s]
 
 
@@ -149,12 +150,13 @@ class WorkerReport:
 
 
 def default_trial_timeout(baseline: Mapping[str, Mapping[str, Any]]) -> float:
-    """The time limit of a trial when none is given: 20 × the baseline's closed loops, ≥ 60 s.
+    """The time limit of a trial when none is given: 30 × the baseline's closed loops, ≥ 60 s.
 
     ``baseline`` is the study's stored baseline (per scenario its figures, with
     ``loop_time_s`` [s]); a trial runs one closed loop per scenario, like the baseline.
-    Measured on pendulum and OOS studies: trials took 0.2-3.4× the baseline's loop time
-    (see ARCHITECTURE.md), so 20× leaves room for slow candidates and a slower machine.
+    Measured (``oos_tracking`` on RK4, 20 s simulated, N_l ≤ 4, N_int ≤ 5, 16 trials): the
+    slowest trial (N_l = 4, N_int = 5) took 5.4× the baseline's loop; 30× leaves room for a
+    slower or busier machine than the one that measured the baseline.
     """
     loops = sum(float(b.get("loop_time_s") or 0.0) for b in baseline.values())
     return max(_MIN_TRIAL_TIMEOUT_S, _TRIAL_TIMEOUT_FACTOR * loops)
@@ -460,6 +462,7 @@ class _Worker:
         self.retry = retry
         self.signals = stop
         self.spec: StudySpec = study_spec(study)
+        self.study_id = storage.get_study_id_from_name(study.study_name)
         attrs = study.user_attrs
         missing = [k for k in (BASELINE_ATTR, PERIOD_ATTR) if k not in attrs]
         if missing:
@@ -595,6 +598,10 @@ class _Worker:
             self._abandoned.pop(0)
 
     def _fail_stale_trials(self) -> None:
+        """Under the lock: fail orphans (no heartbeat: no worker) and, unless this worker's
+        storage failed lately, stale trials."""
+        for trial_id in fail_orphaned_trials(self.storage, self.study_id):
+            logger.warning("trial id %d was orphaned (no heartbeat): failed", trial_id)
         quiet = self.retry.quiet_for()
         if quiet < self.stale_quiet:
             logger.info(

@@ -450,7 +450,7 @@ def _add_fault_options(parser: Any) -> None:
         type=float,
         metavar="SECONDS",
         help="end a trial that runs longer (FAIL 'timed out after N s', retried once) "
-        "[20 × the baseline's closed-loop time, at least 60 s]",
+        "[30 × the baseline's closed-loop time, at least 60 s]",
     )
     parser.add_argument(
         "--storage-retry",
