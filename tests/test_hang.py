@@ -128,7 +128,7 @@ def test_fatrop_still_loops_on_the_reproducer() -> None:
         ready, _, _ = select.select([proc.stdout], [], [], 120)
         assert ready and proc.stdout.readline().strip() == "solving"
         # the solve takes milliseconds when it returns (IPOPT: 27 ms on this guess)
-        ready, _, _ = select.select([proc.stdout], [], [], 5.0)
+        ready, _, _ = select.select([proc.stdout], [], [], 3.0)
         assert not ready and proc.poll() is None, proc.stdout.read()
     finally:
         kill_group(proc.pid)

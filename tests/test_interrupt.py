@@ -1,10 +1,10 @@
 """Ctrl-C and SIGTERM stop every worker of a `tune`; the interrupted trials are retried.
 
 `ocptune tune --workers 2` runs as a real subprocess in its own process group on a SQLite
-study of ``pendulum1`` (8 s simulated with N_l = 2: trials of 2-3 s, so that the signal
-lands while both workers evaluate). SIGTERM goes to `tune` alone (as a service manager sends it),
-SIGINT to the whole group (as a terminal sends Ctrl-C); then `tune` resumes the study to
-its budget. Every run has its own timeout and its group is killed in a ``finally``.
+study of ``pendulum1`` (4 s simulated with N_l = 2: trials of about a second; the signal is
+sent when both workers evaluate their second trial). SIGTERM goes to `tune` alone (as a
+service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C); then
+`tune` resumes the study to its budget. Every run has its own timeout and its group is killed in a ``finally``.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import optuna
 import pytest
 from optuna.trial import TrialState
 
-from ocptune.storage import StorageError, make_storage
+from ocptune.storage import make_storage
 from tests._procs import left_in_group, run, started
 
 pytestmark = [
@@ -28,7 +28,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
 ]
 
-N_TRIALS = 4
+N_TRIALS = 8
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
@@ -36,7 +36,7 @@ def tune_args(name: str, url: str, tmp: Path) -> list[str]:
     return [
         "--log-level", "INFO", "tune", "--study", name, "--storage", url,
         "--trials", str(N_TRIALS), "--workers", "2", "--scenarios", "pendulum1",
-        "--sim-time", "8", "--nodes", "2", "--intervals", "1,3",
+        "--sim-time", "4", "--nodes", "2", "--intervals", "1,3",
         "--length-bounds", "0.1,1", "--horizon-bounds", "0.3,2",
         "--artifacts", str(tmp / "art"),
     ]  # fmt: skip
@@ -47,24 +47,23 @@ def trials_of(name: str, url: str) -> list[optuna.trial.FrozenTrial]:
 
 
 def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 120):
-    """The trials both workers evaluate (RUNNING with their worker stored)."""
+    """The trials both workers evaluate: RUNNING, with their worker stored, each worker
+    having finished a trial before (so it computes, past starting its evaluation process)."""
     deadline = time.monotonic() + timeout
-    # a reader during the schema's creation makes it fail (UNIQUE alembic_version), and
-    # the signal is to land while the evaluation processes compute: wait for both
-    while log.read_text().count("evaluation process") < 2 and time.monotonic() < deadline:
+    # a reader during the schema's creation makes it fail (UNIQUE alembic_version): wait
+    while "started 2 workers" not in log.read_text() and time.monotonic() < deadline:
         time.sleep(0.05)
     while time.monotonic() < deadline and proc.poll() is None:
-        try:
-            running = [
-                t
-                for t in trials_of(name, url)
-                if t.state == TrialState.RUNNING and "worker" in t.user_attrs
-            ]
-        except (KeyError, StorageError, optuna.exceptions.StorageInternalError):  # not yet
-            running = []
+        trials = trials_of(name, url)
+        warm = {t.user_attrs.get("worker") for t in trials if t.state in DONE}
+        running = [
+            t
+            for t in trials
+            if t.state == TrialState.RUNNING and t.user_attrs.get("worker") in warm
+        ]
         if len({t.user_attrs["worker"] for t in running}) == 2:
             return running
-        time.sleep(0.05)
+        time.sleep(0.02)
     pytest.fail("the two workers were never both evaluating a trial")
 
 
