@@ -4,7 +4,8 @@
 study of ``pendulum1`` (4 s simulated with N_l = 2: trials of about a second; the signal is
 sent when both workers evaluate their second trial). SIGTERM goes to `tune` alone (as a
 service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C); then
-`tune` resumes the study to its budget. Every run has its own timeout and its group is killed in a ``finally``.
+`tune` resumes the study to its budget. Every run has its own timeout and its group is
+killed in a ``finally``.
 """
 
 from __future__ import annotations
