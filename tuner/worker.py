@@ -550,12 +550,28 @@ class _Worker:
             raise
         except KeyboardInterrupt:  # in-process evaluation only
             raise self._end_interrupted(claim) from None
-        except Exception:
+        except Exception as exc:
             if self.signals.event.is_set():
                 raise self._end_interrupted(claim) from None
-            raise
+            if is_transient(exc):  # the storage stayed away for the whole retry window
+                raise
+            # recording the outcome failed (e.g. an attr the database refuses)
+            logger.exception("trial %d could not be recorded", trial.number)
+            reason = f"{type(exc).__name__}: {exc}"
+            self._fail_quietly(trial, reason, claim.t0)
+            return trial.number, _FAILED, reason
         finally:
             claim.heartbeat.stop()
+
+    def _fail_quietly(self, trial: optuna.Trial, reason: str, t0: float) -> None:
+        try:
+            self._call(trial.set_user_attr, "fail_reason", reason, what="record the failure")
+            self._call(trial.set_user_attr, "seconds", time.perf_counter() - t0, what="attrs")
+            self._tell(trial, TrialState.FAIL)
+        except optuna.exceptions.UpdateFinishedTrialError:
+            pass  # already finished by another process
+        except Exception:
+            logger.warning("could not record trial %d as failed", trial.number, exc_info=True)
 
     def _claim_once(self) -> _Claim | None:
         """Under the budget lock: fail stale trials, count, ask, first heartbeat, sample.
