@@ -1,11 +1,11 @@
 """Ctrl-C and SIGTERM stop every worker of a `tune`; the interrupted trials are retried.
 
 `ocptune tune --workers 2` runs as a real subprocess in its own process group on a SQLite
-study of ``pendulum1`` (4 s simulated with N_l = 2: trials of about a second; the signal is
-sent when both workers evaluate their second trial). SIGTERM goes to `tune` alone (as a
-service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C); then
-`tune` resumes the study to its budget. Every run has its own timeout and its group is
-killed in a ``finally``.
+study of ``pendulum1`` (4 s simulated with N_l = 2: trials of 0.2-2 s; the signal is sent
+when both workers hold a trial, one of them past its first). SIGTERM goes to `tune` alone
+(as a service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C);
+then `tune` resumes the study to its budget. Every run has its own timeout and its group
+is killed in a ``finally``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
 ]
 
-N_TRIALS = 8
+N_TRIALS = 12
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
@@ -48,8 +48,9 @@ def trials_of(name: str, url: str) -> list[optuna.trial.FrozenTrial]:
 
 
 def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 120):
-    """The trials both workers evaluate: RUNNING, with their worker stored, each worker
-    having finished a trial before (so it computes, past starting its evaluation process)."""
+    """The trials both workers hold: RUNNING with their worker stored, one of them by a
+    worker that finished a trial before (so it computes, past starting its evaluation
+    process; the other may still be starting it)."""
     deadline = time.monotonic() + timeout
     # a reader during the schema's creation makes it fail (UNIQUE alembic_version): wait
     while "started 2 workers" not in log.read_text() and time.monotonic() < deadline:
@@ -57,12 +58,9 @@ def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 
     while time.monotonic() < deadline and proc.poll() is None:
         trials = trials_of(name, url)
         warm = {t.user_attrs.get("worker") for t in trials if t.state in DONE}
-        running = [
-            t
-            for t in trials
-            if t.state == TrialState.RUNNING and t.user_attrs.get("worker") in warm
-        ]
-        if len({t.user_attrs["worker"] for t in running}) == 2:
+        running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
+        workers = {t.user_attrs["worker"] for t in running}
+        if len(workers) == 2 and workers & warm:
             return running
         time.sleep(0.02)
     pytest.fail("the two workers were never both evaluating a trial")
