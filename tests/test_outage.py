@@ -4,7 +4,9 @@
 points at a TCP proxy on 127.0.0.1 in front of the real PostgreSQL. Mid-study the proxy is
 cut for 15 s — every open connection closed, new ones refused (its port closed) — and then
 restored. The study must meet its budget exactly, with nothing RUNNING, no parameter set
-evaluated twice, no trial failed as stale, and `tune` must exit 0.
+evaluated twice, no trial failed as stale, and `tune` must exit 0. A second test makes the
+stale rule's case certain: a trial whose heartbeat only the outage delayed beyond the grace
+period is not failed by a worker back from the same outage.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ from ocptune.storage import ORPHAN_REASON, make_storage
 from ocptune.tuner.space import SearchSpace
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import create_study
+from ocptune.tuner.worker import run_worker
 from tests._procs import left_in_group, started
 
 pytestmark = [
     pytest.mark.hang,
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
+    pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning"),
 ]
 
 N_TRIALS = 14
@@ -110,7 +114,8 @@ class CutProxy:
 
     def restore(self) -> None:
         with self._lock:
-            self._listen()
+            if self._listener is None:
+                self._listen()
 
     def close(self) -> None:
         self.cut()
@@ -183,3 +188,77 @@ def test_tune_rides_out_a_15_s_database_outage(
     assert all(t.user_attrs.get("fail_reason") in given_up and not t.params for t in failed), [
         (t.number, t.user_attrs, t.params) for t in failed
     ]
+
+
+def test_a_worker_back_from_an_outage_leaves_trials_whose_heartbeat_it_delayed(
+    pg_url: str, proxied: tuple[str, CutProxy], study_name: str, tmp_path: Path
+) -> None:
+    # This test plays a second worker whose connection was cut too: it holds trial `held`
+    # and beats for it directly, but not during the cut, nor until the worker under test
+    # has claimed its first trial after the outage — by then the heartbeat is older than
+    # the grace period, and only the outage made it so.
+    url, proxy = proxied
+    fast = {"heartbeat_interval": 1, "grace_period": 3}
+    n = 8
+    storage = make_storage(pg_url, create_tables=True, **fast)
+    spec = StudySpec(
+        scenarios=("pendulum1",),
+        sim_time=0.2,
+        space=SearchSpace(
+            nodes=(1, 2), intervals=(1, 3), length_bounds=(0.1, 1.0), horizon_bounds=(0.3, 2.0)
+        ),
+        n_trials=n,
+    )
+    study = create_study(study_name, storage, spec)
+    held = study.ask()
+    spec.space.suggest(held, study.user_attrs["control_period"])
+    storage.record_heartbeat(held._trial_id)
+    beating, stop = threading.Event(), threading.Event()
+    beating.set()
+    errors: list[BaseException] = []
+
+    def beat() -> None:
+        while not stop.wait(0.5):
+            if beating.is_set():
+                storage.record_heartbeat(held._trial_id)
+
+    def outage() -> None:
+        try:
+            deadline = time.monotonic() + 120
+            while sum(t.state in DONE for t in states(study_name, pg_url)) < 1:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            beating.clear()
+            proxy.cut()
+            time.sleep(2 * fast["grace_period"])
+            last = max(t.number for t in states(study_name, pg_url))
+            proxy.restore()
+            while max(t.number for t in states(study_name, pg_url)) == last:
+                assert time.monotonic() < deadline
+                time.sleep(0.02)
+            beating.set()  # the held trial's worker is back as well
+        except BaseException as exc:
+            errors.append(exc)
+            proxy.restore()
+
+    threads = [threading.Thread(target=beat), threading.Thread(target=outage)]
+    for t in threads:
+        t.start()
+    try:
+        report = run_worker(
+            study_name,
+            url,
+            artifact_dir=tmp_path / "art",
+            storage_options=fast,
+            trial_timeout=None,  # this test is about the storage; evaluate in this process
+        )
+    finally:
+        stop.set()
+        beating.set()
+        proxy.restore()
+        for t in threads:
+            t.join()
+    assert not errors, errors
+    frozen = storage.get_trial(held._trial_id)
+    assert frozen.state == TrialState.RUNNING, frozen.user_attrs  # not taken for stale
+    assert report.evaluated == n - 1 and report.stop_reason == "budget met"
