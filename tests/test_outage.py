@@ -181,11 +181,11 @@ def test_tune_rides_out_a_15_s_database_outage(
     assert len(done) == N_TRIALS
     assert not [t for t in trials if t.state in (TrialState.RUNNING, TrialState.WAITING)]
     assert len({tuple(sorted(t.params.items())) for t in done}) == N_TRIALS  # none twice
-    # no trial was taken for stale (its worker was only cut off); a trial being claimed at
-    # the moment of the cut is given up unsampled (no parameters: nothing lost), and replaced
-    given_up = {"storage unreachable while claiming it", ORPHAN_REASON}
+    # no trial was taken for stale (its worker was only cut off); a trial that `ask()` had
+    # created when the cut struck, before its first heartbeat, may be failed as an orphan
+    # (unsampled: nothing lost) and replaced
     failed = [t for t in trials if t.state == TrialState.FAIL]
-    assert all(t.user_attrs.get("fail_reason") in given_up and not t.params for t in failed), [
+    assert all(t.user_attrs.get("fail_reason") == ORPHAN_REASON and not t.params for t in failed), [
         (t.number, t.user_attrs, t.params) for t in failed
     ]
 

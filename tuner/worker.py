@@ -46,7 +46,6 @@ artifact id of its ``.npz`` trajectories, see :func:`storage.artifact_store`) an
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import math
 import os
@@ -485,7 +484,7 @@ class _Worker:
             else Sandbox(self.spec, timeout=float(self.timeout), stop=stop.event)
         )
         self._evaluator: Evaluator | None = None
-        self._abandoned: list[optuna.Trial] = []
+        self._abandoned: optuna.Trial | None = None  # created, then the storage was lost
         self._out_dirs: list[Path] = []
 
     def __enter__(self) -> _Worker:
@@ -577,17 +576,20 @@ class _Worker:
         """Under the budget lock: fail stale trials, count, ask, first heartbeat, sample.
 
         Retried as a whole across an outage: the lock is gone with its connection, so the
-        count is redone. A trial claimed before the outage struck is failed first (it has no
-        usable parameters; the budget it held is free again).
+        count is redone. A trial this worker had created when the outage struck (its budget
+        counted already) is taken up again if it is still RUNNING: its heartbeat recorded
+        and its sampling completed (parameters sampled before are kept). If it had no
+        heartbeat yet another worker may have failed it as an orphan meanwhile.
         """
-        self._fail_abandoned()
         with budget_lock(self.url, self.study.study_name):
             if self.signals.event.is_set():
                 raise self.signals.interrupted()
-            self._fail_stale_trials()
-            trial = self._ask_within_budget()
+            trial = self._take_up_abandoned()
             if trial is None:
-                return None
+                self._fail_stale_trials()
+                trial = self._ask_within_budget()
+                if trial is None:
+                    return None
             claim = _Claim(
                 trial=trial,
                 heartbeat=_Heartbeat(self.storage, trial._trial_id, self.interval, self.retry),
@@ -601,17 +603,21 @@ class _Worker:
                     claim.error = exc  # recorded as the trial's failure
                     return claim
                 claim.heartbeat.stop()
-                self._abandoned.append(trial)
+                self._abandoned = trial
                 raise
             return claim
 
-    def _fail_abandoned(self) -> None:
-        while self._abandoned:
-            trial = self._abandoned[0]
-            with contextlib.suppress(optuna.exceptions.UpdateFinishedTrialError):
-                trial.set_user_attr("fail_reason", "storage unreachable while claiming it")
-                self.study.tell(trial, state=TrialState.FAIL)
-            self._abandoned.pop(0)
+    def _take_up_abandoned(self) -> optuna.Trial | None:
+        trial = self._abandoned
+        if trial is None:
+            return None
+        state = self.storage.get_trial(trial._trial_id).state  # an outage: retried later
+        self._abandoned = None
+        if state != TrialState.RUNNING:
+            logger.info("trial %d was failed while this worker was cut off", trial.number)
+            return None
+        logger.info("trial %d: claimed again after the outage", trial.number)
+        return trial
 
     def _fail_stale_trials(self) -> None:
         """Under the lock: fail orphans (no heartbeat: no worker) and, unless this worker's
