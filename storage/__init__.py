@@ -11,6 +11,8 @@
 
 Every exception raised here derives from :class:`StorageError`; bad input (the URL, an
 option, a database that is not a study database) also from ``ValueError``.
+* :class:`StorageRetry` — storage calls retried with back-off across an outage;
+  :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
 """
 
 from ocptune.storage._artifacts import (
@@ -20,7 +22,9 @@ from ocptune.storage._artifacts import (
     default_artifact_dir,
 )
 from ocptune.storage._lock import budget_lock, lock_key
+from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
 from ocptune.storage._rdb import has_schema, make_storage
+from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
 from ocptune.storage.errors import (
     InvalidStorageOptionError,
@@ -33,19 +37,24 @@ from ocptune.storage.errors import (
 
 __all__ = [
     "DEFAULT_ARTIFACT_DIR",
+    "DEFAULT_RETRY_WINDOW",
     "DEFAULT_URL",
+    "ORPHAN_REASON",
     "SUPPORTED_BACKENDS",
     "InvalidStorageOptionError",
     "InvalidStorageUrlError",
     "LockTimeoutError",
     "NotAStudyDatabaseError",
     "StorageError",
+    "StorageRetry",
     "StorageUnavailableError",
     "artifact_store",
     "budget_lock",
     "check_artifact_dir",
     "default_artifact_dir",
+    "fail_orphaned_trials",
     "has_schema",
+    "is_transient",
     "lock_key",
     "make_storage",
     "parse_url",

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import signal
 import sys
 from collections.abc import Sequence
 
@@ -122,6 +123,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return _error(str(exc))
         logger.debug("error of the environment", exc_info=True)
         return _env_error(str(exc))
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # SIGINT; `tune`/`worker` raise it for SIGTERM too
+        signum = int(getattr(exc, "signum", signal.SIGINT))
+        print(f"interrupted ({signal.Signals(signum).name})", file=sys.stderr)
+        return 128 + signum

@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from ocptune.mpc import Discretization
+
 # the name of the former single module, so log records read as before the split
 logger = logging.getLogger("ocptune.service.cli")
 
@@ -68,6 +70,11 @@ def _parse_borders(text: str) -> tuple[float, ...]:
         ) from None
     if not all(math.isfinite(v) for v in values):
         raise UsageError(f"`--borders` must be finite numbers, but got {text!r}.")
+    if max(values) > Discretization.MAX_HORIZON:
+        raise UsageError(
+            f"`--borders` must lie within [0, {Discretization.MAX_HORIZON:g}] s (the longest "
+            f"horizon accepted), but got {text!r}."
+        )
     return values
 
 
