@@ -280,7 +280,8 @@ def test_the_tracking_filter_removes_exactly_the_trials_with_cost_ratio_above_on
     done = [t.number for t in complete(study)]
     worse, even = done[1:3], done[3]  # ratios set by hand: 1.25 (two), 1.0 (one), 0.9
     ratio = {n: 1.25 if n in worse else 1.0 if n == even else 0.9 for n in done}
-    copy = copy_study(study, attrs=lambda t: {"oos_tracking_cost_ratio": ratio[t.number]})
+    # pruned trials (how many depends on the machine's load) have no ratio and stay out
+    copy = copy_study(study, attrs=lambda t: {"oos_tracking_cost_ratio": ratio.get(t.number, 0.9)})
     summary = write_report(copy, tmp_path)
     assert summary["filter"]["scenario"] == "oos_tracking"  # the spec's first by default
     assert summary["filter"]["removed"] == sorted(worse)
