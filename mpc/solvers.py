@@ -8,10 +8,10 @@ caches of matrices that depend on the grid, and the scratch buffers of the call.
 Measured facts this module relies on (CasADi 3.8.2):
 
 * FATROP detects the stage structure only with ``structure_detection="auto"`` plus the
-  per-row ``equality`` flags; without it FATROP silently runs unstructured and is ~200×
-  slower. So the adapter compares the detected ``N, nx, nu, ng`` with the structure the
-  transcription declares and raises :class:`~mpc.errors.StructureMismatchError` on a
-  mismatch.
+  per-row ``equality`` flags; without it FATROP silently runs unstructured, about 20×
+  slower on the OOS baseline (``python bench/decisions.py structure``). So the adapter
+  compares the detected ``N, nx, nu, ng`` with the structure the transcription declares
+  and raises :class:`~mpc.errors.StructureMismatchError` on a mismatch.
 * Converting a numpy array costs ~25 µs per argument and call, so bounds are converted to
   ``casadi.DM`` once, and the hot path passes one parameter vector and one guess.
 * With an exact, indefinite Hessian OSQP fails in ``osqp_update_P_A``; sqpmethod with
@@ -73,9 +73,9 @@ class SolverOptions:
     mu_init, bound_push : float or None
         Interior-point start (FATROP, IPOPT): initial barrier parameter, and how far a
         warm start is pushed off active bounds (also used as ``bound_frac``). Warm-started
-        MPC solves want both small (measured on the OOS tracking baseline, FATROP, 15
-        iterations, tol 1e-4: 12.1 → 4.9 iterations on average, 2.2 → 0.8 ms median, with
-        ``mu_init=1e-3, bound_push=1e-6``); ``None`` keeps the solver's default.
+        MPC solves want both small (``mu_init=1e-3, bound_push=1e-6`` with tol 1e-4 on the
+        OOS tracking baseline: ``python bench/decisions.py settings``); ``None`` keeps the
+        solver's default.
     jit : bool
         Generate C code for the NLP functions, compile it with gcc and load it (cached on
         disk under ``cache_dir`` by the hash of the generated code).
@@ -218,9 +218,10 @@ def _compiled_nlp(
 class _CallBuffers:
     """Preallocated numpy arrays bound to the solver's inputs and outputs.
 
-    ``casadi.Function.buffer()`` evaluates straight from and into these arrays. Measured on
-    the OOS baseline (FATROP, n_x = 204): 0.87 ms → 0.70 ms per call against converting to
-    ``DM`` and back; the buffers are scratch memory, every result is copied out.
+    ``casadi.Function.buffer()`` evaluates straight from and into these arrays, about 20 %
+    faster per call than converting to ``DM`` and back on the OOS baseline
+    (``python bench/decisions.py buffer``); the buffers are scratch memory, every result is
+    copied out.
     """
 
     def __init__(self, fn: ca.Function, nlp: Nlp) -> None:
