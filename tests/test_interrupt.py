@@ -60,7 +60,11 @@ def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 
         warm = {t.user_attrs.get("worker") for t in trials if t.state in DONE}
         running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
         workers = {t.user_attrs["worker"] for t in running}
-        if len(workers) == 2 and workers & warm:
+        # one of them just begun, so it is still computing when the signal arrives (a
+        # warm trial takes 0.2-2 s; two trials about to finish made the check racy)
+        now = datetime.datetime.now()
+        fresh = [t for t in running if (now - t.datetime_start).total_seconds() < 0.1]
+        if len(workers) == 2 and workers & warm and fresh:
             return running
         time.sleep(0.02)
     pytest.fail("the two workers were never both evaluating a trial")
