@@ -8,7 +8,7 @@ caches of matrices that depend on the grid, and the scratch buffers of the call.
 Measured facts this module relies on (CasADi 3.8.2):
 
 * FATROP detects the stage structure only with ``structure_detection="auto"`` plus the
-  per-row ``equality`` flags; without it FATROP silently runs unstructured, about 20×
+  per-row ``equality`` flags; without it FATROP silently runs unstructured, about 18×
   slower on the OOS baseline (``python bench/decisions.py structure``). So the adapter
   compares the detected ``N, nx, nu, ng`` with the structure the transcription declares
   and raises :class:`~mpc.errors.StructureMismatchError` on a mismatch.
