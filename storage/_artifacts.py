@@ -34,13 +34,7 @@ def check_artifact_dir(directory: str | Path | None = None, *, url: str | None =
     path = Path(directory) if directory is not None else default_artifact_dir(url)
     missing = [p for p in (path, *path.parents) if not p.exists()]
     try:
-        path.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=path, prefix=".ocptune-probe-"):
-            pass
-    except OSError as exc:
-        raise StorageUnavailableError(
-            f"Cannot write into the artifact directory {str(path)!r}: {exc}"
-        ) from exc
+        _probe(path)
     finally:
         for created in missing:  # deepest first
             try:
@@ -65,6 +59,12 @@ def artifact_store(
         Storage URL, only used for the default directory.
     """
     path = Path(directory) if directory is not None else default_artifact_dir(url)
+    _probe(path)
+    return FileSystemArtifactStore(path)
+
+
+def _probe(path: Path) -> None:
+    """Create ``path`` and write a file into it, or raise StorageUnavailableError."""
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path, prefix=".ocptune-probe-"):
@@ -73,4 +73,3 @@ def artifact_store(
         raise StorageUnavailableError(
             f"Cannot write into the artifact directory {str(path)!r}: {exc}"
         ) from exc
-    return FileSystemArtifactStore(path)

@@ -9,8 +9,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ocptune.mpc import check_solver, get_method
+from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.scenario import ControllerConfig
-from ocptune.sim.scenarios import SCENARIOS, scenario_options
+from ocptune.sim.scenarios import SCENARIOS, check_options, scenario_options
 from ocptune.tuner.errors import InvalidStudySpecError
 from ocptune.tuner.space import SearchSpace
 
@@ -139,13 +140,10 @@ class StudySpec:
                     f"`scenario_options[{name!r}]` must map option names to values, but got "
                     f"{options!r}."
                 )
-            accepted = scenario_options(name)
-            unknown = sorted(set(options) - set(accepted)) if accepted is not None else []
-            if unknown:
-                raise InvalidStudySpecError(
-                    f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its "
-                    f"options: {', '.join(sorted(accepted or ())) or 'none'}."
-                )
+            try:
+                check_options(name, options)
+            except InvalidScenarioError as exc:
+                raise InvalidStudySpecError(str(exc)) from None
             try:
                 json.dumps(dict(options))
             except (TypeError, ValueError) as exc:

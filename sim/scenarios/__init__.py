@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
 from ocptune.sim.errors import InvalidScenarioError, UnknownScenarioError
@@ -12,7 +12,13 @@ from ocptune.sim.scenario import Scenario
 from ocptune.sim.scenarios.oos import hybrid_scenario, tracking_scenario
 from ocptune.sim.scenarios.pendulum import pendulum_scenario
 
-__all__ = ["SCENARIOS", "get_scenario", "register_scenario", "scenario_options"]
+__all__ = [
+    "SCENARIOS",
+    "check_options",
+    "get_scenario",
+    "register_scenario",
+    "scenario_options",
+]
 
 # partials, not lambdas: their signatures tell which options a scenario takes
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
@@ -59,9 +65,9 @@ def _factory(name: str) -> Callable[..., Scenario]:
         ) from None
 
 
-def get_scenario(name: str, **options: Any) -> Scenario:
-    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``)."""
-    factory = _factory(name)
+def check_options(name: str, options: Mapping[str, Any]) -> None:
+    """Refuse an option scenario ``name`` does not take (:class:`InvalidScenarioError`
+    naming it and the valid ones); a ``**kwargs`` factory is not checked here."""
     accepted = scenario_options(name)
     unknown = sorted(set(options) - set(accepted)) if accepted is not None else []
     if unknown:
@@ -69,7 +75,13 @@ def get_scenario(name: str, **options: Any) -> Scenario:
             f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its options: "
             f"{', '.join(sorted(accepted or ())) or 'none'}."
         )
-    if accepted is not None:
+
+
+def get_scenario(name: str, **options: Any) -> Scenario:
+    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``)."""
+    factory = _factory(name)
+    check_options(name, options)
+    if scenario_options(name) is not None:
         return factory(**options)  # a TypeError now is a bug of the factory: let it show
     try:
         return factory(**options)
