@@ -29,7 +29,7 @@ pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
 ]
 
-N_TRIALS = 12
+N_TRIALS = 30  # enough that neither interrupted run meets the budget first
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
 
 
