@@ -90,7 +90,7 @@ def create_study(
     try:
         with warnings.catch_warnings():  # set_metric_names is "experimental"
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-            study.set_metric_names(["J1_q95_ratio", "J2_cost_ratio"])
+            study.set_metric_names(["J1 solve-time ratio", "J2 cost ratio"])
         study.set_user_attr(SPEC_ATTR, spec.as_dict())
         study.set_user_attr(PERIOD_ATTR, period)
         logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
