@@ -1,0 +1,37 @@
+# Queue workers (`ocptune worker` without --study): `parallelism` pods at once, each taking
+# the studies' work until there is none; the Job completes when they have all ended.
+apiVersion: batch/v1
+kind: Job
+metadata:
+  name: ocptune-worker
+  labels: {app: ocptune, component: worker}
+spec:
+  parallelism: 4
+  backoffLimit: 8
+  template:
+    metadata:
+      labels: {app: ocptune, component: worker}
+    spec:
+      restartPolicy: OnFailure
+      securityContext:
+        runAsNonRoot: true
+        runAsUser: 10001
+        fsGroup: 10001
+      containers:
+        - name: worker
+          image: ocptune:0.1.0
+          # $(OCPTUNE_STORAGE): expanded by Kubernetes from the container's env below
+          args: ["worker", "--storage", "$(OCPTUNE_STORAGE)", "--artifacts", "/artifacts"]
+          env:
+            - name: OCPTUNE_STORAGE
+              valueFrom: {secretKeyRef: {name: ocptune, key: OCPTUNE_STORAGE}}
+            - name: OCPTUNE_ARTIFACTS
+              value: /artifacts
+          resources:
+            requests: {cpu: "1", memory: 1Gi}
+          volumeMounts:
+            - name: artifacts
+              mountPath: /artifacts
+      volumes:
+        - name: artifacts
+          persistentVolumeClaim: {claimName: ocptune-artifacts}
