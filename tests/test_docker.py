@@ -84,7 +84,8 @@ def _parse(argv: list[str], capsys: pytest.CaptureFixture[str]) -> argparse.Name
     try:
         return build_parser().parse_args(argv)
     except SystemExit:
-        pytest.fail(f"`ocptune {' '.join(argv)}` is refused: {capsys.readouterr().err}")
+        error = capsys.readouterr().err.strip().splitlines()[-1:]
+        pytest.fail(f"`ocptune {' '.join(argv)}` is refused: {error}")
 
 
 def _check_command(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
