@@ -14,7 +14,6 @@ import ipaddress
 import os
 import signal
 import socket
-import sys
 from pathlib import Path
 from socketserver import ThreadingMixIn
 from typing import Any
@@ -197,7 +196,6 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
             f"{artifacts_line}; Ctrl-C to stop",
             flush=True,
         )
-        sys.stderr.flush()
         server.serve_forever()
     finally:
         signal.signal(signal.SIGTERM, previous)
