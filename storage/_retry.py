@@ -10,9 +10,11 @@ passes or ``window`` seconds have gone by since its first failure. Then it raise
 error. Other errors (a constraint violated, a trial finished by another process) are not
 retried: they are answers, not outages.
 
-The object remembers when a call last failed (:meth:`StorageRetry.quiet_for`): after an
-outage, heartbeats of *other* workers are late only because of it, and the worker must not
-take their trials for stale until they had time to beat again.
+The object remembers when a call last failed and when the storage answered again after a
+failure (:meth:`StorageRetry.quiet_for` counts from the later): after an outage, heartbeats
+of *other* workers are late only because of it — and they reconnect on their own back-off,
+up to ``max_pause`` after this one — so the worker must not take their trials for stale
+until they had time to beat again.
 """
 
 from __future__ import annotations
@@ -115,6 +117,7 @@ class StorageRetry:
         self.first_pause = first_pause
         self.max_pause = max_pause
         self._last_failure: float | None = None
+        self._recovered: float | None = None
         self._guard = threading.Lock()
 
     def note_failure(self) -> None:
@@ -122,11 +125,17 @@ class StorageRetry:
         with self._guard:
             self._last_failure = time.monotonic()
 
-    def quiet_for(self) -> float:
-        """Seconds since a storage call of this process last failed (inf: never)."""
+    def note_recovery(self) -> None:
+        """Record that a storage call passed again after failures (the outage ended)."""
         with self._guard:
-            last = self._last_failure
-        return float("inf") if last is None else time.monotonic() - last
+            self._recovered = time.monotonic()
+
+    def quiet_for(self) -> float:
+        """Seconds since a storage call of this process last failed or, later, the storage
+        answered again after failing (inf: it never failed)."""
+        with self._guard:
+            marks = [m for m in (self._last_failure, self._recovered) if m is not None]
+        return float("inf") if not marks else time.monotonic() - max(marks)
 
     def call(self, fn: Callable[..., _T], *args: Any, what: str = "", **kwargs: Any) -> _T:
         """``fn(*args, **kwargs)``, retried on transient failures for at most ``window`` s.
@@ -170,6 +179,7 @@ class StorageRetry:
                 attempt += 1
                 continue
             if first is not None:
+                self.note_recovery()
                 logger.warning(
                     "storage %s reachable again after %.1f s (%d retries of %s)",
                     redact(self.url),

@@ -418,6 +418,7 @@ class _Heartbeat:
                     )
                 continue
             if failing_since is not None:
+                self._retry.note_recovery()
                 logger.warning(
                     "heartbeat of trial id %d recorded again after %.1f s",
                     self._trial_id,
@@ -472,8 +473,14 @@ class _Worker:
         self.baseline: dict[str, dict[str, Any]] = attrs[BASELINE_ATTR]
         self.period = float(attrs[PERIOD_ATTR])
         self.interval = float(storage.heartbeat_interval or 5)
-        # after an outage, others' heartbeats may be late by up to this much [s]
-        self.stale_quiet = float(storage.grace_period or 2 * self.interval) + 2 * self.interval
+        # after an outage, others' heartbeats may be late by up to this much [s]: their
+        # grace period, one back-off pause (they reconnect on their own schedule, up to
+        # max_pause after this worker) and two heartbeats
+        self.stale_quiet = (
+            float(storage.grace_period or 2 * self.interval)
+            + 1.2 * retry.max_pause
+            + 2 * self.interval
+        )
         self.name = f"{socket.gethostname()}:{os.getpid()}"
         self.timeout = (
             default_trial_timeout(self.baseline) if trial_timeout == "auto" else (trial_timeout)
