@@ -13,6 +13,7 @@ Every exception raised here derives from :class:`StorageError`; bad input (the U
 option, a database that is not a study database) also from ``ValueError``.
 * :class:`StorageRetry` — storage calls retried with back-off across an outage;
   :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
+* :func:`heartbeat_ages`, :func:`trial_counts` — what a status page polls, one query each.
 """
 
 from ocptune.storage._artifacts import (
@@ -23,6 +24,7 @@ from ocptune.storage._artifacts import (
 )
 from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
+from ocptune.storage._queries import heartbeat_ages, trial_counts
 from ocptune.storage._rdb import has_schema, make_storage
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
@@ -54,10 +56,12 @@ __all__ = [
     "default_artifact_dir",
     "fail_orphaned_trials",
     "has_schema",
+    "heartbeat_ages",
     "is_transient",
     "lock_key",
     "make_storage",
     "parse_url",
     "redact",
     "resolve_url",
+    "trial_counts",
 ]
