@@ -7,7 +7,10 @@ __all__ = [
     "InfeasibleCandidate",
     "InvalidOptionError",
     "InvalidStudySpecError",
+    "InvalidTransitionError",
+    "StudyBusyError",
     "TunerError",
+    "UnknownStudyError",
 ]
 
 
@@ -34,3 +37,31 @@ class InfeasibleCandidate(TunerError):
 
 class AnalysisError(TunerError, ValueError):
     """An analysis asked for something the study does not have (a scenario, a trial)."""
+
+
+class UnknownStudyError(InvalidStudySpecError, LookupError):
+    """The storage has no study of that name (an HTTP API answers 404)."""
+
+
+class InvalidTransitionError(TunerError, ValueError):
+    """A lifecycle change (pause, resume, stop) the study's current state does not allow.
+
+    ``study`` is its name, ``state`` the state it is in (:mod:`tuner.lifecycle`).
+    """
+
+    def __init__(self, message: str, *, study: str, state: str) -> None:
+        super().__init__(message)
+        self.study = study
+        self.state = state
+
+
+class StudyBusyError(TunerError, ValueError):
+    """A study cannot be deleted while workers hold running trials (unless forced).
+
+    ``running`` are the numbers of those trials.
+    """
+
+    def __init__(self, message: str, *, study: str, running: tuple[int, ...]) -> None:
+        super().__init__(message)
+        self.study = study
+        self.running = running
