@@ -184,7 +184,7 @@ class Sandbox:
         self._conn = parent
         t0 = time.perf_counter()
         limit = max(self.timeout, _MIN_START_TIMEOUT_S)
-        message = self._receive(t0 + limit)
+        message = self._receive(t0 + limit, limit)
         if isinstance(message, Outcome) and message.timed_out:
             return Outcome(  # not the candidate's fault: no retry of its own
                 kind="failed", reason=f"the evaluation process did not start within {limit:g} s"
@@ -198,6 +198,23 @@ class Sandbox:
         logger.info(
             "evaluation process %s ready in %.1f s", self._proc.pid, time.perf_counter() - t0
         )
+        return None
+
+    def start(self) -> Outcome | None:
+        """Start the child unless one runs, and wait until it is ready (it has measured its
+        baseline, now :attr:`local_baseline`); an Outcome if that failed, None when ready
+        or when :attr:`stop` was set meanwhile (no child is left then).
+
+        Bounded by ``max(timeout, 300 s)``: a waiting study's baseline is measured so
+        (:mod:`tuner.worker`), in the child, before a time limit follows from it.
+        """
+        if self._proc is not None and self._proc.is_alive():
+            return None
+        self.kill()
+        failed = self._start()
+        if failed is not None or self.stop.is_set():
+            self.kill()
+            return None if self.stop.is_set() else failed
         return None
 
     def kill(self) -> None:
@@ -237,19 +254,16 @@ class Sandbox:
     ) -> Outcome | None:
         """Evaluate ``candidate`` in the child within the time limit (see
         :func:`evaluate_candidate`); None if :attr:`stop` was set meanwhile."""
-        if self._proc is None or not self._proc.is_alive():
-            self.kill()
-            failed = self._start()
-            if failed is not None or self.stop.is_set():
-                self.kill()
-                return None if self.stop.is_set() else failed
+        failed = self.start()
+        if failed is not None or self.stop.is_set():
+            return None if self.stop.is_set() else failed
         t0 = time.perf_counter()
         try:
             self._conn.send(("evaluate", candidate, study_baseline, str(out_dir), stem))
         except OSError as exc:
             self.kill()
             return Outcome(kind="failed", reason=f"the evaluation process is gone: {exc}")
-        message = self._receive(t0 + self.timeout)
+        message = self._receive(t0 + self.timeout, self.timeout)
         if message is None or isinstance(message, Outcome):
             return message
         outcome: Outcome = message[1]
@@ -261,7 +275,7 @@ class Sandbox:
         )
         return outcome
 
-    def _receive(self, deadline: float) -> tuple[Any, ...] | Outcome | None:
+    def _receive(self, deadline: float, limit: float) -> tuple[Any, ...] | Outcome | None:
         """The child's next message; an Outcome if it timed out or died; None if stopped."""
         conn, proc = self._conn, self._proc
         while True:
@@ -271,8 +285,9 @@ class Sandbox:
             remaining = deadline - time.perf_counter()
             if remaining <= 0:
                 self.kill()
-                logger.warning("evaluation process %s killed: %s", proc.pid, self._limit())
-                return Outcome(kind="failed", reason=self._limit(), timed_out=True)
+                reason = timed_out_reason(limit)
+                logger.warning("evaluation process %s killed: %s", proc.pid, reason)
+                return Outcome(kind="failed", reason=reason, timed_out=True)
             ready = multiprocessing.connection.wait(
                 [conn, proc.sentinel], timeout=min(_POLL_S, remaining)
             )
@@ -289,9 +304,6 @@ class Sandbox:
                 self.kill()
                 what = f"signal {-code}" if code is not None and code < 0 else f"code {code}"
                 return Outcome(kind="failed", reason=f"the evaluation process died ({what})")
-
-    def _limit(self) -> str:
-        return timed_out_reason(self.timeout)
 
 
 def _die_with_parent(parent_pid: int) -> None:

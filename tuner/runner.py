@@ -39,9 +39,12 @@ from ocptune.storage import (
     resolve_url,
 )
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
+from ocptune.tuner.lifecycle import study_state
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
     BASELINE_ATTR,
+    BASELINE_BY_ATTR,
+    BASELINE_BY_WORKER,
     SPEC_ATTR,
     _jsonable,
     create_study,
@@ -199,13 +202,15 @@ def study_counts(study: optuna.Study) -> dict[str, int]:
 
 
 def summarize_study(study: optuna.Study) -> dict[str, Any]:
-    """Counts, budget and the Pareto front of a study (JSON-able)."""
+    """Counts, budget, state (:mod:`tuner.lifecycle`) and the Pareto front of a study
+    (JSON-able)."""
     spec = study_spec(study)
     counts = study_counts(study)
     done = counts["complete"] + counts["pruned"]
     pareto = sorted(study.best_trials, key=lambda t: tuple(t.values))
     return {
         "study": study.study_name,
+        "state": study_state(study.user_attrs, done, spec.n_trials),
         "budget": spec.n_trials,
         "done": done,
         "budget_met": done >= spec.n_trials,
@@ -244,9 +249,11 @@ def _create_or_resume(
             if (
                 SPEC_ATTR in attrs
                 and BASELINE_ATTR not in attrs
+                and attrs.get(BASELINE_BY_ATTR) != BASELINE_BY_WORKER
                 and not storage.get_all_trials(study_id, deepcopy=False)
             ):
-                # its creator died measuring the baseline (it would still hold the lock)
+                # its creator died measuring the baseline (it would still hold the lock);
+                # a study that waits for a worker to measure it is whole
                 logger.warning("study %s was left half-created; creating it anew", name)
                 storage.delete_study(study_id)
                 study_id = None

@@ -20,6 +20,23 @@ So no trial is created beyond the budget except to replace failed ones: a study 
 ``n_trials`` ends with exactly ``n_trials`` COMPLETE + PRUNED trials, numbered 0..n-1
 unless some failed.
 
+Also under the lock, before it claims: the worker reads the study's state
+(:mod:`tuner.lifecycle`) and claims nothing from a paused or stopped (or deleted) study;
+and if the study has no baseline yet (created with ``measure_baseline=False``, state
+``waiting``), the first worker measures it in its evaluation process — bounded like the
+start of that process, by ``max(trial_timeout, 300 s)`` — and stores it; that measurement
+is also its own local baseline, and the trial time limit ``"auto"`` follows from it. A
+worker that comes later finds it stored. A baseline that cannot be measured is this
+worker's environment's fault: it is logged, the study stays waiting, and the worker stops
+(``gave_up``; without ``--study`` it moves on to other studies).
+
+Without a study name :func:`run_worker` serves a queue: any study that
+:func:`tuner.lifecycle.queue_studies` lists (running or waiting, below budget), the oldest
+first, one at a time with its own evaluation process; it moves on when that study is done,
+paused, stopped or its remaining budget is all running elsewhere, and goes back to the
+oldest after every study it served. With nothing to do it waits (1 s, doubling to 30 s)
+and with ``idle_exit`` returns once idle that long.
+
 Faults the worker rides out:
 
 * **A trial that does not return** (a native solver loop that ignores ``max_iter`` and
@@ -46,13 +63,12 @@ artifact id of its ``.npz`` trajectories, see :func:`storage.artifact_store`) an
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
-import os
 import re
 import shutil
 import signal
-import socket
 import tempfile
 import threading
 import time
@@ -78,11 +94,22 @@ from ocptune.storage import (
     make_storage,
 )
 from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
-from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError
+from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
+from ocptune.tuner.lifecycle import queue_studies
 from ocptune.tuner.objective import Evaluator
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
-from ocptune.tuner.study import BASELINE_ATTR, PERIOD_ATTR, _jsonable, load_study, study_spec
+from ocptune.tuner.study import (
+    BASELINE_ATTR,
+    BASELINE_BY_ATTR,
+    BASELINE_BY_WORKER,
+    PERIOD_ATTR,
+    _jsonable,
+    load_study,
+    stored_state,
+    study_spec,
+    worker_name,
+)
 
 __all__ = [
     "BUDGET_STATES",
@@ -108,6 +135,7 @@ _COMPLETE, _PRUNED, _FAILED = "complete", "pruned", "failed"
 _MIN_TRIAL_TIMEOUT_S = 60.0
 _TRIAL_TIMEOUT_FACTOR = 30.0
 _STOP_RETRY_S = 5.0  # an interrupted worker's storage window to record its trial [s]
+_IDLE_FIRST_S, _IDLE_MAX_S = 1.0, 30.0  # a queue worker's back-off when nothing is to do [s]
 
 
 class Interrupted(KeyboardInterrupt):
@@ -122,17 +150,28 @@ class Interrupted(KeyboardInterrupt):
         self.signum = int(signum)
 
 
+class _BaselineFailed(TunerError):
+    """This worker could not measure a waiting study's baseline (its environment's fault)."""
+
+
 @dataclass(frozen=True, kw_only=True)
 class WorkerReport:
     """What one :func:`run_worker` call did.
 
     ``evaluated = completed + pruned + failed``; ``seconds`` is the worker's wall time [s]
     from start to stop; ``trials`` the numbers of the trials it evaluated; ``stop_reason``
-    why it stopped (``"budget met"``, ``"stop_after"`` or the repeated failure, when
-    ``gave_up`` is True).
+    why it stopped: ``"budget met"``, ``"paused"``, ``"stopped"``, ``"deleted"`` (the
+    study's state, :mod:`tuner.lifecycle`), ``"stop_after"``, ``"idle"`` (a queue worker
+    after ``idle_exit``), or — when ``gave_up`` is True — the repeated failure or the
+    baseline that could not be measured. ``baseline_measured``: this worker measured and
+    stored the study's baseline.
+
+    A queue worker's report has ``study=None``, the sums over the studies it served and in
+    ``served`` one report per study it took (that it evaluated trials of, measured the
+    baseline of, or gave up on), in the order served.
     """
 
-    study: str
+    study: str | None
     evaluated: int
     completed: int
     pruned: int
@@ -141,10 +180,13 @@ class WorkerReport:
     trials: tuple[int, ...] = ()
     stop_reason: str = "budget met"
     gave_up: bool = False
+    baseline_measured: bool = False
+    served: tuple[WorkerReport, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["trials"] = list(self.trials)
+        d["served"] = [r.as_dict() for r in self.served]
         return d
 
 
@@ -162,7 +204,7 @@ def default_trial_timeout(baseline: Mapping[str, Mapping[str, Any]]) -> float:
 
 
 def run_worker(
-    study_name: str,
+    study_name: str | None,
     storage_url: str | None,
     *,
     artifact_dir: str | Path | None = None,
@@ -172,13 +214,16 @@ def run_worker(
     max_consecutive_failures: int = 5,
     trial_timeout: float | Literal["auto"] | None = "auto",
     storage_retry: float = DEFAULT_RETRY_WINDOW,
+    idle_exit: float | None = None,
 ) -> WorkerReport:
-    """Evaluate trials of the existing study ``study_name`` until its budget is met.
+    """Evaluate trials of study ``study_name`` until its budget is met, or serve the queue.
 
     Parameters
     ----------
-    study_name : str
+    study_name : str or None
         A study created by :func:`tuner.study.create_study` (e.g. by ``ocptune tune``).
+        None: serve every study :func:`tuner.lifecycle.queue_studies` lists, oldest first
+        (see the module docstring), until interrupted, ``stop_after`` or ``idle_exit``.
     storage_url : str or None
         Its storage (None: :data:`storage.DEFAULT_URL`).
     artifact_dir : path or None
@@ -187,14 +232,16 @@ def run_worker(
         Offset of this worker's sampler seed (default: the process id); see
         :func:`tuner.study.load_study`.
     stop_after : int or None
-        Evaluate at most this many trials, then return even if budget is left.
+        Evaluate at most this many trials (in all studies), then return even if budget is
+        left.
     storage_options : mapping or None
         ``heartbeat_interval``, ``grace_period``, ``max_retry`` for
         :func:`storage.make_storage` (every process of a study should use the same).
     max_consecutive_failures : int
         Stop after this many trials in a row FAILED (not pruned) with the same error (its
         type and message, numbers aside): something is wrong with this worker, its machine
-        or the code, not with the candidates. Different errors in a row do not stop it.
+        or the code, not with the candidates. Different errors in a row do not stop it. A
+        queue worker then leaves that study to others and serves the rest.
     trial_timeout : float, "auto" or None
         Time limit of one trial [s], enforced by evaluating in a child process that is
         killed when it passes; ``"auto"``: :func:`default_trial_timeout` of the study's
@@ -202,12 +249,16 @@ def run_worker(
         debugging, and tests that patch the evaluator).
     storage_retry : float
         How long a storage call is retried across an outage before the worker gives up [s].
+    idle_exit : float or None
+        Queue worker only: return after finding nothing to do for this long [s] (None:
+        wait for work for ever).
 
     Returns
     -------
     WorkerReport
-        Counts of what this worker evaluated. It returns at once, having evaluated nothing,
-        if the budget is already taken.
+        Counts of what this worker evaluated. With a study name it returns at once,
+        having evaluated nothing, if the budget is already taken or the study is paused
+        or stopped (``stop_reason``).
 
     Raises
     ------
@@ -241,29 +292,43 @@ def run_worker(
         )
     if not (isinstance(storage_retry, int | float) and storage_retry >= 0):
         raise InvalidOptionError(f"`storage_retry >= 0` must hold, but got {storage_retry=}.")
+    if idle_exit is not None:
+        if study_name is not None:
+            raise InvalidOptionError(
+                "`idle_exit` is for a worker that serves the queue (study_name=None); a "
+                f"worker of one study returns when its budget is met, but got {idle_exit=} "
+                f"with study_name={study_name!r}."
+            )
+        if not (
+            isinstance(idle_exit, int | float)
+            and not isinstance(idle_exit, bool)
+            and math.isfinite(idle_exit)
+            and idle_exit >= 0
+        ):
+            raise InvalidOptionError(f"`idle_exit >= 0` must hold (or None), but got {idle_exit=}.")
     t_start = time.perf_counter()
     options = dict(storage_options or {})
     options.pop("create_tables", None)
     with _StopOnSignals() as stop:
         storage = make_storage(storage_url, create_tables=False, **options)
-        with budget_lock(storage_url, study_name):  # the creator holds it until the baseline
-            study = load_study(study_name, storage, worker_seed=worker_seed)
-        retry = StorageRetry(storage_url, storage_retry, stop=stop.event)
-        worker = _Worker(
-            study,
-            storage,
-            storage_url,
-            artifact_store(artifact_dir, url=storage_url),
-            retry=retry,
+        serve = _Serve(
+            storage=storage,
+            url=storage_url,
+            artifacts=artifact_store(artifact_dir, url=storage_url),
+            retry=StorageRetry(storage_url, storage_retry, stop=stop.event),
             stop=stop,
+            worker_seed=worker_seed,
             trial_timeout=trial_timeout,
+            max_consecutive_failures=max_consecutive_failures,
         )
-        with worker:
-            report = _loop(worker, study_name, stop_after, max_consecutive_failures)
-    report = WorkerReport(**{**report.as_dict(), "seconds": time.perf_counter() - t_start})
+        if study_name is None:
+            report = _serve_queue(serve, stop_after, idle_exit)
+        else:
+            report = _serve_study(serve, study_name, stop_after)
+    report = dataclasses.replace(report, seconds=time.perf_counter() - t_start)
     logger.info(
-        "study %s: worker stops (%s) after %d trials (%d complete, %d pruned, %d failed) in %.1f s",
-        study_name,
+        "%s: worker stops (%s) after %d trials (%d complete, %d pruned, %d failed) in %.1f s",
+        f"study {study_name}" if study_name is not None else "queue",
         report.stop_reason,
         report.evaluated,
         report.completed,
@@ -274,6 +339,99 @@ def run_worker(
     return report
 
 
+@dataclass(frozen=True, kw_only=True)
+class _Serve:
+    """What a worker keeps across the studies it serves: storage, signals, options."""
+
+    storage: RDBStorage
+    url: str | None
+    artifacts: FileSystemArtifactStore
+    retry: StorageRetry
+    stop: _StopOnSignals
+    worker_seed: int | None
+    trial_timeout: float | Literal["auto"] | None
+    max_consecutive_failures: int
+    #: this worker's baseline per study id, measured once: J1 keeps one normalisation
+    #: when the worker comes back to a study with a new evaluation process
+    local_baselines: dict[int, dict[str, dict[str, Any]]] = field(default_factory=dict)
+
+
+def _serve_study(serve: _Serve, study_name: str, stop_after: int | None) -> WorkerReport:
+    """Evaluate trials of one study (with its own evaluation process) until it stops."""
+    with budget_lock(serve.url, study_name):  # the creator holds it until the baseline
+        study = load_study(study_name, serve.storage, worker_seed=serve.worker_seed)
+    worker = _Worker(
+        study,
+        serve.storage,
+        serve.url,
+        serve.artifacts,
+        retry=serve.retry,
+        stop=serve.stop,
+        trial_timeout=serve.trial_timeout,
+        local_baseline=serve.local_baselines.get(study._study_id),
+    )
+    with worker:
+        report = _loop(worker, study_name, stop_after, serve.max_consecutive_failures)
+    if worker.local_baseline is not None:
+        serve.local_baselines[study._study_id] = worker.local_baseline
+    return report
+
+
+def _serve_queue(serve: _Serve, stop_after: int | None, idle_exit: float | None) -> WorkerReport:
+    """Serve the studies of :func:`tuner.lifecycle.queue_studies`, oldest first."""
+    served: list[WorkerReport] = []
+    left: dict[str, str] = {}  # studies this worker gave up on, and why
+    evaluated = 0
+    pause = _IDLE_FIRST_S
+    idle_since = time.monotonic()
+    stop_reason = "idle"
+    while True:
+        if stop_after is not None and evaluated >= stop_after:
+            stop_reason = "stop_after"
+            break
+        names = serve.retry.call(queue_studies, serve.storage, what="list the studies")
+        worked = False
+        for name in (n for n in names if n not in left):
+            try:
+                report = _serve_study(
+                    serve, name, None if stop_after is None else stop_after - evaluated
+                )
+            except (InvalidStudySpecError, KeyError) as exc:  # deleted since it was listed
+                logger.warning("queue: study %s not served: %s", name, exc)
+                continue
+            evaluated += report.evaluated
+            if report.evaluated or report.baseline_measured or report.gave_up:
+                served.append(report)
+            if report.gave_up:
+                left[name] = report.stop_reason
+                logger.error("queue: study %s is left to other workers", name)
+            if report.evaluated or report.baseline_measured:
+                worked = True
+                break  # back to the oldest study
+        if worked:
+            pause, idle_since = _IDLE_FIRST_S, time.monotonic()
+            continue
+        idle = time.monotonic() - idle_since
+        if idle_exit is not None and idle >= idle_exit:
+            break
+        wait = pause if idle_exit is None else min(pause, idle_exit - idle)
+        logger.debug("queue: nothing to do; looking again in %.0f s", wait)
+        if serve.stop.event.wait(wait):
+            raise serve.stop.interrupted()
+        pause = min(2 * pause, _IDLE_MAX_S)
+    return WorkerReport(
+        study=None,
+        evaluated=evaluated,
+        completed=sum(r.completed for r in served),
+        pruned=sum(r.pruned for r in served),
+        failed=sum(r.failed for r in served),
+        seconds=0.0,
+        stop_reason=stop_reason,
+        baseline_measured=any(r.baseline_measured for r in served),
+        served=tuple(served),
+    )
+
+
 def _loop(
     worker: _Worker, study_name: str, stop_after: int | None, max_consecutive_failures: int
 ) -> WorkerReport:
@@ -282,12 +440,19 @@ def _loop(
     stop_reason = "budget met"
     failures_in_a_row = 0
     last_error: str | None = None
+    gave_up = False
     while True:
         if stop_after is not None and len(numbers) >= stop_after:
             stop_reason = "stop_after"
             break
-        done = worker.run_one()
-        if done is None:
+        try:
+            done = worker.run_one()
+        except _BaselineFailed as exc:
+            stop_reason = f"the baseline could not be measured: {exc}"
+            gave_up = True
+            break
+        if isinstance(done, str):
+            stop_reason = done
             break
         number, outcome, reason = done
         numbers.append(number)
@@ -300,6 +465,7 @@ def _loop(
             failures_in_a_row, last_error = 0, None
         if failures_in_a_row >= max_consecutive_failures:
             stop_reason = f"{failures_in_a_row} trials in a row failed with {reason}"
+            gave_up = True
             logger.error(
                 "study %s: %s; this worker stops (see the tracebacks above)",
                 study_name,
@@ -315,7 +481,8 @@ def _loop(
         seconds=0.0,
         trials=tuple(numbers),
         stop_reason=stop_reason,
-        gave_up=failures_in_a_row >= max_consecutive_failures,
+        gave_up=gave_up,
+        baseline_measured=worker.measured_baseline,
     )
 
 
@@ -453,6 +620,7 @@ class _Worker:
         retry: StorageRetry,
         stop: _StopOnSignals,
         trial_timeout: float | Literal["auto"] | None,
+        local_baseline: dict[str, dict[str, Any]] | None = None,
     ) -> None:
         self.study = study
         self.storage = storage
@@ -463,53 +631,87 @@ class _Worker:
         self.spec: StudySpec = study_spec(study)
         self.study_id = storage.get_study_id_from_name(study.study_name)
         attrs = study.user_attrs
-        missing = [k for k in (BASELINE_ATTR, PERIOD_ATTR) if k not in attrs]
+        awaited = attrs.get(BASELINE_BY_ATTR) == BASELINE_BY_WORKER
+        missing = [
+            k
+            for k in (BASELINE_ATTR, PERIOD_ATTR)
+            if k not in attrs and not (awaited and k == BASELINE_ATTR)
+        ]
         if missing:
             raise InvalidStudySpecError(
                 f"Study {study.study_name!r} has no {' or '.join(map(repr, missing))}: its "
                 "creation did not finish. Create it anew (another name) with `ocptune tune`."
             )
-        self.baseline: dict[str, dict[str, Any]] = attrs[BASELINE_ATTR]
+        # None: the study waits for a worker to measure it (at the first claim)
+        self.baseline: dict[str, dict[str, Any]] | None = attrs.get(BASELINE_ATTR)
+        self.measured_baseline = False  # this worker measured and stored it
+        self._measured: dict[str, dict[str, Any]] | None = None
         self.period = float(attrs[PERIOD_ATTR])
         self.interval = float(storage.heartbeat_interval or 5)
         # after an outage, others' heartbeats may be late by up to this much [s]
         self.stale_quiet = float(storage.grace_period or 2 * self.interval) + 2 * self.interval
-        self.name = f"{socket.gethostname()}:{os.getpid()}"
-        self.timeout = (
-            default_trial_timeout(self.baseline) if trial_timeout == "auto" else (trial_timeout)
-        )
+        self.name = worker_name()
+        self.trial_timeout = trial_timeout
+        self.timeout: float | None = None
+        # the start of an evaluation process (and a waiting study's baseline) is bounded
+        # by max(timeout, 300 s); the placeholder before the baseline is known is 60 s
         self.sandbox = (
             None
-            if self.timeout is None
-            else Sandbox(self.spec, timeout=float(self.timeout), stop=stop.event)
+            if trial_timeout is None
+            else Sandbox(self.spec, timeout=_MIN_TRIAL_TIMEOUT_S, stop=stop.event)
         )
+        self._local_baseline = local_baseline
+        if self.sandbox is not None:
+            self.sandbox.local_baseline = local_baseline
+        if self.baseline is not None:
+            self._set_timeout(self.baseline)
         self._evaluator: Evaluator | None = None
         self._abandoned: optuna.Trial | None = None  # created, then the storage was lost
         self._out_dirs: list[Path] = []
 
     def __enter__(self) -> _Worker:
-        if self.timeout is not None:
-            logger.info("study %s: trials time out after %g s", self.study.study_name, self.timeout)
         return self
 
     def __exit__(self, *exc: object) -> None:
         if self.sandbox is not None:
             self.sandbox.close()
 
+    def _set_timeout(self, baseline: dict[str, dict[str, Any]]) -> None:
+        if self.trial_timeout is None:
+            return
+        auto = self.trial_timeout == "auto"
+        self.timeout = default_trial_timeout(baseline) if auto else float(self.trial_timeout)
+        if self.sandbox is not None:
+            self.sandbox.timeout = self.timeout
+        logger.info("study %s: trials time out after %g s", self.study.study_name, self.timeout)
+
     @property
     def evaluator(self) -> Evaluator:
         # in-process evaluation, built at the first trial
         if self._evaluator is None:
             self._evaluator = Evaluator(self.spec)
+            if self._local_baseline is not None:
+                self._evaluator.set_local_baseline(self._local_baseline)
         return self._evaluator
+
+    @property
+    def local_baseline(self) -> dict[str, dict[str, Any]] | None:
+        """This worker's own baseline of the study, once measured (None before)."""
+        if self.sandbox is not None:
+            return self.sandbox.local_baseline
+        if self._evaluator is not None:
+            return self._evaluator._local_baseline
+        return self._local_baseline
 
     def _call(self, fn: Callable[..., Any], *args: Any, what: str, **kwargs: Any) -> Any:
         return self.retry.call(fn, *args, what=what, **kwargs)
 
     # ---- one trial -----------------------------------------------------------------------
-    def run_one(self) -> tuple[int, str, str] | None:
+    def run_one(self) -> tuple[int, str, str] | str:
         """Claim, evaluate and record one trial: ``(number, outcome, fail reason or "")``;
-        None: budget met. Raises :class:`Interrupted` after a signal."""
+        or why nothing was claimed (``"budget met"``, ``"paused"``, ``"stopped"``,
+        ``"deleted"``). Raises :class:`Interrupted` after a signal, :class:`_BaselineFailed`
+        if the study's baseline could not be measured."""
         if self.signals.event.is_set():
             raise self.signals.interrupted()
         try:
@@ -518,8 +720,8 @@ class _Worker:
             if self.signals.event.is_set():
                 raise self.signals.interrupted() from None
             raise
-        if claim is None:
-            return None
+        if isinstance(claim, str):
+            return claim
         trial = claim.trial
         outcome: Outcome | None
         try:
@@ -572,24 +774,38 @@ class _Worker:
         except Exception:
             logger.warning("could not record trial %d as failed", trial.number, exc_info=True)
 
-    def _claim_once(self) -> _Claim | None:
-        """Under the budget lock: fail stale trials, count, ask, first heartbeat, sample.
+    def _claim_once(self) -> _Claim | str:
+        """Under the budget lock: fail stale trials, read the state, measure the baseline
+        if the study waits for it, count, ask, first heartbeat, sample. A str: why nothing
+        was claimed (:meth:`run_one`).
 
         Retried as a whole across an outage: the lock is gone with its connection, so the
-        count is redone. A trial this worker had created when the outage struck (its budget
-        counted already) is taken up again if it is still RUNNING: its heartbeat recorded
-        and its sampling completed (parameters sampled before are kept). If it had no
-        heartbeat yet another worker may have failed it as an orphan meanwhile.
+        count is redone (a baseline measured already is not measured again). A trial this
+        worker had created when the outage struck (its budget counted already) is taken up
+        again if it is still RUNNING, whatever the state: its heartbeat recorded and its
+        sampling completed (parameters sampled before are kept). If it had no heartbeat
+        yet another worker may have failed it as an orphan meanwhile.
         """
         with budget_lock(self.url, self.study.study_name):
             if self.signals.event.is_set():
                 raise self.signals.interrupted()
             trial = self._take_up_abandoned()
             if trial is None:
+                try:
+                    attrs = self.storage.get_study_user_attrs(self.study_id)
+                except KeyError:
+                    logger.warning("study %s was deleted", self.study.study_name)
+                    return "deleted"
                 self._fail_stale_trials()
+                state = stored_state(attrs)
+                if state != "running":
+                    logger.info("study %s is %s: nothing is claimed", self.study.study_name, state)
+                    return state
+                if self.baseline is None:
+                    self._take_baseline(attrs)
                 trial = self._ask_within_budget()
                 if trial is None:
-                    return None
+                    return "budget met"
             claim = _Claim(
                 trial=trial,
                 heartbeat=_Heartbeat(self.storage, trial._trial_id, self.interval, self.retry),
@@ -606,6 +822,50 @@ class _Worker:
                 self._abandoned = trial
                 raise
             return claim
+
+    def _take_baseline(self, attrs: Mapping[str, Any]) -> None:
+        """Under the lock: the study's stored baseline; if there is none, measure it in the
+        evaluation process (also this worker's local baseline) and store it."""
+        stored = attrs.get(BASELINE_ATTR)
+        if stored is None:
+            measured = self._measure_baseline()
+            self.storage.set_study_user_attr(self.study_id, BASELINE_BY_ATTR, self.name)
+            self.storage.set_study_user_attr(self.study_id, BASELINE_ATTR, measured)
+            self.measured_baseline = True
+            logger.info("study %s: baseline measured and stored", self.study.study_name)
+            stored = measured
+        self.baseline = stored
+        self._set_timeout(stored)
+
+    def _measure_baseline(self) -> dict[str, dict[str, Any]]:
+        if self._measured is not None:  # measured before an outage cut the claim short
+            return self._measured
+        name = self.study.study_name
+        logger.info("study %s has no baseline yet: this worker measures it", name)
+        t0 = time.perf_counter()
+        if self.sandbox is not None:
+            failed = self.sandbox.start()
+            if self.signals.event.is_set():
+                raise self.signals.interrupted()
+            if failed is not None:
+                logger.error(
+                    "study %s: the baseline could not be measured: %s%s",
+                    name,
+                    failed.reason,
+                    f"\n{failed.error.rstrip()}" if failed.error else "",
+                )
+                raise _BaselineFailed(failed.reason)
+            measured = self.sandbox.local_baseline
+            assert measured is not None
+        else:
+            try:
+                measured = self.evaluator.local_baseline()
+            except Exception as exc:
+                logger.exception("study %s: the baseline could not be measured", name)
+                raise _BaselineFailed(f"{type(exc).__name__}: {exc}") from exc
+        self._measured = _jsonable(measured)
+        logger.info("study %s: baseline measured in %.1f s", name, time.perf_counter() - t0)
+        return self._measured
 
     def _take_up_abandoned(self) -> optuna.Trial | None:
         trial = self._abandoned
@@ -663,6 +923,7 @@ class _Worker:
     def _evaluate(self, trial: optuna.Trial, candidate: Candidate) -> Outcome | None:
         """The candidate's outcome; None if interrupted. Trajectories go to a temp dir that
         :meth:`_record` uploads and removes."""
+        assert self.baseline is not None  # taken under the lock before any claim
         out_dir = Path(tempfile.mkdtemp(prefix="ocptune-trial-"))
         self._out_dirs.append(out_dir)
         stem = f"trial{trial.number}"
