@@ -19,6 +19,14 @@
 * ``*.html`` — Optuna's plotly figures (of the same copy), only if plotly is importable;
 * ``summary.json`` — what :func:`write_report` returns.
 
+The configuration the report recommends is ``recommended`` (:func:`recommend`, the rule
+``ocptune report`` and an HTTP API's ``/pareto`` share): the COMPLETE trial with the lowest
+J2 among those with J1 <= a real-time budget (default 1: not slower than the baseline),
+else the knee of the Pareto front. ``best_group`` is the seed's own pick (the (N_l, N_int)
+with the most Pareto trials, fig. 5.2), kept beside it: on a 600-trial study it was
+N_l = 2, N_int = 3 at J1 ≈ 1.9, twice the baseline's solve time, while the budget rule
+picks N_l = 1, N_int = 2, which validated as MS* at −43 %/−66 % q95 and −18 %/−23 % Π.
+
 Only COMPLETE trials enter plots and tables; pruned and failed trials are counted, with
 their reasons, in the summary. Objectives are ratios to the baseline (seed eq. 5.1), so 1
 is the baseline and lower is better for both.
@@ -30,6 +38,7 @@ light; figures are drawn on an Agg canvas without touching pyplot's global backe
 from __future__ import annotations
 
 import csv
+import itertools
 import json
 import logging
 import math
@@ -37,7 +46,7 @@ import re
 import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -53,7 +62,16 @@ if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
-__all__ = ["AnalysisError", "write_report"]
+__all__ = [
+    "AnalysisError",
+    "ParetoFront",
+    "ParetoTrial",
+    "Recommendation",
+    "describe_configuration",
+    "pareto_front",
+    "recommend",
+    "write_report",
+]
 
 #: objectives, in the order of ``trial.values``
 OBJECTIVES = ("J1", "J2")
@@ -164,6 +182,7 @@ def _row(p: _Point, scenarios: Sequence[str]) -> dict[str, Any]:
         "J1": p.j1,
         "J2": p.j2,
         "J1_study": p.attrs.get("J1_study"),
+        "description": describe_configuration(p.n_nodes, p.borders),
     }
     for s in scenarios:
         row[f"{s}_q95_ratio"] = p.attrs.get(f"{s}_q95_ratio")
@@ -181,6 +200,206 @@ def _best_group(front: Sequence[_Point]) -> Group | None:
 
 
 # ------------------------------------------------------------------------------------------
+# the recommendation
+# ------------------------------------------------------------------------------------------
+
+#: N_l of LGR-LOC* in words (seed 2.3: N_l = 2 and 3 are adapted Newton-Cotes schemes)
+_NODES_IN_WORDS = {
+    1: "multiple shooting",
+    2: "LGR-LOC* N_l = 2 (adapted trapezoidal)",
+    3: "LGR-LOC* N_l = 3 (adapted Hermite-Simpson)",
+}
+
+
+def describe_configuration(n_nodes: int, borders: Sequence[float]) -> str:
+    """An LGR-LOC* configuration in words.
+
+    ``n_nodes`` is N_l, ``borders`` the interval borders [s], shape (N_int + 1,), from 0.
+    ``describe_configuration(1, [0, 0.6, 2.1, 4.6])`` gives ``"multiple shooting, 3
+    intervals: 0.6 s, 1.5 s, 2.5 s"`` (lengths to 3 significant digits). N_l = 1 is plain
+    multiple shooting (the same NLP optimum, :attr:`tuner.spec.StudySpec.n1_as_shooting`);
+    N_l >= 4 reads ``"LGR-LOC* N_l = k (pseudospectral)"``.
+    """
+    method = _NODES_IN_WORDS.get(n_nodes, f"LGR-LOC* N_l = {n_nodes} (pseudospectral)")
+    lengths = [float(b) - float(a) for a, b in itertools.pairwise(borders)]
+    n = len(lengths)
+    words = ", ".join(f"{v:.3g} s" for v in lengths)
+    return f"{method}, {n} interval{'s' if n != 1 else ''}: {words}"
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParetoTrial:
+    """A COMPLETE trial on the Pareto front: its grid ([s]; ``borders`` shape (N_int + 1,),
+    ``lengths`` (N_int,)), objectives ``J1`` (solve-time ratio to the worker's own
+    baseline), ``J2`` (closed-loop-cost ratio), ``J1_study`` (solve-time ratio to the
+    study's baseline) and the configuration in words (:func:`describe_configuration`)."""
+
+    number: int
+    n_nodes: int
+    n_intervals: int
+    borders: tuple[float, ...]
+    lengths: tuple[float, ...]
+    horizon: float
+    J1: float
+    J2: float
+    J1_study: float | None
+    description: str
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["borders"], d["lengths"] = list(self.borders), list(self.lengths)
+        return _jsonable(d)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Recommendation:
+    """The trial :func:`recommend` picks: ``rule`` is ``"budget"`` (the lowest J2 among the
+    trials with J1 <= ``budget``) or ``"knee"`` (no trial met the budget); ``reason`` says
+    it in words."""
+
+    trial: ParetoTrial
+    rule: str
+    budget: float
+    reason: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return {**asdict(self), "trial": self.trial.as_dict()}
+
+
+@dataclass(frozen=True, kw_only=True)
+class ParetoFront:
+    """The Pareto-optimal COMPLETE trials of ``study``, by increasing J1, and the
+    recommended one (None: no COMPLETE trial)."""
+
+    study: str
+    budget: float
+    trials: tuple[ParetoTrial, ...]
+    recommended: Recommendation | None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "study": self.study,
+            "budget": self.budget,
+            "trials": [t.as_dict() for t in self.trials],
+            "recommended": None if self.recommended is None else self.recommended.as_dict(),
+        }
+
+
+def pareto_front(study: optuna.Study, budget: float = 1.0) -> ParetoFront:
+    """The Pareto front of ``study`` with each configuration in words, and the recommendation.
+
+    ``budget`` is the real-time budget on J1 (see :func:`recommend`). Raises
+    :class:`AnalysisError` for a budget that is not a positive number,
+    :class:`~tuner.errors.InvalidStudySpecError` if the study was not created by ocptune.
+    """
+    points, _ = _points(study)
+    front = sorted(_pareto(points), key=lambda p: (p.j1, p.j2, p.number))
+    return ParetoFront(
+        study=study.study_name,
+        budget=_checked_budget(budget),
+        trials=tuple(_pareto_trial(p) for p in front),
+        recommended=_recommend(points, budget),
+    )
+
+
+def recommend(study: optuna.Study, budget: float = 1.0) -> Recommendation | None:
+    """The configuration to use: the lowest J2 within a real-time budget, else the knee.
+
+    The rule: among the COMPLETE trials with ``J1 <= budget`` (``budget`` 1: not slower
+    than the baseline on the worker that ran it), the one with the lowest J2 (ties: lower
+    J1, then the lower number) — a member of the Pareto front, since a trial that
+    dominated it would have J1 within the budget and a lower J2. If no trial meets the
+    budget: the knee of the front, the point of the front farthest from the line through
+    its two extremes on the side of the ideal point, both objectives normalised to [0, 1]
+    over the front. The extremes (lowest J1, lowest J2) normalise to (0, 1) and (1, 0), so
+    that is the point with the smallest sum of normalised objectives; with a front of one
+    or two points, or several as far, the one with the lowest J1 (nearest the budget). None
+    if the study has no COMPLETE trial.
+
+    Raises :class:`AnalysisError` for a budget that is not a positive number.
+    """
+    points, _ = _points(study)
+    return _recommend(points, budget)
+
+
+def _checked_budget(budget: float) -> float:
+    if isinstance(budget, bool) or not isinstance(budget, int | float) or not budget > 0:
+        raise AnalysisError(f"`budget > 0` must hold (a J1 ratio), but got {budget=}.")
+    if not math.isfinite(budget):
+        raise AnalysisError(f"`budget` must be finite, but got {budget=}.")
+    return float(budget)
+
+
+def _recommend(points: Sequence[_Point], budget: float) -> Recommendation | None:
+    budget = _checked_budget(budget)
+    if not points:
+        return None
+    within = [p for p in points if p.j1 <= budget]
+    if within:
+        best = min(within, key=lambda p: (p.j2, p.j1, p.number))
+        return Recommendation(
+            trial=_pareto_trial(best),
+            rule="budget",
+            budget=budget,
+            reason=f"the lowest J2 of the {len(within)} completed trials with J1 <= {budget:g}",
+        )
+    front = _pareto(points)
+    lo1, hi1 = min(p.j1 for p in front), max(p.j1 for p in front)
+    lo2, hi2 = min(p.j2 for p in front), max(p.j2 for p in front)
+
+    def normalised(v: float, lo: float, hi: float) -> float:
+        return (v - lo) / (hi - lo) if hi > lo else 0.0
+
+    knee = min(
+        front,
+        key=lambda p: (
+            normalised(p.j1, lo1, hi1) + normalised(p.j2, lo2, hi2),
+            p.j1,
+            p.number,
+        ),
+    )
+    return Recommendation(
+        trial=_pareto_trial(knee),
+        rule="knee",
+        budget=budget,
+        reason=(
+            f"no completed trial has J1 <= {budget:g}: the knee of the Pareto front "
+            f"({len(front)} trials)"
+        ),
+    )
+
+
+def _pareto_trial(p: _Point) -> ParetoTrial:
+    return ParetoTrial(
+        number=p.number,
+        n_nodes=p.n_nodes,
+        n_intervals=p.n_intervals,
+        borders=tuple(p.borders),
+        lengths=p.lengths,
+        horizon=p.horizon,
+        J1=p.j1,
+        J2=p.j2,
+        J1_study=p.attrs.get("J1_study"),
+        description=describe_configuration(p.n_nodes, p.borders),
+    )
+
+
+def _points(study: optuna.Study) -> tuple[list[_Point], list[str]]:
+    """The study's COMPLETE trials as points, and notes on those that are not."""
+    spec = study_spec(study)
+    period = float(study.user_attrs.get(PERIOD_ATTR, 0.0))
+    points: list[_Point] = []
+    notes: list[str] = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        p = _point(t, spec.space, period)
+        if p is None:
+            notes.append(f"trial {t.number} lacks the parameters of the search space; skipped")
+        else:
+            points.append(p)
+    return points, notes
+
+
+# ------------------------------------------------------------------------------------------
 # the report
 # ------------------------------------------------------------------------------------------
 
@@ -191,6 +410,7 @@ def write_report(
     *,
     filter_scenario: str | None = None,
     min_group_trials: int = 3,
+    budget: float = 1.0,
 ) -> dict[str, Any]:
     """Write the analysis of ``study`` into ``out_dir`` and return the summary.
 
@@ -207,6 +427,8 @@ def write_report(
     min_group_trials : int
         A (N_l, N_int) gets its own horizon and interval-length figures from this many
         completed trials on (the best one always does).
+    budget : float
+        The real-time budget on J1 of the recommendation (:func:`recommend`).
 
     Returns
     -------
@@ -214,13 +436,16 @@ def write_report(
         JSON-ready: ``study``, ``counts`` (trials by state), ``prune_reasons`` (histogram
         of reasons with numbers replaced by ``#``), ``pruned`` and ``failed`` (number and
         reason), ``pareto_trials`` (the rows of ``study.best_trials``), ``filter`` (its
-        scenario, the trials kept and removed, the filtered Pareto front), ``best_group``,
+        scenario, the trials kept and removed, the filtered Pareto front),
+        ``recommended`` (:meth:`Recommendation.as_dict`: the configuration the report
+        recommends; None without completed trials), ``best_group`` (the seed's pick),
         ``groups``, ``importances``, ``notes`` and ``files`` (names in ``out_dir``).
 
     Raises
     ------
     AnalysisError
-        ``filter_scenario`` is not one of the study's scenarios.
+        ``filter_scenario`` is not one of the study's scenarios, or ``budget`` is not a
+        positive number.
     InvalidStudySpecError
         The study was not created by ocptune.
     OSError
@@ -235,21 +460,12 @@ def write_report(
         )
     if not isinstance(min_group_trials, int) or min_group_trials < 1:
         raise AnalysisError(f"`min_group_trials >= 1` must hold, but got {min_group_trials=}.")
+    budget = _checked_budget(budget)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    period = float(study.user_attrs.get(PERIOD_ATTR, 0.0))
     trials = study.get_trials(deepcopy=False)
-    notes: list[str] = []
-
-    points: list[_Point] = []
-    for t in trials:
-        if t.state != TrialState.COMPLETE:
-            continue
-        p = _point(t, spec.space, period)
-        if p is None:
-            notes.append(f"trial {t.number} lacks the parameters of the search space; skipped")
-        else:
-            points.append(p)
+    points, notes = _points(study)
+    recommended = _recommend(points, budget)
     by_number = {p.number: p for p in points}
     front = [by_number[t.number] for t in study.best_trials if t.number in by_number]
 
@@ -283,6 +499,7 @@ def write_report(
             "removed": [p.number for p in points if p.number not in kept_numbers],
             "pareto": [p.number for p in front_kept],
         },
+        "recommended": None if recommended is None else recommended.as_dict(),
         "best_group": None,
         "groups": [],
         "importances": {},
