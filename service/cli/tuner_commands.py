@@ -40,8 +40,13 @@ Writes into DIR (created if missing): pareto.png (J2 over J1 by (N_l, N_int), th
 front highlighted; left only the trials whose cost on the filter scenario is not worse than
 the baseline's, right all), horizon.png, per (N_l, N_int) the objectives over the horizon and
 the interval lengths, importances.png, pareto.csv, HTML figures if plotly is installed, and
-summary.json (counts by state, prune reasons, Pareto trials, best (N_l, N_int), files).
-Only COMPLETE trials are plotted; a running study can be reported.
+summary.json (counts by state, prune reasons, Pareto trials, the recommendation, best
+(N_l, N_int), files). Only COMPLETE trials are plotted; a running study can be reported.
+
+The report recommends the completed trial with the lowest J2 among those with J1 <= the
+real-time budget (--budget, default 1: not slower than the baseline), else the knee of the
+Pareto front. "best (N_l, N_int)" is the seed's pick (the group with the most Pareto
+trials), shown beside it.
 
 exit status:
   0  the report was written
@@ -51,6 +56,7 @@ exit status:
 examples:
   ocptune report --study oos --storage sqlite:///studies.db --out report/
   ocptune report --study oos --storage sqlite:///studies.db --out report/ --json
+  ocptune report --study oos --storage sqlite:///studies.db --out report/ --budget 0.8
 """
 
 _VALIDATE_EPILOG = """\
@@ -97,6 +103,14 @@ def _add_report(commands: Any) -> None:
         metavar="NAME",
         help="scenario whose cost must not be worse than the baseline's for the filtered "
         "Pareto panel (default: the study's first scenario, the nominal tracking one)",
+    )
+    report.add_argument(
+        "--budget",
+        type=float,
+        default=1.0,
+        metavar="J1",
+        help="real-time budget of the recommendation: the largest J1 (solve-time ratio to "
+        "the baseline) it may have (default: %(default)g)",
     )
     report.add_argument(
         "--json", action="store_true", help="print summary.json instead of the readable summary"
@@ -155,11 +169,13 @@ def _open_study(name: str, storage: str) -> Any:
 def _cmd_report(args: argparse.Namespace) -> int:
     from ocptune.tuner.report import write_report
 
+    if not (math.isfinite(args.budget) and args.budget > 0):
+        raise UsageError(f"`--budget > 0` must hold, but got {args.budget}.")
     study = _open_study(args.study, args.storage)
     out = Path(args.out)
     check_writable_dir("--out", out)
     try:
-        summary = write_report(study, out, filter_scenario=args.filter_scenario)
+        summary = write_report(study, out, filter_scenario=args.filter_scenario, budget=args.budget)
     except OSError as exc:
         return _error(f"cannot write the report to {args.out!r}: {exc}")
     if args.json:
@@ -172,13 +188,24 @@ def _cmd_report(args: argparse.Namespace) -> int:
         ("study", f"{summary['study']} ({sum(counts.values())} trials: {states or 'none'})"),
         ("filter", f"{filt['rule']}: {len(filt['kept'])} kept, {len(filt['removed'])} removed"),
     ]
+    rec = summary["recommended"]
+    if rec is not None:
+        t = rec["trial"]
+        lines.append(
+            (
+                "recommended",
+                f"trial {t['number']}: {t['description']} (J1 {t['J1']:.3g}, J2 "
+                f"{t['J2']:.3g}; {rec['reason']})",
+            )
+        )
     best = summary["best_group"]
     if best is not None:
         lines.append(
             (
                 "best (N_l, N_int)",
                 f"({best['n_nodes']}, {best['n_intervals']}): {best['n_pareto']} Pareto "
-                f"trials ({best['basis']}), min J2 {best['min_J2']:.4g}",
+                f"trials ({best['basis']}), min J2 {best['min_J2']:.4g} (the seed's pick; "
+                "the report recommends the trial above)",
             )
         )
     for reason, n in summary["prune_reasons"].items():
@@ -277,12 +304,22 @@ solvers:   {", ".join(SOLVERS)}
 _WORKER_EPILOG = """\
 The worker loads the study's spec and baseline from the storage, measures its own baseline
 once (J1 is normalised on the machine that ran the trial) and evaluates trials until the
-study's budget is met; started on a study whose budget is met it exits at once. Start as
+study's budget is met; started on a study whose budget is met it exits at once. A study
+created without a baseline (it shows "waiting") has it measured by the first worker that
+takes it, and stored for the others. Before each trial the worker reads the study's state:
+it claims nothing from a paused or stopped study (with --study it then exits). Start as
 many as you like, on as many machines as share the storage (and --artifacts directory).
 
+Without --study the worker serves the queue: every study in the storage that is running
+or waiting and below its budget, the oldest first, one at a time; it moves on when a study
+is done, paused or stopped, and waits (1 s, doubling to 30 s) while there is nothing to
+do: for ever, or until idle for --idle-exit seconds.
+
 exit status:
-  0  the budget is met, or --max-trials were evaluated
-  1  the worker stopped early: trials failed repeatedly (the log has the tracebacks)
+  0  the budget is met, or --max-trials were evaluated, or the study is paused or
+     stopped; without --study: idle for --idle-exit seconds, or --max-trials evaluated
+  1  the worker stopped early: trials failed repeatedly, or it could not measure a
+     waiting study's baseline (the log has the tracebacks)
   2  bad input: unknown study, an unusable storage URL or database (also one that stayed
      unreachable for --storage-retry seconds)
   130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: the running trial is FAIL
@@ -292,6 +329,7 @@ examples:
   ocptune worker --study oos --storage postgresql://user@db:5432/ocptune \\
       --artifacts /shared/ocptune-artifacts
   ocptune worker --study quick --storage sqlite:///ocptune.db --max-trials 5 --json
+  ocptune worker --storage postgresql://user@db:5432/ocptune --idle-exit 600
 """
 
 _EXIT_STOPPED = 1  # `tune`/`worker`: the workers stopped early after repeated failures
@@ -402,16 +440,19 @@ def _add_tune(commands: Any) -> None:
 def _add_worker(commands: Any) -> None:
     worker = commands.add_parser(
         "worker",
-        help="join an existing study and evaluate trials until its budget is met",
+        help="evaluate trials of a study (or of every study waiting for work) in the storage",
         description=_fill(
-            "Join study NAME (created by `ocptune tune`) in the storage at URL and evaluate "
-            "its trials until the study's budget is met, together with any other workers; "
-            "print what this worker did and the study's counts."
+            "Join study NAME (created by `ocptune tune` or an API) in the storage at URL and "
+            "evaluate its trials until the study's budget is met, together with any other "
+            "workers; without --study, serve every running study of the storage, oldest "
+            "first. Print what this worker did and the studies' counts."
         ),
         epilog=_WORKER_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    worker.add_argument("--study", required=True, metavar="NAME", help="study name")
+    worker.add_argument(
+        "--study", metavar="NAME", help="study name (default: serve the queue of studies)"
+    )
     worker.add_argument(
         "--storage", required=True, metavar="URL", help="SQLAlchemy URL of the study database"
     )
@@ -426,6 +467,13 @@ def _add_worker(commands: Any) -> None:
         type=int,
         metavar="N",
         help="stop after evaluating N trials even if budget is left",
+    )
+    worker.add_argument(
+        "--idle-exit",
+        type=float,
+        metavar="SECONDS",
+        help="without --study: exit after finding nothing to do for SECONDS (default: wait "
+        "for work for ever)",
     )
     worker.add_argument(
         "--worker-seed",
@@ -623,6 +671,15 @@ def _cmd_worker(args: argparse.Namespace) -> int:
 
     if args.max_trials is not None and args.max_trials < 1:
         raise UsageError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
+    if args.idle_exit is not None:
+        if args.study is not None:
+            raise UsageError(
+                "`--idle-exit` is for a worker without --study (one that serves the queue); "
+                f"a worker of one study exits when its budget is met, but got --study "
+                f"{args.study} --idle-exit {args.idle_exit:g}."
+            )
+        if not (math.isfinite(args.idle_exit) and args.idle_exit >= 0):
+            raise UsageError(f"`--idle-exit >= 0` must hold, but got {args.idle_exit}.")
     faults = _fault_kwargs(args)
     optuna.logging.set_verbosity(logging.WARNING)
     try:
@@ -632,17 +689,25 @@ def _cmd_worker(args: argparse.Namespace) -> int:
             artifact_dir=args.artifacts,
             worker_seed=args.worker_seed,
             stop_after=args.max_trials,
+            idle_exit=args.idle_exit,
             **faults,
         )
-        study = load_study(args.study, make_storage(args.storage), worker_seed=0)
-        summary = {**summarize_study(study), "worker": report.as_dict()}
+        if args.study is None:
+            summary: dict[str, Any] = {"worker": report.as_dict()}
+        else:
+            study = load_study(args.study, make_storage(args.storage), worker_seed=0)
+            summary = {**summarize_study(study), "worker": report.as_dict()}
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
         return _env_error(f"a plant of the study's scenarios cannot be started: {_sentence(exc)}")
     if args.json:
         print(json.dumps(_finite_or_none(summary), indent=2))
+    elif args.study is None:
+        _print_queue_worker(summary["worker"])
     else:
         _print_worker(summary)
+    if args.study is None:
+        return EXIT_OK  # a study it gave up on is left to other workers (logged, reported)
     return _EXIT_STOPPED if report.gave_up and not summary["budget_met"] else EXIT_OK
 
 
@@ -656,7 +721,12 @@ def _study_lines(summary: dict[str, Any]) -> list[tuple[str, str]]:
             f"{summary['done']} of {summary['budget']} trials done: {summary['complete']} "
             f"complete, {summary['pruned']} pruned"
             + (f" ({others})" if others else "")
-            + ("" if summary["budget_met"] else " — budget not met"),
+            + ("" if summary["budget_met"] else " — budget not met")
+            + (
+                f"; the study is {summary['state']}"
+                if summary.get("state") in ("waiting", "paused", "stopped")
+                else ""
+            ),
         ),
         ("pareto", f"{len(summary['pareto'])} trials (J1 solve-time ratio, J2 cost ratio)"),
     ]
@@ -706,6 +776,21 @@ def _print_worker(summary: dict[str, Any]) -> None:
         *_study_lines(summary),
     ]
     _print_study(lines, summary)
+
+
+def _print_queue_worker(w: dict[str, Any]) -> None:
+    print(
+        f"this worker  {w['evaluated']} trials ({w['completed']} complete, {w['pruned']} "
+        f"pruned, {w['failed']} failed) of {len(w['served'])} studies in {w['seconds']:.1f} s; "
+        f"stopped: {w['stop_reason']}"
+    )
+    for r in w["served"]:
+        measured = "; measured the baseline" if r["baseline_measured"] else ""
+        print(
+            f"  {r['study']}: {r['evaluated']} trials ({r['completed']} complete, "
+            f"{r['pruned']} pruned, {r['failed']} failed){measured}; left it: "
+            f"{r['stop_reason']}"
+        )
 
 
 def register(commands: Any) -> None:
