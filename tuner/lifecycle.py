@@ -1,9 +1,9 @@
 """A study's lifecycle: its state, pausing, resuming, stopping, deleting; the workers' queue.
 
-What an HTTP API (which never simulates) and the workers (which do) share. Every function
-takes a storage (a URL, or an ``RDBStorage`` of :func:`storage.make_storage`) and a study
-name, imports nothing heavy, and returns plain frozen dataclasses with ``as_dict()``
-(JSON-ready).
+What an HTTP API (which never simulates) and the workers (which do) share. Importing it
+has no side effects; every function takes a storage (a URL, or an ``RDBStorage`` of
+:func:`storage.make_storage`) and a study name, reads or writes only the storage (nothing
+is simulated), and returns plain frozen dataclasses with ``as_dict()`` (JSON-ready).
 
 States (:data:`STATES`) — three are stored in the study's ``ocptune_state`` user attr, two
 are derived from what the study holds:
