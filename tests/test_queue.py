@@ -113,7 +113,7 @@ def counts_watched(url: str, names: list[str]) -> Iterator[dict[str, dict[str, i
                 seen[n]["done"] = max(seen[n]["done"], done)
                 seen[n]["taken"] = max(seen[n]["taken"], done + c["running"] + c["waiting"])
                 seen[n]["polls"] += 1
-            stop.wait(0.05)
+            stop.wait(0.1)
 
     thread = threading.Thread(target=poll, daemon=True)
     thread.start()
@@ -215,7 +215,7 @@ def test_a_queue_worker_serves_the_oldest_study_first_and_honours_pause_resume_s
     newer = api_study(url, pendulum_spec(3), enqueue=[MS3, TWO])
     log = tmp_path / "worker.log"
     with (
-        started(worker_args(url, tmp_path, "--idle-exit", "2"), log=log) as worker,
+        started(worker_args(url, tmp_path, "--idle-exit", "3"), log=log) as worker,
         counts_watched(url, [older, newer]) as seen,
     ):
         wait_for("3 trials of the older study", lambda: study_status(url, older).done >= 3, 90, log)
@@ -308,6 +308,9 @@ def test_a_worker_killed_during_a_trial_of_an_api_study_is_retried_within_the_bu
     assert retry.params == killed.params and retry.state in DONE
     assert sum(t.state in DONE for t in trials.values()) == n
     assert (seen[name]["done"], seen[name]["taken"]) == (n, n)
-    (served,) = report.served
-    assert served.study == name and not served.baseline_measured  # the first one stored it
+    # served once or twice (it moves on while the dead trial holds the last budget, and
+    # comes back when that trial is stale); it found the baseline stored by the first
+    assert {r.study for r in report.served} == {name}
+    assert not any(r.baseline_measured for r in report.served)
+    assert retry.number in {number for r in report.served for number in r.trials}
     assert study_status(url, name).state == "done"
