@@ -3,7 +3,7 @@
 Commands: ``methods`` and ``scenarios`` list the registries, ``solve`` solves a model's OCP
 once, ``simulate`` runs a scenario in closed loop, ``plant export`` writes the servicer FMU,
 ``tune`` creates or resumes a study and runs it with local workers, ``worker`` joins one,
-``dashboard`` serves optuna-dashboard on a study storage.
+``dashboard`` serves optuna-dashboard on a study storage, ``serve`` the HTTP API.
 
 Exit codes: 0 success; 1 a ``solve`` ran but did not converge, or an error of the
 environment (the FMU cannot be built or loaded, the database is down or refuses); 2 bad
@@ -23,7 +23,13 @@ import sys
 from collections.abc import Sequence
 
 from ocptune.mpc import MpcError
-from ocptune.service.cli import dashboard_commands, mpc_commands, sim_commands, tuner_commands
+from ocptune.service.cli import (
+    api_commands,
+    dashboard_commands,
+    mpc_commands,
+    sim_commands,
+    tuner_commands,
+)
 from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
 from ocptune.service.cli._common import EXIT_OK as EXIT_OK
 from ocptune.service.cli._common import EXIT_USAGE, UsageError, _env_error, _error, _fill
@@ -84,6 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     sim_commands.register(commands)  # scenarios, simulate, plant
     tuner_commands.register(commands)  # report, validate, tune, worker
     dashboard_commands.register(commands)  # dashboard
+    api_commands.register(commands)  # serve
     return parser
 
 

@@ -1,0 +1,126 @@
+"""The FastAPI application: routers, error handlers, the body-size limit."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from importlib.metadata import PackageNotFoundError, version
+from typing import Any
+
+from fastapi import FastAPI
+
+from ocptune.service.api.errors import install_handlers
+from ocptune.service.api.routers import figures, health, pareto, studies, trials
+from ocptune.service.api.settings import Settings, get_settings
+
+__all__ = ["create_app"]
+
+_DESCRIPTION = """\
+Submit ocptune studies, read their trials and Pareto front, pause, resume, stop and delete
+them. Workers (`ocptune worker --storage URL`) run the studies; this process never
+simulates: a new study reads `waiting` until the first worker measured its baseline.
+
+Writes need `Authorization: Bearer <token>` (the server's `OCPTUNE_API_TOKEN`); reads are
+open unless the server sets `OCPTUNE_PROTECT_READS`. Errors are JSON `{"detail": ...}`
+(422: a list naming each field that was wrong).
+"""
+
+
+def _version() -> str:
+    try:
+        return version("ocptune")
+    except PackageNotFoundError:  # pragma: no cover - run from a source tree
+        return "0+unknown"
+
+
+class BodyLimit:
+    """Refuse a request body larger than ``limit`` bytes with 413, by its Content-Length
+    or, for a chunked body, once that much has arrived (pure ASGI: nothing is buffered)."""
+
+    def __init__(self, app: Any, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope.get("headers") or ()).get(b"content-length")
+        if length is not None and (not length.isdigit() or int(length) > self.limit):
+            await self._refuse(send)
+            return
+        seen = 0
+        refused = False
+
+        async def limited() -> Any:
+            nonlocal seen, refused
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    refused = True
+                    raise _TooLarge
+            return message
+
+        started = False
+
+        async def tracking_send(message: dict) -> None:
+            nonlocal started
+            if refused:  # the app's answer to a cut-off body (FastAPI: 400) is dropped
+                return
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, limited, tracking_send)
+        except _TooLarge:
+            pass
+        if refused and not started:
+            await self._refuse(send)
+
+    async def _refuse(self, send: Any) -> None:
+        body = json.dumps(
+            {"detail": f"The request body exceeds this server's limit of {self.limit} bytes."}
+        ).encode()
+        await send(
+            {
+                "type": "http.response.start",
+                "status": 413,
+                "headers": [
+                    (b"content-type", b"application/json"),
+                    (b"content-length", str(len(body)).encode()),
+                ],
+            }
+        )
+        await send({"type": "http.response.body", "body": body})
+
+
+class _TooLarge(Exception):
+    pass
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API on ``settings`` (default: from the environment, :func:`get_settings`)."""
+    settings = settings or get_settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        yield
+        storage = getattr(app.state, "storage", None)
+        if storage is not None:
+            storage.engine.dispose()
+
+    app = FastAPI(
+        title="ocptune",
+        version=_version(),
+        description=_DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.storage = None
+    install_handlers(app)
+    for module in (health, studies, trials, pareto, figures):
+        app.include_router(module.router)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app

@@ -1,0 +1,97 @@
+"""Dependencies of the routes: settings, the study storage, the bearer token.
+
+The storage is opened once per app, on the first request that needs it (so ``/health``
+answers with the database down, and the server starts before it), with
+``create_tables=True``: the API creates studies, so like ``ocptune tune`` it creates the
+Optuna schema in an empty database (and refuses a database that holds another
+application's tables, :func:`storage.make_storage`). A failed open is not cached: the next
+request tries again.
+"""
+
+from __future__ import annotations
+
+import hmac
+import threading
+from typing import Annotated
+
+from fastapi import Depends, Request
+from optuna.storages import RDBStorage
+
+from ocptune.service.api.errors import ApiError
+from ocptune.service.api.settings import Settings
+from ocptune.storage import make_storage
+
+__all__ = ["ReadAccess", "SettingsDep", "StorageDep", "WriteAccess"]
+
+_OPEN_LOCK = threading.Lock()
+
+
+def get_app_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_app_settings)]
+
+
+def get_storage(request: Request) -> RDBStorage:
+    """The app's ``RDBStorage``, opened on first use (see the module docstring)."""
+    state = request.app.state
+    storage = getattr(state, "storage", None)
+    if storage is None:
+        with _OPEN_LOCK:
+            storage = getattr(state, "storage", None)
+            if storage is None:
+                storage = make_storage(state.settings.storage, create_tables=True)
+                state.storage = storage
+    return storage
+
+
+StorageDep = Annotated[RDBStorage, Depends(get_storage)]
+
+
+def _bearer(request: Request) -> str | None:
+    header = request.headers.get("authorization")
+    if header is None:
+        return None
+    scheme, _, token = header.partition(" ")
+    return token.strip() if scheme.lower() == "bearer" and token.strip() else ""
+
+
+def _check_token(settings: Settings, request: Request, what: str) -> None:
+    expected = settings.api_token
+    if expected is None or not expected.get_secret_value():
+        raise ApiError(
+            401,
+            f"{what} are disabled: this server has no API token (set OCPTUNE_API_TOKEN and "
+            "restart it).",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    given = _bearer(request)
+    if given is None:
+        raise ApiError(
+            401,
+            f"{what} need the header `Authorization: Bearer <token>`.",
+            headers={"WWW-Authenticate": "Bearer"},
+        )
+    # constant time: how much of a wrong token matched must not show in the response time
+    if not hmac.compare_digest(given.encode(), expected.get_secret_value().encode()):
+        raise ApiError(
+            401,
+            "The bearer token is not this server's (or the header is not `Bearer <token>`).",
+            headers={"WWW-Authenticate": 'Bearer error="invalid_token"'},
+        )
+
+
+def require_write(request: Request, settings: SettingsDep) -> None:
+    """Writes (create, pause, resume, stop, delete) need the bearer token."""
+    _check_token(settings, request, "Writes")
+
+
+def require_read(request: Request, settings: SettingsDep) -> None:
+    """Reads need the token only with ``protect_reads``."""
+    if settings.protect_reads:
+        _check_token(settings, request, "Reads on this server")
+
+
+WriteAccess = Depends(require_write)
+ReadAccess = Depends(require_read)

@@ -1,0 +1,214 @@
+"""Errors as JSON: what was wrong, in words, never a traceback or a storage password.
+
+Every error response is ``{"detail": "..."}`` (422 responses: FastAPI's list of
+``{"loc", "msg", "type"}``, also for the study spec's own checks, :func:`spec_error`).
+
+=====================================================  ======
+the error                                              status
+=====================================================  ======
+the spec's own checks, a bad query parameter           422
+no token, a wrong token                                401
+unknown study, trial, scenario of a trial, figure      404
+duplicate name, transition not allowed, study busy     409
+request body too large                                 413
+storage down or unusable, lock not had in time         503
+anything else (a bug: logged with its traceback)       500
+=====================================================  ======
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+from collections.abc import Iterable
+from typing import Any
+
+import sqlalchemy.exc
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+
+from ocptune.storage import (
+    InvalidStorageUrlError,
+    LockTimeoutError,
+    NotAStudyDatabaseError,
+    StorageUnavailableError,
+)
+from ocptune.tuner.errors import (
+    AnalysisError,
+    InvalidStudySpecError,
+    InvalidTransitionError,
+    StudyBusyError,
+    UnknownStudyError,
+)
+
+__all__ = ["ApiError", "ErrorResponse", "install_handlers", "spec_error"]
+
+logger = logging.getLogger("ocptune.service.api")
+
+# anything URL-shaped with credentials, in a message from a driver
+_URL_WITH_PASSWORD = re.compile(r"\b([a-z][a-z0-9+.-]*://)[^\s/@:]*:[^\s/@]*@", re.IGNORECASE)
+
+
+class ErrorResponse(BaseModel):
+    """The body of every error but 422."""
+
+    detail: str
+
+
+#: for ``responses=`` of the routes: the errors they document
+def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    words = {
+        401: "No token, or a wrong one (writes; reads with `protect_reads`).",
+        404: "Unknown study, trial, scenario or figure.",
+        409: "Conflict with the study's state or name.",
+        413: "Request body too large.",
+        503: "The study storage is down or unusable, or its lock was not had in time.",
+    }
+    return {c: {"model": ErrorResponse, "description": words[c]} for c in codes}
+
+
+class ApiError(Exception):
+    """An error response of status ``status`` saying ``detail``."""
+
+    def __init__(self, status: int, detail: str, *, headers: dict[str, str] | None = None):
+        super().__init__(detail)
+        self.status = status
+        self.detail = detail
+        self.headers = headers
+
+
+def spec_error(message: str, fields: Iterable[str], body: Any = None) -> RequestValidationError:
+    """A 422 for a check of the spec (``tuner.StudySpec``, ``SearchSpace``,
+    ``create_study``) that failed with ``message``, located at the field it names.
+
+    The spec's messages name the field in backticks (``"`n_trials >= 1` must hold, ..."``)
+    or, for an enqueued configuration, as ``enqueue[i]``; ``fields`` are the body's field
+    names (``space.<name>`` for the search space's); ``body`` the request body as JSON,
+    whose value at the location is the error's ``input``.
+    """
+    loc = spec_error_location(message, fields)
+    value = body
+    for key in loc[1:]:
+        try:
+            value = value[key]
+        except (KeyError, IndexError, TypeError):
+            value = None
+            break
+    return RequestValidationError(
+        [{"loc": loc, "msg": message, "type": "value_error", "input": value}]
+    )
+
+
+def spec_error_location(message: str, fields: Iterable[str]) -> tuple[str | int, ...]:
+    """``("body", field, ...)`` of the first body field ``message`` names (see
+    :func:`spec_error`); ``("body",)`` if it names none."""
+    known = set(fields)
+    enqueued = re.search(r"enqueue\[(\d+)\]", message)
+    if enqueued:
+        return ("body", "enqueue", int(enqueued.group(1)))
+    candidates = [m for quoted in re.findall(r"`([^`]+)`", message) for m in _names(quoted)]
+    candidates += _names(message)
+    for name in candidates:
+        if f"space.{name}" in known:
+            return ("body", "space", name)
+        if name in known:
+            return ("body", name)
+    return ("body",)
+
+
+def _names(text: str) -> list[str]:
+    return re.findall(r"[A-Za-z_][A-Za-z0-9_]*", text)
+
+
+def safe_message(exc: BaseException) -> str:
+    """The first line of ``exc``'s message with any URL's password masked."""
+    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+    return redact_text(text)
+
+
+def redact_text(text: str) -> str:
+    """``text`` with the password of any URL in it masked (storage messages are redacted
+    at their source; a driver's may not be)."""
+    return _URL_WITH_PASSWORD.sub(lambda m: m.group(1) + "***@", text)
+
+
+def _json(status: int, detail: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"detail": detail}, status_code=status, headers=headers)
+
+
+def install_handlers(app: FastAPI) -> None:
+    """Map the packages' errors to JSON responses (the module docstring's table)."""
+
+    @app.exception_handler(ApiError)
+    async def _api(request: Request, exc: ApiError) -> JSONResponse:
+        return _json(exc.status, exc.detail, exc.headers)
+
+    @app.exception_handler(UnknownStudyError)
+    async def _unknown(request: Request, exc: UnknownStudyError) -> JSONResponse:
+        return _json(404, str(exc))
+
+    @app.exception_handler(InvalidTransitionError)
+    async def _transition(request: Request, exc: InvalidTransitionError) -> JSONResponse:
+        return _json(409, str(exc))
+
+    @app.exception_handler(StudyBusyError)
+    async def _busy(request: Request, exc: StudyBusyError) -> JSONResponse:
+        return _json(409, str(exc))
+
+    @app.exception_handler(InvalidStudySpecError)
+    async def _not_ours(request: Request, exc: InvalidStudySpecError) -> JSONResponse:
+        # raised by reads of a stored study whose spec is not ocptune's or malformed (the
+        # request's own spec errors are 422, raised by the route as spec_error)
+        return _json(409, safe_message(exc))
+
+    @app.exception_handler(AnalysisError)
+    async def _analysis(request: Request, exc: AnalysisError) -> JSONResponse:
+        return _json(409, safe_message(exc))
+
+    @app.exception_handler(LockTimeoutError)
+    async def _lock(request: Request, exc: LockTimeoutError) -> JSONResponse:
+        return _json(503, safe_message(exc), {"Retry-After": "5"})
+
+    @app.exception_handler(StorageUnavailableError)
+    async def _down(request: Request, exc: StorageUnavailableError) -> JSONResponse:
+        return _json(503, f"The study storage is unavailable: {safe_message(exc)}", _RETRY)
+
+    @app.exception_handler(NotAStudyDatabaseError)
+    async def _not_a_db(request: Request, exc: NotAStudyDatabaseError) -> JSONResponse:
+        return _json(503, f"The server's study storage is not usable: {safe_message(exc)}")
+
+    @app.exception_handler(InvalidStorageUrlError)
+    async def _bad_url(request: Request, exc: InvalidStorageUrlError) -> JSONResponse:
+        return _json(503, f"The server's storage URL is not usable: {safe_message(exc)}")
+
+    async def _db(request: Request, exc: Exception) -> JSONResponse:
+        # the database went away after the storage was opened (pool_pre_ping reconnects
+        # on the next request once it is back)
+        logger.warning("%s %s: storage error %s", request.method, request.url.path, type(exc))
+        return _json(503, "The study storage is unavailable (the database did not answer).", _RETRY)
+
+    for lost in _CONNECTION_ERRORS:
+        app.add_exception_handler(lost, _db)
+
+    @app.exception_handler(Exception)
+    async def _bug(request: Request, exc: Exception) -> JSONResponse:
+        logger.error(
+            "%s %s failed: %s: %s",
+            request.method,
+            request.url.path,
+            type(exc).__name__,
+            safe_message(exc),
+            exc_info=exc,
+        )
+        return _json(500, "Internal error; the server's log has the details.")
+
+
+_RETRY = {"Retry-After": "5"}
+#: the database is away (not: the query is wrong, which is a bug and 500)
+_CONNECTION_ERRORS = (
+    sqlalchemy.exc.OperationalError,
+    sqlalchemy.exc.InterfaceError,
+    sqlalchemy.exc.TimeoutError,
+)

@@ -1,0 +1,258 @@
+"""The API's request and response bodies (pydantic).
+
+One source of truth for a study's spec: :class:`StudyCreate` takes the fields of
+:class:`tuner.StudySpec` with the spec's own defaults (those of ``ocptune tune``) and only
+their JSON types (strict: ``"3"`` is not an integer); :meth:`StudyCreate.to_spec` builds
+the ``StudySpec``, whose own checks (ranges, names, the space) are the constraints — their
+errors become 422 at the field they name (:func:`errors.spec_error`).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from ocptune.tuner import SearchSpace, StudySpec
+from ocptune.tuner.lifecycle import STATES
+
+__all__ = [
+    "Configuration",
+    "DeletedOut",
+    "Links",
+    "ParetoOut",
+    "SpaceIn",
+    "StudyCreate",
+    "StudyCreated",
+    "StudyList",
+    "StudyOut",
+    "TrialOut",
+    "TrialPage",
+]
+
+_SPEC = StudySpec()
+_SPACE = SearchSpace()
+#: a study name: what fits in a URL path segment and a file name
+NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$"
+TRIAL_STATES = ("complete", "pruned", "running", "waiting", "fail")
+
+
+class _In(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True)
+
+
+class SpaceIn(_In):
+    """The search space (:class:`tuner.SearchSpace`); every field defaults as in ``tune``."""
+
+    nodes: list[int] = Field(default=list(_SPACE.nodes), description="N_l values searched")
+    intervals: list[int] = Field(default=list(_SPACE.intervals), description="[min, max] of N_int")
+    length_bounds: list[float] = Field(
+        default=list(_SPACE.length_bounds), description="[min, max] interval length [s]"
+    )
+    horizon_bounds: list[float] = Field(
+        default=list(_SPACE.horizon_bounds), description="[min, max] horizon T [s]"
+    )
+    solvers: list[str] | None = Field(
+        default=None, description="solvers searched (null: the spec's `solver` only)"
+    )
+
+    def to_space(self) -> SearchSpace:
+        return SearchSpace(
+            nodes=tuple(self.nodes),
+            intervals=tuple(self.intervals),  # type: ignore[arg-type]
+            length_bounds=tuple(self.length_bounds),  # type: ignore[arg-type]
+            horizon_bounds=tuple(self.horizon_bounds),  # type: ignore[arg-type]
+            solvers=None if self.solvers is None else tuple(self.solvers),
+        )
+
+
+class Configuration(_In):
+    """A grid evaluated first (before the sampler's): N_l and either the borders [s] from 0
+    or the lengths [s]; ``solver`` if the space searches solvers."""
+
+    n_nodes: int
+    borders: list[float] | None = None
+    lengths: list[float] | None = None
+    solver: str | None = None
+
+    def as_mapping(self) -> dict[str, Any]:
+        return self.model_dump(exclude_none=True)
+
+
+class StudyCreate(_In):
+    """A study to create: its name and the fields of ``tuner.StudySpec``.
+
+    Example: ``{"name": "quick", "scenarios": ["pendulum1"], "sim_time": 0.3,
+    "n_trials": 20}``; every field but ``name`` defaults as in ``ocptune tune``.
+    """
+
+    model_config = ConfigDict(
+        extra="forbid",
+        strict=True,
+        json_schema_extra={
+            "examples": [
+                {
+                    "name": "quick",
+                    "scenarios": ["pendulum1"],
+                    "sim_time": 0.3,
+                    "space": {"nodes": [1, 2], "intervals": [1, 3]},
+                    "n_trials": 20,
+                    "enqueue": [{"n_nodes": 1, "borders": [0, 0.2, 0.6, 1.2]}],
+                }
+            ]
+        },
+    )
+
+    name: str = Field(pattern=NAME_PATTERN, description="new in the storage; 409 if taken")
+    scenarios: list[str] = Field(default=list(_SPEC.scenarios))
+    scenario_options: dict[str, dict[str, Any]] = Field(
+        default_factory=dict, description='per scenario, e.g. {"oos_tracking": {"plant": "rk4"}}'
+    )
+    sim_time: float | None = Field(default=_SPEC.sim_time, description="[s] of each scenario")
+    space: SpaceIn = Field(default_factory=SpaceIn)
+    method: str = _SPEC.method
+    solver: str = _SPEC.solver
+    max_iter: int = Field(default=_SPEC.max_iter, description="solver iterations per MPC step")
+    clock: Literal["cpu", "wall"] = _SPEC.clock  # type: ignore[assignment]
+    n_trials: int = Field(default=_SPEC.n_trials, description="the budget of evaluated trials")
+    seed: int = _SPEC.seed
+    max_failure_share: float = _SPEC.max_failure_share
+    max_check_violation: float = _SPEC.max_check_violation
+    n1_as_shooting: bool = _SPEC.n1_as_shooting
+    enqueue: list[Configuration] = Field(
+        default_factory=list, description="configurations evaluated first, in this order"
+    )
+
+    def spec_fields(self) -> list[str]:
+        """Every field an error may name: the spec's and ``space.<field>``."""
+        return [*type(self).model_fields, *(f"space.{f}" for f in SpaceIn.model_fields)]
+
+    def to_spec(self) -> StudySpec:
+        """The ``StudySpec`` (raises the spec's own errors)."""
+        fields = self.model_dump(exclude={"name", "space", "enqueue"})
+        fields["scenarios"] = tuple(fields["scenarios"])
+        return StudySpec(space=self.space.to_space(), **fields)
+
+
+class Links(BaseModel):
+    """Where to read more (paths of this API)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    self: str
+
+
+class StudyCreated(BaseModel):
+    name: str
+    id: int = Field(description="the storage's study id")
+    state: str
+    message: str
+    links: dict[str, str]
+
+
+class Worker(BaseModel):
+    name: str = Field(description="host:pid")
+    last_seen: str
+    seconds_ago: float
+    running: list[int]
+    trials: int
+
+
+class StudyOut(BaseModel):
+    """A study's status (:class:`tuner.lifecycle.StudyStatus`)."""
+
+    name: str
+    state: Literal[STATES]  # type: ignore[valid-type]
+    message: str
+    counts: dict[str, int] = Field(description="complete, pruned, running, waiting, failed")
+    budget: int
+    done: int = Field(description="complete + pruned, never above the budget")
+    baseline: dict[str, Any] | None = Field(description="per scenario; null while waiting")
+    baseline_by: str | None
+    control_period: float | None = Field(description="Δt [s]")
+    spec: dict[str, Any]
+    created: str | None
+    updated: str | None
+    workers: list[Worker]
+    links: dict[str, str]
+
+
+class StudyList(BaseModel):
+    studies: list[StudyOut]
+
+
+class TrialOut(BaseModel):
+    """A trial: its grid, objectives, per-scenario metrics, reason, artifact links."""
+
+    number: int
+    state: Literal[TRIAL_STATES]  # type: ignore[valid-type]
+    values: dict[str, float] | None = Field(description="J1, J2 (complete trials)")
+    params: dict[str, Any] = Field(description="as sampled (horizon and shares)")
+    n_nodes: int | None
+    n_intervals: int | None
+    borders: list[float] | None = Field(description="[s], from 0")
+    lengths: list[float] | None = Field(description="[s]")
+    horizon: float | None = Field(description="T [s]")
+    description: str | None = Field(description="the configuration in words")
+    reason: str | None = Field(description="why it was pruned or failed")
+    worker: str | None
+    started: str | None
+    completed: str | None
+    duration_s: float | None
+    metrics: dict[str, dict[str, Any]] = Field(description="per scenario")
+    attrs: dict[str, Any] = Field(description="the other user attrs (ratios, J1_study, ...)")
+    artifacts: dict[str, str] = Field(description="scenario -> trajectory file (.npz) link")
+    links: dict[str, str]
+
+
+class TrialPage(BaseModel):
+    study: str
+    state: str | None
+    total: int = Field(description="trials in the study (of that state)")
+    offset: int
+    limit: int
+    trials: list[TrialOut]
+    links: dict[str, str | None]
+
+
+class ParetoTrialOut(BaseModel):
+    number: int
+    n_nodes: int
+    n_intervals: int
+    borders: list[float]
+    lengths: list[float]
+    horizon: float
+    J1: float
+    J2: float
+    J1_study: float | None
+    description: str
+
+
+class RecommendationOut(BaseModel):
+    trial: ParetoTrialOut
+    rule: Literal["budget", "knee"]
+    budget: float
+    reason: str
+
+
+class ParetoOut(BaseModel):
+    """The Pareto-optimal trials (by increasing J1) and the recommended one."""
+
+    study: str
+    budget: float = Field(description="the real-time budget on J1 of the recommendation")
+    trials: list[ParetoTrialOut]
+    recommended: RecommendationOut | None
+    links: dict[str, str]
+
+
+class DeletedOut(BaseModel):
+    name: str
+    trials: int
+    running: list[int]
+    artifacts_removed: int
+    artifacts_missing: int
+
+
+class FigureList(BaseModel):
+    study: str
+    figures: dict[str, str] = Field(description="figure name -> PNG link")

@@ -1,0 +1,225 @@
+"""``/studies/{name}/trials``: pages of trials, one trial, a trial's trajectory file.
+
+A page is read as one query for its trial ids and one (with Optuna's eager loads) for
+those trials: never the whole study (``RDBStorage.get_all_trials`` reads every trial with
+its params and attrs, 1,000 trials for a page of 100).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import sqlalchemy as sa
+from fastapi import APIRouter, Query
+from fastapi.responses import FileResponse
+from optuna.storages import RDBStorage
+from optuna.storages._rdb import models
+from optuna.trial import FrozenTrial, TrialState
+
+from ocptune.service.api.deps import ReadAccess, SettingsDep, StorageDep
+from ocptune.service.api.errors import ApiError, responses
+from ocptune.service.api.models import TRIAL_STATES, TrialOut, TrialPage
+from ocptune.service.api.routers._common import finite, iso, study_id, study_path
+from ocptune.storage import default_artifact_dir
+from ocptune.tuner.report import describe_configuration
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
+
+router = APIRouter(prefix="/studies/{name}/trials", tags=["trials"])
+
+MAX_LIMIT, DEFAULT_LIMIT = 500, 100
+_STATES = {s.lower(): TrialState[s.upper()] for s in TRIAL_STATES}
+# the attrs a trial view lifts out of `attrs`
+_LIFTED = {"worker", "artifacts", "prune_reason", "fail_reason", "borders", "horizon"}
+# an artifact id as Optuna writes it (uuid4); the file name is never taken from a request
+_ARTIFACT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
+# larger than any trial id: `_get_trials` then reads exactly the included ids
+_NO_NEWER = 2**62
+
+
+def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
+    sid = study_id(storage, name)
+    attrs = storage.get_study_user_attrs(sid)
+    return sid, spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0)
+
+
+def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dict[str, Any]:
+    """A trial as the API shows it (:class:`models.TrialOut`)."""
+    attrs = dict(t.user_attrs)
+    grid: dict[str, Any] = {
+        "n_nodes": None,
+        "n_intervals": None,
+        "borders": None,
+        "lengths": None,
+        "horizon": None,
+        "description": None,
+    }
+    borders = attrs.get("borders")
+    n_nodes = t.params.get("n_nodes")
+    if not borders and period > 0:
+        try:
+            borders = list(spec.space.candidate(t.params, period).borders)
+        except (KeyError, ValueError):  # a retry without params yet, a foreign trial
+            borders = None
+    if borders and n_nodes is not None:
+        lengths = [float(v) for v in np.diff(borders)]
+        grid = {
+            "n_nodes": int(n_nodes),
+            "n_intervals": len(lengths),
+            "borders": [float(b) for b in borders],
+            "lengths": lengths,
+            "horizon": float(attrs.get("horizon", borders[-1])),
+            "description": describe_configuration(int(n_nodes), borders),
+        }
+    base = f"{study_path(name)}/trials/{t.number}"
+    stored = attrs.get("artifacts")
+    artifacts: dict[str, Any] = stored if isinstance(stored, dict) else {}
+    duration = (
+        (t.datetime_complete - t.datetime_start).total_seconds()
+        if t.datetime_complete and t.datetime_start
+        else None
+    )
+    view = {
+        "number": t.number,
+        "state": t.state.name.lower(),
+        "values": None if not t.values else dict(zip(("J1", "J2"), t.values, strict=False)),
+        "params": t.params,
+        **grid,
+        "reason": attrs.get("prune_reason") or attrs.get("fail_reason"),
+        "worker": attrs.get("worker"),
+        "started": iso(t.datetime_start),
+        "completed": iso(t.datetime_complete),
+        "duration_s": duration,
+        "metrics": {k: v for k, v in attrs.items() if k in spec.scenarios and isinstance(v, dict)},
+        "attrs": {
+            k: v
+            for k, v in attrs.items()
+            if k not in _LIFTED and not (k in spec.scenarios and isinstance(v, dict))
+        },
+        "artifacts": {s: f"{base}/artifacts/{s}" for s in artifacts},
+        "links": {"self": base, "study": study_path(name)},
+    }
+    return finite(view)
+
+
+@router.get(
+    "",
+    summary="A page of a study's trials",
+    dependencies=[ReadAccess],
+    responses=responses(401, 404, 503),
+)
+def get_trials(
+    name: str,
+    storage: StorageDep,
+    state: Annotated[
+        str | None, Query(pattern="^(" + "|".join(TRIAL_STATES) + ")$", description="one state")
+    ] = None,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
+) -> TrialPage:
+    """Trials by number, `limit` (at most 500, default 100) from `offset` on, optionally of
+    one `state`; `links.next` is the next page (null on the last)."""
+    sid, spec, period = _context(storage, name)
+    t = models.TrialModel.__table__.c
+    where = [t.study_id == sid]
+    if state is not None:
+        where.append(t.state == _STATES[state])
+    with storage.engine.connect() as conn:
+        total = conn.execute(
+            sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
+        ).scalar()
+        ids = (
+            conn.execute(
+                sa.select(t.trial_id).where(*where).order_by(t.number).offset(offset).limit(limit)
+            )
+            .scalars()
+            .all()
+        )
+    trials = storage._get_trials(sid, None, set(ids), _NO_NEWER) if ids else []
+    trials.sort(key=lambda tr: tr.number)
+    base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
+    nxt = offset + limit
+    return TrialPage.model_validate(
+        {
+            "study": name,
+            "state": state,
+            "total": int(total or 0),
+            "offset": offset,
+            "limit": limit,
+            "trials": [trial_view(name, tr, spec, period) for tr in trials],
+            "links": {
+                "self": f"{base}offset={offset}&limit={limit}",
+                "next": f"{base}offset={nxt}&limit={limit}" if nxt < (total or 0) else None,
+            },
+        }
+    )
+
+
+def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial:
+    try:
+        trial_id = storage.get_trial_id_from_study_id_trial_number(sid, number)
+    except KeyError:
+        raise ApiError(404, f"Study {name!r} has no trial {number}.") from None
+    return storage.get_trial(trial_id)
+
+
+@router.get(
+    "/{number}",
+    summary="One trial",
+    dependencies=[ReadAccess],
+    responses=responses(401, 404, 503),
+)
+def get_trial(name: str, number: int, storage: StorageDep) -> TrialOut:
+    """Parameters, borders, objective values, per-scenario metrics, the prune or fail
+    reason and links to the trajectory files."""
+    sid, spec, period = _context(storage, name)
+    return TrialOut.model_validate(
+        trial_view(name, _trial(storage, sid, name, number), spec, period)
+    )
+
+
+@router.get(
+    "/{number}/artifacts/{scenario}",
+    summary="A trial's closed-loop trajectories on one scenario (.npz)",
+    dependencies=[ReadAccess],
+    response_class=FileResponse,
+    responses={
+        200: {"content": {"application/octet-stream": {}}, "description": "the .npz file"},
+        **responses(401, 404, 503),
+    },
+)
+def get_artifact(
+    name: str, number: int, scenario: str, storage: StorageDep, settings: SettingsDep
+) -> FileResponse:
+    """The trajectory file a worker stored for the trial's closed loop on `scenario`
+    (`numpy.load` reads it), streamed from the artifact store."""
+    sid = study_id(storage, name)
+    trial = _trial(storage, sid, name, number)
+    ids = trial.user_attrs.get("artifacts")
+    ids = ids if isinstance(ids, dict) else {}
+    artifact_id = ids.get(scenario)
+    if not isinstance(artifact_id, str):
+        have = ", ".join(sorted(ids)) or "none"
+        raise ApiError(
+            404, f"Trial {number} of {name!r} has no trajectory of {scenario!r} (it has: {have})."
+        )
+    directory = (
+        Path(settings.artifacts)
+        if settings.artifacts is not None
+        else default_artifact_dir(storage.url)
+    )
+    path = directory / artifact_id
+    if not _ARTIFACT_ID.fullmatch(artifact_id) or not path.is_file():
+        raise ApiError(
+            404,
+            f"The trajectory file of trial {number} on {scenario!r} is not in this server's "
+            "artifact store (OCPTUNE_ARTIFACTS must be the workers' artifact directory).",
+        )
+    return FileResponse(
+        path,
+        media_type="application/octet-stream",
+        filename=f"{name}-trial{number}-{scenario}.npz",
+    )
