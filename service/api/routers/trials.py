@@ -36,8 +36,8 @@ _STATES = {s.lower(): TrialState[s.upper()] for s in TRIAL_STATES}
 _LIFTED = {"worker", "artifacts", "prune_reason", "fail_reason", "borders", "horizon"}
 # an artifact id as Optuna writes it (uuid4); the file name is never taken from a request
 _ARTIFACT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-# larger than any trial id: `_get_trials` then reads exactly the included ids
-_NO_NEWER = 2**62
+# the largest trial id (an INTEGER column): `_get_trials` then reads exactly the included ids
+_NO_NEWER = 2**31 - 1
 
 
 def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
