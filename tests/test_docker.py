@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import re
 import tomllib
 from pathlib import Path
@@ -33,8 +32,6 @@ from ocptune.service.cli.dashboard_commands import STORAGE_ENV, is_loopback
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKER = ROOT / "docker"
-#: the agreed command of the API (docker/README.md), checked literally until `serve` exists
-SERVE = ["serve", "--host", "0.0.0.0", "--port", "8000"]
 API_PORT, DASHBOARD_PORT = 8000, 8080
 #: environment names the API's settings read (docker/README.md)
 API_ENV = {"OCPTUNE_STORAGE", "OCPTUNE_API_TOKEN", "OCPTUNE_ARTIFACTS"}
@@ -92,14 +89,9 @@ def _check_command(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
     """``argv`` is a command line ``ocptune`` accepts (see the module docstring)."""
     commands = _subcommands()
     name = argv[0]
-    if name == "serve" and name not in commands:
-        assert argv == SERVE, f"the API's command is agreed as {SERVE}, but got {argv}"
-        return
     assert name in commands, f"{name!r} is no ocptune command ({', '.join(commands)})"
-    study = next(a for a in commands["worker"]._actions if "--study" in a.option_strings)
-    if name == "worker" and study.required:  # the queue worker is not there yet
+    if name == "worker":
         assert "--study" not in argv, "the queue worker takes no --study"
-        argv = [*argv, "--study", "placeholder"]
     args = _parse(argv, capsys)
     if name == "dashboard":
         assert args.allow_remote or is_loopback(args.host), argv
@@ -233,11 +225,7 @@ def test_k8s_env_and_ports_agree_with_compose(
 
 
 def test_api_settings_read_the_agreed_names() -> None:
-    """The API's settings class reads the names compose and k8s set (once it exists)."""
-    if importlib.util.find_spec("ocptune.service.api") is None:
-        readme = (DOCKER / "README.md").read_text()
-        assert all(f"`{name}`" in readme for name in API_ENV), "the agreement is written down"
-        return
+    """The API's settings class reads the names compose and k8s set."""
     settings = importlib.import_module("ocptune.service.api.settings")
     names = set()
     for value in vars(settings).values():

@@ -9,10 +9,13 @@ from importlib.metadata import PackageNotFoundError, version
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
 
-from ocptune.service.api.errors import install_handlers
+from ocptune.service.api.deps import open_storage
+from ocptune.service.api.errors import install_handlers, logger
 from ocptune.service.api.routers import figures, health, pareto, studies, trials
 from ocptune.service.api.settings import Settings, get_settings
+from ocptune.storage import StorageError
 
 __all__ = ["create_app"]
 
@@ -106,6 +109,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # open the storage now (creating the schema in an empty database, so that workers
+        # find it); if the database is not there yet, the first request that needs it tries
+        try:
+            await run_in_threadpool(open_storage, app.state)
+        except StorageError as exc:
+            logger.warning("storage not opened at start (retried per request): %s", exc)
         yield
         storage = getattr(app.state, "storage", None)
         if storage is not None:

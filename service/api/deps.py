@@ -1,7 +1,8 @@
 """Dependencies of the routes: settings, the study storage, the bearer token.
 
-The storage is opened once per app, on the first request that needs it (so ``/health``
-answers with the database down, and the server starts before it), with
+The storage is opened once per app, at its start or, if the database is not reachable
+then, on the first request that needs it (so the server starts and ``/health`` answers
+with the database down), with
 ``create_tables=True``: the API creates studies, so like ``ocptune tune`` it creates the
 Optuna schema in an empty database (and refuses a database that holds another
 application's tables, :func:`storage.make_storage`). A failed open is not cached: the next
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import hmac
 import threading
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Depends, Request
 from optuna.storages import RDBStorage
@@ -35,7 +36,11 @@ SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 def get_storage(request: Request) -> RDBStorage:
     """The app's ``RDBStorage``, opened on first use (see the module docstring)."""
-    state = request.app.state
+    return open_storage(request.app.state)
+
+
+def open_storage(state: Any) -> RDBStorage:
+    """The storage of an app's ``state``, opened (and cached there) if it is not yet."""
     storage = getattr(state, "storage", None)
     if storage is None:
         with _OPEN_LOCK:
