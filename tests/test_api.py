@@ -58,7 +58,7 @@ PENDULUM = {
         "horizon_bounds": [0.3, 2.0],
     },
 }
-#: trials of 0.3-1.5 s, long enough to be killed in
+#: trials of 0.3-1.5 s
 OOS = {
     "scenarios": ["oos_tracking"],
     "scenario_options": {"oos_tracking": {"plant": "rk4"}},
@@ -146,6 +146,29 @@ def utc(text: str | None) -> datetime | None:
 
 def local_to_utc(value: datetime | None) -> datetime | None:
     return None if value is None else value.astimezone(UTC)
+
+
+def stop_in_a_trial(pid: int, client: httpx.Client, timeout: float, log: Path) -> None:
+    """SIGSTOP worker ``pid`` while it holds a trial of study ``kill`` in evaluation
+    (RUNNING, its worker recorded: past the baseline). Stopped, it can neither tell a
+    result nor record a heartbeat, so what the API shows stays true until the kill (a
+    trial caught just before it ended made poll-then-kill racy on a loaded machine)."""
+
+    def running() -> bool:
+        trials = client.get("/studies/kill/trials").json()["trials"]
+        return any(t["state"] == "running" and t["worker"] for t in trials)
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if running():
+            os.kill(pid, signal.SIGSTOP)
+            if running():
+                return
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(0.05)
+    raise AssertionError(
+        f"not within {timeout} s: a trial in evaluation\n{log.read_text()[-3000:]}"
+    )
 
 
 # ------------------------------------------------------------------------------------------
@@ -338,16 +361,7 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
         with watched(base, "kill") as seen:
             log = tmp_path / "first.log"
             with started(args, log=log) as first:
-                # evaluating: RUNNING with its worker recorded (after the baseline)
-                wait_for(
-                    "a trial in evaluation",
-                    lambda: any(
-                        t["state"] == "running" and t["worker"]
-                        for t in client.get("/studies/kill/trials").json()["trials"]
-                    ),
-                    120,
-                    log,
-                )
+                stop_in_a_trial(first.pid, client, 120, log)
                 os.killpg(first.pid, signal.SIGKILL)  # the worker and its evaluation process
                 first.wait(10)
             assert first.returncode == -signal.SIGKILL
@@ -359,9 +373,15 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
             # a queue worker takes over: it fails the stale trial (after the storage's grace
             # period, 20 s) and evaluates its retry
             log = tmp_path / "second.log"
-            with started([*args, "--idle-exit", "40"], log=log) as second:
-                second.communicate(timeout=240)
-                assert second.returncode == 0, log.read_text()[-3000:]
+            with started(args, log=log) as second:
+                wait_for(
+                    "the study done",
+                    lambda: client.get("/studies/kill").json()["state"] == "done",
+                    240,
+                    log,
+                )
+                second.send_signal(signal.SIGTERM)  # it would wait for more studies
+                assert second.wait(30) == 128 + signal.SIGTERM, log.read_text()[-3000:]
         trials = {t["number"]: t for t in client.get("/studies/kill/trials").json()["trials"]}
         assert trials[killed["number"]]["state"] == "fail"
         study = optuna.load_study(study_name="kill", storage=make_storage(db))

@@ -56,14 +56,19 @@ def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 
     while "started 2 workers" not in log.read_text() and time.monotonic() < deadline:
         time.sleep(0.05)
     while time.monotonic() < deadline and proc.poll() is None:
+        t0 = time.monotonic()
         trials = trials_of(name, url)
+        read = time.monotonic() - t0
         warm = {t.user_attrs.get("worker") for t in trials if t.state in DONE}
         running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
         workers = {t.user_attrs["worker"] for t in running}
         # one of them just begun, so it is still computing when the signal arrives (a
-        # warm trial takes 0.2-2 s; two trials about to finish made the check racy)
+        # warm trial takes 0.2-2 s; two trials about to finish made the check racy).
+        # "Just" is 0.1 s, or the time this read of the trials took on a loaded machine
+        # (0.3 s and more seen with other jobs on both cores: the window was missed)
         now = datetime.datetime.now()
-        fresh = [t for t in running if (now - t.datetime_start).total_seconds() < 0.1]
+        window = max(0.1, 1.5 * read)
+        fresh = [t for t in running if (now - t.datetime_start).total_seconds() < window]
         if len(workers) == 2 and workers & warm and fresh:
             return running
         time.sleep(0.02)

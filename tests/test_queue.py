@@ -11,8 +11,8 @@ A queue worker serves every study of its storage, and the shared test database h
 other tests' studies: those tests get a database of their own on the same server. While
 workers run, a thread polls the studies' status and records the largest counts it saw:
 never more than the budget. Cheap studies (``pendulum1``, 0.3 s simulated: trials of
-50-150 ms); the kill test uses ``oos_tracking`` on the RK4 plant (trials of 0.3-1.5 s, long
-enough to be killed in).
+50-150 ms); the kill test uses ``oos_tracking`` on the RK4 plant (trials of 0.3-1.5 s), stopped
+(SIGSTOP) while it holds a trial, then killed.
 """
 
 from __future__ import annotations
@@ -272,6 +272,22 @@ def oos_spec(n_trials: int) -> StudySpec:
     )
 
 
+def stop_in_a_trial(pid: int, running: Callable[[], bool], timeout: float) -> None:
+    """SIGSTOP worker ``pid`` at a moment when ``running()`` says it holds a trial in
+    evaluation. Stopped, the worker can neither tell a result nor record a heartbeat, so
+    what the storage shows stays true until the kill (a trial caught just before it ended
+    made a plain poll-then-kill racy on a loaded machine)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if running():
+            os.kill(pid, signal.SIGSTOP)
+            if running():
+                return
+            os.kill(pid, signal.SIGCONT)
+        time.sleep(0.05)
+    raise AssertionError(f"not within {timeout} s: a trial in evaluation")
+
+
 def test_a_worker_killed_during_a_trial_of_an_api_study_is_retried_within_the_budget(
     own_db: str, tmp_path: Path
 ) -> None:
@@ -284,8 +300,9 @@ def test_a_worker_killed_during_a_trial_of_an_api_study_is_retried_within_the_bu
         first.start()
         try:
             # evaluating: RUNNING with its parameters sampled (the worker attr comes after)
-            wait_for(
-                "a trial in evaluation",
+            # evaluating: RUNNING with its parameters sampled (the worker attr comes after)
+            stop_in_a_trial(
+                first.pid,
                 lambda: any(
                     t.state == TrialState.RUNNING and "worker" in t.user_attrs
                     for t in trials_of(url, name)
