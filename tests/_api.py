@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import contextlib
 import re
+import threading
 import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import sqlalchemy
@@ -46,6 +48,11 @@ def served(
             proc.wait(timeout=30)
             raise AssertionError(f"the server did not start: {line!r}\n{log.read_text()[-3000:]}")
         base = match.group(1)
+        # uvicorn's access lines go to stdout: a pipe nobody read filled after ~1,100
+        # requests and the server stopped answering
+        threading.Thread(
+            target=_copy, args=(proc.stdout, log.with_suffix(".out")), daemon=True
+        ).start()
         deadline = time.monotonic() + timeout
         while True:
             try:
@@ -57,6 +64,13 @@ def served(
                 raise AssertionError(f"no /health within {timeout} s:\n{log.read_text()[-3000:]}")
             time.sleep(0.05)
         yield base
+
+
+def _copy(stream: Any, path: Path) -> None:
+    with open(path, "w") as out, contextlib.suppress(ValueError, OSError):  # closed at exit
+        for line in stream:
+            out.write(line)
+            out.flush()
 
 
 @contextlib.contextmanager

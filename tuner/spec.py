@@ -98,6 +98,11 @@ class StudySpec:
             raise InvalidStudySpecError(
                 f"`0 <= max_failure_share <= 1` must hold, but got {self.max_failure_share=}."
             )
+        if not self.max_check_violation >= 0:
+            raise InvalidStudySpecError(
+                "`max_check_violation >= 0` must hold (a limit on the plant checks' "
+                f"violation), but got {self.max_check_violation=}."
+            )
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
             raise InvalidStudySpecError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
@@ -143,7 +148,7 @@ class StudySpec:
             try:
                 check_options(name, options)
             except InvalidScenarioError as exc:
-                raise InvalidStudySpecError(str(exc)) from None
+                raise InvalidStudySpecError(f"`scenario_options[{name!r}]`: {exc}") from None
             try:
                 json.dumps(dict(options))
             except (TypeError, ValueError) as exc:

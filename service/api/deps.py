@@ -15,7 +15,8 @@ import hmac
 import threading
 from typing import Annotated, Any
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from optuna.storages import RDBStorage
 
 from ocptune.service.api.errors import ApiError
@@ -87,12 +88,17 @@ def _check_token(settings: Settings, request: Request, what: str) -> None:
         )
 
 
-def require_write(request: Request, settings: SettingsDep) -> None:
+#: declares the scheme in the OpenAPI document (the header is checked by _check_token)
+_SCHEME = HTTPBearer(auto_error=False, description="the server's OCPTUNE_API_TOKEN")
+_Declared = Annotated[HTTPAuthorizationCredentials | None, Security(_SCHEME)]
+
+
+def require_write(request: Request, settings: SettingsDep, _: _Declared) -> None:
     """Writes (create, pause, resume, stop, delete) need the bearer token."""
     _check_token(settings, request, "Writes")
 
 
-def require_read(request: Request, settings: SettingsDep) -> None:
+def require_read(request: Request, settings: SettingsDep, _: _Declared) -> None:
     """Reads need the token only with ``protect_reads``."""
     if settings.protect_reads:
         _check_token(settings, request, "Reads on this server")

@@ -38,7 +38,8 @@ TRIAL_STATES = ("complete", "pruned", "running", "waiting", "fail")
 
 
 class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True)
+    # strict: "3" is no integer; no NaN or infinity (JSON has none, and a spec holds none)
+    model_config = ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class SpaceIn(_In):
@@ -89,6 +90,7 @@ class StudyCreate(_In):
     model_config = ConfigDict(
         extra="forbid",
         strict=True,
+        allow_inf_nan=False,
         json_schema_extra={
             "examples": [
                 {
@@ -187,7 +189,9 @@ class TrialOut(BaseModel):
     number: int
     state: Literal[TRIAL_STATES]  # type: ignore[valid-type]
     values: dict[str, float] | None = Field(description="J1, J2 (complete trials)")
-    params: dict[str, Any] = Field(description="as sampled (horizon and shares)")
+    params: dict[str, Any] = Field(
+        description="as sampled (horizon and shares); of a waiting trial, those enqueued"
+    )
     n_nodes: int | None
     n_intervals: int | None
     borders: list[float] | None = Field(description="[s], from 0")

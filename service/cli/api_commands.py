@@ -96,7 +96,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     resolve_url(settings.storage)  # an unusable URL is bad input, before the port is taken
     host = args.host.strip("[]")
     try:
-        sock = socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET)
+        # IPPROTO_TCP named: asyncio turns Nagle off (TCP_NODELAY) only on sockets that
+        # say they are TCP; else every answer after the first on a kept-alive connection
+        # waited ~40 ms for the client's delayed ACK (tests/test_api_contract.py)
+        family = socket.AF_INET6 if ":" in host else socket.AF_INET
+        sock = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         sock.bind((host, args.port))
     except OSError as exc:

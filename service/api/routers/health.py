@@ -10,7 +10,6 @@ from fastapi.concurrency import run_in_threadpool
 
 from ocptune.service.api.deps import get_storage
 from ocptune.service.api.errors import responses
-from ocptune.storage import redact, resolve_url
 
 router = APIRouter(tags=["health"])
 
@@ -28,4 +27,5 @@ async def ready(request: Request) -> dict[str, Any]:
     application, an unusable URL)."""
     storage = await run_in_threadpool(get_storage, request)
     await run_in_threadpool(storage.get_current_version)  # one round trip to the database
-    return {"status": "ready", "storage": redact(resolve_url(request.app.state.settings.storage))}
+    # the backend only: /ready is open (for probes) even where reads need the token
+    return {"status": "ready", "backend": storage.engine.dialect.name}

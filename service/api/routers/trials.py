@@ -49,6 +49,9 @@ def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
 def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dict[str, Any]:
     """A trial as the API shows it (:class:`models.TrialOut`)."""
     attrs = dict(t.user_attrs)
+    # an enqueued (WAITING) trial has its parameters in Optuna's `fixed_params` until a
+    # worker takes it
+    params = dict(t.params) or dict(t.system_attrs.get("fixed_params") or {})
     grid: dict[str, Any] = {
         "n_nodes": None,
         "n_intervals": None,
@@ -58,10 +61,10 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
         "description": None,
     }
     borders = attrs.get("borders")
-    n_nodes = t.params.get("n_nodes")
+    n_nodes = params.get("n_nodes")
     if not borders and period > 0:
         try:
-            borders = list(spec.space.candidate(t.params, period).borders)
+            borders = list(spec.space.candidate(params, period).borders)
         except (KeyError, ValueError):  # a retry without params yet, a foreign trial
             borders = None
     if borders and n_nodes is not None:
@@ -86,7 +89,7 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
         "number": t.number,
         "state": t.state.name.lower(),
         "values": None if not t.values else dict(zip(("J1", "J2"), t.values, strict=False)),
-        "params": t.params,
+        "params": params,
         **grid,
         "reason": attrs.get("prune_reason") or attrs.get("fail_reason"),
         "worker": attrs.get("worker"),
