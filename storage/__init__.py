@@ -13,7 +13,8 @@ Every exception raised here derives from :class:`StorageError`; bad input (the U
 option, a database that is not a study database) also from ``ValueError``.
 * :class:`StorageRetry` — storage calls retried with back-off across an outage;
   :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
-* :func:`heartbeat_ages`, :func:`trial_counts` — what a status page polls, one query each.
+* :func:`heartbeat_ages`, :func:`trial_counts`, :func:`trial_rows`, :func:`study_version`,
+  :func:`complete_trial_ids` — what a status page polls, one query each.
 """
 
 from ocptune.storage._artifacts import (
@@ -24,7 +25,13 @@ from ocptune.storage._artifacts import (
 )
 from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
-from ocptune.storage._queries import heartbeat_ages, trial_counts
+from ocptune.storage._queries import (
+    complete_trial_ids,
+    heartbeat_ages,
+    study_version,
+    trial_counts,
+    trial_rows,
+)
 from ocptune.storage._rdb import has_schema, make_storage
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
@@ -53,6 +60,7 @@ __all__ = [
     "artifact_store",
     "budget_lock",
     "check_artifact_dir",
+    "complete_trial_ids",
     "default_artifact_dir",
     "fail_orphaned_trials",
     "has_schema",
@@ -63,5 +71,7 @@ __all__ = [
     "parse_url",
     "redact",
     "resolve_url",
+    "study_version",
     "trial_counts",
+    "trial_rows",
 ]

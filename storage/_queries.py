@@ -7,12 +7,14 @@ does not load every trial of every study.
 
 from __future__ import annotations
 
-from datetime import datetime
+import json
+from datetime import UTC, datetime
+from typing import Any
 
 import sqlalchemy
 from optuna.storages import RDBStorage
 
-__all__ = ["heartbeat_ages", "trial_counts"]
+__all__ = ["complete_trial_ids", "heartbeat_ages", "study_version", "trial_counts", "trial_rows"]
 
 _HEARTBEATS = sqlalchemy.text(
     "SELECT h.trial_id, h.heartbeat FROM trial_heartbeats h "
@@ -28,6 +30,82 @@ _COUNTS = sqlalchemy.text(
     sqlalchemy.column("state", sqlalchemy.String),
     sqlalchemy.column("n", sqlalchemy.Integer),
 )
+
+
+_ROWS = sqlalchemy.text(
+    "SELECT t.trial_id, t.number, t.state, t.datetime_start, t.datetime_complete, a.value_json "
+    "FROM trials t LEFT JOIN trial_user_attributes a "
+    "ON a.trial_id = t.trial_id AND a.key = 'worker' "
+    "WHERE t.study_id = :study_id ORDER BY t.number"
+).columns(
+    sqlalchemy.column("trial_id", sqlalchemy.Integer),
+    sqlalchemy.column("number", sqlalchemy.Integer),
+    sqlalchemy.column("state", sqlalchemy.String),
+    sqlalchemy.column("datetime_start", sqlalchemy.DateTime),
+    sqlalchemy.column("datetime_complete", sqlalchemy.DateTime),
+    sqlalchemy.column("worker", sqlalchemy.String),
+)
+
+
+_VERSION = sqlalchemy.text(
+    "SELECT COUNT(*), MAX(t.trial_id), MAX(t.datetime_start), MAX(t.datetime_complete), "
+    "SUM(CASE WHEN t.state = 'RUNNING' THEN 1 ELSE 0 END), "
+    "SUM(CASE WHEN t.state = 'WAITING' THEN 1 ELSE 0 END), "
+    "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
+    "ON u.trial_id = h.trial_id WHERE u.study_id = :study_id) "
+    "FROM trials t WHERE t.study_id = :study_id"
+)
+_COMPLETE_IDS = sqlalchemy.text(
+    "SELECT trial_id FROM trials WHERE study_id = :study_id AND state = 'COMPLETE'"
+)
+
+
+def study_version(storage: RDBStorage, study_id: int) -> tuple[Any, ...]:
+    """A value that changes whenever a trial of the study is created, starts, finishes or
+    records a heartbeat (trial count, newest id, latest start and completion, RUNNING and
+    WAITING counts, latest heartbeat), in one statement: a cache of what is derived from
+    the trials is valid while it is unchanged. Study attrs are not part of it."""
+    with storage.engine.connect() as conn:
+        row = conn.execute(_VERSION, {"study_id": study_id}).one()
+    return tuple(str(v) if isinstance(v, datetime) else v for v in row)
+
+
+def complete_trial_ids(storage: RDBStorage, study_id: int) -> frozenset[int]:
+    """The ids of the study's COMPLETE trials (which Optuna never changes again)."""
+    with storage.engine.connect() as conn:
+        return frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, {"study_id": study_id}))
+
+
+def trial_rows(
+    storage: RDBStorage, study_id: int
+) -> list[tuple[int, int, str, datetime | None, datetime | None, str | None]]:
+    """Every trial of a study as ``(trial_id, number, state name, start, complete,
+    worker)``, by number, in one statement: what a status page needs of 1,000 trials,
+    without loading their params and attrs (Optuna's ``get_all_trials`` read a 1,000-trial
+    study in 0.7-1.3 s, ``bench/bench_api.py``).
+
+    Times are aware UTC datetimes (Optuna stores naive UTC); ``worker`` is the trial's
+    ``worker`` user attr (``host:pid``) or None.
+    """
+    with storage.engine.connect() as conn:
+        rows = conn.execute(_ROWS, {"study_id": study_id}).all()
+    out = []
+    for trial_id, number, state, start, complete, worker in rows:
+        try:
+            name = json.loads(worker) if worker is not None else None
+        except ValueError:
+            name = None
+        out.append(
+            (
+                int(trial_id),
+                int(number),
+                str(state),
+                _utc(start),
+                _utc(complete),
+                name if isinstance(name, str) else None,
+            )
+        )
+    return out
 
 
 def heartbeat_ages(storage: RDBStorage, study_id: int) -> dict[int, float]:
@@ -51,6 +129,10 @@ def trial_counts(storage: RDBStorage) -> dict[int, dict[str, int]]:
         for study_id, state, n in conn.execute(_COUNTS):
             out.setdefault(int(study_id), {})[str(state)] = int(n)
     return out
+
+
+def _utc(value: datetime | None) -> datetime | None:
+    return None if value is None else value.replace(tzinfo=UTC)
 
 
 def _naive(value: datetime) -> datetime:

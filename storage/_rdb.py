@@ -141,7 +141,7 @@ def make_storage(
     try:
         tables = _tables(parsed, engine_kwargs, shown)
         if _is_schema(tables):
-            return build(create=False)
+            return _wal(build(create=False), parsed)
         if not create_tables:
             raise NotAStudyDatabaseError(
                 f"The storage {shown} holds no Optuna schema"
@@ -159,7 +159,8 @@ def make_storage(
                 "file), or pass force=True (`ocptune tune --force`) to add them anyway."
             )
         with budget_lock(text, _SCHEMA_LOCK):
-            return build(create=True)  # re-checks under the lock: create_all skips tables
+            # re-checks under the lock: create_all skips tables
+            return _wal(build(create=True), parsed)
     except StorageError:
         raise
     except sqlalchemy.exc.DBAPIError as exc:
@@ -169,6 +170,20 @@ def make_storage(
         raise _database_error(cause if cause is not None else exc, parsed, shown) from exc
     except RuntimeError as exc:  # schema of another Optuna version; the message says what to do
         raise StorageUnavailableError(f"The storage {shown}: {exc}") from exc
+
+
+def _wal(storage: RDBStorage, parsed: URL) -> RDBStorage:
+    """SQLite in write-ahead-log mode: readers (the API, the dashboard, a status poll) no
+    longer block the workers' writes. Persistent in the file, so every process of the study
+    then uses it. Measured with ``bench/bench_api.py`` (8 readers of a 1,000-trial study, 2
+    writers at 4 trials/s): with the rollback journal the writers managed 0.6 trials/s and
+    one trial's storage calls took up to 13-21 s (beyond the 20 s grace period a live
+    trial is taken for stale); in WAL mode 3.9/s, at most 0.6 s. WAL needs a local file
+    system (not NFS), as SQLite's locking does anyway."""
+    if parsed.get_backend_name() == "sqlite":
+        with storage.engine.connect() as conn:
+            conn.exec_driver_sql("PRAGMA journal_mode=WAL")
+    return storage
 
 
 def has_schema(url: str | None = None) -> bool:

@@ -331,3 +331,26 @@ def test_postgresql_locks_of_different_names_are_independent(pg_url: str) -> Non
     with budget_lock(pg_url, f"a-{uuid.uuid4().hex}"):
         with budget_lock(pg_url, f"b-{uuid.uuid4().hex}", timeout=0.5):
             pass
+
+
+def test_a_sqlite_reader_does_not_block_a_writer(tmp_path: Path) -> None:
+    """An open read transaction (a status page, the dashboard) and a worker's write: in
+    WAL mode the write goes through at once; with SQLite's rollback journal it waits for
+    the reader and fails after its timeout ("database is locked")."""
+    import sqlite3
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    storage = make_storage(url, create_tables=True)
+    study_id = storage.create_new_study([optuna.study.StudyDirection.MINIMIZE], "s")
+    reader = sqlite3.connect(tmp_path / "study.db", timeout=0.5, isolation_level=None)
+    reader.execute("BEGIN")
+    reader.execute("SELECT COUNT(*) FROM trials").fetchall()  # holds its snapshot
+    try:
+        writer = sqlite3.connect(tmp_path / "study.db", timeout=0.5)
+        with writer:
+            writer.execute("UPDATE studies SET study_name = 't' WHERE study_id = ?", (study_id,))
+        writer.close()
+    finally:
+        reader.execute("ROLLBACK")
+        reader.close()
+    assert storage.get_study_name_from_id(study_id) == "t"

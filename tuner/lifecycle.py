@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -57,6 +57,7 @@ from ocptune.storage import (
     heartbeat_ages,
     make_storage,
     trial_counts,
+    trial_rows,
 )
 from ocptune.tuner.errors import (
     InvalidStudySpecError,
@@ -240,7 +241,7 @@ def study_status(
     study_id = _study_id(rdb, name)
     attrs = rdb.get_study_user_attrs(study_id)
     spec_from_attrs(name, attrs)
-    trials = rdb.get_all_trials(study_id, deepcopy=False)
+    trials = _rows(rdb, study_id)
     return _status(name, attrs, trials, heartbeat_ages(rdb, study_id), _recent(rdb, recent_s))
 
 
@@ -261,7 +262,7 @@ def list_studies(
         try:
             spec_from_attrs(frozen.study_name, frozen.user_attrs)
             study_id = frozen._study_id
-            trials = rdb.get_all_trials(study_id, deepcopy=False)
+            trials = _rows(rdb, study_id)
             ages = heartbeat_ages(rdb, study_id)
         except InvalidStudySpecError as exc:
             logger.warning("study %s left out: %s", frozen.study_name, exc)
@@ -476,10 +477,30 @@ def _transition(
     return study_status(rdb, name)
 
 
+@dataclass(frozen=True)
+class _Row:
+    """What a status needs of a trial (``storage.trial_rows``): the attributes of a
+    ``FrozenTrial`` that :func:`_status` reads, without its params and attrs."""
+
+    _trial_id: int
+    number: int
+    state: TrialState
+    datetime_start: datetime | None
+    datetime_complete: datetime | None
+    worker: str | None
+
+
+def _rows(rdb: RDBStorage, study_id: int) -> list[_Row]:
+    return [
+        _Row(tid, number, TrialState[state], start, complete, worker)
+        for tid, number, state, start, complete, worker in trial_rows(rdb, study_id)
+    ]
+
+
 def _status(
     name: str,
     attrs: Mapping[str, Any],
-    trials: list[FrozenTrial],
+    trials: Sequence[_Row],
     ages: Mapping[int, float],
     recent_s: float,
 ) -> StudyStatus:
@@ -517,13 +538,13 @@ def _status(
 
 
 def _workers(
-    trials: Iterable[FrozenTrial], ages: Mapping[int, float], recent_s: float, now: datetime
+    trials: Iterable[_Row], ages: Mapping[int, float], recent_s: float, now: datetime
 ) -> tuple[WorkerSeen, ...]:
     latest: dict[str, float] = {}
     running: dict[str, list[int]] = {}
     taken: dict[str, int] = {}
     for t in trials:
-        worker = t.user_attrs.get("worker")
+        worker = t.worker
         if not isinstance(worker, str):
             continue
         taken[worker] = taken.get(worker, 0) + 1

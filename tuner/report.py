@@ -45,7 +45,7 @@ import math
 import re
 import warnings
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -69,6 +69,7 @@ __all__ = [
     "Recommendation",
     "describe_configuration",
     "pareto_front",
+    "pareto_front_of",
     "recommend",
     "write_report",
 ]
@@ -296,6 +297,25 @@ def pareto_front(study: optuna.Study, budget: float = 1.0) -> ParetoFront:
     front = sorted(_pareto(points), key=lambda p: (p.j1, p.j2, p.number))
     return ParetoFront(
         study=study.study_name,
+        budget=_checked_budget(budget),
+        trials=tuple(_pareto_trial(p) for p in front),
+        recommended=_recommend(points, budget),
+    )
+
+
+def pareto_front_of(
+    study_name: str,
+    trials: Iterable[FrozenTrial],
+    space: SearchSpace,
+    control_period: float,
+    budget: float = 1.0,
+) -> ParetoFront:
+    """:func:`pareto_front` of given COMPLETE ``trials`` of a study (for a reader that keeps
+    them: COMPLETE trials never change, so an HTTP API loads each once)."""
+    points = [p for p in (_point(t, space, control_period) for t in trials) if p is not None]
+    front = sorted(_pareto(points), key=lambda p: (p.j1, p.j2, p.number))
+    return ParetoFront(
+        study=study_name,
         budget=_checked_budget(budget),
         trials=tuple(_pareto_trial(p) for p in front),
         recommended=_recommend(points, budget),

@@ -11,6 +11,7 @@ from typing import Any
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
 
+from ocptune.service.api.cache import ReadCache
 from ocptune.service.api.deps import open_storage
 from ocptune.service.api.errors import install_handlers, logger
 from ocptune.service.api.routers import figures, health, pareto, studies, trials
@@ -128,6 +129,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.storage = None
+    app.state.cache = ReadCache()
     install_handlers(app)
     for module in (health, studies, trials, pareto, figures):
         app.include_router(module.router)

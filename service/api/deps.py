@@ -19,11 +19,12 @@ from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from optuna.storages import RDBStorage
 
+from ocptune.service.api.cache import ReadCache
 from ocptune.service.api.errors import ApiError
 from ocptune.service.api.settings import Settings
 from ocptune.storage import make_storage
 
-__all__ = ["ReadAccess", "SettingsDep", "StorageDep", "WriteAccess"]
+__all__ = ["CacheDep", "ReadAccess", "SettingsDep", "StorageDep", "WriteAccess"]
 
 _OPEN_LOCK = threading.Lock()
 
@@ -53,6 +54,13 @@ def open_storage(state: Any) -> RDBStorage:
 
 
 StorageDep = Annotated[RDBStorage, Depends(get_storage)]
+
+
+def get_cache(request: Request) -> ReadCache:
+    return request.app.state.cache
+
+
+CacheDep = Annotated[ReadCache, Depends(get_cache)]
 
 
 def _bearer(request: Request) -> str | None:

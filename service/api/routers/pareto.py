@@ -7,11 +7,11 @@ from typing import Annotated
 import optuna
 from fastapi import APIRouter, Query
 
-from ocptune.service.api.deps import ReadAccess, StorageDep
+from ocptune.service.api.deps import CacheDep, ReadAccess, StorageDep
 from ocptune.service.api.errors import responses
 from ocptune.service.api.models import ParetoOut
 from ocptune.service.api.routers._common import finite, study_id, study_links
-from ocptune.tuner.report import pareto_front
+from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
 
 router = APIRouter(prefix="/studies/{name}", tags=["pareto"])
 
@@ -33,6 +33,7 @@ def load(storage: optuna.storages.RDBStorage, name: str) -> optuna.Study:
 def get_pareto(
     name: str,
     storage: StorageDep,
+    cache: CacheDep,
     budget: Annotated[
         float,
         Query(
@@ -46,5 +47,9 @@ def get_pareto(
     words ("multiple shooting, 3 intervals: 0.6 s, 1.5 s, 2.5 s"), and the recommended
     one: the lowest J2 among the trials with J1 ≤ `budget`, else the knee of the front
     (the rule of `ocptune report`)."""
-    front = pareto_front(load(storage, name), budget)
-    return ParetoOut.model_validate({**finite(front.as_dict()), "links": study_links(name)})
+    sid = study_id(storage, name)
+    attrs = storage.get_study_user_attrs(sid)
+    spec = spec_from_attrs(name, attrs)
+    period = float(attrs.get(PERIOD_ATTR) or 0.0)
+    front = cache.pareto(storage, name, sid, spec, period, budget)
+    return ParetoOut.model_validate({**finite(front), "links": study_links(name)})

@@ -12,7 +12,7 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Query, Response, status
 
-from ocptune.service.api.deps import ReadAccess, SettingsDep, StorageDep, WriteAccess
+from ocptune.service.api.deps import CacheDep, ReadAccess, SettingsDep, StorageDep, WriteAccess
 from ocptune.service.api.errors import ApiError, responses, spec_error
 from ocptune.service.api.models import (
     DeletedOut,
@@ -21,7 +21,7 @@ from ocptune.service.api.models import (
     StudyList,
     StudyOut,
 )
-from ocptune.service.api.routers._common import finite, study_links, study_path
+from ocptune.service.api.routers._common import finite, study_id, study_links, study_path
 from ocptune.tuner import create_study
 from ocptune.tuner.lifecycle import (
     StudyStatus,
@@ -33,11 +33,14 @@ from ocptune.tuner.lifecycle import (
     study_status,
 )
 
+__all__ = ["router"]
+
 router = APIRouter(prefix="/studies", tags=["studies"])
 
 
-def _out(s: StudyStatus) -> dict[str, Any]:
-    return {**finite(s.as_dict()), "links": study_links(s.name)}
+def _out(s: StudyStatus | dict[str, Any]) -> dict[str, Any]:
+    d = s if isinstance(s, dict) else s.as_dict()
+    return {**finite(d), "links": study_links(d["name"])}
 
 
 def _exists(storage: Any, name: str) -> bool:
@@ -104,10 +107,10 @@ def post_study(body: StudyCreate, storage: StorageDep, response: Response) -> St
     dependencies=[ReadAccess],
     responses=responses(401, 404, 503),
 )
-def get_study(name: str, storage: StorageDep) -> StudyOut:
+def get_study(name: str, storage: StorageDep, cache: CacheDep) -> StudyOut:
     """State (`waiting`, `running`, `paused`, `stopped`, `done`), trial counts by state,
     budget, baseline figures, spec, created/updated times and the workers seen lately."""
-    return StudyOut.model_validate(_out(study_status(storage, name)))
+    return StudyOut.model_validate(_out(cache.status(storage, name, study_id(storage, name))))
 
 
 def _transition(action: str) -> Any:
@@ -118,8 +121,10 @@ def _transition(action: str) -> Any:
         "stop": "for good: no trial starts again; running ones finish",
     }[action]
 
-    def endpoint(name: str, storage: StorageDep) -> StudyOut:
-        return StudyOut.model_validate(_out(change(storage, name)))
+    def endpoint(name: str, storage: StorageDep, cache: CacheDep) -> StudyOut:
+        changed = change(storage, name)
+        cache.forget(study_id(storage, name))
+        return StudyOut.model_validate(_out(changed))
 
     endpoint.__doc__ = (
         f"{action.capitalize()} the study: {words}. 409 from a state that does not allow "
@@ -148,11 +153,14 @@ def remove_study(
     name: str,
     storage: StorageDep,
     settings: SettingsDep,
+    cache: CacheDep,
     force: Annotated[
         bool, Query(description="also while trials run (their results are lost)")
     ] = False,
 ) -> DeletedOut:
     """Delete the study, its trials and their trajectory files. Refused (409) while workers
     hold running trials, unless `force=true`."""
+    sid = study_id(storage, name)
     deleted = delete_study(storage, name, force=force, artifact_dir=settings.artifacts)
+    cache.forget(sid)
     return DeletedOut.model_validate(deleted.as_dict())

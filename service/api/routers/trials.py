@@ -1,8 +1,9 @@
 """``/studies/{name}/trials``: pages of trials, one trial, a trial's trajectory file.
 
 A page is read as one query for its trial ids and one (with Optuna's eager loads) for
-those trials: never the whole study (``RDBStorage.get_all_trials`` reads every trial with
-its params and attrs, 1,000 trials for a page of 100).
+those of its trials whose views are not kept (:mod:`..cache`: finished trials never
+change): never the whole study (``RDBStorage.get_all_trials`` reads every trial with its
+params and attrs, 1,000 trials for a page of 100).
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ from optuna.storages import RDBStorage
 from optuna.storages._rdb import models
 from optuna.trial import FrozenTrial, TrialState
 
-from ocptune.service.api.deps import ReadAccess, SettingsDep, StorageDep
+from ocptune.service.api.deps import CacheDep, ReadAccess, SettingsDep, StorageDep
 from ocptune.service.api.errors import ApiError, responses
 from ocptune.service.api.models import TRIAL_STATES, TrialOut, TrialPage
 from ocptune.service.api.routers._common import finite, iso, study_id, study_path
@@ -36,8 +37,6 @@ _STATES = {s.lower(): TrialState[s.upper()] for s in TRIAL_STATES}
 _LIFTED = {"worker", "artifacts", "prune_reason", "fail_reason", "borders", "horizon"}
 # an artifact id as Optuna writes it (uuid4); the file name is never taken from a request
 _ARTIFACT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-# the largest trial id (an INTEGER column): `_get_trials` then reads exactly the included ids
-_NO_NEWER = 2**31 - 1
 
 
 def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
@@ -117,6 +116,7 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
 def get_trials(
     name: str,
     storage: StorageDep,
+    cache: CacheDep,
     state: Annotated[
         str | None, Query(pattern="^(" + "|".join(TRIAL_STATES) + ")$", description="one state")
     ] = None,
@@ -141,8 +141,7 @@ def get_trials(
             .scalars()
             .all()
         )
-    trials = storage._get_trials(sid, None, set(ids), _NO_NEWER) if ids else []
-    trials.sort(key=lambda tr: tr.number)
+    views = cache.views(storage, sid, ids, lambda tr: trial_view(name, tr, spec, period))
     base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
     nxt = offset + limit
     return TrialPage.model_validate(
@@ -152,7 +151,7 @@ def get_trials(
             "total": int(total or 0),
             "offset": offset,
             "limit": limit,
-            "trials": [trial_view(name, tr, spec, period) for tr in trials],
+            "trials": views,
             "links": {
                 "self": f"{base}offset={offset}&limit={limit}",
                 "next": f"{base}offset={nxt}&limit={limit}" if nxt < (total or 0) else None,

@@ -1,0 +1,139 @@
+"""What the read endpoints derive from a study, kept while the study is unchanged.
+
+Reads of a 1,000-trial study through Optuna's ORM took 0.7-1.3 s (every trial with its
+params and attrs, ``bench/bench_api.py``), so the reads are built from one-statement
+queries (:func:`storage.trial_rows`, :func:`storage.study_version`,
+:func:`storage.complete_trial_ids`) and from trials that cannot change any more:
+
+* a study's **status** is kept with the study's version (trials created, started,
+  finished, heartbeats) and its user attrs, for at most :data:`STATUS_MAX_AGE` seconds
+  (the workers' "seconds ago" move on); a hit costs two small queries;
+* its **COMPLETE trials** are loaded once each (Optuna never changes a finished trial): a
+  Pareto request loads only the trials completed since the last one, and the front is
+  kept per budget while the set of COMPLETE trials is unchanged;
+* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id.
+
+One process's memory, per app; nothing here outlives the process or is shared between
+API processes (each keeps its own, all read the same storage).
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from optuna.storages import RDBStorage
+from optuna.trial import FrozenTrial, TrialState
+
+from ocptune.storage import complete_trial_ids, study_version
+from ocptune.tuner.lifecycle import study_status
+from ocptune.tuner.report import pareto_front_of
+from ocptune.tuner.spec import StudySpec
+
+__all__ = ["STATUS_MAX_AGE", "ReadCache"]
+
+#: [s] how old a kept status may be (its workers' heartbeat ages)
+STATUS_MAX_AGE = 1.0
+#: finished trials' views kept, over all studies (oldest dropped first)
+MAX_VIEWS = 200_000
+#: the largest trial id (an INTEGER column): `_get_trials` then reads exactly the ids given
+_NO_NEWER = 2**31 - 1
+_FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+
+
+class ReadCache:
+    """Per app: statuses, COMPLETE trials, fronts and finished trials' views by study id."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[int, threading.Lock] = {}
+        self._status: dict[int, tuple[Any, float, dict[str, Any]]] = {}
+        self._complete: dict[int, dict[int, FrozenTrial]] = {}
+        self._fronts: dict[tuple[int, float], tuple[frozenset[int], dict[str, Any]]] = {}
+        self._views: OrderedDict[tuple[int, int], dict[str, Any]] = OrderedDict()
+
+    def _lock(self, study_id: int) -> threading.Lock:
+        with self._guard:
+            return self._locks.setdefault(study_id, threading.Lock())
+
+    def forget(self, study_id: int) -> None:
+        """Drop what is kept of a study (deleted, or changed by this API)."""
+        with self._guard:
+            self._status.pop(study_id, None)
+            self._complete.pop(study_id, None)
+            for key in [k for k in self._fronts if k[0] == study_id]:
+                del self._fronts[key]
+            for key in [k for k in self._views if k[0] == study_id]:
+                del self._views[key]
+
+    def status(self, storage: RDBStorage, name: str, study_id: int) -> dict[str, Any]:
+        """``study_status(storage, name).as_dict()``, kept while the study is unchanged."""
+        attrs = storage.get_study_user_attrs(study_id)
+        key = (study_version(storage, study_id), json.dumps(attrs, sort_keys=True, default=str))
+        hit = self._status.get(study_id)
+        if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
+            return hit[2]
+        with self._lock(study_id):
+            hit = self._status.get(study_id)  # another request may have made it meanwhile
+            if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
+                return hit[2]
+            out = study_status(storage, name).as_dict()
+            self._status[study_id] = (key, time.monotonic(), out)
+            return out
+
+    def pareto(
+        self,
+        storage: RDBStorage,
+        name: str,
+        study_id: int,
+        spec: StudySpec,
+        control_period: float,
+        budget: float,
+    ) -> dict[str, Any]:
+        """``pareto_front(study, budget).as_dict()`` from the kept COMPLETE trials."""
+        ids = complete_trial_ids(storage, study_id)
+        hit = self._fronts.get((study_id, budget))
+        if hit is not None and hit[0] == ids:
+            return hit[1]
+        with self._lock(study_id):
+            trials = self._complete.setdefault(study_id, {})
+            missing = ids - trials.keys()
+            if missing:
+                for t in storage._get_trials(
+                    study_id, (TrialState.COMPLETE,), set(missing), _NO_NEWER
+                ):
+                    trials[t._trial_id] = t
+            for gone in trials.keys() - ids:  # not expected: a COMPLETE trial stays so
+                del trials[gone]
+            front = pareto_front_of(
+                name, [trials[i] for i in sorted(ids)], spec.space, control_period, budget
+            ).as_dict()
+            self._fronts[(study_id, budget)] = (ids, front)
+            return front
+
+    def views(
+        self,
+        storage: RDBStorage,
+        study_id: int,
+        trial_ids: Iterable[int],
+        view: Callable[[FrozenTrial], dict[str, Any]],
+    ) -> list[dict[str, Any]]:
+        """The views (``view(trial)``) of the trials ``trial_ids``, in that order; those of
+        finished trials kept, the others loaded (in one query) and made anew."""
+        ids = list(trial_ids)
+        kept = {i: self._views.get((study_id, i)) for i in ids}
+        missing = {i for i, v in kept.items() if v is None}
+        if missing:
+            for t in storage._get_trials(study_id, None, missing, _NO_NEWER):
+                made = view(t)
+                kept[t._trial_id] = made
+                if t.state in _FINISHED:
+                    with self._guard:
+                        self._views[(study_id, t._trial_id)] = made
+                        while len(self._views) > MAX_VIEWS:
+                            self._views.popitem(last=False)
+        return [v for i in ids if (v := kept.get(i)) is not None]
