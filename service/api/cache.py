@@ -5,6 +5,9 @@ params and attrs, ``bench/bench_api.py``), so the reads are built from one-state
 queries (:func:`storage.trial_rows`, :func:`storage.study_version`,
 :func:`storage.complete_trial_ids`) and from trials that cannot change any more:
 
+What is kept is the answer's JSON (validated once against its response model), so a hit
+costs the queries that prove it current and no encoding:
+
 * a study's **status** is kept with the study's version (trials created, started,
   finished, heartbeats) and its user attrs, for at most :data:`STATUS_MAX_AGE` seconds
   (the workers' "seconds ago" move on); a hit costs two small queries;
@@ -33,6 +36,7 @@ from ocptune.storage import complete_trial_ids, study_version
 from ocptune.tuner.lifecycle import study_status
 from ocptune.tuner.report import pareto_front_of
 from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import SPEC_ATTR, spec_from_attrs
 
 __all__ = ["STATUS_MAX_AGE", "ReadCache"]
 
@@ -51,10 +55,11 @@ class ReadCache:
     def __init__(self) -> None:
         self._guard = threading.Lock()
         self._locks: dict[int, threading.Lock] = {}
-        self._status: dict[int, tuple[Any, float, dict[str, Any]]] = {}
+        self._status: dict[int, tuple[Any, float, bytes]] = {}
         self._complete: dict[int, dict[int, FrozenTrial]] = {}
-        self._fronts: dict[tuple[int, float], tuple[frozenset[int], dict[str, Any]]] = {}
-        self._views: OrderedDict[tuple[int, int], dict[str, Any]] = OrderedDict()
+        self._fronts: dict[tuple[int, float], tuple[frozenset[int], bytes]] = {}
+        self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
+        self._specs: dict[int, tuple[str, StudySpec]] = {}
 
     def _lock(self, study_id: int) -> threading.Lock:
         with self._guard:
@@ -70,8 +75,25 @@ class ReadCache:
             for key in [k for k in self._views if k[0] == study_id]:
                 del self._views[key]
 
-    def status(self, storage: RDBStorage, name: str, study_id: int) -> dict[str, Any]:
-        """``study_status(storage, name).as_dict()``, kept while the study is unchanged."""
+    def spec(self, study_id: int, name: str, attrs: dict[str, Any]) -> StudySpec:
+        """The study's spec from its attrs (kept: building one checks every field)."""
+        text = json.dumps(attrs.get(SPEC_ATTR), sort_keys=True, default=str)
+        hit = self._specs.get(study_id)
+        if hit is not None and hit[0] == text:
+            return hit[1]
+        spec = spec_from_attrs(name, attrs)
+        self._specs[study_id] = (text, spec)
+        return spec
+
+    def status(
+        self,
+        storage: RDBStorage,
+        name: str,
+        study_id: int,
+        render: Callable[[dict[str, Any]], bytes],
+    ) -> bytes:
+        """``render(study_status(storage, name).as_dict())``, kept while the study is
+        unchanged."""
         attrs = storage.get_study_user_attrs(study_id)
         key = (study_version(storage, study_id), json.dumps(attrs, sort_keys=True, default=str))
         hit = self._status.get(study_id)
@@ -81,7 +103,7 @@ class ReadCache:
             hit = self._status.get(study_id)  # another request may have made it meanwhile
             if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
                 return hit[2]
-            out = study_status(storage, name).as_dict()
+            out = render(study_status(storage, name).as_dict())
             self._status[study_id] = (key, time.monotonic(), out)
             return out
 
@@ -93,8 +115,9 @@ class ReadCache:
         spec: StudySpec,
         control_period: float,
         budget: float,
-    ) -> dict[str, Any]:
-        """``pareto_front(study, budget).as_dict()`` from the kept COMPLETE trials."""
+        render: Callable[[dict[str, Any]], bytes],
+    ) -> bytes:
+        """``render(pareto_front(study, budget).as_dict())`` from the kept COMPLETE trials."""
         ids = complete_trial_ids(storage, study_id)
         hit = self._fronts.get((study_id, budget))
         if hit is not None and hit[0] == ids:
@@ -109,9 +132,11 @@ class ReadCache:
                     trials[t._trial_id] = t
             for gone in trials.keys() - ids:  # not expected: a COMPLETE trial stays so
                 del trials[gone]
-            front = pareto_front_of(
-                name, [trials[i] for i in sorted(ids)], spec.space, control_period, budget
-            ).as_dict()
+            front = render(
+                pareto_front_of(
+                    name, [trials[i] for i in sorted(ids)], spec.space, control_period, budget
+                ).as_dict()
+            )
             self._fronts[(study_id, budget)] = (ids, front)
             return front
 
@@ -120,10 +145,10 @@ class ReadCache:
         storage: RDBStorage,
         study_id: int,
         trial_ids: Iterable[int],
-        view: Callable[[FrozenTrial], dict[str, Any]],
-    ) -> list[dict[str, Any]]:
-        """The views (``view(trial)``) of the trials ``trial_ids``, in that order; those of
-        finished trials kept, the others loaded (in one query) and made anew."""
+        view: Callable[[FrozenTrial], bytes],
+    ) -> list[bytes]:
+        """The views (``view(trial)``, JSON) of the trials ``trial_ids``, in that order;
+        those of finished trials kept, the others loaded (in one query) and made anew."""
         ids = list(trial_ids)
         kept = {i: self._views.get((study_id, i)) for i in ids}
         missing = {i for i, v in kept.items() if v is None}

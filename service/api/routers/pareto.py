@@ -2,16 +2,16 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 import optuna
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 
 from ocptune.service.api.deps import CacheDep, ReadAccess, StorageDep
 from ocptune.service.api.errors import responses
 from ocptune.service.api.models import ParetoOut
 from ocptune.service.api.routers._common import finite, study_id, study_links
-from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
+from ocptune.tuner.study import PERIOD_ATTR
 
 router = APIRouter(prefix="/studies/{name}", tags=["pareto"])
 
@@ -28,6 +28,7 @@ def load(storage: optuna.storages.RDBStorage, name: str) -> optuna.Study:
     "/pareto",
     summary="The Pareto front and the recommended trial",
     dependencies=[ReadAccess],
+    response_model=ParetoOut,
     responses=responses(401, 404, 503),
 )
 def get_pareto(
@@ -42,14 +43,19 @@ def get_pareto(
             description="real-time budget on J1 (1: not slower than the baseline)",
         ),
     ] = 1.0,
-) -> ParetoOut:
+) -> Response:
     """The Pareto-optimal completed trials by increasing J1, each configuration also in
     words ("multiple shooting, 3 intervals: 0.6 s, 1.5 s, 2.5 s"), and the recommended
     one: the lowest J2 among the trials with J1 ≤ `budget`, else the knee of the front
     (the rule of `ocptune report`)."""
     sid = study_id(storage, name)
     attrs = storage.get_study_user_attrs(sid)
-    spec = spec_from_attrs(name, attrs)
+    spec = cache.spec(sid, name, attrs)
     period = float(attrs.get(PERIOD_ATTR) or 0.0)
-    front = cache.pareto(storage, name, sid, spec, period, budget)
-    return ParetoOut.model_validate({**finite(front), "links": study_links(name)})
+
+    def render(front: dict[str, Any]) -> bytes:
+        out = ParetoOut.model_validate({**finite(front), "links": study_links(name)})
+        return out.model_dump_json().encode()
+
+    body = cache.pareto(storage, name, sid, spec, period, budget, render)
+    return Response(body, media_type="application/json")

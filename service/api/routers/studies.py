@@ -101,16 +101,22 @@ def post_study(body: StudyCreate, storage: StorageDep, response: Response) -> St
     )
 
 
+def _render(status: dict[str, Any]) -> bytes:
+    return StudyOut.model_validate(_out(status)).model_dump_json().encode()
+
+
 @router.get(
     "/{name}",
     summary="A study's status",
     dependencies=[ReadAccess],
+    response_model=StudyOut,
     responses=responses(401, 404, 503),
 )
-def get_study(name: str, storage: StorageDep, cache: CacheDep) -> StudyOut:
+def get_study(name: str, storage: StorageDep, cache: CacheDep) -> Response:
     """State (`waiting`, `running`, `paused`, `stopped`, `done`), trial counts by state,
     budget, baseline figures, spec, created/updated times and the workers seen lately."""
-    return StudyOut.model_validate(_out(cache.status(storage, name, study_id(storage, name))))
+    body = cache.status(storage, name, study_id(storage, name), _render)
+    return Response(body, media_type="application/json")
 
 
 def _transition(action: str) -> Any:

@@ -8,13 +8,14 @@ params and attrs, 1,000 trials for a page of 100).
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import sqlalchemy as sa
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from fastapi.responses import FileResponse
 from optuna.storages import RDBStorage
 from optuna.storages._rdb import models
@@ -111,6 +112,7 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
     "",
     summary="A page of a study's trials",
     dependencies=[ReadAccess],
+    response_model=TrialPage,
     responses=responses(401, 404, 503),
 )
 def get_trials(
@@ -122,10 +124,12 @@ def get_trials(
     ] = None,
     offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
-) -> TrialPage:
+) -> Response:
     """Trials by number, `limit` (at most 500, default 100) from `offset` on, optionally of
     one `state`; `links.next` is the next page (null on the last)."""
-    sid, spec, period = _context(storage, name)
+    sid = study_id(storage, name)
+    attrs = storage.get_study_user_attrs(sid)
+    spec, period = cache.spec(sid, name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0)
     t = models.TrialModel.__table__.c
     where = [t.study_id == sid]
     if state is not None:
@@ -141,23 +145,31 @@ def get_trials(
             .scalars()
             .all()
         )
-    views = cache.views(storage, sid, ids, lambda tr: trial_view(name, tr, spec, period))
+
+    def render(tr: FrozenTrial) -> bytes:
+        return (
+            TrialOut.model_validate(trial_view(name, tr, spec, period)).model_dump_json().encode()
+        )
+
+    views = cache.views(storage, sid, ids, render)
     base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
     nxt = offset + limit
-    return TrialPage.model_validate(
-        {
-            "study": name,
-            "state": state,
-            "total": int(total or 0),
-            "offset": offset,
-            "limit": limit,
-            "trials": views,
-            "links": {
-                "self": f"{base}offset={offset}&limit={limit}",
-                "next": f"{base}offset={nxt}&limit={limit}" if nxt < (total or 0) else None,
-            },
-        }
-    )
+    total = int(total or 0)
+    envelope = {
+        "study": name,
+        "state": state,
+        "total": total,
+        "offset": offset,
+        "limit": limit,
+        "links": {
+            "self": f"{base}offset={offset}&limit={limit}",
+            "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
+        },
+    }
+    # the envelope as TrialPage says it, the trials' JSON as kept (each validated as TrialOut)
+    head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
+    body = head + b',"trials":[' + b",".join(views) + b"]}"
+    return Response(body, media_type="application/json")
 
 
 def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial:
