@@ -26,8 +26,10 @@ from ocptune.storage._artifacts import (
 from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
 from ocptune.storage._queries import (
+    StudySnapshot,
     complete_trial_ids,
     heartbeat_ages,
+    study_snapshot,
     study_version,
     trial_counts,
     trial_rows,
@@ -57,6 +59,7 @@ __all__ = [
     "StorageError",
     "StorageRetry",
     "StorageUnavailableError",
+    "StudySnapshot",
     "artifact_store",
     "budget_lock",
     "check_artifact_dir",
@@ -71,6 +74,7 @@ __all__ = [
     "parse_url",
     "redact",
     "resolve_url",
+    "study_snapshot",
     "study_version",
     "trial_counts",
     "trial_rows",

@@ -8,13 +8,22 @@ does not load every trial of every study.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
 
 import sqlalchemy
 from optuna.storages import RDBStorage
 
-__all__ = ["complete_trial_ids", "heartbeat_ages", "study_version", "trial_counts", "trial_rows"]
+__all__ = [
+    "StudySnapshot",
+    "complete_trial_ids",
+    "heartbeat_ages",
+    "study_snapshot",
+    "study_version",
+    "trial_counts",
+    "trial_rows",
+]
 
 _HEARTBEATS = sqlalchemy.text(
     "SELECT h.trial_id, h.heartbeat FROM trial_heartbeats h "
@@ -58,6 +67,47 @@ _VERSION = sqlalchemy.text(
 _COMPLETE_IDS = sqlalchemy.text(
     "SELECT trial_id FROM trials WHERE study_id = :study_id AND state = 'COMPLETE'"
 )
+
+
+_STUDY_ID = sqlalchemy.text("SELECT study_id FROM studies WHERE study_name = :name")
+_STUDY_ATTRS = sqlalchemy.text(
+    "SELECT key, value_json FROM study_user_attributes WHERE study_id = :study_id ORDER BY key"
+)
+
+
+@dataclass(frozen=True)
+class StudySnapshot:
+    """What proves a kept answer about a study current, read in one connection:
+    ``study_id``; ``attrs`` the study's user attrs as stored (key, JSON text) by key;
+    ``version`` (:func:`study_version`); ``complete`` the COMPLETE trials' ids if asked."""
+
+    study_id: int
+    attrs: tuple[tuple[str, str], ...]
+    version: tuple[Any, ...]
+    complete: frozenset[int] | None
+
+    def user_attrs(self) -> dict[str, Any]:
+        return {k: json.loads(v) for k, v in self.attrs}
+
+
+def study_snapshot(
+    storage: RDBStorage, name: str, *, complete: bool = False
+) -> StudySnapshot | None:
+    """The :class:`StudySnapshot` of study ``name`` (None: no such study), in one
+    connection: a status page's hit then costs one round of small statements instead of
+    Optuna's session per call (3-7 ms each on a loaded machine, ``bench/bench_api.py``)."""
+    with storage.engine.connect() as conn:
+        study_id = conn.execute(_STUDY_ID, {"name": name}).scalar()
+        if study_id is None:
+            return None
+        params = {"study_id": study_id}
+        attrs = tuple((str(k), str(v)) for k, v in conn.execute(_STUDY_ATTRS, params))
+        row = conn.execute(_VERSION, params).one()
+        ids = (
+            frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, params)) if complete else None
+        )
+    version = tuple(str(v) if isinstance(v, datetime) else v for v in row)
+    return StudySnapshot(int(study_id), attrs, version, ids)
 
 
 def study_version(storage: RDBStorage, study_id: int) -> tuple[Any, ...]:

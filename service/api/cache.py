@@ -2,8 +2,8 @@
 
 Reads of a 1,000-trial study through Optuna's ORM took 0.7-1.3 s (every trial with its
 params and attrs, ``bench/bench_api.py``), so the reads are built from one-statement
-queries (:func:`storage.trial_rows`, :func:`storage.study_version`,
-:func:`storage.complete_trial_ids`) and from trials that cannot change any more:
+queries (:func:`storage.trial_rows`, :func:`storage.study_snapshot`) and from trials that
+cannot change any more:
 
 What is kept is the answer's JSON (validated once against its response model), so a hit
 costs the queries that prove it current and no encoding:
@@ -22,7 +22,6 @@ API processes (each keeps its own, all read the same storage).
 
 from __future__ import annotations
 
-import json
 import threading
 import time
 from collections import OrderedDict
@@ -32,11 +31,12 @@ from typing import Any
 from optuna.storages import RDBStorage
 from optuna.trial import FrozenTrial, TrialState
 
-from ocptune.storage import complete_trial_ids, study_version
+from ocptune.storage import StudySnapshot, study_snapshot
+from ocptune.tuner.errors import UnknownStudyError
 from ocptune.tuner.lifecycle import study_status
 from ocptune.tuner.report import pareto_front_of
 from ocptune.tuner.spec import StudySpec
-from ocptune.tuner.study import SPEC_ATTR, spec_from_attrs
+from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
 
 __all__ = ["STATUS_MAX_AGE", "ReadCache"]
 
@@ -59,7 +59,7 @@ class ReadCache:
         self._complete: dict[int, dict[int, FrozenTrial]] = {}
         self._fronts: dict[tuple[int, float], tuple[frozenset[int], bytes]] = {}
         self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
-        self._specs: dict[int, tuple[str, StudySpec]] = {}
+        self._specs: dict[int, tuple[Any, tuple[StudySpec, float]]] = {}
 
     def _lock(self, study_id: int) -> threading.Lock:
         with self._guard:
@@ -75,53 +75,56 @@ class ReadCache:
             for key in [k for k in self._views if k[0] == study_id]:
                 del self._views[key]
 
-    def spec(self, study_id: int, name: str, attrs: dict[str, Any]) -> StudySpec:
-        """The study's spec from its attrs (kept: building one checks every field)."""
-        text = json.dumps(attrs.get(SPEC_ATTR), sort_keys=True, default=str)
-        hit = self._specs.get(study_id)
-        if hit is not None and hit[0] == text:
+    def snapshot(self, storage: RDBStorage, name: str, *, complete: bool = False) -> StudySnapshot:
+        """:func:`storage.study_snapshot`; :class:`UnknownStudyError` (404) if none."""
+        snap = study_snapshot(storage, name, complete=complete)
+        if snap is None:
+            raise UnknownStudyError(f"No study named {name!r} in this storage.")
+        return snap
+
+    def spec(self, snap: StudySnapshot, name: str) -> tuple[StudySpec, float]:
+        """The study's spec and control period [s] (kept per stored attrs: building a spec
+        checks every field)."""
+        hit = self._specs.get(snap.study_id)
+        if hit is not None and hit[0] == snap.attrs:
             return hit[1]
-        spec = spec_from_attrs(name, attrs)
-        self._specs[study_id] = (text, spec)
-        return spec
+        attrs = snap.user_attrs()
+        out = (spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0))
+        self._specs[snap.study_id] = (snap.attrs, out)
+        return out
 
     def status(
-        self,
-        storage: RDBStorage,
-        name: str,
-        study_id: int,
-        render: Callable[[dict[str, Any]], bytes],
+        self, storage: RDBStorage, name: str, render: Callable[[dict[str, Any]], bytes]
     ) -> bytes:
-        """``render(study_status(storage, name).as_dict())``, kept while the study is
-        unchanged."""
-        attrs = storage.get_study_user_attrs(study_id)
-        key = (study_version(storage, study_id), json.dumps(attrs, sort_keys=True, default=str))
-        hit = self._status.get(study_id)
+        """``render(study_status(storage, name).as_dict())``, kept while the study and its
+        attrs are unchanged (and for at most :data:`STATUS_MAX_AGE`)."""
+        snap = self.snapshot(storage, name)
+        key = (snap.attrs, snap.version)
+        hit = self._status.get(snap.study_id)
         if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
             return hit[2]
-        with self._lock(study_id):
-            hit = self._status.get(study_id)  # another request may have made it meanwhile
+        with self._lock(snap.study_id):
+            hit = self._status.get(snap.study_id)  # another request may have made it
             if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
                 return hit[2]
             out = render(study_status(storage, name).as_dict())
-            self._status[study_id] = (key, time.monotonic(), out)
+            self._status[snap.study_id] = (key, time.monotonic(), out)
             return out
 
     def pareto(
         self,
         storage: RDBStorage,
         name: str,
-        study_id: int,
-        spec: StudySpec,
-        control_period: float,
         budget: float,
         render: Callable[[dict[str, Any]], bytes],
     ) -> bytes:
         """``render(pareto_front(study, budget).as_dict())`` from the kept COMPLETE trials."""
-        ids = complete_trial_ids(storage, study_id)
+        snap = self.snapshot(storage, name, complete=True)
+        study_id, ids = snap.study_id, snap.complete or frozenset()
         hit = self._fronts.get((study_id, budget))
         if hit is not None and hit[0] == ids:
             return hit[1]
+        spec, period = self.spec(snap, name)
         with self._lock(study_id):
             trials = self._complete.setdefault(study_id, {})
             missing = ids - trials.keys()
@@ -134,7 +137,7 @@ class ReadCache:
                 del trials[gone]
             front = render(
                 pareto_front_of(
-                    name, [trials[i] for i in sorted(ids)], spec.space, control_period, budget
+                    name, [trials[i] for i in sorted(ids)], spec.space, period, budget
                 ).as_dict()
             )
             self._fronts[(study_id, budget)] = (ids, front)

@@ -11,7 +11,6 @@ from ocptune.service.api.deps import CacheDep, ReadAccess, StorageDep
 from ocptune.service.api.errors import responses
 from ocptune.service.api.models import ParetoOut
 from ocptune.service.api.routers._common import finite, study_id, study_links
-from ocptune.tuner.study import PERIOD_ATTR
 
 router = APIRouter(prefix="/studies/{name}", tags=["pareto"])
 
@@ -48,14 +47,10 @@ def get_pareto(
     words ("multiple shooting, 3 intervals: 0.6 s, 1.5 s, 2.5 s"), and the recommended
     one: the lowest J2 among the trials with J1 ≤ `budget`, else the knee of the front
     (the rule of `ocptune report`)."""
-    sid = study_id(storage, name)
-    attrs = storage.get_study_user_attrs(sid)
-    spec = cache.spec(sid, name, attrs)
-    period = float(attrs.get(PERIOD_ATTR) or 0.0)
 
     def render(front: dict[str, Any]) -> bytes:
         out = ParetoOut.model_validate({**finite(front), "links": study_links(name)})
         return out.model_dump_json().encode()
 
-    body = cache.pareto(storage, name, sid, spec, period, budget, render)
+    body = cache.pareto(storage, name, budget, render)
     return Response(body, media_type="application/json")

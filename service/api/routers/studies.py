@@ -115,7 +115,7 @@ def _render(status: dict[str, Any]) -> bytes:
 def get_study(name: str, storage: StorageDep, cache: CacheDep) -> Response:
     """State (`waiting`, `running`, `paused`, `stopped`, `done`), trial counts by state,
     budget, baseline figures, spec, created/updated times and the workers seen lately."""
-    body = cache.status(storage, name, study_id(storage, name), _render)
+    body = cache.status(storage, name, _render)
     return Response(body, media_type="application/json")
 
 

@@ -127,9 +127,9 @@ def get_trials(
 ) -> Response:
     """Trials by number, `limit` (at most 500, default 100) from `offset` on, optionally of
     one `state`; `links.next` is the next page (null on the last)."""
-    sid = study_id(storage, name)
-    attrs = storage.get_study_user_attrs(sid)
-    spec, period = cache.spec(sid, name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0)
+    snap = cache.snapshot(storage, name)
+    sid = snap.study_id
+    spec, period = cache.spec(snap, name)
     t = models.TrialModel.__table__.c
     where = [t.study_id == sid]
     if state is not None:
