@@ -60,6 +60,7 @@ _VERSION = sqlalchemy.text(
     "SELECT COUNT(*), MAX(t.trial_id), MAX(t.datetime_start), MAX(t.datetime_complete), "
     "SUM(CASE WHEN t.state = 'RUNNING' THEN 1 ELSE 0 END), "
     "SUM(CASE WHEN t.state = 'WAITING' THEN 1 ELSE 0 END), "
+    "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
     "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
     "ON u.trial_id = h.trial_id WHERE u.study_id = :study_id) "
     "FROM trials t WHERE t.study_id = :study_id"
@@ -69,7 +70,18 @@ _COMPLETE_IDS = sqlalchemy.text(
 )
 
 
-_STUDY_ID = sqlalchemy.text("SELECT study_id FROM studies WHERE study_name = :name")
+# the study's id and its version (the columns of _VERSION) by name, in one statement
+_SNAPSHOT = sqlalchemy.text(
+    "SELECT s.study_id, COUNT(t.trial_id), MAX(t.trial_id), MAX(t.datetime_start), "
+    "MAX(t.datetime_complete), "
+    "SUM(CASE WHEN t.state = 'RUNNING' THEN 1 ELSE 0 END), "
+    "SUM(CASE WHEN t.state = 'WAITING' THEN 1 ELSE 0 END), "
+    "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
+    "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
+    "ON u.trial_id = h.trial_id WHERE u.study_id = s.study_id) "
+    "FROM studies s LEFT JOIN trials t ON t.study_id = s.study_id "
+    "WHERE s.study_name = :name GROUP BY s.study_id"
+)
 _STUDY_ATTRS = sqlalchemy.text(
     "SELECT key, value_json FROM study_user_attributes WHERE study_id = :study_id ORDER BY key"
 )
@@ -97,24 +109,24 @@ def study_snapshot(
     connection: a status page's hit then costs one round of small statements instead of
     Optuna's session per call (3-7 ms each on a loaded machine, ``bench/bench_api.py``)."""
     with storage.engine.connect() as conn:
-        study_id = conn.execute(_STUDY_ID, {"name": name}).scalar()
-        if study_id is None:
+        row = conn.execute(_SNAPSHOT, {"name": name}).first()
+        if row is None:
             return None
-        params = {"study_id": study_id}
+        params = {"study_id": row[0]}
         attrs = tuple((str(k), str(v)) for k, v in conn.execute(_STUDY_ATTRS, params))
-        row = conn.execute(_VERSION, params).one()
         ids = (
             frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, params)) if complete else None
         )
-    version = tuple(str(v) if isinstance(v, datetime) else v for v in row)
-    return StudySnapshot(int(study_id), attrs, version, ids)
+    version = tuple(str(v) if isinstance(v, datetime) else v for v in row[1:])
+    return StudySnapshot(int(row[0]), attrs, version, ids)
 
 
 def study_version(storage: RDBStorage, study_id: int) -> tuple[Any, ...]:
     """A value that changes whenever a trial of the study is created, starts, finishes or
-    records a heartbeat (trial count, newest id, latest start and completion, RUNNING and
-    WAITING counts, latest heartbeat), in one statement: a cache of what is derived from
-    the trials is valid while it is unchanged. Study attrs are not part of it."""
+    records a heartbeat (trial count, newest id, latest start and completion, RUNNING,
+    WAITING and COMPLETE counts, latest heartbeat), in one statement: a cache of what is
+    derived from the trials is valid while it is unchanged. Study attrs are not part of
+    it."""
     with storage.engine.connect() as conn:
         row = conn.execute(_VERSION, {"study_id": study_id}).one()
     return tuple(str(v) if isinstance(v, datetime) else v for v in row)

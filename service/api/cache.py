@@ -13,8 +13,10 @@ costs the queries that prove it current and no encoding:
   (the workers' "seconds ago" move on); a hit costs two small queries;
 * its **COMPLETE trials** are loaded once each (Optuna never changes a finished trial): a
   Pareto request loads only the trials completed since the last one, and the front is
-  kept per budget while the set of COMPLETE trials is unchanged;
-* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id.
+  kept per budget while the number of COMPLETE trials is unchanged (a COMPLETE trial stays
+  so, so a new one is a new number);
+* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id,
+  and a whole page while the study is unchanged.
 
 One process's memory, per app; nothing here outlives the process or is shared between
 API processes (each keeps its own, all read the same storage).
@@ -31,7 +33,7 @@ from typing import Any
 from optuna.storages import RDBStorage
 from optuna.trial import FrozenTrial, TrialState
 
-from ocptune.storage import StudySnapshot, study_snapshot
+from ocptune.storage import StudySnapshot, complete_trial_ids, study_snapshot
 from ocptune.tuner.errors import UnknownStudyError
 from ocptune.tuner.lifecycle import study_status
 from ocptune.tuner.report import pareto_front_of
@@ -44,9 +46,13 @@ __all__ = ["STATUS_MAX_AGE", "ReadCache"]
 STATUS_MAX_AGE = 1.0
 #: finished trials' views kept, over all studies (oldest dropped first)
 MAX_VIEWS = 200_000
+#: whole pages kept, over all studies (all dropped when full)
+MAX_PAGES = 10_000
 #: the largest trial id (an INTEGER column): `_get_trials` then reads exactly the ids given
 _NO_NEWER = 2**31 - 1
 _FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+#: indices of the RUNNING, WAITING and COMPLETE counts in :func:`storage.study_version`
+_N_RUNNING, _N_WAITING, _N_COMPLETE = 4, 5, 6
 
 
 class ReadCache:
@@ -57,7 +63,8 @@ class ReadCache:
         self._locks: dict[int, threading.Lock] = {}
         self._status: dict[int, tuple[Any, float, bytes]] = {}
         self._complete: dict[int, dict[int, FrozenTrial]] = {}
-        self._fronts: dict[tuple[int, float], tuple[frozenset[int], bytes]] = {}
+        self._fronts: dict[tuple[int, float], tuple[int, bytes]] = {}
+        self._pages: dict[tuple[int, Any], tuple[Any, float, bytes]] = {}
         self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
         self._specs: dict[int, tuple[Any, tuple[StudySpec, float]]] = {}
 
@@ -74,6 +81,8 @@ class ReadCache:
                 del self._fronts[key]
             for key in [k for k in self._views if k[0] == study_id]:
                 del self._views[key]
+            for key in [k for k in self._pages if k[0] == study_id]:
+                del self._pages[key]
 
     def snapshot(self, storage: RDBStorage, name: str, *, complete: bool = False) -> StudySnapshot:
         """:func:`storage.study_snapshot`; :class:`UnknownStudyError` (404) if none."""
@@ -119,13 +128,15 @@ class ReadCache:
         render: Callable[[dict[str, Any]], bytes],
     ) -> bytes:
         """``render(pareto_front(study, budget).as_dict())`` from the kept COMPLETE trials."""
-        snap = self.snapshot(storage, name, complete=True)
-        study_id, ids = snap.study_id, snap.complete or frozenset()
+        # a COMPLETE trial stays so: their number tells whether the front is current
+        snap = self.snapshot(storage, name)
+        study_id, n_complete = snap.study_id, snap.version[_N_COMPLETE]
         hit = self._fronts.get((study_id, budget))
-        if hit is not None and hit[0] == ids:
+        if hit is not None and hit[0] == n_complete:
             return hit[1]
         spec, period = self.spec(snap, name)
         with self._lock(study_id):
+            ids = complete_trial_ids(storage, study_id)
             trials = self._complete.setdefault(study_id, {})
             missing = ids - trials.keys()
             if missing:
@@ -140,8 +151,29 @@ class ReadCache:
                     name, [trials[i] for i in sorted(ids)], spec.space, period, budget
                 ).as_dict()
             )
-            self._fronts[(study_id, budget)] = (ids, front)
+            self._fronts[(study_id, budget)] = (len(ids), front)
             return front
+
+    def page(self, snap: StudySnapshot, query: Any, make: Callable[[], bytes]) -> bytes:
+        """A whole page (``make()``), kept while the study is unchanged; ``query`` the
+        page's parameters."""
+        key = (snap.attrs, snap.version)
+        hit = self._pages.get((snap.study_id, query))
+        # running trials change attrs between versions (their worker, their metrics): while
+        # a study has any, a page is kept for at most STATUS_MAX_AGE
+        live = bool(snap.version[_N_RUNNING] or snap.version[_N_WAITING])
+        if (
+            hit is not None
+            and hit[0] == key
+            and not (live and time.monotonic() - hit[1] >= STATUS_MAX_AGE)
+        ):
+            return hit[2]
+        body = make()
+        with self._guard:
+            if len(self._pages) > MAX_PAGES:
+                self._pages.clear()
+            self._pages[(snap.study_id, query)] = (key, time.monotonic(), body)
+        return body
 
     def views(
         self,

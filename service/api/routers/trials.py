@@ -130,45 +130,56 @@ def get_trials(
     snap = cache.snapshot(storage, name)
     sid = snap.study_id
     spec, period = cache.spec(snap, name)
-    t = models.TrialModel.__table__.c
-    where = [t.study_id == sid]
-    if state is not None:
-        where.append(t.state == _STATES[state])
-    with storage.engine.connect() as conn:
-        total = conn.execute(
-            sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
-        ).scalar()
-        ids = (
-            conn.execute(
-                sa.select(t.trial_id).where(*where).order_by(t.number).offset(offset).limit(limit)
+
+    def make() -> bytes:
+        t = models.TrialModel.__table__.c
+        where = [t.study_id == sid]
+        if state is not None:
+            where.append(t.state == _STATES[state])
+        with storage.engine.connect() as conn:
+            total = conn.execute(
+                sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
+            ).scalar()
+            ids = (
+                conn.execute(
+                    sa.select(t.trial_id)
+                    .where(*where)
+                    .order_by(t.number)
+                    .offset(offset)
+                    .limit(limit)
+                )
+                .scalars()
+                .all()
             )
-            .scalars()
-            .all()
-        )
 
-    def render(tr: FrozenTrial) -> bytes:
-        return (
-            TrialOut.model_validate(trial_view(name, tr, spec, period)).model_dump_json().encode()
-        )
+        def render(tr: FrozenTrial) -> bytes:
+            return (
+                TrialOut.model_validate(trial_view(name, tr, spec, period))
+                .model_dump_json()
+                .encode()
+            )
 
-    views = cache.views(storage, sid, ids, render)
-    base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
-    nxt = offset + limit
-    total = int(total or 0)
-    envelope = {
-        "study": name,
-        "state": state,
-        "total": total,
-        "offset": offset,
-        "limit": limit,
-        "links": {
-            "self": f"{base}offset={offset}&limit={limit}",
-            "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
-        },
-    }
-    # the envelope as TrialPage says it, the trials' JSON as kept (each validated as TrialOut)
-    head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
-    body = head + b',"trials":[' + b",".join(views) + b"]}"
+        views = cache.views(storage, sid, ids, render)
+        base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
+        nxt = offset + limit
+        total = int(total or 0)
+        envelope = {
+            "study": name,
+            "state": state,
+            "total": total,
+            "offset": offset,
+            "limit": limit,
+            "links": {
+                "self": f"{base}offset={offset}&limit={limit}",
+                "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
+            },
+        }
+        # the envelope as TrialPage says it, the trials' JSON as kept (each validated as TrialOut)
+        head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
+        body = head + b',"trials":[' + b",".join(views) + b"]}"
+        return body
+
+    body = cache.page(snap, (state, offset, limit), make)
     return Response(body, media_type="application/json")
 
 
