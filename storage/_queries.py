@@ -78,47 +78,48 @@ _SNAPSHOT = sqlalchemy.text(
     "SUM(CASE WHEN t.state = 'WAITING' THEN 1 ELSE 0 END), "
     "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
     "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
-    "ON u.trial_id = h.trial_id WHERE u.study_id = s.study_id) "
+    "ON u.trial_id = h.trial_id WHERE u.study_id = s.study_id), "
+    "(SELECT COUNT(*) FROM study_user_attributes a WHERE a.study_id = s.study_id), "
+    "(SELECT MAX(a.value_json) FROM study_user_attributes a WHERE a.study_id = s.study_id "
+    "AND a.key = :changed) "
     "FROM studies s LEFT JOIN trials t ON t.study_id = s.study_id "
     "WHERE s.study_name = :name GROUP BY s.study_id"
 )
-_STUDY_ATTRS = sqlalchemy.text(
-    "SELECT key, value_json FROM study_user_attributes WHERE study_id = :study_id ORDER BY key"
-)
+#: the study attr every lifecycle transition sets (tuner.study.STATE_CHANGED_ATTR)
+_CHANGED_ATTR = "ocptune_state_changed"
 
 
 @dataclass(frozen=True)
 class StudySnapshot:
-    """What proves a kept answer about a study current, read in one connection:
-    ``study_id``; ``attrs`` the study's user attrs as stored (key, JSON text) by key;
-    ``version`` (:func:`study_version`); ``complete`` the COMPLETE trials' ids if asked."""
+    """What proves a kept answer about a study current, read in one statement (and the
+    COMPLETE trials' ids in a second, if asked): ``study_id``; ``version`` that of
+    :func:`study_version`; ``attrs`` a fingerprint of the study's user attrs — their number
+    and the time of the last lifecycle transition (``ocptune_state_changed``, set with
+    every state change; a baseline adds attrs) — not the attrs themselves."""
 
     study_id: int
-    attrs: tuple[tuple[str, str], ...]
+    attrs: tuple[Any, ...]
     version: tuple[Any, ...]
     complete: frozenset[int] | None
-
-    def user_attrs(self) -> dict[str, Any]:
-        return {k: json.loads(v) for k, v in self.attrs}
 
 
 def study_snapshot(
     storage: RDBStorage, name: str, *, complete: bool = False
 ) -> StudySnapshot | None:
-    """The :class:`StudySnapshot` of study ``name`` (None: no such study), in one
-    connection: a status page's hit then costs one round of small statements instead of
-    Optuna's session per call (3-7 ms each on a loaded machine, ``bench/bench_api.py``)."""
+    """The :class:`StudySnapshot` of study ``name`` (None: no such study): a status page's
+    hit then costs one statement instead of Optuna's session per call (3-7 ms each on a
+    loaded machine, ``bench/bench_api.py``)."""
     with storage.engine.connect() as conn:
-        row = conn.execute(_SNAPSHOT, {"name": name}).first()
+        row = conn.execute(_SNAPSHOT, {"name": name, "changed": _CHANGED_ATTR}).first()
         if row is None:
             return None
-        params = {"study_id": row[0]}
-        attrs = tuple((str(k), str(v)) for k, v in conn.execute(_STUDY_ATTRS, params))
         ids = (
-            frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, params)) if complete else None
+            frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, {"study_id": row[0]}))
+            if complete
+            else None
         )
-    version = tuple(str(v) if isinstance(v, datetime) else v for v in row[1:])
-    return StudySnapshot(int(row[0]), attrs, version, ids)
+    values = tuple(str(v) if isinstance(v, datetime) else v for v in row[1:])
+    return StudySnapshot(int(row[0]), values[-2:], values[:-2], ids)
 
 
 def study_version(storage: RDBStorage, study_id: int) -> tuple[Any, ...]:

@@ -91,13 +91,13 @@ class ReadCache:
             raise UnknownStudyError(f"No study named {name!r} in this storage.")
         return snap
 
-    def spec(self, snap: StudySnapshot, name: str) -> tuple[StudySpec, float]:
-        """The study's spec and control period [s] (kept per stored attrs: building a spec
-        checks every field)."""
+    def spec(self, storage: RDBStorage, snap: StudySnapshot, name: str) -> tuple[StudySpec, float]:
+        """The study's spec and control period [s] (kept per attrs fingerprint: building a
+        spec checks every field)."""
         hit = self._specs.get(snap.study_id)
         if hit is not None and hit[0] == snap.attrs:
             return hit[1]
-        attrs = snap.user_attrs()
+        attrs = storage.get_study_user_attrs(snap.study_id)
         out = (spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0))
         self._specs[snap.study_id] = (snap.attrs, out)
         return out
@@ -134,7 +134,7 @@ class ReadCache:
         hit = self._fronts.get((study_id, budget))
         if hit is not None and hit[0] == n_complete:
             return hit[1]
-        spec, period = self.spec(snap, name)
+        spec, period = self.spec(storage, snap, name)
         with self._lock(study_id):
             ids = complete_trial_ids(storage, study_id)
             trials = self._complete.setdefault(study_id, {})

@@ -129,7 +129,7 @@ def get_trials(
     one `state`; `links.next` is the next page (null on the last)."""
     snap = cache.snapshot(storage, name)
     sid = snap.study_id
-    spec, period = cache.spec(snap, name)
+    spec, period = cache.spec(storage, snap, name)
 
     def make() -> bytes:
         t = models.TrialModel.__table__.c
