@@ -30,7 +30,13 @@ from ocptune.mpc.problem import Discretization, OcpProblem, PathConstraint
 from ocptune.mpc.solution import Solution, SolveResult
 from ocptune.mpc.solvers import SOLVERS, Solver, SolverOptions, check_solver, make_solver
 from ocptune.mpc.sparsity import jacobian_pattern, plot_jacobian_pattern, sparsity_summary
-from ocptune.mpc.transcription import TRANSCRIPTIONS, MethodInfo, get_method, transcribe
+from ocptune.mpc.transcription import (
+    TRANSCRIPTIONS,
+    MethodInfo,
+    default_solver,
+    get_method,
+    transcribe,
+)
 
 __all__ = [
     "SOLVERS",
@@ -57,6 +63,7 @@ __all__ = [
     "UnknownModelError",
     "UnknownSolverError",
     "check_solver",
+    "default_solver",
     "get_method",
     "jacobian_pattern",
     "make_solver",

@@ -147,7 +147,8 @@ class SolveResult:
     message : str
         A sentence for logs and users.
     iterations : int
-        Solver iterations.
+        Solver iterations, at most ``max_iter`` (FATROP's count of ``max_iter + 1`` at its
+        cap is reported as ``max_iter``; ``iteration_limit`` says the cap was reached).
     iteration_limit : bool
         The solver stopped at the iteration limit (not converged; the iterate may still be
         usable, see ``max_constraint_violation``).

@@ -493,6 +493,9 @@ class Solver:
         status = str(raw) if isinstance(raw, str) else str(stats.get("unified_return_status", raw))
         iters = int(stats.get("iter_count", -1))
         limit = not success and iters >= self.options.max_iter
+        # on the scale of max_iter: FATROP counts one more at its cap (16 for a limit of
+        # 15); `iteration_limit` says that the cap was reached
+        iters = min(iters, self.options.max_iter)
         if success:
             message = f"converged in {iters} iterations"
         elif limit:

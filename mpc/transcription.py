@@ -804,6 +804,17 @@ def get_method(name: str) -> MethodInfo:
         ) from None
 
 
+def default_solver(method: str) -> str:
+    """The solver for ``method`` when none is given: FATROP where the transcription declares
+    FATROP's stage structure, IPOPT otherwise.
+
+    FATROP on an NLP without stage structure solves it as one stage, densely: the
+    trapezoidal baseline took 98 ms per solve on FATROP against 13 ms on IPOPT
+    (issue "What a control engineer sees", measured on main).
+    """
+    return "fatrop" if get_method(method).structured else "ipopt"
+
+
 def transcribe(problem: OcpProblem, discretization: Discretization) -> Nlp:
     """Transcribe ``problem`` on ``discretization`` into an :class:`~mpc.nlp.Nlp`.
 

@@ -21,15 +21,22 @@ failed solves, Π 2.75e5: each solve restarted from an ever older plan. On pendu
 IPOPT capped at 1 (2) iterations that rule gave 451 (277) failures of 546 instead of
 318 (131).
 
-Solves that do not converge are counted, never hidden, in two classes:
+Every solve falls in one of four classes (:data:`OUTCOMES`), named and counted the same in
+the table and JSON of ``ocptune simulate``, the plot titles, the trials' attrs and the
+report:
 
+* ``converged`` — its first input is applied.
 * ``iteration_limit`` — the solver stopped at its iteration cap (15 by default, as in the
   seed) with a usable iterate: finite and constraint violation ≤ ``USABLE_VIOLATION``. Its
-  first input is applied, as a real-time MPC with an iteration cap does.
-* ``failures`` — anything else. Fallback: the input of the last converged plan at the
-  current time (that plan shifted by the time since it was computed) while the current
-  time is inside its horizon; otherwise the iterate's first input if it is finite;
-  otherwise zero.
+  first input is applied, as a real-time MPC with an iteration cap does. Not a failure.
+* ``previous_plan`` — a failed solve (anything else); the input of the last converged plan
+  at the current time (that plan shifted by the time since it was computed) is applied
+  while the current time is inside its horizon.
+* ``failed`` — a failed solve with no such plan: the iterate's first input if it is
+  finite, otherwise zero.
+
+"Failed solves" (``failures``, what a study's ``max_failure_share`` limits) are
+``previous_plan + failed``; ``not_converged`` is everything but ``converged``.
 
 Inputs sent to the plant are clipped to the problem's bounds; the MPC's unclipped request
 is what ``input_violation_max`` measures.
@@ -40,7 +47,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,13 +59,37 @@ from ocptune.mpc import Solver, SolveResult, get_method, make_solver, transcribe
 from ocptune.sim.errors import InvalidScenarioError, SolverMismatchError
 from ocptune.sim.scenario import ControllerConfig, Scenario
 
-__all__ = ["ClosedLoopResult", "RunRecord", "check_solver_matches", "simulate"]
+__all__ = [
+    "OUTCOMES",
+    "OUTCOME_WORDS",
+    "ClosedLoopResult",
+    "RunRecord",
+    "check_solver_matches",
+    "simulate",
+]
 
 logger = logging.getLogger(__name__)
 
 USABLE_VIOLATION = (
     1e-2  # [constraint units: m, rad, m/s]; a first input of such an iterate is sound
 )
+#: the classes of a solve (module docstring), in this order wherever they are shown
+OUTCOMES = ("converged", "iteration_limit", "previous_plan", "failed")
+#: each class in words, for tables and legends
+OUTCOME_WORDS = {
+    "converged": "converged",
+    "iteration_limit": "iteration limit, iterate applied",
+    "previous_plan": "failed, previous plan applied",
+    "failed": "failed, no plan to fall back on",
+}
+#: the fallback note a step records -> its class
+_OUTCOME_OF_NOTE = {
+    "": "converged",
+    "iteration_limit": "iteration_limit",
+    "previous_plan": "previous_plan",
+    "iterate": "failed",
+    "zero": "failed",
+}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -81,11 +112,24 @@ class RunRecord:
     signals: dict[str, np.ndarray]
     checks: dict[str, np.ndarray]
     loop_time: float  # wall time of the whole loop [s]
+    #: step k -> the plan solved there, sampled on its horizon: "t" (n,) absolute [s],
+    #: "x" (n, nx) from the transcription's own interpolation, "u" (n, nu)
+    predictions: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
 
     @property
     def closed_loop_cost(self) -> float:
         """Π of seed eq. 3.10."""
         return float(np.sum(self.stage_cost))
+
+    @property
+    def outcomes(self) -> np.ndarray:
+        """(K,) the class of each step's solve (:data:`OUTCOMES`)."""
+        return np.array([_OUTCOME_OF_NOTE[n] for n in self.fallback], dtype=object)
+
+    def outcome_counts(self) -> dict[str, int]:
+        """Solves per class, every class of :data:`OUTCOMES` (zeros included)."""
+        out = self.outcomes
+        return {c: int(np.sum(out == c)) for c in OUTCOMES}
 
 
 def _quantiles(values: np.ndarray) -> dict[str, float | None]:
@@ -112,6 +156,8 @@ class ClosedLoopResult:
     build_time: float
     checkpoints: tuple[tuple[str, float], ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
+    #: Δt [s], the real-time budget of one solve (0: unknown)
+    control_period: float = 0.0
 
     # ---- aggregates ---------------------------------------------------------------------
     def _cat(self, name: str, skip_first: bool = True) -> np.ndarray:
@@ -123,20 +169,57 @@ class ClosedLoopResult:
         """Π (seed eq. 3.10); the mean over runs when there are several."""
         return float(np.mean([r.closed_loop_cost for r in self.runs]))
 
+    def outcome_counts(self) -> dict[str, int]:
+        """Solves per class (:data:`OUTCOMES`) over all runs."""
+        counts = dict.fromkeys(OUTCOMES, 0)
+        for r in self.runs:
+            for c, n in r.outcome_counts().items():
+                counts[c] += n
+        return counts
+
     @property
     def not_converged(self) -> int:
-        """Solves that did not converge (iteration-limit hits and failures)."""
-        return int(sum(int(np.sum(~r.success)) for r in self.runs))
+        """Solves that did not converge (iteration-limit hits and failed solves)."""
+        c = self.outcome_counts()
+        return c["iteration_limit"] + c["previous_plan"] + c["failed"]
 
     @property
     def iteration_limit(self) -> int:
         """Solves stopped at the iteration cap with a usable iterate (applied)."""
-        return int(sum(r.fallback.count("iteration_limit") for r in self.runs))
+        return self.outcome_counts()["iteration_limit"]
 
     @property
     def failures(self) -> int:
-        """Solves whose iterate was not usable (a fallback input was applied)."""
-        return self.not_converged - self.iteration_limit
+        """Failed solves: ``previous_plan + failed`` (a fallback input was applied)."""
+        c = self.outcome_counts()
+        return c["previous_plan"] + c["failed"]
+
+    def real_time(self) -> dict[str, Any]:
+        """The solve times against the control period Δt, the real-time budget.
+
+        ``period_s`` Δt; ``q95_over_period`` (``cpu_q95_over_period``) the warm solves'
+        95 % quantile of wall-clock (CPU) time over Δt; ``overruns`` the solves of every
+        step, the cold first ones included, whose wall-clock time exceeded Δt, and
+        ``max_over_period`` the longest over Δt. None where Δt is unknown.
+        """
+        dt = self.control_period
+        if not dt > 0:
+            return {
+                "period_s": None,
+                "q95_over_period": None,
+                "cpu_q95_over_period": None,
+                "overruns": None,
+                "max_over_period": None,
+            }
+        wall, cpu = self.solve_time_stats("wall"), self.solve_time_stats("cpu")
+        every = np.concatenate([r.solve_wall for r in self.runs])
+        return {
+            "period_s": dt,
+            "q95_over_period": None if wall["q95_s"] is None else wall["q95_s"] / dt,
+            "cpu_q95_over_period": None if cpu["q95_s"] is None else cpu["q95_s"] / dt,
+            "overruns": int(np.sum(every > dt)),
+            "max_over_period": float(np.max(every)) / dt if every.size else None,
+        }
 
     def solve_time_stats(self, clock: str = "wall") -> dict[str, Any]:
         """Quantiles (5 %, median, 95 %, max) without the cold first solve of each run."""
@@ -185,9 +268,11 @@ class ClosedLoopResult:
             "iterations_max": int(np.max(iters)) if iters.size else None,
             "closed_loop_cost": self.closed_loop_cost,
             "closed_loop_cost_runs": [r.closed_loop_cost for r in self.runs],
+            "outcomes": self.outcome_counts(),
             "failures": self.failures,
             "iteration_limit": self.iteration_limit,
             "not_converged": self.not_converged,
+            "real_time": self.real_time(),
             **signals,
             **checks,
             "checkpoints": at_checkpoints,
@@ -356,9 +441,11 @@ def _run_one(
     stage_cost: ca.Function,
     tick: Callable[[], None] | None,
     borders: Any = None,
+    predict_at: frozenset[int] = frozenset(),
 ) -> RunRecord:
     """One run. The loop does only what a real controller does (solve, apply, measure);
-    references, costs, signals and checks are evaluated on the recorded arrays afterwards.
+    references, costs, signals, checks and the predictions of the steps ``predict_at`` are
+    evaluated on the recorded results afterwards.
     """
     problem = scenario.problem
     dt = scenario.control_period
@@ -382,6 +469,7 @@ def _run_one(
     x = np.asarray(x0, dtype=float).copy()
     last_good: tuple[int, SolveResult] | None = None  # last converged solve (step, result)
     usable: tuple[int, SolveResult] | None = None  # last converged or usable-limit solve
+    kept: dict[int, SolveResult] = {}  # the solves whose plans are shown (predict_at)
     adjust = scenario.adjust_reference
     reference_fn = scenario.reference
     t_start = time.perf_counter()
@@ -416,6 +504,8 @@ def _run_one(
         us[k], ureq[k] = u, res.u0
         wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
         bare[k] = res.solver_time
+        if k in predict_at:
+            kept[k] = res
         status.append(res.status)
         fallback.append(note)
         x = plant.step(u, dt)
@@ -441,6 +531,14 @@ def _run_one(
     for name, fn in scenario.plant_checks.items():
         checks[name] = np.asarray(fn(xs[1:], applied, params), dtype=float)
     signals = {name: fn(xs[:K], refs[:K]) for name, fn in scenario.signals.items()}
+    predictions = {}
+    for k, res in kept.items():
+        s = np.linspace(0.0, float(res.solution.borders[-1]), _PREDICTION_SAMPLES)
+        predictions[k] = {
+            "t": k * dt + s,
+            "x": res.solution.state_at(s),
+            "u": res.solution.control_at(s),
+        }
     return RunRecord(
         t=times,
         x=xs,
@@ -458,7 +556,12 @@ def _run_one(
         signals=signals,
         checks=checks,
         loop_time=loop_time,
+        predictions=predictions,
     )
+
+
+#: points per predicted trajectory (``simulate(predictions=...)``)
+_PREDICTION_SAMPLES = 200
 
 
 def simulate(
@@ -468,6 +571,7 @@ def simulate(
     sim_time: float | None = None,
     progress: bool = False,
     solver: Solver | None = None,
+    predictions: Sequence[int] = (),
 ) -> ClosedLoopResult:
     """Run ``scenario`` in closed loop under ``config`` (default: the MS baseline).
 
@@ -483,12 +587,23 @@ def simulate(
         for another configuration or problem raises :class:`SolverMismatchError` (see
         :func:`check_solver_matches`); borders that would change its structure raise
         :class:`mpc.GridStructureError`.
+    predictions : sequence of int
+        Control steps ``k`` whose open-loop plans are kept (``RunRecord.predictions``):
+        the predicted trajectory over the horizon from ``t = k Δt``, from the
+        transcription's own interpolation (:meth:`mpc.Solution.state_at`). Steps beyond
+        the run are refused.
     """
     config = ControllerConfig() if config is None else config
     duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
     if not duration > 0:
         raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
     n_steps = max(1, round(duration / scenario.control_period))
+    bad = [k for k in predictions if not 0 <= int(k) < n_steps]
+    if bad:
+        raise InvalidScenarioError(
+            f"`predictions` must be control steps in 0..{n_steps - 1} (the run has {n_steps} "
+            f"steps of {scenario.control_period:g} s), but got {bad}."
+        )
     t0 = time.perf_counter()
     disc = config.discretization(scenario)
     borders = None
@@ -527,6 +642,7 @@ def simulate(
                         stage_cost,
                         tick,
                         borders,
+                        frozenset(int(k) for k in predictions),
                     )
                 )
     finally:
@@ -540,6 +656,7 @@ def simulate(
         n_g=solver.nlp.n_g,
         build_time=build_time,
         checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
+        control_period=scenario.control_period,
     )
     logger.info(
         "%s %s/%s: Π=%.4g, failures=%d, q95=%.3g ms",

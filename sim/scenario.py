@@ -19,9 +19,24 @@ from ocptune.mpc.models import Model
 from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.plant import Plant
 
-__all__ = ["ControllerConfig", "Scenario"]
+__all__ = ["ControllerConfig", "Quantity", "Scenario"]
 
 Signal = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True, kw_only=True)
+class Quantity:
+    """How to show a signal or a plant check of a scenario.
+
+    ``label`` in words, ``unit`` (``"m"``, ``"deg"``, ...). A plant check is a violation,
+    its value minus ``limit``: with ``limit`` given, plots show the quantity itself (check
+    + limit) with a line at the limit and the violations shaded (the field-of-view angle
+    with its 30° limit); a signal with a ``limit`` gets the line.
+    """
+
+    label: str
+    unit: str
+    limit: float | None = None
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -58,6 +73,12 @@ class Scenario:
         step and the inputs the plant applied.
     checkpoints : sequence of (str, float)
         Named times whose errors are reported (e.g. the end of each phase).
+    quantities : mapping of str to Quantity
+        Label, unit and limit of each signal and plant check by name, for plots and tables
+        (``input_violation``, added by the runner, is described there).
+    phases : sequence of (str, float)
+        Named phases by their start time [s] (``oos_hybrid``: approach, escape, return),
+        marked on plots.
     """
 
     name: str
@@ -77,6 +98,8 @@ class Scenario:
     checkpoints: Sequence[tuple[str, float]] = ()
     state_labels: Sequence[str] = ()
     input_labels: Sequence[str] = ()
+    quantities: Mapping[str, Quantity] = field(default_factory=dict)
+    phases: Sequence[tuple[str, float]] = ()
 
     def __post_init__(self) -> None:
         if not self.control_period > 0 or not self.duration >= self.control_period:

@@ -52,6 +52,7 @@ logger = logging.getLogger(__name__)
 #: summary keys stored per scenario on every trial
 METRIC_KEYS = (
     "closed_loop_cost",
+    "outcomes",
     "failures",
     "iteration_limit",
     "not_converged",
@@ -62,6 +63,7 @@ METRIC_KEYS = (
     "n_g",
     "loop_time_s",
     "loop_overhead_share",
+    "real_time",
 )
 
 

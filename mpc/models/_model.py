@@ -31,6 +31,10 @@ class Model:
         ``nx`` names, one per state component, in the order used by ``x``.
     input_names:
         ``nu`` names, one per input component, in the order used by ``u``.
+    state_units, input_units:
+        The unit of each state and input component (``"m"``, ``"m/s"``, ``"rad"``,
+        ``"N"``, ``"N·m"``, ``"-"`` for dimensionless), shown on plot axes; default
+        ``""`` (unknown) for each. Same length as the names when given.
     parameters:
         Physical constants used to build ``dynamics`` in SI units (kg, m, s,
         kg m^2, ...). For documentation and logging only; changing it does not
@@ -48,6 +52,8 @@ class Model:
     dynamics: casadi.Function
     state_names: tuple[str, ...]
     input_names: tuple[str, ...]
+    state_units: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
     parameters: Mapping[str, float] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -58,6 +64,16 @@ class Model:
         object.__setattr__(self, "state_names", tuple(self.state_names))
         object.__setattr__(self, "input_names", tuple(self.input_names))
         object.__setattr__(self, "parameters", types.MappingProxyType(dict(self.parameters)))
+        for field, units, names in (
+            ("state_units", self.state_units, self.state_names),
+            ("input_units", self.input_units, self.input_names),
+        ):
+            units = tuple(units) or ("",) * len(names)
+            if len(units) != len(names) or not all(isinstance(u, str) for u in units):
+                raise InvalidModelError(
+                    f"`{field}` must hold one string per name ({len(names)}), but got {units}."
+                )
+            object.__setattr__(self, field, units)
         for field, names in (("state_names", self.state_names), ("input_names", self.input_names)):
             if len(names) == 0:
                 raise InvalidModelError(f"`{field}` must not be empty.")

@@ -63,6 +63,8 @@ def pendulum1(*, mass: float = 2.5, length: float = 0.2, gravity: float = 9.81) 
         dynamics=dynamics,
         state_names=("theta1", "dtheta1"),
         input_names=("tau1",),
+        state_units=("rad", "rad/s"),
+        input_units=("N·m",),
         parameters={"n_joints": 1.0, "mass": mass, "length": length, "gravity": gravity},
     )
 
@@ -151,6 +153,8 @@ def pendulum(
         state_names=tuple(f"theta{i + 1}" for i in range(n))
         + tuple(f"dtheta{i + 1}" for i in range(n)),
         input_names=tuple(f"tau{i + 1}" for i in range(n)),
+        state_units=("rad",) * n + ("rad/s",) * n,
+        input_units=("N·m",) * n,
         parameters={"n_joints": float(n), "mass": mass, "length": length, "gravity": gravity},
     )
 

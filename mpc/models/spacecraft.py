@@ -107,6 +107,8 @@ def spacecraft(
         dynamics=dynamics,
         state_names=("px", "py", "pz", "qw", "qx", "qy", "qz", "vx", "vy", "vz", "wx", "wy", "wz"),
         input_names=("fx", "fy", "fz", "taux", "tauy", "tauz"),
+        state_units=("m",) * 3 + ("-",) * 4 + ("m/s",) * 3 + ("rad/s",) * 3,
+        input_units=("N",) * 3 + ("N·m",) * 3,
         parameters={
             "mass": float(mass),
             "Jxx": J[0, 0],

@@ -32,7 +32,7 @@ from ocptune.mpc.models.spacecraft import quat_error_angle, quat_multiply, quat_
 from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.planners import OperationalPointPlanner, Phase, TrackingPlanner, pointing_pose
 from ocptune.sim.plant import Plant, Rk4Plant
-from ocptune.sim.scenario import Scenario
+from ocptune.sim.scenario import Quantity, Scenario
 from ocptune.sim.target import TumblingTarget
 
 __all__ = ["FOV_HALF_ANGLE_DEG", "hybrid_scenario", "tracking_scenario"]
@@ -122,6 +122,7 @@ def _common(
     plant: str,
     plant_parameters: dict[str, float] | None,
     checkpoints: tuple[tuple[str, float], ...] = (),
+    phases: tuple[tuple[str, float], ...] = (),
 ) -> Scenario:
     model = spacecraft()
     problem = spacecraft_ocp(model, path_constraints=(fov_constraint(),), n_stage_params=3)
@@ -143,6 +144,14 @@ def _common(
         checkpoints=checkpoints,
         state_labels=model.state_names,
         input_labels=model.input_names,
+        quantities={
+            "position_error_m": Quantity(label="position error", unit="m"),
+            "attitude_error_deg": Quantity(label="attitude error", unit="deg"),
+            "fov_violation_deg": Quantity(
+                label="target off the camera axis", unit="deg", limit=FOV_HALF_ANGLE_DEG
+            ),
+        },
+        phases=phases,
     )
 
 
@@ -220,4 +229,5 @@ def hybrid_scenario(
         plant,
         plant_parameters,
         checkpoints,
+        tuple((p.name, float(p.start)) for p in phases),
     )

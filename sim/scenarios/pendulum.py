@@ -11,7 +11,7 @@ import numpy as np
 from ocptune.mpc.models.registry import get_model
 from ocptune.mpc.terminal import sample_in_ellipsoid
 from ocptune.sim.plant import Rk4Plant
-from ocptune.sim.scenario import Scenario
+from ocptune.sim.scenario import Quantity, Scenario
 
 __all__ = ["pendulum_scenario"]
 
@@ -43,6 +43,7 @@ def pendulum_scenario(
         reference=lambda t: np.broadcast_to(x_eq, (np.size(t), x_eq.size)),
         plant_factory=lambda: Rk4Plant(setup.model.dynamics, substeps=10),
         signals={"angle_error_rad": angle_error},
+        quantities={"angle_error_rad": Quantity(label="largest joint-angle error", unit="rad")},
         state_labels=setup.model.state_names,
         input_labels=setup.model.input_names,
     )
