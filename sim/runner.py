@@ -158,6 +158,22 @@ class ClosedLoopResult:
     extra: dict[str, Any] = field(default_factory=dict)
     #: Δt [s], the real-time budget of one solve (0: unknown)
     control_period: float = 0.0
+    #: names and units of the states and inputs (the model's), written into saved files
+    state_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
+
+    def stem(self, tag: str | None = None) -> str:
+        """A file-name stem that tells runs apart: ``<scenario>_<method>_<tag>``, the tag by
+        default a short hash of the controller configuration (method, nodes, borders,
+        solver and its options), so two grids never overwrite each other's files."""
+        if tag is None:
+            import hashlib
+
+            text = json.dumps(self.config.as_dict(), sort_keys=True, default=str)
+            tag = hashlib.sha256(text.encode()).hexdigest()[:8]
+        return f"{self.scenario}_{self.config.method}_{tag}"
 
     # ---- aggregates ---------------------------------------------------------------------
     def _cat(self, name: str, skip_first: bool = True) -> np.ndarray:
@@ -287,7 +303,9 @@ class ClosedLoopResult:
         }
 
     def save(self, path: str | Path) -> Path:
-        """Write every run's trajectories (``.npz``) and the summary (``.json``)."""
+        """Write every run's trajectories (``.npz``: ``run<i>_<name>`` arrays, and the names
+        and units of the states and inputs as string arrays, which ``numpy.load`` reads
+        without pickle) and the summary (``.json``)."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays: dict[str, np.ndarray] = {}
@@ -307,6 +325,8 @@ class ClosedLoopResult:
                 arrays[f"run{i}_{name}"] = np.asarray(getattr(r, name))
             for key, v in {**r.signals, **r.checks}.items():
                 arrays[f"run{i}_{key}"] = v
+        for name in ("state_names", "state_units", "input_names", "input_units"):
+            arrays[name] = np.asarray(getattr(self, name), dtype=str)
         npz = path.with_suffix(".npz")
         np.savez_compressed(npz, **arrays)  # type: ignore[arg-type]
         path.with_suffix(".json").write_text(json.dumps(self.summary(), indent=2))
@@ -657,6 +677,10 @@ def simulate(
         build_time=build_time,
         checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
         control_period=scenario.control_period,
+        state_names=tuple(scenario.model.state_names),
+        state_units=tuple(scenario.model.state_units),
+        input_names=tuple(scenario.model.input_names),
+        input_units=tuple(scenario.model.input_units),
     )
     logger.info(
         "%s %s/%s: Π=%.4g, failures=%d, q95=%.3g ms",
