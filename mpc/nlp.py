@@ -13,7 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal, get_args
 
 import casadi as ca
 import numpy as np
@@ -22,7 +22,13 @@ from ocptune.mpc.collocation import interpolation_matrix
 from ocptune.mpc.errors import GridStructureError, InvalidDiscretizationError, InvalidInputError
 from ocptune.mpc.problem import Discretization, OcpProblem
 
-__all__ = ["Nlp", "Segment", "StageStructure"]
+__all__ = ["ROW_KINDS", "Nlp", "RowKind", "Segment", "StageStructure"]
+
+#: what a constraint row is: the initial state ``x(0) = x0``, a step of the dynamics
+#: (FATROP's ``x_{k+1} = Θ(x_k, w_k)``: a shooting step, LGR-LOC*'s continuity), a
+#: collocation defect, a path constraint, or the terminal region
+RowKind = Literal["initial", "dynamics", "collocation", "path", "terminal"]
+ROW_KINDS: tuple[RowKind, ...] = get_args(RowKind)
 
 
 @dataclass(frozen=True)
@@ -69,6 +75,8 @@ class Nlp:
         Objective (scalar) and constraints (n_g,).
     lbx, ubx, lbg, ubg : ndarray
         Bounds. ``lbg == ubg`` exactly on the rows flagged in ``equality``.
+    row_kind : tuple of str, length n_g
+        The :data:`RowKind` of every constraint row.
     structure : StageStructure or None
         The stage structure the transcription has (``None``: no FATROP structure).
     point_interval, point_tau : ndarray, shape (n_points,)
@@ -99,6 +107,7 @@ class Nlp:
     lbg: np.ndarray
     ubg: np.ndarray
     equality: tuple[bool, ...]
+    row_kind: tuple[RowKind, ...]
     structure: StageStructure | None
     point_interval: np.ndarray
     point_tau: np.ndarray

@@ -19,9 +19,9 @@ they have, so the FATROP adapter can check what FATROP detected.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import casadi as ca
 import numpy as np
@@ -29,10 +29,10 @@ import numpy as np
 from ocptune.mpc.collocation import interpolation_matrix
 from ocptune.mpc.collocation import scheme as collocation_scheme
 from ocptune.mpc.errors import InvalidDiscretizationError, UnknownMethodError
-from ocptune.mpc.nlp import Nlp, Segment, StageStructure, _tie_pattern
+from ocptune.mpc.nlp import Nlp, RowKind, Segment, StageStructure, _tie_pattern
 from ocptune.mpc.problem import Discretization, OcpProblem
 
-__all__ = ["TRANSCRIPTIONS", "MethodInfo", "get_method", "transcribe"]
+__all__ = ["TRANSCRIPTIONS", "MethodInfo", "check_grid", "get_method", "transcribe"]
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,7 @@ class _Builder:
         self.ubw: list[np.ndarray] = []
         self.var_stage: list[tuple[int, str, int]] = []  # (stage, role, size)
         self.offset = 0
-        self.rows: list[tuple[int, int, int, ca.SX, np.ndarray, np.ndarray, bool]] = []
+        self.rows: list[_Row] = []
         self.cost: ca.SX = ca.SX(0)
         # points
         self.pt_interval: list[int] = []
@@ -208,20 +208,26 @@ class _Builder:
         return self.problem.dynamics(x, u)
 
     # -- constraints --------------------------------------------------------------------------
-    def row(self, expr: ca.SX, lb: Any, ub: Any, *, stage: int, dyn: bool = False) -> None:
+    def row(self, expr: ca.SX, lb: Any, ub: Any, *, stage: int, kind: RowKind) -> None:
+        """Constraint rows ``lb <= expr <= ub`` of ``stage``, of one of :data:`ROW_KINDS`.
+
+        ``"dynamics"`` rows are FATROP's ``x_{k+1} = Θ(x_k, w_k)`` and come first in their
+        stage; all other kinds follow in the order they were added.
+        """
         n = int(expr.numel())
         lo = np.broadcast_to(np.asarray(lb, float), (n,)).copy()
         hi = np.broadcast_to(np.asarray(ub, float), (n,)).copy()
         eq = bool(np.all(lo == hi))
-        self.rows.append((stage, 0 if dyn else 1, self._row_counter, expr, lo, hi, eq))
+        order = 0 if kind == "dynamics" else 1
+        self.rows.append(_Row(stage, order, self._row_counter, expr, lo, hi, eq, kind))
         self._row_counter += 1
 
-    def eq(self, expr: ca.SX, *, stage: int, dyn: bool = False) -> None:
-        self.row(expr, 0.0, 0.0, stage=stage, dyn=dyn)
+    def eq(self, expr: ca.SX, *, stage: int, kind: RowKind) -> None:
+        self.row(expr, 0.0, 0.0, stage=stage, kind=kind)
 
     # -- common pieces ------------------------------------------------------------------------
     def initial(self, state: ca.SX) -> None:
-        self.eq(state - self.x0, stage=0)
+        self.eq(state - self.x0, stage=0, kind="initial")
 
     def terminal(self, point: int, stage: int) -> None:
         """Terminal cost and (hard or softened) terminal region at ``point``."""
@@ -235,11 +241,11 @@ class _Builder:
         if p.terminal_alpha is None:
             return
         if p.terminal_penalty is None:
-            self.row(vf, -np.inf, p.terminal_alpha, stage=stage)
+            self.row(vf, -np.inf, p.terminal_alpha, stage=stage, kind="terminal")
         else:
             s = self.var("s_terminal", 1, stage, "u", 0.0, np.inf)
             self.slack_var = self._last_offset
-            self.row(vf - s, -np.inf, p.terminal_alpha, stage=stage)
+            self.row(vf - s, -np.inf, p.terminal_alpha, stage=stage, kind="terminal")
             self.cost += p.terminal_penalty * s
 
     def interpolant(
@@ -270,7 +276,7 @@ class _Builder:
                 par = self.pt_par[i]
                 assert par is not None
                 g = pc.function(self.pt_state[i], self.pt_control[i], par)
-                self.row(g, -np.inf, 0.0, stage=self.pt_stage[i])
+                self.row(g, -np.inf, 0.0, stage=self.pt_stage[i], kind="path")
 
     def _spread_point(self, interval: int, fraction: float) -> int:
         """A reference point at ``fraction`` of ``interval``, on the method's own prediction."""
@@ -289,11 +295,12 @@ class _Builder:
     # -- assembly -----------------------------------------------------------------------------
     def finish(self) -> Nlp:
         self.path_constraints()
-        rows = sorted(self.rows, key=lambda r: (r[0], r[1], r[2]))
-        g = ca.vertcat(*[r[3] for r in rows]) if rows else ca.SX(0, 1)
-        lbg = np.concatenate([r[4] for r in rows]) if rows else np.zeros(0)
-        ubg = np.concatenate([r[5] for r in rows]) if rows else np.zeros(0)
-        equality = tuple(bool(e) for r in rows for e in [r[6]] * int(r[3].numel()))
+        rows = sorted(self.rows, key=lambda r: (r.stage, r.order, r.seq))
+        g = ca.vertcat(*[r.expr for r in rows]) if rows else ca.SX(0, 1)
+        lbg = np.concatenate([r.lb for r in rows]) if rows else np.zeros(0)
+        ubg = np.concatenate([r.ub for r in rows]) if rows else np.zeros(0)
+        equality = tuple(r.equality for r in rows for _ in range(int(r.expr.numel())))
+        row_kind = tuple(r.kind for r in rows for _ in range(int(r.expr.numel())))
         p_parts = [self.x0, self.h, *self.ref_syms]
         if self.problem.n_stage_params:
             p_parts += self.par_syms
@@ -320,6 +327,7 @@ class _Builder:
             lbg=lbg,
             ubg=ubg,
             equality=equality,
+            row_kind=row_kind,
             structure=structure,
             point_interval=np.asarray(self.pt_interval, dtype=int),
             point_tau=np.asarray(self.pt_tau, dtype=float),
@@ -338,7 +346,7 @@ class _Builder:
 
     control_hold: bool = True
 
-    def _structure(self, rows: list[Any]) -> StageStructure:
+    def _structure(self, rows: list[_Row]) -> StageStructure:
         n_stages = max(s for s, _, _ in self.var_stage) + 1
         nx = [0] * n_stages
         nu = [0] * n_stages
@@ -348,10 +356,23 @@ class _Builder:
                 nx[stage] += size
             else:
                 nu[stage] += size
-        for stage, kind, _, expr, *_ in rows:
-            if kind == 1:
-                ng[stage] += int(expr.numel())
+        for r in rows:
+            if r.kind != "dynamics":
+                ng[r.stage] += int(r.expr.numel())
         return StageStructure(N=n_stages - 1, nx=tuple(nx), nu=tuple(nu), ng=tuple(ng))
+
+
+class _Row(NamedTuple):
+    """Constraint rows as a builder added them (sorted by stage, order, seq in the NLP)."""
+
+    stage: int
+    order: int  # 0 for FATROP's dynamics rows, which lead their stage; 1 for the others
+    seq: int
+    expr: ca.SX
+    lb: np.ndarray
+    ub: np.ndarray
+    equality: bool
+    kind: RowKind
 
 
 @dataclass(frozen=True)
@@ -415,19 +436,11 @@ def _rk4(f: Callable[[Any, Any], Any], x: Any, u: Any, h: Any) -> Any:
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def _no_nodes(disc: Discretization) -> None:
-    if disc.n_nodes is not None:
-        raise InvalidDiscretizationError(
-            f"{disc.method} has no collocation nodes, so `n_nodes` must be None, but got "
-            f"{disc.n_nodes=}. Use lgr_loc_star for N_l > 1."
-        )
-
-
 def _shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretization], Nlp]:
     """Multiple shooting with one input per interval (seed NLP 2.20)."""
 
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
-        _no_nodes(disc)
+        _check(disc)
         b = _Builder(problem, disc, structured=True)
         N = disc.n_intervals
         X, Xoff, U = [], [], []
@@ -441,7 +454,7 @@ def _shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretiz
         Xoff.append(offN)
         b.initial(X[0])
         for k in range(N):
-            b.eq(X[k + 1] - integrator(b.f, X[k], U[k], b.h[k]), stage=k, dyn=True)
+            b.eq(X[k + 1] - integrator(b.f, X[k], U[k], b.h[k]), stage=k, kind="dynamics")
         pts = [b.point(k, -1.0, X[k], U[k], var=Xoff[k], stage=k, eligible=True) for k in range(N)]
         pts.append(b.point(N - 1, 1.0, X[N], None, var=Xoff[N], stage=N, eligible=False))
         for k in range(N):
@@ -471,7 +484,7 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
     """
 
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
-        _no_nodes(disc)
+        _check(disc)
         b = _Builder(problem, disc, structured=False)
         hs = rule == "hermite_simpson"
         b.control_hold = hs
@@ -500,7 +513,7 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
             h = b.h[k]
             if not hs:
                 fk, fk1 = b.f(X[k], U[k]), b.f(X[k + 1], U[k + 1])
-                b.eq(X[k + 1] - X[k] - h / 2 * (fk + fk1), stage=0)
+                b.eq(X[k + 1] - X[k] - h / 2 * (fk + fk1), stage=0, kind="collocation")
                 b.cost += h / 2 * (b.L(pts[k]) + b.L(pts[k + 1]))
                 b.segments.append(Segment(k, "trapezoidal", (pts[k], pts[k + 1]), (-1.0, 1.0)))
 
@@ -518,7 +531,7 @@ def _newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
             xm = (X[k] + X[k + 1]) / 2 + h / 8 * (fk - fk1)
             m = b.point(k, 0.0, xm, U[k], var=-1, stage=0, eligible=False)
             fm = b.f(xm, U[k])
-            b.eq(X[k + 1] - X[k] - h / 6 * (fk + 4 * fm + fk1), stage=0)
+            b.eq(X[k + 1] - X[k] - h / 6 * (fk + 4 * fm + fk1), stage=0, kind="collocation")
             ref_end = b.pt_ref[pts[k + 1]]
             assert ref_end is not None
             e1 = problem.tracking_error(X[k + 1], ref_end)
@@ -557,20 +570,9 @@ def _pseudospectral(
     """
 
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
+        _check(disc)
         n = disc.n_nodes if disc.n_nodes is not None else TRANSCRIPTIONS[disc.method].default_nodes
         assert n is not None
-        minimum = TRANSCRIPTIONS[disc.method].min_nodes
-        if n < minimum:
-            raise InvalidDiscretizationError(
-                f"{disc.method} needs `n_nodes >= {minimum}` (LGL nodes include both interval "
-                f"ends), but got n_nodes={n}."
-            )
-        if not local and disc.n_intervals != 1:
-            raise InvalidDiscretizationError(
-                f"{disc.method} is a global method on one interval, but got "
-                f"{disc.n_intervals} intervals (borders {list(disc.borders)}). Use "
-                f"{disc.method}_loc for several intervals."
-            )
         sch = collocation_scheme(family, n)
         D = ca.DM(sch.D)
         b = _Builder(problem, disc, structured=star)
@@ -631,7 +633,7 @@ def _build_ps(b: _Builder, sch: Any, D: ca.DM, family: str) -> Nlp:
         # defects (2/h) D X = F at the collocation nodes
         Xmat = ca.horzcat(*interp_X).T  # (m, nx)
         F = ca.horzcat(*[b.f(Xs[i], Us[i]) for i in range(n)]).T  # (n, nx)
-        b.eq(ca.vec((2 / h * (D @ Xmat) - F).T), stage=0)
+        b.eq(ca.vec((2 / h * (D @ Xmat) - F).T), stage=0, kind="collocation")
         # cost: (h/2) Σ w_i L(x_i, u_i) over the collocation nodes
         colloc_pts = pts[:n] if family == "lgr" else pts
         b.cost += h / 2 * sum(float(sch.weights[i]) * b.L(colloc_pts[i]) for i in range(n))
@@ -676,10 +678,10 @@ def _build_star(b: _Builder, sch: Any, D: ca.DM) -> Nlp:
         Xs = [stage_x[l]] + [v for v, _ in inner[l][:-1]]
         end, end_off = inner[l][-1]
         # x_{l+1} = Θ(x_l, w_l): the continuity constraint (seed eq. 3.17) is the stage dynamics
-        b.eq(stage_x[l + 1] - end, stage=l, dyn=True)
+        b.eq(stage_x[l + 1] - end, stage=l, kind="dynamics")
         Xmat = ca.horzcat(*Xs, end).T
         F = ca.horzcat(*[b.f(Xs[i], U[l]) for i in range(n)]).T
-        b.eq(ca.vec((2 / h * (D @ Xmat) - F).T), stage=l)
+        b.eq(ca.vec((2 / h * (D @ Xmat) - F).T), stage=l, kind="collocation")
         pts = [
             b.point(
                 l,
@@ -813,6 +815,68 @@ def default_solver(method: str) -> str:
     (issue "What a control engineer sees", measured on main).
     """
     return "fatrop" if get_method(method).structured else "ipopt"
+
+
+def check_grid(
+    method: str,
+    *,
+    n_nodes: int | None = None,
+    n_intervals: int | None = None,
+    given: Mapping[str, str] | None = None,
+) -> None:
+    """Refuse a node or interval count that does not apply to ``method``, in words.
+
+    Parameters
+    ----------
+    method : str
+        A key of :data:`TRANSCRIPTIONS`.
+    n_nodes, n_intervals : int or None
+        The grid asked for; ``None`` is the method's default (always valid).
+    given : mapping, optional
+        How the caller's user wrote each value, by parameter name, e.g.
+        ``{"n_nodes": "--nodes 3"}`` for a command line; default ``n_nodes=3``.
+
+    Raises
+    ------
+    UnknownMethodError
+        For an unknown method.
+    InvalidDiscretizationError
+        Naming the value as given, the method, why it does not apply and what does.
+    """
+    info = get_method(method)
+    spelled = {
+        name: f"`{(given or {}).get(name, f'{name}={value}')}`"
+        for name, value in (("n_nodes", n_nodes), ("n_intervals", n_intervals))
+    }
+    with_nodes = [m for m, i in TRANSCRIPTIONS.items() if "n_nodes" in i.parameters]
+    if n_nodes is not None and "n_nodes" not in info.parameters:
+        raise InvalidDiscretizationError(
+            f"{spelled['n_nodes']} does not apply to {method}: it makes one step per "
+            f"interval and has no collocation node count to choose. Methods with a node "
+            f"count N_l: {', '.join(with_nodes)}."
+        )
+    if n_nodes is not None and n_nodes < info.min_nodes:
+        why = (
+            "N_l = 1 is explicit Euler"
+            if info.min_nodes == 1
+            else "its nodes include both interval ends"
+        )
+        raise InvalidDiscretizationError(
+            f"{method} needs at least {info.min_nodes} collocation "
+            f"node{'s' * (info.min_nodes != 1)} ({why}), but got {spelled['n_nodes']}."
+        )
+    if n_intervals is not None and info.is_global and n_intervals != 1:
+        # the local methods of the same family: lgr -> lgr_loc, lgr_loc_star
+        local = [m for m, i in TRANSCRIPTIONS.items() if m.startswith(method) and not i.is_global]
+        raise InvalidDiscretizationError(
+            f"{spelled['n_intervals']} does not apply to {method}: a global method has "
+            f"one interval over the whole horizon. Use {' or '.join(local) or 'a local method'} "
+            "for several intervals, or leave the interval count out (one interval)."
+        )
+
+
+def _check(disc: Discretization) -> None:
+    check_grid(disc.method, n_nodes=disc.n_nodes, n_intervals=disc.n_intervals)
 
 
 def transcribe(problem: OcpProblem, discretization: Discretization) -> Nlp:

@@ -76,7 +76,7 @@ def test_methods_without_nodes_refuse_n_nodes(pendulum1) -> None:
     disc = Discretization(
         method="ms_euler", borders=(0, 0.05, 0.099), control_period=0.011, n_nodes=3
     )
-    with pytest.raises(InvalidDiscretizationError, match="n_nodes` must be None"):
+    with pytest.raises(InvalidDiscretizationError, match="`n_nodes=3` does not apply to ms_euler"):
         transcribe(pendulum1.problem, disc)
 
 

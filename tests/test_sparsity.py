@@ -6,16 +6,19 @@ never from :mod:`mpc.sparsity` itself.
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 
 import casadi as ca
 import numpy as np
 import pytest
+from matplotlib.colors import to_hex
 
-from ocptune.mpc import Nlp, transcribe
+from ocptune.mpc import Discretization, Nlp, PathConstraint, transcribe
 from ocptune.mpc.models.registry import get_model
 from ocptune.mpc.sparsity import (
+    column_kinds,
     jacobian_pattern,
     plot_jacobian_pattern,
     sparsity_summary,
@@ -118,6 +121,116 @@ def test_plot_writes_png(tmp_path, method: str) -> None:
     data = path.read_bytes()
     assert data.startswith(b"\x89PNG") and len(data) > 1000
     assert fig.axes[0].get_title() == "pattern"
+
+
+def counts(kinds) -> dict[str, int]:
+    values = list(kinds)
+    return {k: values.count(k) for k in set(values)}
+
+
+def with_path_rows(model: str, k: int) -> tuple[Nlp, int]:
+    """The model's OCP plus a path constraint on ``k`` spread points (rows: k per point)."""
+    setup = get_model(model)
+    nx, nu = setup.problem.nx, setup.problem.nu
+    x, u, p = ca.SX.sym("x", nx), ca.SX.sym("u", nu), ca.SX.sym("p", 0)
+    g = ca.Function("g", [x, u, p], [ca.vertcat(x[0] - 10.0, -x[0] - 10.0)])
+    pc = PathConstraint(name="box", function=g, nodes=k)
+    problem = dataclasses.replace(setup.problem, path_constraints=(pc,))
+    disc = setup.discretization("lgr_loc_star", n_nodes=2, n_intervals=3)
+    return transcribe(problem, disc), 2 * k
+
+
+@pytest.mark.parametrize("method", ["ms_euler", "ms_rk4", "trapezoidal", "hermite_simpson"])
+def test_row_kinds_of_one_step_methods(method: str) -> None:
+    setup = get_model("pendulum1")
+    nx, nu, N = setup.problem.nx, setup.problem.nu, setup.n_intervals
+    nlp = build("pendulum1", method)
+    step = "dynamics" if method.startswith("ms_") else "collocation"
+    # x(0) = x0, one block of nx rows per step, the terminal region's one row
+    assert counts(nlp.row_kind) == {"initial": nx, step: N * nx, "terminal": 1}
+    assert counts(column_kinds(nlp)) == {"state": (N + 1) * nx, "input": N * nu}
+    summary = sparsity_summary(nlp)
+    assert summary["rows"] == {"initial": nx, step: N * nx, "terminal": 1}
+    assert summary["columns"] == {"state": (N + 1) * nx, "input": N * nu}
+
+
+def test_row_kinds_of_lgr_loc_star_with_path_rows() -> None:
+    nlp, n_path = with_path_rows("pendulum1", 5)
+    nx, nu, N_int, N_l = 2, 1, 3, 2
+    assert counts(nlp.row_kind) == {
+        "initial": nx,
+        "dynamics": N_int * nx,  # continuity x_1^{l+1} = x_{N_l+1}^l (eq. 3.17)
+        "collocation": N_int * N_l * nx,  # defects at N_l nodes per interval
+        "path": n_path,
+        "terminal": 1,
+    }
+    # per interval: x_1, N_l − 1 inner nodes and the end; then x_final; one input each
+    assert counts(column_kinds(nlp)) == {
+        "state": (N_int * (N_l + 1) + 1) * nx,
+        "input": N_int * nu,
+    }
+    # the dynamics rows are exactly FATROP's x_{k+1} = Θ(x_k, w_k) rows
+    layout = stage_layout(nlp)
+    assert layout is not None
+    np.testing.assert_array_equal(np.asarray(nlp.row_kind) == "dynamics", layout.row_dynamics)
+
+
+def test_slack_column_of_a_softened_terminal_region() -> None:
+    nlp = build("spacecraft", "ms_euler")
+    kinds = column_kinds(nlp)
+    assert get_model("spacecraft").problem.terminal_penalty is not None
+    assert kinds[nlp.slack_var] == "slack" and counts(kinds)["slack"] == 1
+
+
+def test_title_names_method_grid_and_nnz() -> None:
+    nlp = build("pendulum1", "ms_euler")
+    title = plot_jacobian_pattern(nlp, label="pendulum1").axes[0].get_title()
+    # nnz = 67 counted by hand in test_ms_euler_nonzeros_counted_by_hand
+    assert title.startswith("pendulum1, ms_euler: N_l = –, N_int = 9, nnz = 67 in ")
+    assert "21 constraints × 29 variables" in title
+    borders = ", ".join(f"{0.011 * k:.4g}" for k in range(10))
+    assert f"borders {borders} s" in title.replace("\n", " ")
+
+    star = build("spacecraft", "lgr_loc_star", n_nodes=3, n_intervals=2)
+    title = plot_jacobian_pattern(star).axes[0].get_title()
+    assert "lgr_loc_star: N_l = 3, N_int = 2, " in title and "borders 0, 0.5, 1 s" in title
+    assert f"nnz = {jacobian_pattern(star).nnz} in" in title
+    setup = get_model("spacecraft")
+    glob = transcribe(
+        setup.problem,
+        Discretization(method="lgr", borders=(0, 1.0), control_period=setup.control_period),
+    )
+    assert "lgr: N_l = 8 in total, N_int = 1" in plot_jacobian_pattern(glob).axes[0].get_title()
+
+
+def strip_heights(strip) -> dict[str, float]:
+    """Total height of the strip's patches per colour."""
+    out: dict[str, float] = {}
+    for patch in strip.patches:
+        ys = patch.get_path().transformed(patch.get_patch_transform()).vertices[:, 1]
+        colour = to_hex(patch.get_facecolor())
+        out[colour] = out.get(colour, 0.0) + float(ys.max() - ys.min())
+    return out
+
+
+def test_row_strip_and_legend_count_the_rows_of_each_kind() -> None:
+    nlp, n_path = with_path_rows("pendulum1", 5)
+    fig = plot_jacobian_pattern(nlp)
+    ax = fig.axes[0]
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    expected = counts(nlp.row_kind)
+    assert expected["path"] == n_path
+    for kind, n in expected.items():
+        assert f"{kind}: {n} row{'s' * (n != 1)}" in legend
+    assert f"input: {3} columns" in legend and "4 stages" in legend
+    # the strip left of the matrix: one band per row, coloured as in the legend
+    (row_strip,) = [a for a in ax.child_axes if a.get_ylim() == ax.get_ylim()]
+    handles = {
+        h.get_label().split(":")[0]: to_hex(h.get_facecolor())
+        for h in ax.get_legend().legend_handles
+    }
+    heights = strip_heights(row_strip)
+    assert {kind: heights[handles[kind]] for kind in expected} == pytest.approx(expected)
 
 
 def test_plot_into_given_axes_and_import_stays_light() -> None:
