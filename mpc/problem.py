@@ -104,7 +104,8 @@ class PathConstraint:
             )
         if isinstance(self.nodes, int) and self.nodes < 1:
             raise InvalidProblemError(
-                f"Path constraint {self.name!r}: `nodes >= 1` must hold, but got {self.nodes=}."
+                f"Path constraint {self.name!r}: `nodes >= 1` must hold, but got "
+                f"nodes={self.nodes}."
             )
 
     @property
@@ -242,7 +243,7 @@ class OcpProblem:
             raise InvalidProblemError("`x_min <= x_max` must hold elementwise.")
         if self.terminal_alpha is not None and not self.terminal_alpha > 0:
             raise InvalidProblemError(
-                f"`terminal_alpha > 0` must hold, but got {self.terminal_alpha=}."
+                f"`terminal_alpha > 0` must hold, but got terminal_alpha={self.terminal_alpha}."
             )
         if self.terminal_penalty is not None:
             if self.terminal_alpha is None:
@@ -252,11 +253,12 @@ class OcpProblem:
                 )
             if not self.terminal_penalty > 0:
                 raise InvalidProblemError(
-                    f"`terminal_penalty > 0` must hold, but got {self.terminal_penalty=}."
+                    "`terminal_penalty > 0` must hold, but got "
+                    f"terminal_penalty={self.terminal_penalty}."
                 )
         if self.n_stage_params < 0:
             raise InvalidProblemError(
-                f"`n_stage_params >= 0` must hold, but got {self.n_stage_params=}."
+                f"`n_stage_params >= 0` must hold, but got n_stage_params={self.n_stage_params}."
             )
         object.__setattr__(self, "path_constraints", tuple(self.path_constraints))
         for pc in self.path_constraints:
@@ -322,7 +324,7 @@ class Discretization:
         b = np.asarray(self.borders, dtype=float).ravel()
         if b.size < 2:
             raise InvalidDiscretizationError(
-                f"`borders` needs at least two values (0 and T), but got {list(b)}."
+                f"`borders` needs at least two values (0 and T), but got {b.tolist()}."
             )
         if abs(b[0]) > 1e-12:
             raise InvalidDiscretizationError(
@@ -331,11 +333,11 @@ class Discretization:
             )
         if not np.all(np.diff(b) > 0):
             raise InvalidDiscretizationError(
-                f"`borders` must be strictly increasing, but got {list(b)}. Sort them and drop "
+                f"`borders` must be strictly increasing, but got {b.tolist()}. Sort them and drop "
                 "duplicates."
             )
         if not np.all(np.isfinite(b)):
-            raise InvalidDiscretizationError(f"`borders` must be finite, but got {list(b)}.")
+            raise InvalidDiscretizationError(f"`borders` must be finite, but got {b.tolist()}.")
         if b[-1] > self.MAX_HORIZON:
             raise InvalidDiscretizationError(
                 f"`borders[-1] <= {self.MAX_HORIZON:g}` must hold (the horizon [s]), but got "
@@ -344,13 +346,14 @@ class Discretization:
         object.__setattr__(self, "borders", tuple(float(v) for v in b))
         if not self.control_period > 0:
             raise InvalidDiscretizationError(
-                f"`control_period > 0` must hold, but got {self.control_period=}."
+                f"`control_period > 0` must hold, but got control_period={self.control_period}."
             )
         if self.n_nodes is not None and (
             not isinstance(self.n_nodes, int | np.integer) or self.n_nodes < 1
         ):
             raise InvalidDiscretizationError(
-                f"`n_nodes >= 1` must hold (N_l = 1 is explicit Euler), but got {self.n_nodes=}."
+                "`n_nodes >= 1` must hold (N_l = 1 is explicit Euler), but got "
+                f"n_nodes={self.n_nodes}."
             )
 
     @classmethod

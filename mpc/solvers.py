@@ -25,6 +25,7 @@ import os
 import subprocess
 import tempfile
 import time
+import warnings
 from collections import OrderedDict
 from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
@@ -96,9 +97,11 @@ class SolverOptions:
 
     def __post_init__(self) -> None:
         if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise InvalidProblemError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
+            raise InvalidProblemError(
+                f"`max_iter >= 1` must hold, but got max_iter={self.max_iter}."
+            )
         if not self.tol > 0:
-            raise InvalidProblemError(f"`tol > 0` must hold, but got {self.tol=}.")
+            raise InvalidProblemError(f"`tol > 0` must hold, but got tol={self.tol}.")
         if self.qpsol not in _QPSOLS:
             raise InvalidProblemError(f"`qpsol` must be one of {_QPSOLS}, but got {self.qpsol!r}.")
 
@@ -166,6 +169,35 @@ def _plugin_options(name: str, nlp: Nlp, opts: SolverOptions) -> tuple[str, dict
         return "sqpmethod", o
     check_solver(name)
     raise AssertionError("unreachable")  # pragma: no cover
+
+
+def _warn_unstructured(nlp: Nlp) -> None:
+    """Warn that FATROP will solve ``nlp``, which declares no stage structure, densely.
+
+    Without stage structure FATROP treats the whole NLP as one stage and factorises it
+    densely, so its cost grows with the cube of the variable count where IPOPT's sparse
+    solver does not. Measured (cold solves from the model's default start, max_iter 100,
+    median of 11-21 on a shared 2-core machine, CasADi 3.8.2;
+    ``Solver(nlp, name, SolverOptions(max_iter=100)).solve(setup.x0, setup.reference)``
+    on ``transcribe(setup.problem, setup.discretization("trapezoidal"))``):
+
+    ==========================  ==========  ========  =======
+    model (trapezoidal)          variables   FATROP    IPOPT
+    ==========================  ==========  ========  =======
+    spacecraft (the OOS model)   204         123 ms    7.7 ms
+    pendulum3                    87          48 ms     36 ms
+    pendulum1                    29          0.8 ms    2.3 ms
+    ==========================  ==========  ========  =======
+
+    so IPOPT is faster except on the smallest NLPs; :func:`mpc.default_solver` picks it.
+    """
+    warnings.warn(
+        f"FATROP on {nlp.method}: the NLP declares no stage structure, so FATROP solves it "
+        f"as one dense stage of {nlp.n_x} variables; IPOPT is usually faster for methods "
+        "without stage structure (it is their default solver).",
+        UserWarning,
+        stacklevel=3,
+    )
 
 
 def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
@@ -315,6 +347,8 @@ class Solver:
         self.nlp = nlp
         self.name = name
         self.options = options or SolverOptions()
+        if name == "fatrop" and nlp.structure is None:
+            _warn_unstructured(nlp)
         plugin, o = _plugin_options(name, nlp, self.options)
         o = _merge(o, self.options.plugin_options)
         nlp_fun = {"x": nlp.x, "p": nlp.p, "f": nlp.f, "g": nlp.g}

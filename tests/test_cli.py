@@ -123,7 +123,7 @@ def test_not_converged_exits_1(capsys) -> None:
 @pytest.mark.parametrize(
     ("args", "expected"),
     [
-        (["--method", "lgr_loc_star", "--nodes", "0"], "n_nodes >= 1"),
+        (["--method", "lgr_loc_star", "--nodes", "0"], "at least 1 collocation node"),
         (["--method", "ms_euler", "--borders", "0,0.05,0.04"], "strictly increasing"),
         (["--method", "ms_euler", "--borders", "0;0.05"], "comma-separated numbers"),
         (["--method", "no_such_method"], "Unknown method 'no_such_method'"),
@@ -132,7 +132,7 @@ def test_not_converged_exits_1(capsys) -> None:
             ["--method", "lgr_loc_star", "--borders", "0,0.005,0.099"],
             "shorter than the control period (0.011 s)",
         ),
-        (["--method", "ms_euler", "--max-iter", "0"], "max_iter >= 1"),
+        (["--method", "ms_euler", "--max-iter", "0"], "`--max-iter >= 1` must hold"),
     ],
     ids=[
         "nodes0",

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import textwrap
 import time
+import warnings
 from typing import Any
 
 from ocptune.mpc import (
@@ -15,11 +17,13 @@ from ocptune.mpc import (
     SolveResult,
     SolverOptions,
     check_solver,
+    default_solver,
     get_method,
     make_solver,
     transcribe,
 )
 from ocptune.mpc.models.registry import MODELS, get_model
+from ocptune.mpc.transcription import check_grid
 from ocptune.service.cli._common import (
     EXIT_NOT_CONVERGED,
     EXIT_OK,
@@ -41,7 +45,9 @@ example:
 _SOLVE_EPILOG = f"""\
 Without --intervals/--borders the model's default grid for the method is used: the
 baseline's uniform steps of one control period for shooting and Newton-Cotes methods,
-2 uniform intervals for local collocation, one interval for global methods.
+2 uniform intervals for local collocation, one interval for global methods. Without
+--solver the method's default is used: fatrop where the method has FATROP's stage
+structure (ms_euler, ms_rk4, lgr_loc_star), ipopt otherwise (see `ocptune methods`).
 
 exit status:
   0  the solver converged
@@ -67,9 +73,10 @@ def register(commands: Any) -> None:
         "methods",
         help="list the registered transcription methods",
         description=_fill(
-            "List every registered transcription with the grid parameters it takes, "
-            "whether it has FATROP's stage structure, its default number of collocation "
-            "nodes N_l and a description."
+            "List every registered transcription with the grid parameters it takes, its "
+            "default number of collocation nodes N_l (used when `--nodes` is not given), the "
+            "solver used when `--solver` is not given (fatrop for methods with FATROP's stage "
+            "structure, ipopt otherwise) and a description."
         ),
         epilog=_METHODS_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -78,7 +85,7 @@ def register(commands: Any) -> None:
         "--json",
         action="store_true",
         help="print a JSON list of objects (name, description, parameters, "
-        "fatrop_structure, default_nodes) instead of a table",
+        "fatrop_structure, default_nodes, default_solver, ...) instead of a table",
     )
     methods.set_defaults(handler=_cmd_methods)
 
@@ -88,9 +95,9 @@ def register(commands: Any) -> None:
         description=_fill(
             "Transcribe the default OCP of a registered model with METHOD on the given "
             "grid, solve it once from a cold start at the model's default initial state and "
-            "reference, and print status, objective, iterations, solve time and the first "
-            "control (for FATROP also the detected stage structure and whether it was "
-            "exploited)."
+            "reference, and print the NLP's size (variables and constraints), status, "
+            "objective, iterations, solve time and the first control (for FATROP also the "
+            "detected stage structure and whether it was exploited)."
         ),
         epilog=_SOLVE_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -129,9 +136,9 @@ def register(commands: Any) -> None:
     )
     solve.add_argument(
         "--solver",
-        default="fatrop",
         metavar="NAME",
-        help=f"{', '.join(SOLVERS)} (default: %(default)s)",
+        help=f"{', '.join(SOLVERS)} (default: fatrop for methods with FATROP's stage "
+        "structure, ipopt otherwise)",
     )
     solve.add_argument(
         "--max-iter",
@@ -158,17 +165,20 @@ def register(commands: Any) -> None:
 
 
 def _cmd_methods(args: argparse.Namespace) -> int:
-    entries = [info.as_dict() for info in TRANSCRIPTIONS.values()]
+    entries = [
+        {**info.as_dict(), "default_solver": default_solver(name)}
+        for name, info in TRANSCRIPTIONS.items()
+    ]
     if args.json:
         print(json.dumps(entries, indent=2))
         return EXIT_OK
-    header = ("METHOD", "PARAMETERS", "FATROP", "N_l", "DESCRIPTION")
+    header = ("METHOD", "PARAMETERS", "DEFAULT N_l", "DEFAULT SOLVER", "DESCRIPTION")
     rows = [
         (
             e["name"],
             ", ".join(e["parameters"]),
-            "yes" if e["fatrop_structure"] else "no",
             "-" if e["default_nodes"] is None else str(e["default_nodes"]),
+            e["default_solver"] + (" (stages)" if e["fatrop_structure"] else ""),
             e["description"],
         )
         for e in entries
@@ -194,15 +204,18 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     setup = get_model(args.model)
     info = get_method(args.method)
     borders = None if args.borders is None else _parse_borders(args.borders)
+    _check_options(args, borders)
     disc = setup.discretization(
         args.method, n_nodes=args.nodes, n_intervals=args.intervals, borders=borders
     )
     options = SolverOptions(max_iter=args.max_iter)
-    check_solver(args.solver)  # fail before the (possibly slow) transcription
+    solver_name = check_solver(args.solver) if args.solver else default_solver(args.method)
+    if not args.solver:  # say so: the choice depends on the method
+        logger.info("no --solver given: %s for %s", solver_name, args.method)
     t = time.perf_counter()
     nlp = transcribe(setup.problem, disc)
     logger.info(
-        "transcribed %s: n_x=%d, n_g=%d in %.3f s",
+        "transcribed %s: %d variables, %d constraints in %.3f s",
         args.method,
         nlp.n_x,
         nlp.n_g,
@@ -212,19 +225,24 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         from ocptune.mpc.sparsity import plot_jacobian_pattern
 
         try:
-            plot_jacobian_pattern(nlp, args.sparsity, title=f"{args.model}, {args.method}")
+            plot_jacobian_pattern(nlp, args.sparsity, label=args.model)
         except OSError as exc:
             raise UsageError(f"cannot write `--sparsity` file {args.sparsity!r}: {exc}") from exc
         logger.info("wrote the Jacobian pattern to %s", args.sparsity)
     t = time.perf_counter()
-    solver = make_solver(nlp, args.solver, options)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        solver = make_solver(nlp, solver_name, options)
     build_time = time.perf_counter() - t
-    logger.info("built %s in %.3f s", args.solver, build_time)
+    for w in caught:  # one line each, not Python's two with a source line
+        print(f"warning: {w.message}", file=sys.stderr)
+    logger.info("built %s in %.3f s", solver_name, build_time)
     result = solver.solve(setup.x0, setup.reference)
     report = {
         "model": args.model,
         "method": args.method,
-        "solver": args.solver,
+        "solver": solver_name,
+        "solver_given": bool(args.solver),
         "n_nodes": disc.n_nodes if disc.n_nodes is not None else info.default_nodes,
         "borders": list(disc.borders),
         "n_x": nlp.n_x,
@@ -241,15 +259,35 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     return EXIT_OK if result.success else EXIT_NOT_CONVERGED
 
 
+def _check_options(args: argparse.Namespace, borders: tuple[float, ...] | None) -> None:
+    """Refuse options that do not apply to the method, in the command line's words."""
+    if args.intervals is not None and args.intervals < 1:
+        raise UsageError(f"`--intervals >= 1` must hold, but got --intervals {args.intervals}.")
+    if args.max_iter < 1:
+        raise UsageError(f"`--max-iter >= 1` must hold, but got --max-iter {args.max_iter}.")
+    given = {"n_nodes": f"--nodes {args.nodes}"}
+    n_intervals = args.intervals
+    if borders is not None:
+        n_intervals = len(borders) - 1
+        given["n_intervals"] = f"--borders {args.borders}"
+    elif args.intervals is not None:
+        given["n_intervals"] = f"--intervals {args.intervals}"
+    check_grid(args.method, n_nodes=args.nodes, n_intervals=n_intervals, given=given)
+
+
 def _print_solve(report: dict[str, Any], result: SolveResult) -> None:
     grid = f"{len(report['borders']) - 1} intervals, borders {_fmt_list(report['borders'])} s"
+    chosen = ""
+    if not report["solver_given"]:
+        structure = "has" if report["declared_structure"] else "has no"
+        chosen = f"default for {report['method']}, which {structure} FATROP's stage structure; "
     if report["n_nodes"] is not None:
         grid = f"N_l = {report['n_nodes']}, {grid}"
     lines = [
         ("model", report["model"]),
         ("method", f"{report['method']} ({grid})"),
-        ("solver", f"{report['solver']} (max_iter {report['max_iter']}, cold start)"),
-        ("NLP", f"n_x = {report['n_x']}, n_g = {report['n_g']}"),
+        ("solver", f"{report['solver']} ({chosen}max_iter {report['max_iter']}, cold start)"),
+        ("NLP", f"{report['n_x']} variables, {report['n_g']} constraints"),
         ("success", "yes" if result.success else "NO (not converged)"),
         ("status", f"{result.message} ({report['solver']} status {result.status!r})"),
         ("objective", f"{result.objective:.6g}"),
