@@ -45,9 +45,10 @@ example:
 _SOLVE_EPILOG = f"""\
 Without --intervals/--borders the model's default grid for the method is used: the
 baseline's uniform steps of one control period for shooting and Newton-Cotes methods,
-2 uniform intervals for local collocation, one interval for global methods. Without
---solver the method's default is used: fatrop where the method has FATROP's stage
-structure (ms_euler, ms_rk4, lgr_loc_star), ipopt otherwise (see `ocptune methods`).
+2 uniform intervals for local collocation, one interval for global methods.
+Without --solver the method's default is used: ipopt, or fatrop where the method has
+FATROP's stage structure ({", ".join(m for m, i in TRANSCRIPTIONS.items() if i.structured)};
+see `ocptune methods`).
 
 exit status:
   0  the solver converged
@@ -154,7 +155,8 @@ def register(commands: Any) -> None:
     solve.add_argument(
         "--sparsity",
         metavar="PNG",
-        help="also write the spy plot of the constraint Jacobian to this file",
+        help="also write the spy plot of the constraint Jacobian to this file (rows and "
+        "columns named by kind; the title gives method, N_l, N_int, borders and nnz)",
     )
     solve.set_defaults(handler=_cmd_solve)
 
