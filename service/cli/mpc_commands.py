@@ -47,8 +47,8 @@ Without --intervals/--borders the model's default grid for the method is used: t
 baseline's uniform steps of one control period for shooting and Newton-Cotes methods,
 2 uniform intervals for local collocation, one interval for global methods.
 Without --solver the method's default is used: ipopt, or fatrop where the method has
-FATROP's stage structure ({", ".join(m for m, i in TRANSCRIPTIONS.items() if i.structured)};
-see `ocptune methods`).
+FATROP's stage structure ({", ".join(m for m, i in TRANSCRIPTIONS.items() if i.structured)}); \
+see `ocptune methods`.
 
 exit status:
   0  the solver converged
