@@ -1,24 +1,39 @@
-"""The scenario registry. Register your own with :func:`register_scenario`."""
+"""The scenario registry. Register your own with :func:`register_scenario`.
+
+Options (the keyword parameters of a scenario's factory, e.g. ``plant="rk4"`` or
+``n_runs=1``) are checked here, before the factory runs, so that a wrong one is reported in
+the words of the scenario — which option, which scenario, which options it takes and of
+what type — and never as a Python ``TypeError`` from inside the factory.
+"""
 
 from __future__ import annotations
 
 import functools
 import inspect
-from collections.abc import Callable, Mapping
+import logging
+import types
+import typing
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 from typing import Any
 
-from ocptune.sim.errors import InvalidScenarioError, UnknownScenarioError
+from ocptune.sim.errors import InvalidScenarioError, SimError, UnknownScenarioError
 from ocptune.sim.scenario import Scenario
-from ocptune.sim.scenarios.oos import hybrid_scenario, tracking_scenario
+from ocptune.sim.scenarios.oos import PLANTS, hybrid_scenario, tracking_scenario
 from ocptune.sim.scenarios.pendulum import pendulum_scenario
 
 __all__ = [
+    "PLANT_WORDS",
     "SCENARIOS",
+    "PlantInfo",
     "check_options",
     "get_scenario",
+    "plant_info",
     "register_scenario",
     "scenario_options",
 ]
+
+logger = logging.getLogger(__name__)
 
 # partials, not lambdas: their signatures tell which options a scenario takes
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
@@ -31,29 +46,30 @@ SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "pendulum3": functools.partial(pendulum_scenario, "pendulum3"),
 }
 
+#: the plant of each scenario without a ``plant`` option, by the name ``--plant`` would
+#: give it (``rk4``: the prediction model integrated by RK4)
+_FIXED_PLANTS: dict[str, str] = {"pendulum1": "rk4", "pendulum3": "rk4"}
 
-def register_scenario(name: str, factory: Callable[..., Scenario]) -> None:
-    """Register a scenario factory under ``name`` (refuses to overwrite)."""
+#: what each plant name means, for tables
+PLANT_WORDS = {
+    "fmu": "the servicer FMU: actuator lag and saturation, mass/inertia mismatch",
+    "rk4": "the prediction model integrated by RK4, 10 steps per control period",
+}
+
+
+def register_scenario(
+    name: str, factory: Callable[..., Scenario], *, plant: str | None = None
+) -> None:
+    """Register a scenario factory under ``name`` (refuses to overwrite).
+
+    ``plant`` names the plant of a factory without a ``plant`` option, for listings (e.g.
+    ``"rk4"``); a factory with the option tells its default itself.
+    """
     if name in SCENARIOS:
         raise InvalidScenarioError(f"A scenario named {name!r} is already registered.")
     SCENARIOS[name] = factory
-
-
-def scenario_options(name: str) -> dict[str, Any] | None:
-    """The options scenario ``name`` takes, with their defaults (keyword parameters of its
-    factory); ``None`` if the factory takes ``**kwargs`` and so cannot tell.
-
-    Raises :class:`~sim.errors.UnknownScenarioError` for an unregistered name.
-    """
-    factory = _factory(name)
-    params = inspect.signature(factory).parameters.values()
-    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
-        return None
-    return {
-        p.name: None if p.default is inspect.Parameter.empty else p.default
-        for p in params
-        if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
-    }
+    if plant is not None:
+        _FIXED_PLANTS[name] = plant
 
 
 def _factory(name: str) -> Callable[..., Scenario]:
@@ -65,25 +81,207 @@ def _factory(name: str) -> Callable[..., Scenario]:
         ) from None
 
 
+def _parameters(name: str) -> list[inspect.Parameter] | None:
+    """The keyword parameters of the factory (its options); None for ``**kwargs``."""
+    params = inspect.signature(_factory(name)).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    return [
+        p
+        for p in params
+        if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    ]
+
+
+def scenario_options(name: str) -> dict[str, Any] | None:
+    """The options scenario ``name`` takes, with their defaults (keyword parameters of its
+    factory); ``None`` if the factory takes ``**kwargs`` and so cannot tell.
+
+    Raises :class:`~sim.errors.UnknownScenarioError` for an unregistered name.
+    """
+    params = _parameters(name)
+    if params is None:
+        return None
+    return {p.name: None if p.default is inspect.Parameter.empty else p.default for p in params}
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantInfo:
+    """The plant of a scenario: ``default`` its name (``fmu``, ``rk4``; None: not known),
+    ``choices`` the names its ``plant`` option takes (empty: the plant is fixed)."""
+
+    default: str | None
+    choices: tuple[str, ...]
+
+    def describe(self) -> str:
+        """E.g. ``"fmu (or rk4)"``, ``"rk4"``, ``"its own"``."""
+        if self.default is None:
+            return "its own"
+        others = [c for c in self.choices if c != self.default]
+        return self.default + (f" (or {', '.join(others)})" if others else "")
+
+
+def plant_info(name: str) -> PlantInfo:
+    """Which plant scenario ``name`` runs against and whether its ``plant`` option chooses.
+
+    Raises :class:`~sim.errors.UnknownScenarioError` for an unregistered name.
+    """
+    options = scenario_options(name)
+    if options is not None and "plant" in options:
+        default = options["plant"]
+        return PlantInfo(default=default, choices=tuple(PLANTS))
+    return PlantInfo(default=_FIXED_PLANTS.get(name), choices=())
+
+
+# ---- option types -----------------------------------------------------------------------
+
+
+def _hints(name: str) -> dict[str, Any]:
+    """The factory's type hints by option name; {} where they cannot be resolved."""
+    factory: Any = _factory(name)
+    while isinstance(factory, functools.partial):
+        factory = factory.func
+    try:
+        return typing.get_type_hints(factory)
+    except Exception:  # a user's factory with unresolvable annotations: types unchecked
+        logger.debug("type hints of scenario %r not resolved", name, exc_info=True)
+        return {}
+
+
+def _accepts(hint: Any, value: Any) -> bool:
+    """Whether ``value`` fits ``hint`` at its outer level (element types are not checked:
+    JSON-ness is the spec's business, meaning the factory's)."""
+    if hint is Any or hint is inspect.Parameter.empty:
+        return True
+    if hint is None or hint is type(None):
+        return value is None
+    origin = typing.get_origin(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        return any(_accepts(arg, value) for arg in typing.get_args(hint))
+    base = origin or hint
+    if base is typing.Literal:
+        return value in typing.get_args(hint)
+    if base is bool:
+        return isinstance(value, bool)
+    if base is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if base is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if base in (dict, Mapping):
+        return isinstance(value, Mapping)
+    if base in (tuple, list, Sequence):
+        return isinstance(value, list | tuple)
+    if isinstance(base, type):
+        return isinstance(value, base)
+    return True  # a hint this check does not read: the factory judges
+
+
+def _in_words(hint: Any) -> str:
+    """A type hint as a user reads it: ``an integer``, ``a number or null``."""
+    if hint is None or hint is type(None):
+        return "null"
+    origin = typing.get_origin(hint)
+    if origin is typing.Union or origin is types.UnionType:
+        return " or ".join(_in_words(arg) for arg in typing.get_args(hint))
+    base = origin or hint
+    words = {
+        bool: "true or false",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        dict: "a mapping of names to values",
+        Mapping: "a mapping of names to values",
+        tuple: "a list of values",
+        list: "a list of values",
+        Sequence: "a list of values",
+    }
+    return words.get(base, getattr(base, "__name__", str(base)))
+
+
+def _value_in_words(value: Any) -> str:
+    kind = {
+        bool: "true/false",
+        int: "an integer",
+        float: "a number",
+        str: "a string",
+        dict: "a mapping",
+        list: "a list",
+        tuple: "a list",
+        type(None): "null",
+    }.get(type(value), type(value).__name__)
+    return f"{value!r} ({kind})"
+
+
 def check_options(name: str, options: Mapping[str, Any]) -> None:
-    """Refuse an option scenario ``name`` does not take (:class:`InvalidScenarioError`
-    naming it and the valid ones); a ``**kwargs`` factory is not checked here."""
-    accepted = scenario_options(name)
-    unknown = sorted(set(options) - set(accepted)) if accepted is not None else []
+    """Refuse an option scenario ``name`` does not take, or a value of the wrong type
+    (:class:`InvalidScenarioError` naming the option, the scenario and its options with
+    their types); a ``**kwargs`` factory is not checked here."""
+    params = _parameters(name)
+    if params is None:
+        return
+    accepted = {p.name: p for p in params}
+    unknown = sorted(set(options) - set(accepted))
     if unknown:
         raise InvalidScenarioError(
             f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its options: "
-            f"{', '.join(sorted(accepted or ())) or 'none'}."
+            f"{_options_in_words(name) or 'none'}."
         )
+    hints = _hints(name)
+    for key, value in options.items():
+        hint = hints.get(key, inspect.Parameter.empty)
+        if hint is inspect.Parameter.empty:
+            default = accepted[key].default
+            if isinstance(default, bool | int | float | str):
+                hint = type(default)  # an unannotated option: the type of its default
+        if not _accepts(hint, value):
+            raise InvalidScenarioError(
+                f"Scenario {name!r}: option `{key}` must be {_in_words(hint)}, but got "
+                f"{_value_in_words(value)}."
+            )
 
 
-def get_scenario(name: str, **options: Any) -> Scenario:
-    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``)."""
+def _options_in_words(name: str) -> str:
+    """``duration (a number, default 2.0), n_runs (an integer, default 3), ...``."""
+    params = _parameters(name) or []
+    hints = _hints(name)
+    parts = []
+    for p in sorted(params, key=lambda p: p.name):
+        hint = hints.get(p.name)
+        kind = "" if hint is None or hint is Any else _in_words(hint)
+        default = "" if p.default is inspect.Parameter.empty else f"default {p.default!r}"
+        detail = ", ".join(s for s in (kind, default) if s)
+        parts.append(f"{p.name} ({detail})" if detail else p.name)
+    return ", ".join(parts)
+
+
+def get_scenario(name: str, /, **options: Any) -> Scenario:
+    """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``).
+
+    Raises
+    ------
+    UnknownScenarioError
+        ``name`` is not registered (the message lists the registered ones).
+    InvalidScenarioError
+        An option the scenario does not take, a value of the wrong type, or one the
+        scenario refuses; the message names the scenario and the options given.
+    """
     factory = _factory(name)
     check_options(name, options)
-    if scenario_options(name) is not None:
-        return factory(**options)  # a TypeError now is a bug of the factory: let it show
+    if not options:
+        return factory()  # an error now is a bug of the factory: let it show
+    given = ", ".join(f"{k}={v!r}" for k, v in options.items())
     try:
         return factory(**options)
-    except TypeError as exc:  # a **kwargs factory refusing an option
-        raise InvalidScenarioError(f"Scenario {name!r}: {exc}") from None
+    except InvalidScenarioError as exc:
+        text = str(exc).rstrip().rstrip(".")
+        if name in text:  # "Scenario 'pendulum1' has no initial state"
+            raise InvalidScenarioError(f"{text} (options given: {given}).") from None
+        raise InvalidScenarioError(f"Scenario {name!r} with {given}: {text}.") from None
+    except SimError:
+        raise
+    except (TypeError, ValueError) as exc:  # a value of the right type the factory refuses
+        logger.debug("scenario %r refused %s", name, given, exc_info=True)
+        text = str(exc).rstrip().rstrip(".")
+        raise InvalidScenarioError(
+            f"Scenario {name!r} cannot be built with {given}: {text}."
+        ) from None
