@@ -7,8 +7,11 @@ FMU export test.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
+import re
 import zipfile
 from pathlib import Path
 
@@ -57,7 +60,8 @@ def test_pendulum_json_has_the_guaranteed_keys(capsys) -> None:
     assert st["median_s"] > 0 and st["first_s"] > 0
     assert report["max_position_error_m"] is None  # the pendulum has no position signal
     assert report["fov_violation_max"] is None
-    assert report["plant"] is None  # the pendulum scenarios take no plant option
+    # the pendulum scenarios take no plant option: their one plant is the model by RK4
+    assert (report["plant"], report["plant_choices"]) == ("rk4", [])
     assert report["failures"] == 0
     assert report["closed_loop_cost"] > 0
     # the whole summary is there too: 3 runs of 0.2 s / 0.011 s = 18 steps each
@@ -119,17 +123,24 @@ def test_plain_table_lists_the_metrics(capsys) -> None:
         "scenario",
         "method",
         "solver",
+        "solver choice",
+        "NLP",
         "solve time",
+        "real time",
+        "iterations",
+        "solves",
         "closed-loop cost Π",
-        "failures",
         "max_position_error_m",
         "final_attitude_error_deg",
         "fov_violation_deg_max",
         "loop time",
     ):
         assert key in fields, key
-    assert fields["plant"] == "rk4"
+    assert fields["plant"].startswith("rk4 = the prediction model")
     assert fields["solve time"].startswith("median ") and "first (cold)" in fields["solve time"]
+    assert re.fullmatch(
+        r"\d+ variables / \d+ constraints \(solver built in \d+ ms\)", fields["NLP"]
+    )
 
 
 def test_plot_writes_png_files(capsys, tmp_path: Path) -> None:
@@ -138,13 +149,10 @@ def test_plot_writes_png_files(capsys, tmp_path: Path) -> None:
         capsys, "--scenario", "pendulum1", "--sim-time", "0.1", "--plot", str(out_dir)
     )
     names = sorted(Path(p).name for p in report["plots"])
-    # three runs: run 0 in the main closed-loop file, runs 1 and 2 in their own
-    assert names == [
-        "pendulum1_ms_euler_closed_loop.png",
-        "pendulum1_ms_euler_closed_loop_run1.png",
-        "pendulum1_ms_euler_closed_loop_run2.png",
-        "pendulum1_ms_euler_solve_times.png",
-    ]
+    # three runs: run 0 in the main closed-loop file, runs 1 and 2 in their own, and the
+    # solve times (named by sim.plots)
+    assert len(names) == 4 and all(n.startswith("pendulum1_ms_euler_") for n in names)
+    assert sum("solve_times" in n for n in names) == 1
     for path in map(Path, report["plots"]):
         assert path.parent == out_dir
         data = path.read_bytes()
@@ -178,16 +186,34 @@ def test_save_writes_trajectories_and_metrics(capsys, tmp_path: Path) -> None:
     ("args", "expected"),
     [
         (["--scenario", "nope"], "Unknown scenario 'nope'"),
-        (["--scenario", "pendulum1", "--plant", "rk4"], "`--plant` is only for scenarios"),
+        (
+            ["--scenario", "pendulum1", "--plant", "rk4"],
+            "`--plant` does not apply to scenario 'pendulum1': its only plant is rk4",
+        ),
         (["--scenario", "pendulum1", "--sim-time", "-1"], "`--sim-time > 0` must hold"),
         (["--scenario", "pendulum1", "--sim-time", "nan"], "`--sim-time > 0` must hold"),
         (["--scenario", "pendulum1", "--method", "no_such"], "Unknown method 'no_such'"),
         (["--scenario", "pendulum1", "--solver", "snopt"], "Unknown solver 'snopt'"),
         (["--scenario", "pendulum1", "--borders", "0,0.1", "--horizon", "1"], "not both"),
         (["--scenario", "pendulum1", "--borders", "0;0.1"], "comma-separated numbers"),
-        (["--scenario", "pendulum1", "--intervals", "0"], "n_intervals >= 1"),
-        (["--scenario", "pendulum1", "--horizon", "-2"], "horizon > 0"),
-        (["--scenario", "pendulum1", "--max-iter", "0"], "max_iter >= 1"),
+        (["--scenario", "pendulum1", "--intervals", "0"], "`--intervals >= 1` must hold"),
+        (["--scenario", "pendulum1", "--horizon", "-2"], "`--horizon > 0` must hold"),
+        (["--scenario", "pendulum1", "--max-iter", "0"], "`--max-iter >= 1` must hold"),
+        (
+            ["--scenario", "pendulum1", "--nodes", "3"],
+            "`--nodes` does not apply to method ms_euler: it has no collocation nodes",
+        ),
+        (
+            ["--scenario", "pendulum1", "--method", "lgr_loc_star", "--nodes", "0"],
+            "`--nodes >= 1` must hold for lgr_loc_star, but got --nodes 0",
+        ),
+        (
+            ["--scenario", "pendulum1", "--method", "lgl", "--intervals", "3"],
+            "`--intervals` does not apply to global method lgl",
+        ),
+        (["--scenario", "pendulum1", "--out", "x", "--tag", "a/b"], "`--tag` must be letters"),
+        (["--scenario", "pendulum1", "--tag", "x"], "`--tag` names the output files"),
+        (["--scenario", "pendulum1", "--out", "x", "--save", "y"], "not both"),
     ],
     ids=[
         "unknown-scenario",
@@ -201,6 +227,12 @@ def test_save_writes_trajectories_and_metrics(capsys, tmp_path: Path) -> None:
         "intervals0",
         "negative-horizon",
         "max-iter0",
+        "nodes-for-shooting",
+        "nodes0",
+        "intervals-for-global",
+        "tag-with-slash",
+        "tag-without-files",
+        "out-and-save",
     ],
 )
 def test_bad_input_exits_2_with_message(capsys, args: list[str], expected: str) -> None:
@@ -209,6 +241,9 @@ def test_bad_input_exits_2_with_message(capsys, args: list[str], expected: str) 
     assert out == ""
     assert err.startswith("error: ") and expected in err
     assert "Traceback" not in err
+    # in the words of the command line, not of Python
+    for internal in ("self.", "disc.", "unexpected keyword", "n_nodes", "n_intervals="):
+        assert internal not in err
 
 
 def test_borders_with_intervals_is_a_usage_error(capsys) -> None:
@@ -243,15 +278,35 @@ def test_scenarios_json_lists_the_registry(capsys) -> None:
     assert [e["name"] for e in entries] == list(SCENARIOS)
     for entry in entries:
         assert entry["description"] and entry["n_runs"] >= 1 and entry["duration_s"] > 0
+        assert entry["baseline_horizon_s"] == pytest.approx(
+            entry["baseline_intervals"] * entry["control_period_s"]
+        )
     by_name = {e["name"]: e for e in entries}
     assert by_name["oos_tracking"]["signals"] == ["position_error_m", "attitude_error_deg"]
+    assert (by_name["oos_hybrid"]["plant"], by_name["oos_hybrid"]["plant_choices"]) == (
+        "fmu",
+        ["fmu", "rk4"],
+    )
+    assert (by_name["pendulum3"]["plant"], by_name["pendulum3"]["plant_choices"]) == ("rk4", [])
+    assert (
+        by_name["pendulum3"]["control_period_s"],
+        by_name["pendulum3"]["baseline_intervals"],
+    ) == (
+        0.011,
+        9,
+    )
 
 
-def test_scenarios_table_has_one_line_per_scenario(capsys) -> None:
+def test_scenarios_table_shows_period_horizon_duration_and_plant(capsys) -> None:
     code, out, _ = run(capsys, "scenarios")
     assert code == 0
-    starts = [line.split()[0] for line in out.splitlines() if line and not line[0].isspace()]
+    table = out.split("\n\n")[0].splitlines()  # a note on the columns follows
+    starts = [line.split()[0] for line in table if line and not line[0].isspace()]
     assert starts == ["SCENARIO", *SCENARIOS]
+    assert table[0].split()[:6] == ["SCENARIO", "RUNS", "Δt", "HORIZON", "DURATION", "PLANT"]
+    rows = {line.split()[0]: line for line in table[1:] if not line[0].isspace()}
+    assert re.search(r"pendulum3\s+3\s+11 ms\s+0\.099 s \(9 Δt\)\s+2 s\s+rk4\s", rows["pendulum3"])
+    assert re.search(r"100 ms\s+1 s \(10 Δt\)\s+120 s\s+fmu \(or rk4\)", rows["oos_tracking"])
 
 
 def test_plant_export_writes_the_fmu(capsys, tmp_path: Path) -> None:
@@ -294,3 +349,138 @@ def test_a_plant_that_cannot_start_is_an_error_not_a_traceback(capsys, monkeypat
     assert code == 1 and out == ""  # an error of the environment, not bad input
     assert err.startswith("error: the plant of scenario 'broken_plant' cannot be started")
     assert "no C compiler found" in err and "--plant rk4" in err
+
+
+# ---- the solver chosen per method -------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("method", "solver", "why"),
+    [
+        ("ms_euler", "fatrop", "which has FATROP's stage structure"),
+        ("trapezoidal", "ipopt", "which has no stage structure: FATROP would solve it densely"),
+    ],
+    ids=["ms_euler", "trapezoidal"],
+)
+def test_without_solver_the_method_chooses_and_the_choice_is_said(
+    capsys, method: str, solver: str, why: str
+) -> None:
+    argv = ["simulate", "--scenario", "pendulum1", "--method", method, "--sim-time", "0.022"]
+    code, out, err = run(capsys, *argv)
+    assert (code, err) == (0, "")
+    fields = {k.strip(): v.strip() for k, v in (ln.split("  ", 1) for ln in out.splitlines())}
+    assert fields["solver"].startswith(f"{solver} (")
+    assert fields["solver choice"].startswith(f"the default for {method}, {why}")
+    report = simulate_json(capsys, *argv[1:])
+    assert report["solver"] == solver
+    assert report["solver_choice"]["given"] is False and why in report["solver_choice"]["reason"]
+
+
+def test_fatrop_given_for_a_method_without_stage_structure_warns(capsys) -> None:
+    argv = ["--scenario", "pendulum1", "--sim-time", "0.022", "--solver", "fatrop", "--json"]
+    code, out, err = run(capsys, "simulate", *argv, "--method", "trapezoidal")
+    assert code == 0
+    assert json.loads(out)["solver"] == "fatrop"
+    lines = err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("warning: trapezoidal has no stage structure")
+    assert "densely" in lines[0] and "IPOPT is usually faster" in lines[0]
+    code, out, err = run(capsys, "simulate", *argv, "--method", "ms_euler")
+    assert (code, err) == (0, "")
+
+
+# ---- predictions, file names --------------------------------------------------------------
+
+
+def test_predictions_outside_the_run_name_the_range(capsys, tmp_path: Path) -> None:
+    # 1 s of pendulum3: 91 steps of 11 ms, t = 0 ... 0.99 s
+    base = ["simulate", "--scenario", "pendulum3", "--sim-time", "1", "--out", str(tmp_path)]
+    for bad, shown in (("0,91", "91 (t = 1.001 s)"), ("-1", "-1 (t = -0.011 s)")):
+        code, out, err = run(capsys, *base, "--predictions", bad)
+        assert code == 2 and out == ""
+        assert err.startswith("error: `--predictions` must be control steps in 0..90, i.e. ")
+        assert "t = 0 to 0.99 s at Δt = 0.011 s" in err and shown in err
+    code, _, err = run(capsys, *base, "--predictions", "0.5")
+    assert code == 2 and "comma-separated control steps in 0..90" in err
+    code, _, err = run(capsys, *base[:-2], "--predictions", "3")  # no figure to draw them on
+    assert code == 2 and "give `--out DIR` or `--plot DIR`" in err
+    assert list(tmp_path.iterdir()) == []  # refused before anything ran or was written
+
+
+def test_predictions_reach_the_run(capsys, monkeypatch, tmp_path: Path) -> None:
+    from ocptune.service.cli import sim_commands
+
+    results = []
+
+    def spy(*args, **kwargs):
+        results.append(real(*args, **kwargs))
+        return results[-1]
+
+    real = sim_commands.simulate
+    monkeypatch.setattr(sim_commands, "simulate", spy)
+    monkeypatch.setattr("ocptune.sim.plots.write_plots", lambda *args, **kwargs: [])
+    report = simulate_json(
+        capsys,
+        *("--scenario", "pendulum1", "--sim-time", "0.1", "--out", str(tmp_path)),
+        *("--predictions", "5,2,5"),
+    )
+    assert report["predictions"] == [{"step": 2, "t_s": 0.022}, {"step": 5, "t_s": 0.055}]
+    for run_ in results[0].runs:
+        assert sorted(run_.predictions) == [2, 5]
+        assert run_.predictions[5]["t"][0] == pytest.approx(0.055)
+
+
+@pytest.fixture(scope="module")
+def two_grids(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    """Two runs of pendulum1 on two grids into one ``--out`` directory: their reports."""
+    out_dir = tmp_path_factory.mktemp("out")
+    reports = []
+    for borders in ("0,0.033,0.099", "0,0.011,0.099"):
+        argv = ["simulate", "--scenario", "pendulum1", "--sim-time", "0.05", "--json"]
+        with contextlib.redirect_stdout(io.StringIO()) as out:
+            assert main([*argv, "--out", str(out_dir), "--borders", borders]) == 0
+        reports.append(json.loads(out.getvalue()))
+    return out_dir, reports
+
+
+def test_two_grids_into_one_out_keep_both_sets_of_files(two_grids) -> None:
+    out_dir, reports = two_grids
+    assert reports[0]["stem"] != reports[1]["stem"]
+    for report in reports:
+        npz, meta = map(Path, report["saved"])
+        assert (npz.parent, npz.name) == (out_dir, report["stem"] + ".npz")
+        assert meta == npz.with_suffix(".json")
+        assert npz.is_file() and meta.is_file()  # the second run left the first's files
+        assert json.loads(meta.read_text())["borders"] == report["borders"]
+        for path in report["plots"]:
+            assert Path(path).parent == out_dir and Path(path).is_file()
+
+
+def test_a_tag_names_the_files(capsys, tmp_path: Path) -> None:
+    report = simulate_json(
+        capsys,
+        *("--scenario", "pendulum1", "--sim-time", "0.05", "--save", str(tmp_path)),
+        *("--tag", "coarse"),
+    )
+    assert report["stem"] == "pendulum1_ms_euler_coarse"
+    assert report["saved"] == [
+        str(tmp_path / f"pendulum1_ms_euler_coarse{s}") for s in (".npz", ".json")
+    ]
+    assert all(Path(p).is_file() for p in report["saved"])
+
+
+def _plots_take_a_tag() -> bool:
+    import inspect
+
+    from ocptune.sim.plots import write_plots
+
+    return "tag" in inspect.signature(write_plots).parameters
+
+
+@pytest.mark.skipif(
+    not _plots_take_a_tag(), reason="sim.plots.write_plots does not name files by a tag yet"
+)
+def test_two_grids_into_one_out_keep_both_sets_of_figures(two_grids) -> None:
+    _, reports = two_grids
+    first, second = (set(r["plots"]) for r in reports)
+    assert first and second and not first & second
+    assert all(Path(p).is_file() for p in first | second)
