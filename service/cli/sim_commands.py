@@ -75,9 +75,9 @@ DIR, named <scenario>_<method>_<tag>, the tag a hash of the controller configura
 
 exit status:
   0  the closed loop ran; solves that did not converge are counted in "solves"
+  1  the FMU plant cannot be built or imported (--plant rk4 runs without it)
   2  bad input: unknown scenario/method/solver, invalid grid or options, --plant for a
-     scenario without a choice of plant, --predictions outside the run; or the FMU plant
-     cannot be built or imported (--plant rk4 runs without it)
+     scenario without a choice of plant, --predictions outside the run
 
 examples:
   ocptune simulate --scenario pendulum1
