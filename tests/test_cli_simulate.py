@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import zipfile
 from pathlib import Path
 
@@ -138,12 +139,15 @@ def test_plot_writes_png_files(capsys, tmp_path: Path) -> None:
         capsys, "--scenario", "pendulum1", "--sim-time", "0.1", "--plot", str(out_dir)
     )
     names = sorted(Path(p).name for p in report["plots"])
-    # three runs: run 0 in the main closed-loop file, runs 1 and 2 in their own
+    # named by the configuration (a short hash of it); three runs: run 0 in the main
+    # closed-loop file, runs 1 and 2 in their own
+    stem = re.match(r"pendulum1_ms_euler_[0-9a-f]{8}", names[0])
+    assert stem is not None
     assert names == [
-        "pendulum1_ms_euler_closed_loop.png",
-        "pendulum1_ms_euler_closed_loop_run1.png",
-        "pendulum1_ms_euler_closed_loop_run2.png",
-        "pendulum1_ms_euler_solve_times.png",
+        f"{stem.group()}_closed_loop.png",
+        f"{stem.group()}_closed_loop_run1.png",
+        f"{stem.group()}_closed_loop_run2.png",
+        f"{stem.group()}_solve_times.png",
     ]
     for path in map(Path, report["plots"]):
         assert path.parent == out_dir
