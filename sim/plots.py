@@ -48,7 +48,7 @@ MAX_RUN_PLOTS = 5  # closed-loop PNGs written per result by :func:`write_plots`
 #: e.g. θ₁ ≈ π beside θ₂ ≈ 0, or its own motion, e.g. the tracking circle of 3 m): there a
 #: 0.003 rad error would be a fraction of a pixel
 DEVIATION_SHARE = 0.25
-_DPI = 120
+_DPI = 100  # the figures stay small (docs/figures keeps examples) and readable
 _GREEK = frozenset(
     "alpha beta gamma delta epsilon zeta eta theta iota kappa lambda mu nu xi pi rho sigma "
     "tau upsilon phi chi psi omega".split()
@@ -344,9 +344,13 @@ def _as_deviation(x: np.ndarray, ref: np.ndarray) -> bool:
 
 
 def _draw_prediction(ax: Axes, p: _Prediction, y: np.ndarray, colour: str) -> None:
-    (line,) = ax.plot(p.t, y, color=colour, lw=0.8, alpha=0.85, zorder=3)
+    from matplotlib import patheffects
+
+    # thin, on a white halo: it stays apart from the closed loop where the two coincide
+    halo = [patheffects.Stroke(linewidth=2.4, foreground="white"), patheffects.Normal()]
+    (line,) = ax.plot(p.t, y, color=colour, lw=0.9, zorder=3, path_effects=halo)
     line.set_gid(f"prediction k={p.k}")
-    ax.plot(p.t[:1], y[:1], "o", color=colour, ms=2.5, zorder=3)
+    ax.plot(p.t[:1], y[:1], "o", color=colour, mec="white", mew=0.6, ms=3.5, zorder=3)
 
 
 def _note(ax: Axes, text: str) -> None:
@@ -440,18 +444,18 @@ def _input_panel(
             _draw_prediction(ax, p, p.u[:, i], colour)
     shown = np.concatenate([r.u[:, idx].ravel(), *(p.u[:, idx].ravel() for p in preds)])
     notes = [_input_limits(ax, shown, lo, hi)]
-    # the runner's input_violation restricted to this group, in the group's own unit
+    # the runner's input_violation restricted to this group, in the group's own unit;
+    # circled where it is visible, beyond 1 % of the bounds' range (a solver's tolerance,
+    # 1e-7 N on 10 N, is not)
     req = r.u_requested[:, idx]
     beyond = np.maximum(np.maximum(req - hi, lo - req), 0.0)
     worst = float(np.max(beyond, initial=0.0))
-    steps = np.flatnonzero(beyond.max(axis=1) > 0)
-    notes.append(
-        f"request beyond bounds: {steps.size} steps, by up to {worst:.2g}{_in(unit)}"
-        if steps.size
-        else f"requests within bounds (input_violation 0{_in(unit)})"
-    )
-    # circled where it is visible: beyond 1 % of the bound span (solver tolerances are not)
-    seen = steps[beyond[steps].max(axis=1) > 0.01 * float(np.max(hi - lo))]
+    seen = np.flatnonzero(beyond.max(axis=1) > 0.01 * float(np.max(hi - lo)))
+    if worst == 0:
+        notes.append(f"input_violation 0{_in(unit)}: requests within bounds")
+    else:
+        circled = f", {seen.size} steps beyond 1 % of the range" if seen.size else ""
+        notes.append(f"input_violation up to {worst:.2g}{_in(unit)}{circled}")
     if seen.size:
         out = np.argmax(beyond[seen], axis=1)  # the component furthest out at each step
         ax.plot(
@@ -641,7 +645,8 @@ def plot_closed_loop(
         signal; one per plant check (the quantity against its limit, violations shaded);
         and Π(t) with the solves of each class but ``converged`` marked. The scenario's
         phases are marked on every panel; the plans of ``result.runs[run].predictions``
-        are thin lines of the component's colour from a dot at ``t = kΔt``. The title
+        are thin lines of the component's colour on a white halo from a dot at
+        ``t = kΔt`` (``gid`` ``"prediction k=<k>"``). The title
         counts the run's solves per class and gives its Π (and, with several runs, the
         mean Π over runs, the table's number).
     """

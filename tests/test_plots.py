@@ -120,7 +120,10 @@ def test_axes_carry_units_and_a_small_angle_error_fills_its_axis(capped, pendulu
     assert error < 3e-3 and hi - lo < 4 * error
     # the input panel states the runner's input_violation in the inputs' unit
     notes = [t.get_text() for note in _gids(fig.axes[2], "note") for t in note.get_texts()]
-    assert any("input_violation 0 N·m" in n or ("beyond bounds" in n and "N·m" in n) for n in notes)
+    worst = capped.summary()["input_violation_max"]
+    assert any(
+        f"input_violation {'' if worst == 0 else 'up to '}{worst:.2g} N·m" in n for n in notes
+    )
 
 
 def test_the_budget_line_is_at_the_control_period_and_overruns_are_counted(
@@ -174,6 +177,23 @@ def test_phases_constraints_and_predictions_of_a_servicer_run(hybrid, hybrid_res
     np.testing.assert_allclose(limit.get_ydata(), 30.0)
     angle = hybrid_result.runs[0].checks["fov_violation_deg"] + 30.0
     np.testing.assert_allclose(fov.lines[0].get_ydata(), angle)
+    assert not _gids(fov, "violated")  # the baseline keeps the target in view
+    # a run whose target left the pyramid by 5° at three steps: shaded there, and said
+    r = hybrid_result.runs[0]
+    check = r.checks["fov_violation_deg"].copy()
+    check[10:13] = 5.0
+    out = dataclasses.replace(r, checks={**r.checks, "fov_violation_deg": check})
+    doctored = plot_closed_loop(
+        dataclasses.replace(hybrid_result, runs=(out,)), None, scenario=hybrid
+    )
+    (fov,) = [ax for ax in doctored.axes if ax.get_title() == "target off the camera axis"]
+    (shade,) = _gids(fov, "violated")
+    (note,) = _gids(fov, "note")
+    assert note.get_texts()[0].get_text() == "limit 30 deg\nviolated at 3 steps, by up to 5 deg"
+    t_bad = np.arange(1, r.t.size + 1)[10:13] * hybrid.control_period  # measured after step
+    (path,) = shade.get_paths()
+    assert path.vertices[:, 0].min() == pytest.approx(t_bad[0])
+    assert path.vertices[:, 0].max() == pytest.approx(t_bad[-1])
     # the plans of steps 5 and 15 on every state and input panel, from t = kΔt
     for ax in fig.axes[:6]:
         starts = sorted({ln.get_xdata()[0] for ln in _gids(ax, "prediction")})
