@@ -474,17 +474,7 @@ def test_a_tag_names_the_files(capsys, tmp_path: Path) -> None:
     assert all(Path(p).is_file() for p in report["saved"])
 
 
-def _plots_take_a_tag() -> bool:
-    import inspect
 
-    from ocptune.sim.plots import write_plots
-
-    return "tag" in inspect.signature(write_plots).parameters
-
-
-@pytest.mark.skipif(
-    not _plots_take_a_tag(), reason="sim.plots.write_plots does not name files by a tag yet"
-)
 def test_two_grids_into_one_out_keep_both_sets_of_figures(two_grids) -> None:
     _, reports = two_grids
     first, second = (set(r["plots"]) for r in reports)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import inspect
 import json
 import math
 import re
@@ -519,11 +518,8 @@ def _write_outputs(
     if plot_dir is not None:
         from ocptune.sim.plots import write_plots
 
-        options: dict[str, Any] = {"scenario": scenario}
-        # sim/plots.py names its files by result.stem(tag) where it takes the tag
-        if "tag" in inspect.signature(write_plots).parameters:
-            options["tag"] = args.tag
-        plots = [str(p) for p in write_plots(result, plot_dir, **options)]
+        # named by result.stem(tag), as the saved trajectories
+        plots = [str(p) for p in write_plots(result, plot_dir, scenario=scenario, tag=args.tag)]
     save = args.out if args.out is not None else args.save
     if save is not None:
         target = Path(save)
