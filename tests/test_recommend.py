@@ -100,7 +100,7 @@ def test_the_lowest_j2_within_the_real_time_budget(tmp_path: Path) -> None:
     assert rec is not None and rec.trial.number == 1
     assert rec.trial.description == "LGR-LOC* N_l = 2 (adapted trapezoidal), 1 interval: 0.5 s"
     assert (rec.trial.J1, rec.trial.J2) == (0.9, 0.9)
-    assert "J1 <= 1" in rec.reason
+    assert "J1 ≤ 1" in rec.reason
     assert rec.as_dict()["trial"]["borders"] == pytest.approx([0.0, 0.5])
     with pytest.raises(AnalysisError, match="budget > 0"):
         recommend(study, budget=0)

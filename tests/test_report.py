@@ -252,10 +252,12 @@ def test_best_group_has_the_most_filtered_pareto_trials(hand_made) -> None:
         key = (g["n_nodes"], g["n_intervals"])
         assert g["n_pareto"] == sum(group(t) == key for t in done if t.number in full)
         assert g["n_pareto_filtered"] == len(members.get(key, ()))
-    tag = f"l{best['n_nodes']}_int{best['n_intervals']}"
-    assert {f"horizon_{tag}.png", f"lengths_{tag}_J1.png", f"lengths_{tag}_J2.png"} <= set(
-        summary["files"]
-    )
+    # per-group figures for the groups with enough trials, the best one included (none for
+    # the others: tests/test_report_budget.py)
+    for g in summary["groups"]:
+        tag = f"l{g['n_nodes']}_int{g['n_intervals']}"
+        figures = {f"horizon_{tag}.png", f"lengths_{tag}_J1.png", f"lengths_{tag}_J2.png"}
+        assert (figures <= set(summary["files"])) == (g["n_trials"] >= 3), tag
 
 
 def test_importances_are_computed_or_skipped_with_a_reason(report) -> None:

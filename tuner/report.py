@@ -1,31 +1,46 @@
 """Analysis of a study along the seed's workflow (table 5.2), written as PNG, CSV and JSON.
 
-:func:`write_report` reads a finished or running study and writes into ``out_dir``:
+:func:`write_report` reads a finished or running study and writes into ``out_dir``
+(:func:`report_figures` gives the same figures unsaved):
 
 * ``pareto.png`` — steps 1-2 (seed fig. 5.2): J2 over J1, coloured by (N_l, N_int), the
-  Pareto front highlighted; the left panel keeps only the trials that do not worsen
-  tracking (``<filter scenario>_cost_ratio <= 1``, by convention the spec's first, nominal
-  scenario), the right panel shows every completed trial;
+  Pareto front highlighted, the recommended trial starred; the left panel keeps only the
+  trials that do not worsen tracking (``<filter scenario>_cost_ratio <= 1``, by
+  convention the spec's first, nominal scenario), the right panel shows every completed
+  trial;
 * ``horizon.png`` — step 3 (fig. 5.3): J2 (Π ratio) and J1 (q95 ratio) over the horizon T;
+* ``real_time.png`` — per scenario each trial's own 95 % quantile and longest solve [ms]
+  (log scale) over its cost ratio there, against the control period Δt and the baseline's
+  q95; trials with a solve longer than Δt ringed;
 * ``horizon_l{N_l}_int{N_int}.png`` and ``lengths_l{N_l}_int{N_int}_J2.png`` / ``_J1.png``
-  — steps 4-6 (figs. 5.4-5.8) for the best (N_l, N_int) and every (N_l, N_int) with enough
-  trials: the objectives over T and over the interval lengths (one interval: scatter over
+  — steps 4-6 (figs. 5.4-5.8) for every (N_l, N_int) with at least ``min_group_trials``
+  completed trials (none for the others, the seed's best group included: a note names
+  them): the objectives over T and over the interval lengths (one interval: scatter over
   the length; two: ``len_0`` against ``len_1`` coloured by the objective; three or more:
   parallel coordinates of the absolute and the relative lengths);
 * ``importances.png`` — Optuna's importances per N_int and objective of N_l, the horizon
   and the interval lengths in seconds (not of the sampled horizon and shares, see
   :mod:`tuner.space`: a copy of the trials carries the grid as parameters);
-* ``pareto.csv`` — the Pareto trials (number, N_l, N_int, borders, T, J1, J2, ratios);
+* ``pareto.csv`` — the Pareto trials (number, N_l, N_int, borders in the form of
+  ``ocptune simulate --borders``, T, J1, J2, per scenario ratios, solve times [ms],
+  overruns of Δt and solves per class of :data:`sim.runner.OUTCOMES`, and the
+  ``ocptune simulate`` command that reruns the trial, ``simulate_<scenario>``);
 * ``*.html`` — Optuna's plotly figures (of the same copy), only if plotly is importable;
 * ``summary.json`` — what :func:`write_report` returns.
 
+Every axis of J1 carries milliseconds beside the ratio (J1 × the q95 of the study's
+baseline, :class:`RealTime`) and the control period Δt: a line where it lies on the axis
+or near it, else a note where it is. Every objective axis says "lower is better".
+
 The configuration the report recommends is ``recommended`` (:func:`recommend`, the rule
-``ocptune report`` and an HTTP API's ``/pareto`` share): the COMPLETE trial with the lowest
-J2 among those with J1 <= a real-time budget (default 1: not slower than the baseline),
-else the knee of the Pareto front. ``best_group`` is the seed's own pick (the (N_l, N_int)
-with the most Pareto trials, fig. 5.2), kept beside it: on a 600-trial study it was
-N_l = 2, N_int = 3 at J1 ≈ 1.9, twice the baseline's solve time, while the budget rule
-picks N_l = 1, N_int = 2, which validated as MS* at −43 %/−66 % q95 and −18 %/−23 % Π.
+``ocptune report`` and an HTTP API's ``/pareto`` share, in words
+:func:`recommendation_rule`): the COMPLETE trial with the lowest J2 among those with
+J1 <= a real-time budget (default 1: not slower than the baseline), else the knee of the
+Pareto front; its ``reason`` says why it won (how many trials met the budget, the
+runner-up). ``best_group`` is the seed's own pick (the (N_l, N_int) with the most Pareto
+trials, fig. 5.2), kept beside it: on a 600-trial study it was N_l = 2, N_int = 3 at
+J1 ≈ 1.9, twice the baseline's solve time, while the budget rule picks N_l = 1,
+N_int = 2, which validated as MS* at −43 %/−66 % q95 and −18 %/−23 % Π.
 
 Only COMPLETE trials enter plots and tables; pruned and failed trials are counted, with
 their reasons, in the summary. Objectives are ratios to the baseline (seed eq. 5.1), so 1
@@ -43,6 +58,7 @@ import json
 import logging
 import math
 import re
+import shlex
 import warnings
 from collections import Counter
 from collections.abc import Callable, Sequence
@@ -54,30 +70,38 @@ import numpy as np
 import optuna
 from optuna.trial import FrozenTrial, TrialState
 
+from ocptune.mpc import TRANSCRIPTIONS
+from ocptune.sim.runner import OUTCOMES
 from ocptune.tuner.errors import AnalysisError
 from ocptune.tuner.space import SearchSpace
-from ocptune.tuner.study import PERIOD_ATTR, study_spec
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import BASELINE_ATTR, PERIOD_ATTR, study_spec
 
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
 
 __all__ = [
+    "PERIOD_GID",
     "AnalysisError",
     "ParetoFront",
     "ParetoTrial",
+    "RealTime",
     "Recommendation",
+    "cli_borders",
     "describe_configuration",
     "pareto_front",
     "recommend",
+    "recommendation_rule",
+    "report_figures",
     "write_report",
 ]
 
 #: objectives, in the order of ``trial.values``
 OBJECTIVES = ("J1", "J2")
 _OBJECTIVE_LABELS = {
-    "J1": r"$J_1$ = mean $q_{95} / q_{95,\mathrm{ref}}$ (solve time)",
-    "J2": r"$J_2$ = mean $\Pi / \Pi_{\mathrm{ref}}$ (closed-loop cost)",
+    "J1": r"$J_1$ = mean $q_{95} / q_{95,\mathrm{ref}}$ (solve time), lower is better",
+    "J2": r"$J_2$ = mean $\Pi / \Pi_{\mathrm{ref}}$ (closed-loop cost), lower is better",
 }
 _MARKERS = {1: "o", 2: "s", 3: "^", 4: "D"}  # by N_l
 _GROUP_TEX = r"($N_l$, $N_\mathrm{int}$)"
@@ -172,7 +196,23 @@ def _reason(trial: FrozenTrial) -> str:
     return "no reason recorded"
 
 
-def _row(p: _Point, scenarios: Sequence[str]) -> dict[str, Any]:
+def _dict(value: Any) -> dict[str, Any]:
+    return value if isinstance(value, dict) else {}
+
+
+def _metrics_of(p: _Point, scenario: str) -> dict[str, Any]:
+    """The closed-loop metrics the trial stored for ``scenario`` (empty if none)."""
+    return _dict(p.attrs.get(scenario))
+
+
+def _row(p: _Point, scenarios: Sequence[str], timing: RealTime) -> dict[str, Any]:
+    """A Pareto trial as a row of ``summary.json`` and ``pareto.csv``.
+
+    Per scenario: the ratios of its objectives, its own 95 % solve-time quantile on the
+    study's clock [ms], the longest solve (wall clock, the cold first ones included) [ms],
+    q95 over Δt, the solves longer than Δt (``overruns``) and its solves per class of
+    :data:`sim.runner.OUTCOMES`, named as there.
+    """
     row: dict[str, Any] = {
         "number": p.number,
         "n_nodes": p.n_nodes,
@@ -185,8 +225,25 @@ def _row(p: _Point, scenarios: Sequence[str]) -> dict[str, Any]:
         "description": describe_configuration(p.n_nodes, p.borders),
     }
     for s in scenarios:
+        m = _metrics_of(p, s)
+        real_time = _dict(m.get("real_time"))
+        outcomes = _dict(m.get("outcomes"))
+        q95 = m.get(timing.q95_key)
+        longest = real_time.get("max_over_period")
         row[f"{s}_q95_ratio"] = p.attrs.get(f"{s}_q95_ratio")
         row[f"{s}_cost_ratio"] = p.attrs.get(f"{s}_cost_ratio")
+        row[f"{s}_q95_ms"] = None if q95 is None else 1e3 * q95
+        row[f"{s}_max_ms"] = (
+            None
+            if longest is None or real_time.get("period_s") is None
+            else 1e3 * longest * real_time["period_s"]
+        )
+        row[f"{s}_q95_over_period"] = real_time.get(
+            "cpu_q95_over_period" if timing.clock == "cpu" else "q95_over_period"
+        )
+        row[f"{s}_overruns"] = real_time.get("overruns")
+        for c in OUTCOMES:
+            row[f"{s}_{c}"] = outcomes.get(c)
     return row
 
 
@@ -197,6 +254,155 @@ def _best_group(front: Sequence[_Point]) -> Group | None:
     counts = Counter(p.group for p in front)
     best_j2 = {g: min(p.j2 for p in front if p.group == g) for g in counts}
     return min(counts, key=lambda g: (-counts[g], best_j2[g], g))
+
+
+# ------------------------------------------------------------------------------------------
+# the real-time budget, and the command that reruns a trial
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class RealTime:
+    """What a solve-time ratio is in milliseconds, and the control period a solve must fit.
+
+    ``period`` is the control period Δt [s] (None: not stored on the study), ``clock`` the
+    study's clock of J1 (``"cpu"`` or ``"wall"``), ``baseline_q95`` the 95 % quantile of
+    the solve time of the study's stored baseline on that clock [s], per scenario (empty
+    if the study has no baseline yet).
+    """
+
+    period: float | None
+    clock: str
+    baseline_q95: dict[str, float]
+
+    @classmethod
+    def of(cls, study: optuna.Study, spec: StudySpec) -> RealTime:
+        """The budget of ``study``: its ``control_period`` and ``baseline`` attrs."""
+        period = study.user_attrs.get(PERIOD_ATTR)
+        baseline = study.user_attrs.get(BASELINE_ATTR)
+        key = q95_key(spec.clock)
+        q95: dict[str, float] = {}
+        for s in spec.scenarios:
+            value = _dict(_dict(baseline).get(s)).get(key)
+            if value is not None and _positive(value):
+                q95[s] = float(value)
+        return cls(
+            period=float(period) if period is not None and _positive(period) else None,
+            clock=spec.clock,
+            baseline_q95=q95 if len(q95) == len(spec.scenarios) else {},
+        )
+
+    @property
+    def q95_key(self) -> str:
+        return q95_key(self.clock)
+
+    @property
+    def ms_per_j1(self) -> float | None:
+        """[ms] what J1 = 1 is: the baseline's q95, the mean over the scenarios. A trial of
+        J1 = x solves in about x times this (exactly so on each scenario whose ratio is x)."""
+        if not self.baseline_q95:
+            return None
+        return 1e3 * float(np.mean(list(self.baseline_q95.values())))
+
+    @property
+    def period_ms(self) -> float | None:
+        return None if self.period is None else 1e3 * self.period
+
+    @property
+    def period_as_j1(self) -> float | None:
+        """Δt on the J1 scale (:attr:`ms_per_j1`): where a q95 of one control period lies."""
+        if self.period_ms is None or self.ms_per_j1 is None:
+            return None
+        return self.period_ms / self.ms_per_j1
+
+    def explanation(self) -> str:
+        """J1 in milliseconds and Δt, in words."""
+        clock = "CPU" if self.clock == "cpu" else "wall-clock"
+        parts = []
+        if self.ms_per_j1 is not None:
+            each = ", ".join(f"{s} {1e3 * v:.3g} ms" for s, v in self.baseline_q95.items())
+            mean = "" if len(self.baseline_q95) == 1 else f"the mean of {each}"
+            parts.append(
+                f"J1 = 1 is the 95 % quantile of the baseline's solve time ({clock} clock), "
+                f"{self.ms_per_j1:.3g} ms{f' ({mean})' if mean else ''} on the study's "
+                f"baseline; a trial of J1 = x solves in about x × {self.ms_per_j1:.3g} ms"
+            )
+        else:
+            parts.append("the study has no baseline yet: no milliseconds beside J1")
+        if self.period_ms is not None:
+            at = "" if self.period_as_j1 is None else f" (J1 ≈ {self.period_as_j1:.3g})"
+            parts.append(
+                f"the control period Δt = {self.period_ms:.3g} ms{at} is the time a solve "
+                "has in real time"
+            )
+        return "; ".join(parts)
+
+    def as_dict(self, budget: float) -> dict[str, Any]:
+        ms = self.ms_per_j1
+        return {
+            "clock": self.clock,
+            "control_period_ms": self.period_ms,
+            "baseline_q95_ms": {s: 1e3 * v for s, v in self.baseline_q95.items()},
+            "ms_per_J1": ms,
+            "budget_J1": budget,
+            "budget_ms": None if ms is None else budget * ms,
+            "control_period_as_J1": self.period_as_j1,
+            "explanation": self.explanation(),
+        }
+
+
+def q95_key(clock: str) -> str:
+    """The trial and baseline figure J1 is made of on ``clock`` (``"cpu"`` or ``"wall"``)."""
+    return "solve_cpu_time_q95_s" if clock == "cpu" else "solve_time_q95_s"
+
+
+def _positive(value: Any) -> bool:
+    return (
+        isinstance(value, int | float)
+        and not isinstance(value, bool)
+        and math.isfinite(value)
+        and value > 0
+    )
+
+
+def cli_borders(borders: Sequence[float]) -> str:
+    """Borders [s] in the form of ``ocptune simulate --borders``: ``0,0.6,2.1,4.6``
+    (to the microsecond, trailing zeros dropped)."""
+    return ",".join(
+        np.format_float_positional(round(float(b), 6), precision=6, trim="-") for b in borders
+    )
+
+
+def _simulate_command(p: _Point, spec: StudySpec, scenario: str) -> str | None:
+    """``ocptune simulate ...`` that runs trial ``p``'s configuration as it was timed on
+    ``scenario``; None if the trial does not record the method and solver it ran."""
+    method, solver = p.attrs.get("timed_as"), p.attrs.get("solver")
+    if not (isinstance(method, str) and isinstance(solver, str)):
+        return None
+    argv = ["ocptune", "simulate", "--scenario", scenario, "--method", method]
+    if method in TRANSCRIPTIONS and "n_nodes" in TRANSCRIPTIONS[method].parameters:
+        argv += ["--nodes", str(p.n_nodes)]
+    argv += ["--borders", cli_borders(p.borders), "--solver", solver]
+    argv += ["--max-iter", str(spec.max_iter)]
+    plant = spec.options_of.get(scenario, {}).get("plant")
+    if plant is not None:
+        argv += ["--plant", str(plant)]
+    if spec.sim_time is not None:
+        argv += ["--sim-time", f"{spec.sim_time:g}"]
+    return shlex.join(argv)
+
+
+def _command_notes(spec: StudySpec) -> list[str]:
+    """What the simulate commands cannot say: scenario options other than the plant."""
+    notes = []
+    for scenario, options in spec.options_of.items():
+        other = sorted(set(options) - {"plant"})
+        if other:
+            notes.append(
+                f"the simulate commands of {scenario} run it without its option(s) "
+                f"{', '.join(other)} (no flag of `ocptune simulate`)"
+            )
+    return notes
 
 
 # ------------------------------------------------------------------------------------------
@@ -322,6 +528,20 @@ def recommend(study: optuna.Study, budget: float = 1.0) -> Recommendation | None
     return _recommend(points, budget)
 
 
+def recommendation_rule(budget: float = 1.0) -> str:
+    """The rule of :func:`recommend` in words, for a budget on J1 of ``budget``."""
+    budget = _checked_budget(budget)
+    meaning = (
+        "not slower than the baseline"
+        if budget == 1
+        else f"at most {budget:g} × the baseline's solve time"
+    )
+    return (
+        f"the lowest J2 among the completed trials with J1 ≤ {budget:g} (the real-time "
+        f"budget, {meaning}), else the knee of the Pareto front"
+    )
+
+
 def _checked_budget(budget: float) -> float:
     if isinstance(budget, bool) or not isinstance(budget, int | float) or not budget > 0:
         raise AnalysisError(f"`budget > 0` must hold (a J1 ratio), but got {budget=}.")
@@ -330,18 +550,41 @@ def _checked_budget(budget: float) -> float:
     return float(budget)
 
 
+def _distinct(a: float, b: float) -> tuple[str, str]:
+    """``a`` and ``b`` to 3 significant digits, or with as many more (trailing zeros kept:
+    0.8590 against 0.8591) as it takes to tell them apart."""
+    fa, fb = f"{a:.3g}", f"{b:.3g}"
+    if fa != fb or a == b:
+        return fa, fb
+    for digits in range(4, 10):
+        fa, fb = f"{a:#.{digits}g}", f"{b:#.{digits}g}"
+        if fa != fb:
+            break
+    return fa, fb
+
+
 def _recommend(points: Sequence[_Point], budget: float) -> Recommendation | None:
     budget = _checked_budget(budget)
     if not points:
         return None
-    within = [p for p in points if p.j1 <= budget]
+    within = sorted((p for p in points if p.j1 <= budget), key=lambda p: (p.j2, p.j1, p.number))
     if within:
-        best = min(within, key=lambda p: (p.j2, p.j1, p.number))
+        best = within[0]
+        reason = (
+            f"J2 {best.j2:.3g} is the lowest of the {len(within)} completed "
+            f"trial{'s' if len(within) != 1 else ''} with J1 ≤ {budget:g}"
+        )
+        if len(within) > 1:
+            runner = within[1]
+            j2, j2_next = _distinct(best.j2, runner.j2)
+            reason = (
+                f"J2 {j2} is the lowest of the {len(within)} completed trials with "
+                f"J1 ≤ {budget:g}; next best trial {runner.number}: J2 {j2_next}"
+            )
+            if best.j2 == runner.j2:
+                reason += f" at J1 {runner.j1:.3g} (against {best.j1:.3g})"
         return Recommendation(
-            trial=_pareto_trial(best),
-            rule="budget",
-            budget=budget,
-            reason=f"the lowest J2 of the {len(within)} completed trials with J1 <= {budget:g}",
+            trial=_pareto_trial(best), rule="budget", budget=budget, reason=reason
         )
     front = _pareto(points)
     lo1, hi1 = min(p.j1 for p in front), max(p.j1 for p in front)
@@ -350,23 +593,24 @@ def _recommend(points: Sequence[_Point], budget: float) -> Recommendation | None
     def normalised(v: float, lo: float, hi: float) -> float:
         return (v - lo) / (hi - lo) if hi > lo else 0.0
 
-    knee = min(
-        front,
-        key=lambda p: (
-            normalised(p.j1, lo1, hi1) + normalised(p.j2, lo2, hi2),
-            p.j1,
-            p.number,
-        ),
+    def score(p: _Point) -> float:
+        return normalised(p.j1, lo1, hi1) + normalised(p.j2, lo2, hi2)
+
+    ranked = sorted(front, key=lambda p: (score(p), p.j1, p.number))
+    knee = ranked[0]
+    if len(ranked) > 1:
+        s, s_next = _distinct(score(knee), score(ranked[1]))
+        scores = f"{s}; next trial {ranked[1].number}: {s_next}"
+    else:
+        scores = f"{score(knee):.3g}"
+    fastest = min(points, key=lambda p: (p.j1, p.number))
+    reason = (
+        f"no completed trial has J1 ≤ {budget:g} (the fastest, trial {fastest.number}, has "
+        f"J1 {fastest.j1:.3g}): the knee of the Pareto front of {len(front)} "
+        f"trial{'s' if len(front) != 1 else ''}, the smallest sum of J1 and J2 scaled to "
+        f"[0, 1] over the front ({scores})"
     )
-    return Recommendation(
-        trial=_pareto_trial(knee),
-        rule="knee",
-        budget=budget,
-        reason=(
-            f"no completed trial has J1 <= {budget:g}: the knee of the Pareto front "
-            f"({len(front)} trials)"
-        ),
-    )
+    return Recommendation(trial=_pareto_trial(knee), rule="knee", budget=budget, reason=reason)
 
 
 def _pareto_trial(p: _Point) -> ParetoTrial:
@@ -404,6 +648,199 @@ def _points(study: optuna.Study) -> tuple[list[_Point], list[str]]:
 # ------------------------------------------------------------------------------------------
 
 
+@dataclass(kw_only=True)
+class _Analysis:
+    """What the summary, the table and the figures of a report are drawn from."""
+
+    study: str
+    spec: StudySpec
+    scenario: str  # the filter's
+    min_group_trials: int
+    budget: float  # on J1
+    timing: RealTime
+    trials: list[FrozenTrial]
+    points: list[_Point]  # COMPLETE trials
+    front: list[_Point]  # Optuna's best trials
+    kept: list[_Point]  # the filter's
+    front_kept: list[_Point]
+    recommended: Recommendation | None
+    notes: list[str]
+
+    @property
+    def ratio_key(self) -> str:
+        return f"{self.scenario}_cost_ratio"
+
+    @property
+    def kept_numbers(self) -> set[int]:
+        return {p.number for p in self.kept}
+
+    @property
+    def groups(self) -> list[Group]:
+        return sorted({p.group for p in self.points})
+
+    def members(self, g: Group) -> list[_Point]:
+        return [p for p in self.points if p.group == g]
+
+    @property
+    def figure_groups(self) -> list[Group]:
+        """The (N_l, N_int) with enough completed trials for figures of their own."""
+        return [g for g in self.groups if len(self.members(g)) >= self.min_group_trials]
+
+    @property
+    def best_basis(self) -> tuple[list[_Point], str]:
+        # the seed picks (N_l, N_int) on the filtered front (fig. 5.2); all trials if empty
+        return (self.front_kept, "filtered") if self.front_kept else (self.front, "all")
+
+
+def _analyse(
+    study: optuna.Study,
+    filter_scenario: str | None,
+    min_group_trials: int,
+    budget: float,
+) -> _Analysis:
+    spec = study_spec(study)
+    scenario = spec.scenarios[0] if filter_scenario is None else filter_scenario
+    if scenario not in spec.scenarios:
+        raise AnalysisError(
+            f"`filter_scenario` must be one of the study's scenarios {list(spec.scenarios)}, "
+            f"but got {scenario!r}."
+        )
+    if not isinstance(min_group_trials, int) or min_group_trials < 1:
+        raise AnalysisError(f"`min_group_trials >= 1` must hold, but got {min_group_trials=}.")
+    budget = _checked_budget(budget)
+    points, notes = _points(study)
+    by_number = {p.number: p for p in points}
+    ratio_key = f"{scenario}_cost_ratio"
+    kept = [p for p in points if p.attrs.get(ratio_key) is not None and p.attrs[ratio_key] <= 1]
+    missing = [p.number for p in points if p.attrs.get(ratio_key) is None]
+    if missing:
+        notes.append(f"trials {missing} have no {ratio_key!r}; the filter removes them")
+    timing = RealTime.of(study, spec)
+    if timing.ms_per_j1 is None:
+        notes.append("the study has no baseline yet: no milliseconds beside J1")
+    notes.extend(_command_notes(spec))
+    return _Analysis(
+        study=study.study_name,
+        spec=spec,
+        scenario=scenario,
+        min_group_trials=min_group_trials,
+        budget=budget,
+        timing=timing,
+        trials=study.get_trials(deepcopy=False),
+        points=points,
+        front=[by_number[t.number] for t in study.best_trials if t.number in by_number],
+        kept=kept,
+        front_kept=_pareto(kept),
+        recommended=_recommend(points, budget),
+        notes=notes,
+    )
+
+
+#: J1, J1_study and J2 in words, for the summary
+OBJECTIVES_IN_WORDS = {
+    "J1": (
+        "solve time: the mean over the study's scenarios of the 95 % quantile of the solve "
+        "time ({clock} clock) over that of the baseline measured on the worker that ran the "
+        "trial (the same machine, so workers of different speed compare); 1 = as fast as "
+        "the baseline, lower is better"
+    ),
+    "J1_study": (
+        "the same ratio to the study's stored baseline (measured once, when the study was "
+        "created or by its first worker): equal to J1 for trials that ran on the machine "
+        "of that baseline; the milliseconds beside J1 in the figures are J1 × that "
+        "baseline's q95"
+    ),
+    "J2": (
+        "closed-loop cost: the mean over the study's scenarios of Π over the baseline's Π "
+        "(Π is deterministic: the study's baseline); 1 = the baseline's tracking, lower is "
+        "better"
+    ),
+}
+
+
+def _summary(a: _Analysis) -> dict[str, Any]:
+    """The report's summary (:func:`write_report`'s return value, before JSON cleaning)."""
+    pruned = [t for t in a.trials if t.state == TrialState.PRUNED]
+    failed = [t for t in a.trials if t.state == TrialState.FAIL]
+    basis, basis_name = a.best_basis
+    best = _best_group(basis)
+    rec = a.recommended
+    summary: dict[str, Any] = {
+        "study": a.study,
+        "scenarios": list(a.spec.scenarios),
+        "budget": a.spec.n_trials,
+        "counts": {s.name: sum(t.state == s for t in a.trials) for s in TrialState},
+        "prune_reasons": dict(Counter(_reason_kind(_reason(t)) for t in pruned).most_common()),
+        "pruned": [{"number": t.number, "reason": _reason(t)} for t in pruned],
+        "failed": [{"number": t.number, "reason": _reason(t)} for t in failed],
+        "objectives": {
+            k: v.format(clock="CPU" if a.spec.clock == "cpu" else "wall-clock")
+            for k, v in OBJECTIVES_IN_WORDS.items()
+        },
+        "real_time": a.timing.as_dict(a.budget),
+        "pareto_trials": [_pareto_row(a, p) for p in a.front],
+        "filter": {
+            "scenario": a.scenario,
+            "rule": f"{a.ratio_key} <= 1",
+            "kept": [p.number for p in a.kept],
+            "removed": [p.number for p in a.points if p.number not in a.kept_numbers],
+            "pareto": [p.number for p in a.front_kept],
+        },
+        "recommendation_rule": recommendation_rule(a.budget),
+        "recommended": None if rec is None else rec.as_dict(),
+        "best_group": None,
+        "groups": [],
+        "importances": {},
+        "notes": a.notes,
+        "files": [],
+    }
+    if best is not None:
+        members = [p for p in basis if p.group == best]
+        summary["best_group"] = {
+            "n_nodes": best[0],
+            "n_intervals": best[1],
+            "n_pareto": len(members),
+            "min_J2": min(p.j2 for p in members),
+            "basis": basis_name,
+        }
+    for g in a.groups:
+        members = a.members(g)
+        summary["groups"].append(
+            {
+                "n_nodes": g[0],
+                "n_intervals": g[1],
+                "n_trials": len(members),
+                "n_pareto": sum(p.group == g for p in a.front),
+                "n_pareto_filtered": sum(p.group == g for p in a.front_kept),
+                "min_J1": min(p.j1 for p in members),
+                "min_J2": min(p.j2 for p in members),
+                "figures": g in a.figure_groups,
+            }
+        )
+    summary["importances"] = _importances(a.points, a.spec.space, a.notes)
+    return summary
+
+
+def _pareto_row(a: _Analysis, p: _Point) -> dict[str, Any]:
+    row = _row(p, a.spec.scenarios, a.timing)
+    row["simulate"] = {s: _simulate_command(p, a.spec, s) for s in a.spec.scenarios}
+    return row
+
+
+def report_figures(
+    study: optuna.Study,
+    *,
+    filter_scenario: str | None = None,
+    min_group_trials: int = 3,
+    budget: float = 1.0,
+) -> dict[str, Figure]:
+    """The figures :func:`write_report` saves, by file name, drawn but not saved.
+
+    Parameters and errors as :func:`write_report`'s.
+    """
+    return _draw(_analyse(study, filter_scenario, min_group_trials, budget))
+
+
 def write_report(
     study: optuna.Study,
     out_dir: str | Path,
@@ -426,7 +863,7 @@ def write_report(
         Default: the spec's first scenario (by convention the nominal tracking one).
     min_group_trials : int
         A (N_l, N_int) gets its own horizon and interval-length figures from this many
-        completed trials on (the best one always does).
+        completed trials on; one with fewer gets none (a note says which).
     budget : float
         The real-time budget on J1 of the recommendation (:func:`recommend`).
 
@@ -435,11 +872,16 @@ def write_report(
     dict
         JSON-ready: ``study``, ``counts`` (trials by state), ``prune_reasons`` (histogram
         of reasons with numbers replaced by ``#``), ``pruned`` and ``failed`` (number and
-        reason), ``pareto_trials`` (the rows of ``study.best_trials``), ``filter`` (its
-        scenario, the trials kept and removed, the filtered Pareto front),
-        ``recommended`` (:meth:`Recommendation.as_dict`: the configuration the report
-        recommends; None without completed trials), ``best_group`` (the seed's pick),
-        ``groups``, ``importances``, ``notes`` and ``files`` (names in ``out_dir``).
+        reason), ``objectives`` (J1, J1_study and J2 in words), ``real_time``
+        (:meth:`RealTime.as_dict`: Δt, the baseline's q95 [ms], what J1 = 1 and the
+        budget are in ms), ``pareto_trials`` (the rows of ``study.best_trials``, with per
+        scenario the solve times [ms], overruns of Δt, solves per class of
+        :data:`sim.runner.OUTCOMES` and the ``ocptune simulate`` command that reruns it),
+        ``filter`` (its scenario, the trials kept and removed, the filtered Pareto front),
+        ``recommendation_rule`` (:func:`recommendation_rule`), ``recommended``
+        (:meth:`Recommendation.as_dict`, its ``reason`` says why it won; None without
+        completed trials), ``best_group`` (the seed's pick), ``groups``, ``importances``,
+        ``notes`` and ``files`` (names in ``out_dir``).
 
     Raises
     ------
@@ -451,119 +893,52 @@ def write_report(
     OSError
         ``out_dir`` cannot be created or written.
     """
-    spec = study_spec(study)
-    scenario = spec.scenarios[0] if filter_scenario is None else filter_scenario
-    if scenario not in spec.scenarios:
-        raise AnalysisError(
-            f"`filter_scenario` must be one of the study's scenarios {list(spec.scenarios)}, "
-            f"but got {scenario!r}."
-        )
-    if not isinstance(min_group_trials, int) or min_group_trials < 1:
-        raise AnalysisError(f"`min_group_trials >= 1` must hold, but got {min_group_trials=}.")
-    budget = _checked_budget(budget)
+    analysis = _analyse(study, filter_scenario, min_group_trials, budget)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    trials = study.get_trials(deepcopy=False)
-    points, notes = _points(study)
-    recommended = _recommend(points, budget)
-    by_number = {p.number: p for p in points}
-    front = [by_number[t.number] for t in study.best_trials if t.number in by_number]
-
-    ratio_key = f"{scenario}_cost_ratio"
-    kept = [p for p in points if p.attrs.get(ratio_key) is not None and p.attrs[ratio_key] <= 1]
-    missing = [p.number for p in points if p.attrs.get(ratio_key) is None]
-    if missing:
-        notes.append(f"trials {missing} have no {ratio_key!r}; the filter removes them")
-    kept_numbers = {p.number for p in kept}
-    front_kept = _pareto(kept)
-    # the seed picks (N_l, N_int) on the filtered front (fig. 5.2); all trials if it is empty
-    basis, basis_name = (front_kept, "filtered") if front_kept else (front, "all")
-    best = _best_group(basis)
-    groups = sorted({p.group for p in points})
-
-    pruned = [t for t in trials if t.state == TrialState.PRUNED]
-    failed = [t for t in trials if t.state == TrialState.FAIL]
-    summary: dict[str, Any] = {
-        "study": study.study_name,
-        "scenarios": list(spec.scenarios),
-        "budget": spec.n_trials,
-        "counts": {s.name: sum(t.state == s for t in trials) for s in TrialState},
-        "prune_reasons": dict(Counter(_reason_kind(_reason(t)) for t in pruned).most_common()),
-        "pruned": [{"number": t.number, "reason": _reason(t)} for t in pruned],
-        "failed": [{"number": t.number, "reason": _reason(t)} for t in failed],
-        "pareto_trials": [_row(p, spec.scenarios) for p in front],
-        "filter": {
-            "scenario": scenario,
-            "rule": f"{ratio_key} <= 1",
-            "kept": [p.number for p in kept],
-            "removed": [p.number for p in points if p.number not in kept_numbers],
-            "pareto": [p.number for p in front_kept],
-        },
-        "recommended": None if recommended is None else recommended.as_dict(),
-        "best_group": None,
-        "groups": [],
-        "importances": {},
-        "notes": notes,
-        "files": [],
-    }
-    if best is not None:
-        members = [p for p in basis if p.group == best]
-        summary["best_group"] = {
-            "n_nodes": best[0],
-            "n_intervals": best[1],
-            "n_pareto": len(members),
-            "min_J2": min(p.j2 for p in members),
-            "basis": basis_name,
-        }
-    for g in groups:
-        members = [p for p in points if p.group == g]
-        summary["groups"].append(
-            {
-                "n_nodes": g[0],
-                "n_intervals": g[1],
-                "n_trials": len(members),
-                "n_pareto": sum(p.group == g for p in front),
-                "n_pareto_filtered": sum(p.group == g for p in front_kept),
-                "min_J1": min(p.j1 for p in members),
-                "min_J2": min(p.j2 for p in members),
-            }
-        )
-    summary["importances"] = _importances(points, spec.space, notes)
-
+    summary = _summary(analysis)
     files: list[str] = summary["files"]
     files.append(_write_csv(out / "pareto.csv", summary["pareto_trials"]))
-    if not points:
-        notes.append("no completed trial: no figures")
-    else:
-        colours = _colours(groups)
-        files.append(
-            _plot_pareto(out / "pareto.png", points, kept, front, front_kept, scenario, colours)
-        )
-        files.append(_plot_horizon(out / "horizon.png", points, kept_numbers, colours, scenario))
-        chosen = [
-            g for g in groups if g == best or sum(p.group == g for p in points) >= min_group_trials
-        ]
-        for g in chosen:
-            members = [p for p in points if p.group == g]
-            tag = f"l{g[0]}_int{g[1]}"
-            files.append(_plot_group_horizon(out / f"horizon_{tag}.png", members, g, colours[g]))
-            for objective in reversed(OBJECTIVES):
-                files.append(
-                    _plot_lengths(out / f"lengths_{tag}_{objective}.png", members, g, objective)
-                )
-        skipped = [g for g in groups if g not in chosen]
-        if skipped:
-            notes.append(
-                f"no per-group figures for (N_l, N_int) {skipped}: fewer than "
-                f"{min_group_trials} completed trials"
-            )
-        if any(_computed(v) for v in summary["importances"].values()):
-            files.append(_plot_importances(out / "importances.png", summary["importances"]))
-    files.extend(_write_html(out, points, spec.space, notes))
+    for name, fig in _draw(analysis, summary["importances"]).items():
+        files.append(_save(fig, out / name))
+    files.extend(_write_html(out, analysis))
     files.append("summary.json")
     summary = _jsonable(summary)
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
+
+
+def _draw(a: _Analysis, importances: dict[str, Any] | None = None) -> dict[str, Figure]:
+    """Every figure of the report by file name; notes say what is left out and why."""
+    if not a.points:
+        a.notes.append("no completed trial: no figures")
+        return {}
+    colours = _colours(a.groups)
+    t = a.timing
+    figures = {
+        "pareto.png": _plot_pareto(a, colours),
+        "horizon.png": _plot_horizon(a.points, a.kept_numbers, colours, a.scenario, t),
+    }
+    real_time = _plot_real_time(a, colours)
+    if real_time is not None:
+        figures["real_time.png"] = real_time
+    for g in a.figure_groups:
+        members = a.members(g)
+        tag = f"l{g[0]}_int{g[1]}"
+        figures[f"horizon_{tag}.png"] = _plot_group_horizon(members, g, colours[g], t)
+        for objective in reversed(OBJECTIVES):
+            figures[f"lengths_{tag}_{objective}.png"] = _plot_lengths(members, g, objective, t)
+    skipped = [g for g in a.groups if g not in a.figure_groups]
+    if skipped:
+        a.notes.append(
+            f"no per-group figures for (N_l, N_int) {skipped}: fewer than "
+            f"{a.min_group_trials} completed trials"
+        )
+    if importances is None:
+        importances = _importances(a.points, a.spec.space, [])
+    if any(_computed(v) for v in importances.values()):
+        figures["importances.png"] = _plot_importances(importances)
+    return figures
 
 
 # ------------------------------------------------------------------------------------------
@@ -710,28 +1085,36 @@ def _varying_params(study: optuna.Study) -> list[str]:
 
 
 def _write_csv(path: Path, rows: Sequence[dict[str, Any]]) -> str:
+    """The Pareto rows: borders as ``ocptune simulate --borders`` takes them, the
+    commands in one column per scenario (``simulate_<scenario>``)."""
+    flat = [_csv_row(row) for row in rows]
     columns = (
-        list(rows[0])
-        if rows
+        list(flat[0])
+        if flat
         else ["number", "n_nodes", "n_intervals", "borders", "horizon", "J1", "J2"]
     )
     with path.open("w", newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=columns)
         writer.writeheader()
-        for row in rows:
-            writer.writerow(
-                {
-                    k: ";".join(f"{b:.6g}" for b in v) if k == "borders" else v
-                    for k, v in row.items()
-                }
-            )
+        writer.writerows(flat)
     return path.name
 
 
-def _write_html(
-    out: Path, points: Sequence[_Point], space: SearchSpace, notes: list[str]
-) -> list[str]:
+def _csv_row(row: dict[str, Any]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in row.items():
+        if key == "borders":
+            out[key] = cli_borders(value)
+        elif isinstance(value, dict):
+            out.update({f"{key}_{k}": v for k, v in value.items()})
+        else:
+            out[key] = value
+    return out
+
+
+def _write_html(out: Path, a: _Analysis) -> list[str]:
     """Optuna's interactive plotly figures, if plotly is installed (it is not required)."""
+    points, space, notes = a.points, a.spec.space, a.notes
     try:
         import plotly  # noqa: F401
     except ImportError:
@@ -754,9 +1137,9 @@ def _write_html(
                 {"target": _objective_target(i), "target_name": objective},
             )
         )
-    for g in sorted({p.group for p in points}):
-        members = [p for p in points if p.group == g]
-        if g[1] < 2 or len(members) < 2:
+    for g in a.figure_groups:
+        members = a.members(g)
+        if g[1] < 2:
             continue
         figures.append(
             (
@@ -830,36 +1213,110 @@ def _group_label(g: Group) -> str:
     return f"({g[0]}, {g[1]})"
 
 
+#: reference lines: the baseline (J = 1), the control period Δt and the J1 budget
+_BASELINE_STYLE: dict[str, Any] = {"color": "0.45", "linestyle": "--", "linewidth": 0.8}
+_PERIOD_STYLE: dict[str, Any] = {"color": "tab:red", "linestyle": "-", "linewidth": 1.3}
+_BUDGET_STYLE: dict[str, Any] = {"color": "tab:red", "linestyle": ":", "linewidth": 1.1}
+#: gid of the Δt line of a figure (tests and readers of the Figure find it by it)
+PERIOD_GID = "control_period"
+#: Δt is drawn on a J1 axis if it lies at most this share of the axis span beyond it
+_PERIOD_REACH = 0.25
+
+
 def _baseline_lines(ax: Axes, *, x: bool = True, y: bool = True) -> None:
-    style: dict[str, Any] = {"color": "0.45", "linestyle": "--", "linewidth": 0.8, "zorder": 0}
     if x:
-        ax.axvline(1.0, **style)
+        ax.axvline(1.0, zorder=0, **_BASELINE_STYLE)
     if y:
-        ax.axhline(1.0, **style)
+        ax.axhline(1.0, zorder=0, **_BASELINE_STYLE)
 
 
-def _plot_pareto(
-    path: Path,
-    points: Sequence[_Point],
-    kept: Sequence[_Point],
-    front: Sequence[_Point],
-    front_kept: Sequence[_Point],
-    scenario: str,
-    colours: dict[Group, Any],
-) -> str:
-    fig, axes = _new_figure(12.0, 5.0, ncols=2, sharex=True, sharey=True)
+def _ms_axis(ax: Axes, t: RealTime, axis: str) -> None:
+    """Milliseconds beside the J1 axis ``axis`` (``"x"`` or ``"y"``) of ``ax`` (J1 × the
+    baseline's q95, on the opposite side) and Δt: a line where it lies on the axis or not
+    far beyond it, else a note at the axis' end saying where it is."""
+    k = t.ms_per_j1
+    if k is None:
+        return
+    functions = _ms_functions(k)
+    label = f"≈ q95 [ms] = $J_1$ × {k:.3g} ms (the baseline's q95)"
+    if axis == "x":
+        ax.secondary_xaxis("top", functions=functions).set_xlabel(label, fontsize="small")
+    else:
+        ax.secondary_yaxis("right", functions=functions).set_ylabel(label, fontsize="small")
+    at, period_ms = t.period_as_j1, t.period_ms
+    if at is None or period_ms is None:
+        return
+    lo, hi = ax.get_xlim() if axis == "x" else ax.get_ylim()
+    text = f"Δt = {period_ms:.3g} ms"
+    if at <= hi + _PERIOD_REACH * (hi - lo):
+        if axis == "x":
+            line = ax.axvline(at, zorder=1, **_PERIOD_STYLE)
+            ax.annotate(
+                text, (at, 0.98), xycoords=("data", "axes fraction"), xytext=(-3, 0),
+                textcoords="offset points", ha="right", va="top", rotation=90,
+                color=_PERIOD_STYLE["color"], fontsize="small",
+            )  # fmt: skip
+        else:
+            line = ax.axhline(at, zorder=1, **_PERIOD_STYLE)
+            ax.annotate(
+                text, (0.01, at), xycoords=("axes fraction", "data"), xytext=(0, 3),
+                textcoords="offset points", ha="left", va="bottom",
+                color=_PERIOD_STYLE["color"], fontsize="small",
+            )  # fmt: skip
+        line.set_gid(PERIOD_GID)
+    else:
+        where = (0.99, 0.02) if axis == "x" else (0.99, 0.98)
+        ax.text(
+            *where,
+            f"{text} at $J_1$ ≈ {at:.3g}, off the axis " + ("→" if axis == "x" else "↑"),
+            transform=ax.transAxes, ha="right", va="bottom" if axis == "x" else "top",
+            color=_PERIOD_STYLE["color"], fontsize="small", zorder=7,
+            bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5},
+        )  # fmt: skip
+
+
+def _ms_functions(k: float) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
+    """J1 -> ms and back, for a secondary axis: ``k`` ms per J1."""
+
+    def to_ms(j1: Any) -> Any:
+        return np.asarray(j1) * k
+
+    def to_j1(ms: Any) -> Any:
+        return np.asarray(ms) / k
+
+    return to_ms, to_j1
+
+
+def _budget_line(ax: Axes, budget: float) -> None:
+    """The recommendation's budget on a J1 x axis (J1 = 1 is the baseline's line)."""
+    if budget != 1.0:
+        ax.axvline(budget, zorder=1, **_BUDGET_STYLE)
+
+
+def _mark_recommended(ax: Axes, x: float, y: float) -> None:
+    ax.scatter(
+        [x], [y], s=260, marker="*", facecolors="none", edgecolors="tab:red",
+        linewidths=1.4, zorder=6, label="_recommended",
+    )  # fmt: skip
+
+
+def _plot_pareto(a: _Analysis, colours: dict[Group, Any]) -> Figure:
+    fig, axes = _new_figure(12.0, 5.4, ncols=2, sharex=True, sharey=True)
+    points, kept = a.points, a.kept
     panels = (
         (
             axes[0],
             kept,
-            front_kept,
-            f"tracking not worse: $\\Pi/\\Pi_\\mathrm{{ref}} \\leq 1$ on {scenario}\n"
+            a.front_kept,
+            f"tracking not worse: $\\Pi/\\Pi_\\mathrm{{ref}} \\leq 1$ on {a.scenario}\n"
             f"({len(kept)} of {len(points)} completed trials)",
         ),
-        (axes[1], points, front, f"all completed trials ({len(points)})"),
+        (axes[1], points, a.front, f"all completed trials ({len(points)})"),
     )
     all_j1 = [p.j1 for p in points]
     all_j2 = [p.j2 for p in points]
+    rec = a.recommended
+    chosen = next((p for p in points if rec is not None and p.number == rec.trial.number), None)
     for ax, shown, pareto, title in panels:
         ax.scatter(all_j1, all_j2, s=14, color="0.82", linewidths=0, label="_all", zorder=1)
         for g in sorted({p.group for p in shown}):
@@ -876,42 +1333,7 @@ def _plot_pareto(
                 zorder=2,
             )
         if pareto:
-            ordered = sorted(pareto, key=lambda p: (p.j1, p.j2))
-            ax.step(
-                [p.j1 for p in ordered],
-                [p.j2 for p in ordered],
-                where="post",
-                color="k",
-                linewidth=0.9,
-                zorder=3,
-                label="_front",
-            )
-            for g in sorted({p.group for p in ordered}):
-                members = [p for p in ordered if p.group == g]
-                ax.scatter(
-                    [p.j1 for p in members],
-                    [p.j2 for p in members],
-                    s=70,
-                    color=colours[g],
-                    marker=_MARKERS.get(g[0], "o"),
-                    edgecolors="k",
-                    linewidths=1.2,
-                    zorder=4,
-                    label="_pareto",
-                )
-            for k, p in enumerate(ordered):
-                # alternate sides: neighbours on a front are often closer than a label
-                right = k % 2 == 0
-                ax.annotate(
-                    str(p.number),
-                    (p.j1, p.j2),
-                    textcoords="offset points",
-                    xytext=(6, 3) if right else (-6, -3),
-                    ha="left" if right else "right",
-                    va="bottom" if right else "top",
-                    fontsize="x-small",
-                    zorder=5,
-                )
+            _draw_front(ax, pareto, colours)
         else:
             ax.text(
                 0.5,
@@ -922,21 +1344,74 @@ def _plot_pareto(
                 va="center",
                 color="0.4",
             )
+        if chosen is not None and chosen.number in {p.number for p in shown}:
+            _mark_recommended(ax, chosen.j1, chosen.j2)
         _baseline_lines(ax)
+        _budget_line(ax, a.budget)
         ax.set_title(title, fontsize="medium")
         ax.set_xlabel(_OBJECTIVE_LABELS["J1"])
         ax.grid(True, linewidth=0.3, alpha=0.5)
     axes[0].set_ylabel(_OBJECTIVE_LABELS["J2"])
-    _legend(
-        fig,
-        axes[1],
-        [
-            (_marker_handle(color="k", markerfacecolor="w", markeredgewidth=1.2), "Pareto front"),
-            (_marker_handle(color="0.82"), "other completed"),
-        ],
+    for ax in axes:  # after both panels are drawn: they share the x axis
+        _ms_axis(ax, a.timing, "x")
+    extras = [
+        (_marker_handle(color="k", markerfacecolor="w", markeredgewidth=1.2), "Pareto front"),
+        (_marker_handle(color="0.82"), "other completed"),
+    ]
+    if chosen is not None:
+        extras.append(
+            (
+                _marker_handle(marker="*", markersize=13, markerfacecolor="none", color="tab:red"),
+                f"recommended: trial {chosen.number}",
+            )
+        )
+    if a.budget != 1.0:
+        extras.append((_line_handle(**_BUDGET_STYLE), f"budget $J_1$ = {a.budget:g}"))
+    _legend(fig, axes[1], extras)
+    fig.suptitle(
+        "Pareto front (black edges, numbers = trials), lower is better on both axes; "
+        "dashed: the baseline"
     )
-    fig.suptitle("Pareto front (black edges, numbers = trials); dashed: the baseline")
-    return _save(fig, path)
+    return fig
+
+
+def _draw_front(ax: Axes, pareto: Sequence[_Point], colours: dict[Group, Any]) -> None:
+    ordered = sorted(pareto, key=lambda p: (p.j1, p.j2))
+    ax.step(
+        [p.j1 for p in ordered],
+        [p.j2 for p in ordered],
+        where="post",
+        color="k",
+        linewidth=0.9,
+        zorder=3,
+        label="_front",
+    )
+    for g in sorted({p.group for p in ordered}):
+        members = [p for p in ordered if p.group == g]
+        ax.scatter(
+            [p.j1 for p in members],
+            [p.j2 for p in members],
+            s=70,
+            color=colours[g],
+            marker=_MARKERS.get(g[0], "o"),
+            edgecolors="k",
+            linewidths=1.2,
+            zorder=4,
+            label="_pareto",
+        )
+    for k, p in enumerate(ordered):
+        # alternate sides: neighbours on a front are often closer than a label
+        right = k % 2 == 0
+        ax.annotate(
+            str(p.number),
+            (p.j1, p.j2),
+            textcoords="offset points",
+            xytext=(6, 3) if right else (-6, -3),
+            ha="left" if right else "right",
+            va="bottom" if right else "top",
+            fontsize="x-small",
+            zorder=5,
+        )
 
 
 def _legend(fig: Figure, ax: Axes, extras: Sequence[tuple[Any, str]] = ()) -> None:
@@ -958,17 +1433,24 @@ def _legend(fig: Figure, ax: Axes, extras: Sequence[tuple[Any, str]] = ()) -> No
 def _marker_handle(**style: Any) -> Any:
     from matplotlib.lines import Line2D
 
-    return Line2D([], [], marker="o", linestyle="", **style)
+    style.setdefault("marker", "o")
+    return Line2D([], [], linestyle="", **style)
+
+
+def _line_handle(**style: Any) -> Any:
+    from matplotlib.lines import Line2D
+
+    return Line2D([], [], **style)
 
 
 def _plot_horizon(
-    path: Path,
     points: Sequence[_Point],
     kept_numbers: set[int],
     colours: dict[Group, Any],
     scenario: str,
-) -> str:
-    fig, axes = _new_figure(12.0, 4.6, ncols=2, sharex=True)
+    t: RealTime,
+) -> Figure:
+    fig, axes = _new_figure(12.5, 4.8, ncols=2, sharex=True)
     for ax, objective in zip(axes, reversed(OBJECTIVES), strict=True):
         for g in sorted({p.group for p in points}):
             members = [p for p in points if p.group == g]
@@ -1000,18 +1482,155 @@ def _plot_horizon(
         ax.set_xlabel("horizon T [s]")
         ax.set_ylabel(_OBJECTIVE_LABELS[objective])
         ax.grid(True, linewidth=0.3, alpha=0.5)
-    axes[0].set_title("closed-loop cost over the horizon", fontsize="medium")
-    axes[1].set_title("solve time over the horizon", fontsize="medium")
+    _ms_axis(axes[1], t, "y")
+    axes[0].set_title("closed-loop cost over the horizon (lower is better)", fontsize="medium")
+    axes[1].set_title("solve time over the horizon (lower is better)", fontsize="medium")
     _legend(
         fig,
         axes[0],
         [(_marker_handle(color="0.3", markerfacecolor="none"), f"worse tracking\non {scenario}")],
     )
-    return _save(fig, path)
+    return fig
 
 
-def _plot_group_horizon(path: Path, members: Sequence[_Point], g: Group, colour: Any) -> str:
-    fig, axes = _new_figure(10.0, 4.0, ncols=2, sharex=True)
+def _plot_real_time(a: _Analysis, colours: dict[Group, Any]) -> Figure | None:
+    """Per scenario the trials' own q95 [ms] over their cost ratio there, against Δt."""
+    t = a.timing
+    rows = {p.number: _row(p, a.spec.scenarios, t) for p in a.points}
+    scenarios = [
+        s for s in a.spec.scenarios if any(r[f"{s}_q95_ms"] is not None for r in rows.values())
+    ]
+    if not scenarios:
+        a.notes.append("no trial stored its solve times per scenario: no real_time.png")
+        return None
+    ncols = min(len(scenarios), 3)
+    nrows = math.ceil(len(scenarios) / ncols)
+    fig, axes = _new_figure(5.4 * ncols + 3.0, 4.4 * nrows, ncols=ncols, nrows=nrows, squeeze=False)
+    flat = list(axes.flat)
+    for ax in flat[len(scenarios) :]:
+        fig.delaxes(ax)  # no empty panel slots
+    clock = "CPU" if t.clock == "cpu" else "wall-clock"
+    for ax, s in zip(flat, scenarios, strict=False):
+        _real_time_panel(ax, a, s, rows, colours)
+        ax.set_xlabel(f"$\\Pi / \\Pi_\\mathrm{{ref}}$ on {s} (closed-loop cost, lower is better)")
+        ax.set_ylabel(f"q95 of the solve time ({clock}) [ms], lower is better")
+    extras = [
+        (
+            _line_handle(color="0.35", marker="_", markersize=8, linewidth=0.8),
+            "q95 up to the longest solve (wall)",
+        ),
+        (
+            _marker_handle(markerfacecolor="none", color="tab:red", markersize=9),
+            "overran Δt (a solve > Δt)",
+        ),
+        (_line_handle(**_PERIOD_STYLE), "Δt, the control period"),
+        (_line_handle(**_BASELINE_STYLE), "the baseline's q95"),
+    ]
+    if a.budget != 1.0:
+        extras.append((_line_handle(**_BUDGET_STYLE), f"budget: {a.budget:g} × baseline q95"))
+    _legend(fig, flat[0], extras)
+    fig.suptitle(
+        "real time: the solve times of each completed trial (on its worker) against Δt",
+        fontsize="medium",
+    )
+    return fig
+
+
+def _real_time_panel(
+    ax: Axes, a: _Analysis, s: str, rows: dict[int, dict[str, Any]], colours: dict[Group, Any]
+) -> None:
+    t = a.timing
+    shown = [p for p in a.points if rows[p.number][f"{s}_q95_ms"] is not None]
+    x: dict[int, float] = {
+        p.number: float(p.attrs[f"{s}_cost_ratio"])
+        for p in shown
+        if p.attrs.get(f"{s}_cost_ratio") is not None
+    }
+    shown = [p for p in shown if p.number in x]
+    for g in sorted({p.group for p in shown}):
+        members = [p for p in shown if p.group == g]
+        ax.scatter(
+            [x[p.number] for p in members],
+            [rows[p.number][f"{s}_q95_ms"] for p in members],
+            s=26,
+            color=colours[g],
+            marker=_MARKERS.get(g[0], "o"),
+            alpha=0.8,
+            linewidths=0,
+            label=_group_label(g),
+            zorder=3,
+        )
+    longest = [p for p in shown if rows[p.number][f"{s}_max_ms"] is not None]
+    # a thin stem from each trial's q95 up to its longest solve
+    ax.vlines(
+        [x[p.number] for p in longest],
+        [rows[p.number][f"{s}_q95_ms"] for p in longest],
+        [rows[p.number][f"{s}_max_ms"] for p in longest],
+        colors=[colours[p.group] for p in longest],
+        linewidths=0.8,
+        alpha=0.6,
+        zorder=2,
+    )
+    ax.scatter(
+        [x[p.number] for p in longest],
+        [rows[p.number][f"{s}_max_ms"] for p in longest],
+        s=30,
+        marker="_",
+        color="0.35",
+        linewidths=1.0,
+        zorder=2,
+        label="_longest",
+    )
+    over = [p for p in shown if (rows[p.number][f"{s}_overruns"] or 0) > 0]
+    ax.scatter(
+        [x[p.number] for p in over],
+        [rows[p.number][f"{s}_q95_ms"] for p in over],
+        s=90,
+        facecolors="none",
+        edgecolors="tab:red",
+        linewidths=1.2,
+        zorder=4,
+        label="_overrun",
+    )
+    ax.set_yscale("log")
+    _plain_log_ticks(ax)
+    if t.period_ms is not None:
+        ax.axhline(t.period_ms, zorder=1, **_PERIOD_STYLE).set_gid(PERIOD_GID)
+        ax.annotate(
+            f"Δt = {t.period_ms:.3g} ms", (0.01, t.period_ms), xycoords=("axes fraction", "data"),
+            xytext=(0, 3), textcoords="offset points", color=_PERIOD_STYLE["color"],
+            fontsize="small",
+        )  # fmt: skip
+    base = t.baseline_q95.get(s)
+    if base is not None:
+        ax.axhline(1e3 * base, zorder=1, **_BASELINE_STYLE)
+        ax.annotate(
+            f"baseline q95 {1e3 * base:.3g} ms", (0.01, 1e3 * base),
+            xycoords=("axes fraction", "data"), xytext=(0, 3), textcoords="offset points",
+            color="0.35", fontsize="small",
+        )  # fmt: skip
+        if a.budget != 1.0:
+            ax.axhline(a.budget * 1e3 * base, zorder=1, **_BUDGET_STYLE)
+    ax.axvline(1.0, zorder=0, **_BASELINE_STYLE)
+    ax.grid(True, which="both", linewidth=0.3, alpha=0.5)
+    overruns = sum(rows[p.number][f"{s}_overruns"] or 0 for p in shown)
+    ax.set_title(
+        f"{s}: {len(over)} of {len(shown)} trials overran Δt ({overruns} solves)",
+        fontsize="medium",
+    )
+
+
+def _plain_log_ticks(ax: Axes) -> None:
+    """Ticks 1, 2, 5 per decade written as plain numbers (0.5, 1, 2, ..., 100)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 2.0, 5.0)))
+    ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    ax.yaxis.set_minor_formatter(NullFormatter())
+
+
+def _plot_group_horizon(members: Sequence[_Point], g: Group, colour: Any, t: RealTime) -> Figure:
+    fig, axes = _new_figure(10.5, 4.2, ncols=2, sharex=True)
     for ax, objective in zip(axes, reversed(OBJECTIVES), strict=True):
         ax.scatter(
             [p.horizon for p in members],
@@ -1025,32 +1644,55 @@ def _plot_group_horizon(path: Path, members: Sequence[_Point], g: Group, colour:
         ax.set_xlabel("horizon T [s]")
         ax.set_ylabel(_OBJECTIVE_LABELS[objective])
         ax.grid(True, linewidth=0.3, alpha=0.5)
+    _ms_axis(axes[1], t, "y")
     fig.suptitle(
         f"{_GROUP_TEX} = {_group_label(g)}: objectives over the horizon ({len(members)} trials)"
     )
-    return _save(fig, path)
+    return fig
 
 
-def _plot_lengths(path: Path, members: Sequence[_Point], g: Group, objective: str) -> str:
+def _value_norm(values: np.ndarray) -> Any:
+    """A colour scale over ``values``; equal values get a span around them (not 1e-12)."""
     from matplotlib.colors import Normalize
 
+    lo, hi = float(values.min()), float(values.max())
+    if hi - lo <= 1e-9 * max(1.0, abs(lo)):
+        pad = max(0.05 * abs(lo), 1e-3)
+        return Normalize(lo - pad, hi + pad)
+    return Normalize(lo, hi)
+
+
+def _colorbar(fig: Figure, mappable: Any, ax: Any, objective: str, t: RealTime) -> None:
+    from matplotlib.ticker import ScalarFormatter
+
+    cb = fig.colorbar(mappable, ax=ax, label=_OBJECTIVE_LABELS[objective])
+    cb.formatter = ScalarFormatter(useOffset=False)
+    cb.update_ticks()
+    if objective == "J1" and t.ms_per_j1 is not None:
+        k = t.ms_per_j1
+        sec = cb.ax.secondary_yaxis("left", functions=_ms_functions(k))
+        sec.set_ylabel(f"≈ q95 [ms] (× {k:.3g} ms)", fontsize="small")
+
+
+def _plot_lengths(members: Sequence[_Point], g: Group, objective: str, t: RealTime) -> Figure:
     values = np.array([p.value(objective) for p in members])
     lengths = np.array([p.lengths for p in members])  # (n, N_int)
-    lo, hi = float(values.min()), float(values.max())
-    norm = Normalize(lo, hi if hi > lo else lo + 1e-12)
+    norm = _value_norm(values)
     cmap = "viridis"
     label = _OBJECTIVE_LABELS[objective]
     symbol = f"${objective[0]}_{objective[1]}$"
     title = f"{_GROUP_TEX} = {_group_label(g)}: {symbol} over the interval lengths"
     if g[1] == 1:
-        fig, ax = _new_figure(6.5, 4.2)
+        fig, ax = _new_figure(7.0, 4.4)
         ax.scatter(lengths[:, 0], values, s=30, c=values, cmap=cmap, norm=norm, linewidths=0)
         _baseline_lines(ax, x=False)
         ax.set_xlabel(r"interval length $\Delta t_{\mathrm{adp},1}$ = T [s]")
         ax.set_ylabel(label)
         ax.grid(True, linewidth=0.3, alpha=0.5)
+        if objective == "J1":
+            _ms_axis(ax, t, "y")
     elif g[1] == 2:
-        fig, ax = _new_figure(6.5, 5.0)
+        fig, ax = _new_figure(7.0, 5.0)
         order = np.argsort(-values)  # the best drawn last, on top
         sc = ax.scatter(
             lengths[order, 0],
@@ -1062,14 +1704,15 @@ def _plot_lengths(path: Path, members: Sequence[_Point], g: Group, objective: st
             edgecolors="k",
             linewidths=0.3,
         )
-        fig.colorbar(sc, ax=ax, label=label)
+        _colorbar(fig, sc, ax, objective, t)
         ax.set_xlabel(r"$\Delta t_{\mathrm{adp},1}$ [s]")
         ax.set_ylabel(r"$\Delta t_{\mathrm{adp},2}$ [s]")
         ax.grid(True, linewidth=0.3, alpha=0.5)
     else:
         from matplotlib import colormaps
+        from matplotlib.cm import ScalarMappable
 
-        fig, axes = _new_figure(11.0, 4.6, ncols=2)
+        fig, axes = _new_figure(11.5, 4.6, ncols=2)
         relative = lengths / lengths.sum(axis=1, keepdims=True)
         x = np.arange(g[1])
         colour = colormaps[cmap]
@@ -1095,14 +1738,12 @@ def _plot_lengths(path: Path, members: Sequence[_Point], g: Group, objective: st
                 ax.axvline(xi, color="0.6", linewidth=0.6, zorder=0)
         axes[0].set_title("absolute spacing", fontsize="medium")
         axes[1].set_title("relative spacing", fontsize="medium")
-        from matplotlib.cm import ScalarMappable
-
-        fig.colorbar(ScalarMappable(norm=norm, cmap=cmap), ax=axes, label=label)
-    fig.suptitle(f"{title} ({len(members)} trials)")
-    return _save(fig, path)
+        _colorbar(fig, ScalarMappable(norm=norm, cmap=cmap), axes, objective, t)
+    fig.suptitle(f"{title} ({len(members)} trials)", fontsize="medium")
+    return fig
 
 
-def _plot_importances(path: Path, importances: dict[str, dict[str, Any]]) -> str:
+def _plot_importances(importances: dict[str, dict[str, Any]]) -> Figure:
     computed = [(k, v) for k, v in importances.items() if _computed(v)]
     fig, axes = _new_figure(4.2 * len(computed) + 1.0, 3.8, ncols=len(computed), squeeze=False)
     for ax, (n_int, entry) in zip(axes[0], computed, strict=True):
@@ -1121,4 +1762,5 @@ def _plot_importances(path: Path, importances: dict[str, dict[str, Any]]) -> str
         ax.set_title(f"N_int = {n_int} ({entry['n_trials']} trials)", fontsize="medium")
         ax.grid(True, axis="x", linewidth=0.3, alpha=0.5)
     axes[0][0].legend(fontsize="small", frameon=False)
-    return _save(fig, path)
+    fig.suptitle("what the objectives depend on (a longer bar: more influence)", fontsize="medium")
+    return fig

@@ -8,6 +8,7 @@ import json
 import logging
 import math
 import sys
+import textwrap
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -29,6 +30,7 @@ from ocptune.service.cli._common import (
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
 from ocptune.sim.scenarios import SCENARIOS, get_scenario
+from ocptune.storage import DEFAULT_URL
 from ocptune.tuner.spec import CLOCKS, StudySpec
 
 # ------------------------------------------------------------------------------------------
@@ -37,16 +39,23 @@ from ocptune.tuner.spec import CLOCKS, StudySpec
 
 _REPORT_EPILOG = """\
 Writes into DIR (created if missing): pareto.png (J2 over J1 by (N_l, N_int), the Pareto
-front highlighted; left only the trials whose cost on the filter scenario is not worse than
-the baseline's, right all), horizon.png, per (N_l, N_int) the objectives over the horizon and
-the interval lengths, importances.png, pareto.csv, HTML figures if plotly is installed, and
-summary.json (counts by state, prune reasons, Pareto trials, the recommendation, best
-(N_l, N_int), files). Only COMPLETE trials are plotted; a running study can be reported.
+front highlighted, the recommended trial starred; left only the trials whose cost on the
+filter scenario is not worse than the baseline's, right all), horizon.png, real_time.png
+(per scenario each trial's q95 and longest solve [ms] against the control period Δt), per
+(N_l, N_int) with at least 3 completed trials the objectives over the horizon and the
+interval lengths, importances.png, pareto.csv (borders as --borders takes them and the
+`ocptune simulate` command that reruns each Pareto trial), HTML figures if plotly is
+installed, and summary.json (counts by state, prune reasons, Pareto trials with their
+solves per class and overruns of Δt, the recommendation and why, best (N_l, N_int),
+files). Every J1 axis has milliseconds beside it (J1 × the baseline's q95) and Δt where
+it is in reach. Only COMPLETE trials are plotted; a running study can be reported.
 
 The report recommends the completed trial with the lowest J2 among those with J1 <= the
 real-time budget (--budget, default 1: not slower than the baseline), else the knee of the
-Pareto front. "best (N_l, N_int)" is the seed's pick (the group with the most Pareto
-trials), shown beside it.
+Pareto front, and says why that trial won. "best (N_l, N_int)" is the seed's pick (the
+group with the most Pareto trials), shown beside it.
+
+The storage default is tune's: sqlite:///ocptune.db in the working directory.
 
 exit status:
   0  the report was written
@@ -54,7 +63,7 @@ exit status:
      DIR cannot be created or written
 
 examples:
-  ocptune report --study oos --storage sqlite:///studies.db --out report/
+  ocptune report --study demo --out report/
   ocptune report --study oos --storage sqlite:///studies.db --out report/ --json
   ocptune report --study oos --storage sqlite:///studies.db --out report/ --budget 0.8
 """
@@ -73,7 +82,10 @@ exit status:
   2  bad input: unknown study, storage or scenario, a trial number that is not a COMPLETE
      trial of the study; or the FMU plant cannot be provided
 
+The storage default is tune's: sqlite:///ocptune.db in the working directory.
+
 examples:
+  ocptune validate --study demo --trial 42
   ocptune validate --study oos --storage sqlite:///studies.db --trial 42
   ocptune validate --study oos --storage sqlite:///studies.db --trial 42 \\
       --scenarios oos_tracking --sim-time 20 --json
@@ -94,9 +106,7 @@ def _add_report(commands: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     report.add_argument("--study", required=True, metavar="NAME", help="study name")
-    report.add_argument(
-        "--storage", required=True, metavar="URL", help="Optuna storage, e.g. sqlite:///s.db"
-    )
+    _add_storage(report)
     report.add_argument("--out", required=True, metavar="DIR", help="output directory")
     report.add_argument(
         "--filter-scenario",
@@ -132,9 +142,7 @@ def _add_validate(commands: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     validate.add_argument("--study", required=True, metavar="NAME", help="study name")
-    validate.add_argument(
-        "--storage", required=True, metavar="URL", help="Optuna storage, e.g. sqlite:///s.db"
-    )
+    _add_storage(validate)
     validate.add_argument("--trial", required=True, type=int, metavar="N", help="trial number")
     validate.add_argument(
         "--scenarios",
@@ -153,7 +161,18 @@ def _add_validate(commands: Any) -> None:
     validate.set_defaults(handler=_cmd_validate)
 
 
-def _open_study(name: str, storage: str) -> Any:
+def _add_storage(parser: Any) -> None:
+    """``--storage`` of ``tune``, ``report`` and ``validate``: one default for the three
+    (None, which :func:`storage.resolve_url` turns into :data:`storage.DEFAULT_URL`)."""
+    parser.add_argument(
+        "--storage",
+        metavar="URL",
+        help=f"SQLAlchemy URL of the study database (default: {DEFAULT_URL}, in the "
+        "working directory)",
+    )
+
+
+def _open_study(name: str, storage: str | None) -> Any:
     """Load study ``name`` for analysis from an existing study database (creates nothing).
 
     Raises :class:`~storage.StorageError` for a storage that cannot be used (bad URL, not
@@ -180,24 +199,33 @@ def _cmd_report(args: argparse.Namespace) -> int:
         return _error(f"cannot write the report to {args.out!r}: {exc}")
     if args.json:
         print(json.dumps(summary, indent=2))
-        return EXIT_OK
+    else:
+        _print_report(summary, out)
+    return EXIT_OK
+
+
+def _print_report(summary: dict[str, Any], out: Path) -> None:
     counts = summary["counts"]
     states = ", ".join(f"{n} {s.lower()}" for s, n in counts.items() if n)
     filt = summary["filter"]
+    rt = summary["real_time"]
     lines = [
         ("study", f"{summary['study']} ({sum(counts.values())} trials: {states or 'none'})"),
         ("filter", f"{filt['rule']}: {len(filt['kept'])} kept, {len(filt['removed'])} removed"),
+        ("rule", f"{summary['recommendation_rule']} (--budget)"),
     ]
     rec = summary["recommended"]
     if rec is not None:
         t = rec["trial"]
+        ms = "" if rt["ms_per_J1"] is None else f" ≈ {t['J1'] * rt['ms_per_J1']:.3g} ms"
         lines.append(
             (
                 "recommended",
-                f"trial {t['number']}: {t['description']} (J1 {t['J1']:.3g}, J2 "
-                f"{t['J2']:.3g}; {rec['reason']})",
+                f"trial {t['number']}: {t['description']} (J1 {t['J1']:.3g}{ms}, J2 {t['J2']:.3g})",
             )
         )
+        lines.append(("why", rec["reason"]))
+    lines.append(("real time", _sentence_case(rt["explanation"])))
     best = summary["best_group"]
     if best is not None:
         lines.append(
@@ -210,21 +238,67 @@ def _cmd_report(args: argparse.Namespace) -> int:
         )
     for reason, n in summary["prune_reasons"].items():
         lines.append(("pruned", f"{n} × {reason}"))
-    width = max(len(k) for k, _ in lines)
-    for key, value in lines:
-        print(f"{key.ljust(width)}  {value}")
-    print("\nPareto trials (J1: solve-time ratio, J2: closed-loop-cost ratio):")
-    print(f"  {'#':>5}  N_l  N_int  {'T [s]':>6}  {'J1':>6}  {'J2':>6}  borders [s]")
-    for row in summary["pareto_trials"]:
-        print(
-            f"  {row['number']:>5}  {row['n_nodes']:>3}  {row['n_intervals']:>5}  "
-            f"{row['horizon']:>6.3g}  {row['J1']:>6.3f}  {row['J2']:>6.3f}  "
-            f"{_fmt_list(row['borders'])}"
-        )
+    _print_lines(lines)
+    _print_pareto_table(summary)
+    print()
+    _print_lines([(k, _sentence_case(v)) for k, v in summary["objectives"].items()])
     for note in summary["notes"]:
         print(f"note: {note}")
     print(f"wrote {len(summary['files'])} files to {out}: {', '.join(summary['files'])}")
-    return EXIT_OK
+
+
+def _print_lines(lines: Sequence[tuple[str, str]]) -> None:
+    """``key  value`` lines, values aligned and wrapped under themselves."""
+    width = max(len(k) for k, _ in lines)
+    for key, value in lines:
+        wrapped = textwrap.wrap(value, max(40, 100 - width - 2)) or [""]
+        print(f"{key.ljust(width)}  {wrapped[0]}")
+        for more in wrapped[1:]:
+            print(f"{' ' * width}  {more}")
+
+
+def _sentence_case(text: str) -> str:
+    return text[:1].upper() + text[1:] + ("" if text.endswith(".") else ".")
+
+
+def _print_pareto_table(summary: dict[str, Any]) -> None:
+    """The Pareto trials; under each, per scenario its solve times against Δt and its
+    solves per class (the names of :data:`sim.runner.OUTCOMES`)."""
+    from ocptune.sim.runner import OUTCOMES
+    from ocptune.tuner.report import cli_borders
+
+    scenarios = summary["scenarios"]
+    period = summary["real_time"]["control_period_ms"]
+    print("\nPareto trials (J1 solve-time ratio, J2 closed-loop-cost ratio; lower is better):")
+    print(
+        f"  {'#':>5}  N_l  N_int  {'T [s]':>6}  {'J1':>6}  {'J1_study':>8}  {'J2':>6}  borders [s]"
+    )
+    width = max(len(s) for s in scenarios)
+    for row in summary["pareto_trials"]:
+        j1_study = "-" if row["J1_study"] is None else f"{row['J1_study']:.3f}"
+        print(
+            f"  {row['number']:>5}  {row['n_nodes']:>3}  {row['n_intervals']:>5}  "
+            f"{row['horizon']:>6.3g}  {row['J1']:>6.3f}  {j1_study:>8}  {row['J2']:>6.3f}  "
+            f"{cli_borders(row['borders'])}"
+        )
+        for s in scenarios:
+            parts = []
+            times = []
+            if row[f"{s}_q95_ms"] is not None:
+                times.append(f"q95 {row[f'{s}_q95_ms']:.3g} ms")
+            if row[f"{s}_max_ms"] is not None:
+                times.append(f"longest {row[f'{s}_max_ms']:.3g} ms")
+            if times:
+                if period is not None:
+                    times[-1] += f" of Δt {period:.3g} ms"
+                parts.append(", ".join(times))
+            if row[f"{s}_overruns"] is not None:
+                parts.append(f"{row[f'{s}_overruns']} overruns")
+            solves = [f"{row[f'{s}_{c}']} {c}" for c in OUTCOMES if row[f"{s}_{c}"] is not None]
+            if solves:
+                parts.append("solves " + ", ".join(solves))
+            detail = "; ".join(parts)
+            print(f"  {'':>5}  {s.ljust(width)}  {detail or 'no metrics stored'}")
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
@@ -352,12 +426,7 @@ def _add_tune(commands: Any) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     tune.add_argument("--study", required=True, metavar="NAME", help="study name")
-    tune.add_argument(
-        "--storage",
-        metavar="URL",
-        help="SQLAlchemy URL of the study database (default: sqlite:///ocptune.db, in the "
-        "working directory)",
-    )
+    _add_storage(tune)
     tune.add_argument(
         "--trials",
         type=int,
