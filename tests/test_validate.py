@@ -18,7 +18,7 @@ import pytest
 from optuna.trial import TrialState
 
 from ocptune.service.cli import main
-from ocptune.sim.runner import simulate
+from ocptune.sim.runner import OUTCOMES, simulate
 from ocptune.sim.scenarios import get_scenario
 from ocptune.tuner.report import AnalysisError
 from ocptune.tuner.study import study_spec
@@ -121,6 +121,7 @@ class FakeRun:
             "solve_time": {"q95_s": q95_ms / 1e3},  # both clocks: the spec picks one
             "solve_cpu_time": {"q95_s": q95_ms / 1e3},
             "closed_loop_cost": cost,
+            "outcomes": dict.fromkeys(OUTCOMES, 0),
             "failures": 0,
             "not_converged": 0,
             "n_x": n_x,
@@ -161,6 +162,15 @@ def test_ratios_and_changes_of_a_hand_made_table(built, monkeypatch) -> None:
     text = format_table(result["rows"])
     for cell in ("-50.00 %", "-25.00 %", "+50.00 %", "-37.50 %", "2.000", "25"):
         assert cell in text, cell
+
+
+def test_rows_count_solves_in_the_four_classes(ms3) -> None:
+    for row in ms3["rows"]:
+        for name, m in row["scenarios"].items():
+            assert list(m["outcomes"]) == list(OUTCOMES), (row["label"], name)
+            outcomes = m["outcomes"]
+            assert m["failures"] == outcomes["previous_plan"] + outcomes["failed"]
+            assert m["not_converged"] == sum(v for k, v in outcomes.items() if k != "converged")
 
 
 def test_format_table_shows_every_row_and_the_changes(ms3) -> None:
