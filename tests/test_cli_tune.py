@@ -7,16 +7,20 @@ processes.
 from __future__ import annotations
 
 import contextlib
+import csv
 import io
 import json
+import shlex
 import time
 import uuid
 from pathlib import Path
 
+import numpy as np
 import optuna
 import pytest
 
 from ocptune.service.cli import main
+from ocptune.sim.scenarios import get_scenario
 from ocptune.storage import make_storage
 
 pytestmark = [
@@ -192,3 +196,48 @@ def test_the_cli_study_gets_its_report(finished: dict, capsys) -> None:
     assert (out_dir / "summary.json").is_file()
     pngs = list(out_dir.glob("*.png"))
     assert pngs and all(p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
+
+
+def test_a_pareto_trials_simulate_command_reproduces_its_closed_loop(
+    finished: dict, capsys
+) -> None:
+    """The command pareto.csv gives for a Pareto trial runs the configuration the trial
+    timed: its closed-loop cost Π (deterministic) is the one the trial stored."""
+    out_dir = finished["tmp"] / "report-commands"
+    code, _, err = run(
+        capsys, "report", "--study", finished["name"], "--storage", finished["url"],
+        "--out", str(out_dir), "--json",
+    )  # fmt: skip
+    assert code == 0, err
+    with (out_dir / "pareto.csv").open() as fh:
+        row = next(csv.DictReader(fh))
+    study = optuna.load_study(study_name=finished["name"], storage=make_storage(finished["url"]))
+    trial = study.trials[int(row["number"])]
+    argv = shlex.split(row["simulate_pendulum1"])
+    assert argv[:2] == ["ocptune", "simulate"] and "--sim-time" in argv  # the study's 0.1 s
+    code, out, err = run(capsys, *argv[1:], "--json")
+    assert code == 0, err
+    ran = json.loads(out)
+    stored = trial.user_attrs["pendulum1"]
+    assert ran["closed_loop_cost"] == pytest.approx(stored["closed_loop_cost"], rel=1e-6)
+    assert ran["grid_borders"] == pytest.approx(trial.user_attrs["borders"], abs=1e-6)
+
+
+def test_trial_artifacts_are_npz_files_with_names_and_units(finished: dict) -> None:
+    """What optuna-dashboard and the API offer for download: ``<stem>_<scenario>.npz``,
+    the file ``ClosedLoopResult.save`` wrote, with the model's state and input names and
+    units inside."""
+    model = get_scenario("pendulum1").model
+    study = optuna.load_study(study_name=finished["name"], storage=make_storage(finished["url"]))
+    complete = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert complete
+    for t in complete:
+        (artifact_id,) = t.user_attrs["artifacts"].values()
+        meta = json.loads(t.system_attrs[f"artifacts:{artifact_id}"])
+        assert meta["filename"] == f"trial{t.number}_pendulum1.npz"
+        with np.load(finished["tmp"] / "art" / artifact_id) as data:
+            assert list(data["state_names"]) == list(model.state_names)
+            assert list(data["state_units"]) == list(model.state_units)
+            assert list(data["input_names"]) == list(model.input_names)
+            assert list(data["input_units"]) == list(model.input_units)
+            assert data["run0_x"].shape[1] == len(model.state_names)
