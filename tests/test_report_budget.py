@@ -36,6 +36,7 @@ from ocptune.tuner.report import (
     recommend,
     recommendation_rule,
     report_figures,
+    write_report,
 )
 
 pytestmark = pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning")
@@ -236,6 +237,27 @@ def test_figures_of_a_single_trial_draw(tmp_path: Path) -> None:
     )
     assert colourbar.get_ylim()[0] < TRIALS[0][2] < colourbar.get_ylim()[1]
     assert colourbar.yaxis.get_offset_text().get_text() == ""
+
+
+def test_objectives_equal_in_every_trial_get_no_importances(tmp_path: Path) -> None:
+    """Before: PED-ANOVA gave each of the four parameters 0.25, drawn as if it meant
+    something. Here five trials of N_int = 2 all have J1 = 0.5, J2 = 0.9."""
+    same = [(n, b, 0.5, 0.9) for n, b in ((1, [0, 0.3, 0.8]), (2, [0, 0.2, 0.7]))]
+    same += [(n, b, 0.5, 0.9) for n, b in ((1, [0, 0.4, 0.9]), (2, [0, 0.5, 0.6]))]
+    same += [(1, [0, 0.3, 1.0], 0.5, 0.9)]
+    study, _ = hand_study(tmp_path, same)
+    summary = write_report(study, tmp_path / "out", min_group_trials=10)
+    assert summary["importances"]["2"]["n_trials"] == 5
+    assert "importances.png" not in summary["files"]
+    for objective, value in (("J1", 0.5), ("J2", 0.9)):
+        assert objective not in summary["importances"]["2"]
+        note = f"importances of {objective} for N_int = 2 skipped: every trial has "
+        assert f"{note}{objective} = {value:g}" in summary["notes"]
+    # a tie in both objectives: the reason says what decided
+    assert summary["recommended"]["trial"]["number"] == 0
+    assert summary["recommended"]["reason"].endswith(
+        "next best trial 1: J2 0.9 and J1 0.5 as well: the lower trial number wins"
+    )
 
 
 # ------------------------------------------------------------------------------------------

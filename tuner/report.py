@@ -581,8 +581,10 @@ def _recommend(points: Sequence[_Point], budget: float) -> Recommendation | None
                 f"J2 {j2} is the lowest of the {len(within)} completed trials with "
                 f"J1 ≤ {budget:g}; next best trial {runner.number}: J2 {j2_next}"
             )
-            if best.j2 == runner.j2:
-                reason += f" at J1 {runner.j1:.3g} (against {best.j1:.3g})"
+            if best.j2 == runner.j2 and best.j1 != runner.j1:
+                reason += f" as well, at J1 {runner.j1:.3g} against {best.j1:.3g}"
+            elif best.j2 == runner.j2:
+                reason += f" and J1 {runner.j1:.3g} as well: the lower trial number wins"
         return Recommendation(
             trial=_pareto_trial(best), rule="budget", budget=budget, reason=reason
         )
@@ -1044,6 +1046,13 @@ def _importances(
             continue
         entry["evaluator"] = "PedAnovaImportanceEvaluator"
         for i, objective in enumerate(OBJECTIVES):
+            if len({p.value(objective) for p in members}) == 1:
+                # nothing to explain: PED-ANOVA would give every parameter the same share
+                notes.append(
+                    f"importances of {objective} for N_int = {n_int} skipped: every trial "
+                    f"has {objective} = {members[0].value(objective):.6g}"
+                )
+                continue
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always")
                 try:
