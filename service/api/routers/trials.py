@@ -1,25 +1,27 @@
 """``/studies/{name}/trials``: pages of trials, one trial, a trial's trajectory file.
 
 A page is read as one query for its trial ids and one (with Optuna's eager loads) for
-those trials: never the whole study (``RDBStorage.get_all_trials`` reads every trial with
-its params and attrs, 1,000 trials for a page of 100).
+those of its trials whose views are not kept (:mod:`..cache`: finished trials never
+change): never the whole study (``RDBStorage.get_all_trials`` reads every trial with its
+params and attrs, 1,000 trials for a page of 100).
 """
 
 from __future__ import annotations
 
+import json
 import re
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
 import sqlalchemy as sa
-from fastapi import APIRouter, Query
+from fastapi import APIRouter, Query, Response
 from fastapi.responses import FileResponse
 from optuna.storages import RDBStorage
 from optuna.storages._rdb import models
 from optuna.trial import FrozenTrial, TrialState
 
-from ocptune.service.api.deps import ReadAccess, SettingsDep, StorageDep
+from ocptune.service.api.deps import CacheDep, ReadAccess, SettingsDep, StorageDep
 from ocptune.service.api.errors import ApiError, responses
 from ocptune.service.api.models import TRIAL_STATES, TrialOut, TrialPage
 from ocptune.service.api.routers._common import finite, iso, study_id, study_path
@@ -36,8 +38,6 @@ _STATES = {s.lower(): TrialState[s.upper()] for s in TRIAL_STATES}
 _LIFTED = {"worker", "artifacts", "prune_reason", "fail_reason", "borders", "horizon"}
 # an artifact id as Optuna writes it (uuid4); the file name is never taken from a request
 _ARTIFACT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
-# the largest trial id (an INTEGER column): `_get_trials` then reads exactly the included ids
-_NO_NEWER = 2**31 - 1
 
 
 def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
@@ -112,20 +112,24 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
     "",
     summary="A page of a study's trials",
     dependencies=[ReadAccess],
+    response_model=TrialPage,
     responses=responses(401, 404, 503),
 )
 def get_trials(
     name: str,
     storage: StorageDep,
+    cache: CacheDep,
     state: Annotated[
         str | None, Query(pattern="^(" + "|".join(TRIAL_STATES) + ")$", description="one state")
     ] = None,
     offset: Annotated[int, Query(ge=0)] = 0,
     limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = DEFAULT_LIMIT,
-) -> TrialPage:
+) -> Response:
     """Trials by number, `limit` (at most 500, default 100) from `offset` on, optionally of
     one `state`; `links.next` is the next page (null on the last)."""
-    sid, spec, period = _context(storage, name)
+    snap = cache.snapshot(storage, name)
+    sid = snap.study_id
+    spec, period = cache.spec(snap, name)
     t = models.TrialModel.__table__.c
     where = [t.study_id == sid]
     if state is not None:
@@ -141,24 +145,31 @@ def get_trials(
             .scalars()
             .all()
         )
-    trials = storage._get_trials(sid, None, set(ids), _NO_NEWER) if ids else []
-    trials.sort(key=lambda tr: tr.number)
+
+    def render(tr: FrozenTrial) -> bytes:
+        return (
+            TrialOut.model_validate(trial_view(name, tr, spec, period)).model_dump_json().encode()
+        )
+
+    views = cache.views(storage, sid, ids, render)
     base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
     nxt = offset + limit
-    return TrialPage.model_validate(
-        {
-            "study": name,
-            "state": state,
-            "total": int(total or 0),
-            "offset": offset,
-            "limit": limit,
-            "trials": [trial_view(name, tr, spec, period) for tr in trials],
-            "links": {
-                "self": f"{base}offset={offset}&limit={limit}",
-                "next": f"{base}offset={nxt}&limit={limit}" if nxt < (total or 0) else None,
-            },
-        }
-    )
+    total = int(total or 0)
+    envelope = {
+        "study": name,
+        "state": state,
+        "total": total,
+        "offset": offset,
+        "limit": limit,
+        "links": {
+            "self": f"{base}offset={offset}&limit={limit}",
+            "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
+        },
+    }
+    # the envelope as TrialPage says it, the trials' JSON as kept (each validated as TrialOut)
+    head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
+    body = head + b',"trials":[' + b",".join(views) + b"]}"
+    return Response(body, media_type="application/json")
 
 
 def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial:

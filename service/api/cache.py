@@ -1,0 +1,167 @@
+"""What the read endpoints derive from a study, kept while the study is unchanged.
+
+Reads of a 1,000-trial study through Optuna's ORM took 0.7-1.3 s (every trial with its
+params and attrs, ``bench/bench_api.py``), so the reads are built from one-statement
+queries (:func:`storage.trial_rows`, :func:`storage.study_snapshot`) and from trials that
+cannot change any more:
+
+What is kept is the answer's JSON (validated once against its response model), so a hit
+costs the queries that prove it current and no encoding:
+
+* a study's **status** is kept with the study's version (trials created, started,
+  finished, heartbeats) and its user attrs, for at most :data:`STATUS_MAX_AGE` seconds
+  (the workers' "seconds ago" move on); a hit costs two small queries;
+* its **COMPLETE trials** are loaded once each (Optuna never changes a finished trial): a
+  Pareto request loads only the trials completed since the last one, and the front is
+  kept per budget while the set of COMPLETE trials is unchanged;
+* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id.
+
+One process's memory, per app; nothing here outlives the process or is shared between
+API processes (each keeps its own, all read the same storage).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable, Iterable
+from typing import Any
+
+from optuna.storages import RDBStorage
+from optuna.trial import FrozenTrial, TrialState
+
+from ocptune.storage import StudySnapshot, study_snapshot
+from ocptune.tuner.errors import UnknownStudyError
+from ocptune.tuner.lifecycle import study_status
+from ocptune.tuner.report import pareto_front_of
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
+
+__all__ = ["STATUS_MAX_AGE", "ReadCache"]
+
+#: [s] how old a kept status may be (its workers' heartbeat ages)
+STATUS_MAX_AGE = 1.0
+#: finished trials' views kept, over all studies (oldest dropped first)
+MAX_VIEWS = 200_000
+#: the largest trial id (an INTEGER column): `_get_trials` then reads exactly the ids given
+_NO_NEWER = 2**31 - 1
+_FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
+
+
+class ReadCache:
+    """Per app: statuses, COMPLETE trials, fronts and finished trials' views by study id."""
+
+    def __init__(self) -> None:
+        self._guard = threading.Lock()
+        self._locks: dict[int, threading.Lock] = {}
+        self._status: dict[int, tuple[Any, float, bytes]] = {}
+        self._complete: dict[int, dict[int, FrozenTrial]] = {}
+        self._fronts: dict[tuple[int, float], tuple[frozenset[int], bytes]] = {}
+        self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
+        self._specs: dict[int, tuple[Any, tuple[StudySpec, float]]] = {}
+
+    def _lock(self, study_id: int) -> threading.Lock:
+        with self._guard:
+            return self._locks.setdefault(study_id, threading.Lock())
+
+    def forget(self, study_id: int) -> None:
+        """Drop what is kept of a study (deleted, or changed by this API)."""
+        with self._guard:
+            self._status.pop(study_id, None)
+            self._complete.pop(study_id, None)
+            for key in [k for k in self._fronts if k[0] == study_id]:
+                del self._fronts[key]
+            for key in [k for k in self._views if k[0] == study_id]:
+                del self._views[key]
+
+    def snapshot(self, storage: RDBStorage, name: str, *, complete: bool = False) -> StudySnapshot:
+        """:func:`storage.study_snapshot`; :class:`UnknownStudyError` (404) if none."""
+        snap = study_snapshot(storage, name, complete=complete)
+        if snap is None:
+            raise UnknownStudyError(f"No study named {name!r} in this storage.")
+        return snap
+
+    def spec(self, snap: StudySnapshot, name: str) -> tuple[StudySpec, float]:
+        """The study's spec and control period [s] (kept per stored attrs: building a spec
+        checks every field)."""
+        hit = self._specs.get(snap.study_id)
+        if hit is not None and hit[0] == snap.attrs:
+            return hit[1]
+        attrs = snap.user_attrs()
+        out = (spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0))
+        self._specs[snap.study_id] = (snap.attrs, out)
+        return out
+
+    def status(
+        self, storage: RDBStorage, name: str, render: Callable[[dict[str, Any]], bytes]
+    ) -> bytes:
+        """``render(study_status(storage, name).as_dict())``, kept while the study and its
+        attrs are unchanged (and for at most :data:`STATUS_MAX_AGE`)."""
+        snap = self.snapshot(storage, name)
+        key = (snap.attrs, snap.version)
+        hit = self._status.get(snap.study_id)
+        if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
+            return hit[2]
+        with self._lock(snap.study_id):
+            hit = self._status.get(snap.study_id)  # another request may have made it
+            if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
+                return hit[2]
+            out = render(study_status(storage, name).as_dict())
+            self._status[snap.study_id] = (key, time.monotonic(), out)
+            return out
+
+    def pareto(
+        self,
+        storage: RDBStorage,
+        name: str,
+        budget: float,
+        render: Callable[[dict[str, Any]], bytes],
+    ) -> bytes:
+        """``render(pareto_front(study, budget).as_dict())`` from the kept COMPLETE trials."""
+        snap = self.snapshot(storage, name, complete=True)
+        study_id, ids = snap.study_id, snap.complete or frozenset()
+        hit = self._fronts.get((study_id, budget))
+        if hit is not None and hit[0] == ids:
+            return hit[1]
+        spec, period = self.spec(snap, name)
+        with self._lock(study_id):
+            trials = self._complete.setdefault(study_id, {})
+            missing = ids - trials.keys()
+            if missing:
+                for t in storage._get_trials(
+                    study_id, (TrialState.COMPLETE,), set(missing), _NO_NEWER
+                ):
+                    trials[t._trial_id] = t
+            for gone in trials.keys() - ids:  # not expected: a COMPLETE trial stays so
+                del trials[gone]
+            front = render(
+                pareto_front_of(
+                    name, [trials[i] for i in sorted(ids)], spec.space, period, budget
+                ).as_dict()
+            )
+            self._fronts[(study_id, budget)] = (ids, front)
+            return front
+
+    def views(
+        self,
+        storage: RDBStorage,
+        study_id: int,
+        trial_ids: Iterable[int],
+        view: Callable[[FrozenTrial], bytes],
+    ) -> list[bytes]:
+        """The views (``view(trial)``, JSON) of the trials ``trial_ids``, in that order;
+        those of finished trials kept, the others loaded (in one query) and made anew."""
+        ids = list(trial_ids)
+        kept = {i: self._views.get((study_id, i)) for i in ids}
+        missing = {i for i, v in kept.items() if v is None}
+        if missing:
+            for t in storage._get_trials(study_id, None, missing, _NO_NEWER):
+                made = view(t)
+                kept[t._trial_id] = made
+                if t.state in _FINISHED:
+                    with self._guard:
+                        self._views[(study_id, t._trial_id)] = made
+                        while len(self._views) > MAX_VIEWS:
+                            self._views.popitem(last=False)
+        return [v for i in ids if (v := kept.get(i)) is not None]
