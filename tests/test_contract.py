@@ -25,6 +25,10 @@ from ocptune.mpc.models.registry import get_model
 from ocptune.sim.plant import Rk4Plant
 from tests.conftest import lq_problem
 
+# FATROP on the methods without stage structure is part of the contract grid; its
+# warning (mpc.solvers: solved as one dense stage) is expected here
+pytestmark = pytest.mark.filterwarnings("ignore:FATROP on .*no stage structure:UserWarning")
+
 T = 1.0
 DT = 0.02
 #               coarse grid    fine grid     (n_intervals, n_nodes); bound on the fine grid's
