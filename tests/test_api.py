@@ -58,11 +58,11 @@ PENDULUM = {
         "horizon_bounds": [0.3, 2.0],
     },
 }
-#: trials of 0.3-1.5 s
+#: trials of 0.4-1.5 s on an idle machine (15 s simulated gave 0.2-0.6 s there)
 OOS = {
     "scenarios": ["oos_tracking"],
     "scenario_options": {"oos_tracking": {"plant": "rk4"}},
-    "sim_time": 15.0,
+    "sim_time": 30.0,
     "space": {"intervals": [1, 3], "length_bounds": [0.2, 1.0], "horizon_bounds": [0.5, 2.0]},
 }
 DONE = ("complete", "pruned")

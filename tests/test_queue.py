@@ -32,7 +32,6 @@ from typing import Any
 
 import optuna
 import pytest
-import sqlalchemy
 from optuna.storages import RetryHeartbeatStaleTrialCallback
 from optuna.trial import FrozenTrial, TrialState
 
@@ -48,6 +47,7 @@ from ocptune.tuner import (
 )
 from ocptune.tuner.study import load_study
 from ocptune.tuner.worker import run_worker
+from tests._api import own_database
 from tests._procs import left_in_group, started
 
 pytestmark = [
@@ -127,18 +127,8 @@ def counts_watched(url: str, names: list[str]) -> Iterator[dict[str, dict[str, i
 @pytest.fixture
 def own_db(pg_url: str) -> Iterator[str]:
     """A database of its own on the test server (dropped afterwards)."""
-    db = f"ocptune_test_queue_{uuid.uuid4().hex[:10]}"
-    admin = sqlalchemy.create_engine(pg_url, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(sqlalchemy.text(f'CREATE DATABASE "{db}"'))
-    url = sqlalchemy.make_url(pg_url).set(database=db).render_as_string(hide_password=False)
-    try:
-        make_storage(url, create_tables=True)
+    with own_database(pg_url, "ocptune_test_queue") as url:
         yield url
-    finally:
-        with admin.connect() as conn:
-            conn.execute(sqlalchemy.text(f'DROP DATABASE IF EXISTS "{db}" WITH (FORCE)'))
-        admin.dispose()
 
 
 @pytest.fixture

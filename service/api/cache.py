@@ -16,7 +16,7 @@ costs the queries that prove it current and no encoding:
   kept per budget while the number of COMPLETE trials is unchanged (a COMPLETE trial stays
   so, so a new one is a new number);
 * the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id,
-  and a whole page while the study is unchanged.
+  and a whole page while the study is unchanged and nothing in it runs.
 
 One process's memory, per app; nothing here outlives the process or is shared between
 API processes (each keeps its own, all read the same storage).
@@ -64,7 +64,7 @@ class ReadCache:
         self._status: dict[int, tuple[Any, float, bytes]] = {}
         self._complete: dict[int, dict[int, FrozenTrial]] = {}
         self._fronts: dict[tuple[int, float], tuple[int, bytes]] = {}
-        self._pages: dict[tuple[int, Any], tuple[Any, float, bytes]] = {}
+        self._pages: dict[tuple[int, Any], tuple[Any, bytes]] = {}
         self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
         self._specs: dict[int, tuple[Any, tuple[StudySpec, float]]] = {}
 
@@ -155,24 +155,21 @@ class ReadCache:
             return front
 
     def page(self, snap: StudySnapshot, query: Any, make: Callable[[], bytes]) -> bytes:
-        """A whole page (``make()``), kept while the study is unchanged; ``query`` the
-        page's parameters."""
+        """A whole page (``make()``), kept while the study is unchanged and has no running
+        or waiting trial; ``query`` the page's parameters."""
+        # running trials change their attrs between versions (their worker, their metrics):
+        # a page of a study that has any is made anew (its finished trials' views are kept)
+        if snap.version[_N_RUNNING] or snap.version[_N_WAITING]:
+            return make()
         key = (snap.attrs, snap.version)
         hit = self._pages.get((snap.study_id, query))
-        # running trials change attrs between versions (their worker, their metrics): while
-        # a study has any, a page is kept for at most STATUS_MAX_AGE
-        live = bool(snap.version[_N_RUNNING] or snap.version[_N_WAITING])
-        if (
-            hit is not None
-            and hit[0] == key
-            and not (live and time.monotonic() - hit[1] >= STATUS_MAX_AGE)
-        ):
-            return hit[2]
+        if hit is not None and hit[0] == key:
+            return hit[1]
         body = make()
         with self._guard:
             if len(self._pages) > MAX_PAGES:
                 self._pages.clear()
-            self._pages[(snap.study_id, query)] = (key, time.monotonic(), body)
+            self._pages[(snap.study_id, query)] = (key, body)
         return body
 
     def views(

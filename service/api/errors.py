@@ -163,43 +163,8 @@ def install_handlers(app: FastAPI) -> None:
     async def _api(request: Request, exc: ApiError) -> JSONResponse:
         return _json(exc.status, exc.detail, exc.headers)
 
-    @app.exception_handler(UnknownStudyError)
-    async def _unknown(request: Request, exc: UnknownStudyError) -> JSONResponse:
-        return _json(404, str(exc))
-
-    @app.exception_handler(InvalidTransitionError)
-    async def _transition(request: Request, exc: InvalidTransitionError) -> JSONResponse:
-        return _json(409, str(exc))
-
-    @app.exception_handler(StudyBusyError)
-    async def _busy(request: Request, exc: StudyBusyError) -> JSONResponse:
-        return _json(409, str(exc))
-
-    @app.exception_handler(InvalidStudySpecError)
-    async def _not_ours(request: Request, exc: InvalidStudySpecError) -> JSONResponse:
-        # raised by reads of a stored study whose spec is not ocptune's or malformed (the
-        # request's own spec errors are 422, raised by the route as spec_error)
-        return _json(409, safe_message(exc))
-
-    @app.exception_handler(AnalysisError)
-    async def _analysis(request: Request, exc: AnalysisError) -> JSONResponse:
-        return _json(409, safe_message(exc))
-
-    @app.exception_handler(LockTimeoutError)
-    async def _lock(request: Request, exc: LockTimeoutError) -> JSONResponse:
-        return _json(503, safe_message(exc), {"Retry-After": "5"})
-
-    @app.exception_handler(StorageUnavailableError)
-    async def _down(request: Request, exc: StorageUnavailableError) -> JSONResponse:
-        return _json(503, f"The study storage is unavailable: {safe_message(exc)}", _RETRY)
-
-    @app.exception_handler(NotAStudyDatabaseError)
-    async def _not_a_db(request: Request, exc: NotAStudyDatabaseError) -> JSONResponse:
-        return _json(503, f"The server's study storage is not usable: {safe_message(exc)}")
-
-    @app.exception_handler(InvalidStorageUrlError)
-    async def _bad_url(request: Request, exc: InvalidStorageUrlError) -> JSONResponse:
-        return _json(503, f"The server's storage URL is not usable: {safe_message(exc)}")
+    for error, (status, prefix, headers) in _MAPPED.items():
+        app.add_exception_handler(error, _mapped(status, prefix, headers))
 
     async def _db(request: Request, exc: Exception) -> JSONResponse:
         # the database went away after the storage was opened (pool_pre_ping reconnects
@@ -224,6 +189,30 @@ def install_handlers(app: FastAPI) -> None:
 
 
 _RETRY = {"Retry-After": "5"}
+#: the packages' errors by what they answer: status, words before the message, headers.
+#: The most specific class wins (an UnknownStudyError is also an InvalidStudySpecError).
+#: InvalidStudySpecError here comes from reading a stored study whose spec is not
+#: ocptune's or is malformed; the request's own spec errors are 422 (spec_error).
+_MAPPED: dict[type[Exception], tuple[int, str, dict[str, str] | None]] = {
+    UnknownStudyError: (404, "", None),
+    InvalidTransitionError: (409, "", None),
+    StudyBusyError: (409, "", None),
+    InvalidStudySpecError: (409, "", None),
+    AnalysisError: (409, "", None),
+    LockTimeoutError: (503, "", _RETRY),
+    StorageUnavailableError: (503, "The study storage is unavailable: ", _RETRY),
+    NotAStudyDatabaseError: (503, "The server's study storage is not usable: ", None),
+    InvalidStorageUrlError: (503, "The server's storage URL is not usable: ", None),
+}
+
+
+def _mapped(status: int, prefix: str, headers: dict[str, str] | None) -> Any:
+    async def handler(request: Request, exc: Exception) -> JSONResponse:
+        return _json(status, prefix + safe_message(exc), headers)
+
+    return handler
+
+
 #: the database is away (not: the query is wrong, which is a bug and 500)
 _CONNECTION_ERRORS = (
     sqlalchemy.exc.OperationalError,
