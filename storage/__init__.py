@@ -13,7 +13,7 @@ Every exception raised here derives from :class:`StorageError`; bad input (the U
 option, a database that is not a study database) also from ``ValueError``.
 * :class:`StorageRetry` — storage calls retried with back-off across an outage;
   :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
-* :func:`heartbeat_ages`, :func:`trial_counts`, :func:`trial_rows`, :func:`study_version`,
+* :func:`heartbeat_ages`, :func:`trial_counts`, :func:`trial_rows`, :func:`study_snapshot`,
   :func:`complete_trial_ids` — what a status page polls, one query each.
 """
 
@@ -30,7 +30,6 @@ from ocptune.storage._queries import (
     complete_trial_ids,
     heartbeat_ages,
     study_snapshot,
-    study_version,
     trial_counts,
     trial_rows,
 )
@@ -75,7 +74,6 @@ __all__ = [
     "redact",
     "resolve_url",
     "study_snapshot",
-    "study_version",
     "trial_counts",
     "trial_rows",
 ]

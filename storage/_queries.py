@@ -20,7 +20,6 @@ __all__ = [
     "complete_trial_ids",
     "heartbeat_ages",
     "study_snapshot",
-    "study_version",
     "trial_counts",
     "trial_rows",
 ]
@@ -56,21 +55,15 @@ _ROWS = sqlalchemy.text(
 )
 
 
-_VERSION = sqlalchemy.text(
-    "SELECT COUNT(*), MAX(t.trial_id), MAX(t.datetime_start), MAX(t.datetime_complete), "
-    "SUM(CASE WHEN t.state = 'RUNNING' THEN 1 ELSE 0 END), "
-    "SUM(CASE WHEN t.state = 'WAITING' THEN 1 ELSE 0 END), "
-    "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
-    "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
-    "ON u.trial_id = h.trial_id WHERE u.study_id = :study_id) "
-    "FROM trials t WHERE t.study_id = :study_id"
-)
 _COMPLETE_IDS = sqlalchemy.text(
     "SELECT trial_id FROM trials WHERE study_id = :study_id AND state = 'COMPLETE'"
 )
 
 
-# the study's id and its version (the columns of _VERSION) by name, in one statement
+# the study's id by name and its version: a value that changes whenever a trial of it is
+# created, starts, finishes or records a heartbeat (trial count, newest id, latest start
+# and completion, RUNNING, WAITING and COMPLETE counts, latest heartbeat), and the
+# fingerprint of its attrs (their number, the last lifecycle transition)
 _SNAPSHOT = sqlalchemy.text(
     "SELECT s.study_id, COUNT(t.trial_id), MAX(t.trial_id), MAX(t.datetime_start), "
     "MAX(t.datetime_complete), "
@@ -93,7 +86,9 @@ _CHANGED_ATTR = "ocptune_state_changed"
 class StudySnapshot:
     """What proves a kept answer about a study current, read in one statement (and the
     COMPLETE trials' ids in a second, if asked): ``study_id``; ``version`` that of
-    :func:`study_version`; ``attrs`` a fingerprint of the study's user attrs — their number
+    the trial count, newest id, latest start and completion, RUNNING, WAITING and COMPLETE
+    counts and latest heartbeat; a cache of what is derived from the trials is valid while
+    it is unchanged; ``attrs`` a fingerprint of the study's user attrs — their number
     and the time of the last lifecycle transition (``ocptune_state_changed``, set with
     every state change; a baseline adds attrs) — not the attrs themselves."""
 
@@ -120,17 +115,6 @@ def study_snapshot(
         )
     values = tuple(str(v) if isinstance(v, datetime) else v for v in row[1:])
     return StudySnapshot(int(row[0]), values[-2:], values[:-2], ids)
-
-
-def study_version(storage: RDBStorage, study_id: int) -> tuple[Any, ...]:
-    """A value that changes whenever a trial of the study is created, starts, finishes or
-    records a heartbeat (trial count, newest id, latest start and completion, RUNNING,
-    WAITING and COMPLETE counts, latest heartbeat), in one statement: a cache of what is
-    derived from the trials is valid while it is unchanged. Study attrs are not part of
-    it."""
-    with storage.engine.connect() as conn:
-        row = conn.execute(_VERSION, {"study_id": study_id}).one()
-    return tuple(str(v) if isinstance(v, datetime) else v for v in row)
 
 
 def complete_trial_ids(storage: RDBStorage, study_id: int) -> frozenset[int]:

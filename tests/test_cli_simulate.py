@@ -474,7 +474,6 @@ def test_a_tag_names_the_files(capsys, tmp_path: Path) -> None:
     assert all(Path(p).is_file() for p in report["saved"])
 
 
-
 def test_two_grids_into_one_out_keep_both_sets_of_figures(two_grids) -> None:
     _, reports = two_grids
     first, second = (set(r["plots"]) for r in reports)

@@ -1,7 +1,9 @@
 """Ctrl-C and SIGTERM stop every worker of a `tune`; the interrupted trials are retried.
 
 `ocptune tune --workers 2` runs as a real subprocess in its own process group on a SQLite
-study of ``pendulum1`` (4 s simulated with N_l = 2: trials of 0.2-2 s; the signal is sent
+study of ``pendulum1`` (8 s simulated with N_l = 2: trials of 0.4-4 s, so a trial that just
+began is still computing when the signal lands — with 4 s, both trials held at the signal
+had finished in one full-suite run; the signal is sent
 when both workers hold a trial, one of them past its first). SIGTERM goes to `tune` alone
 (as a service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C);
 then `tune` resumes the study to its budget. Every run has its own timeout and its group
@@ -37,7 +39,7 @@ def tune_args(name: str, url: str, tmp: Path) -> list[str]:
     return [
         "--log-level", "INFO", "tune", "--study", name, "--storage", url,
         "--trials", str(N_TRIALS), "--workers", "2", "--scenarios", "pendulum1",
-        "--sim-time", "4", "--nodes", "2", "--intervals", "1,3",
+        "--sim-time", "8", "--nodes", "2", "--intervals", "1,3",
         "--length-bounds", "0.1,1", "--horizon-bounds", "0.3,2",
         "--artifacts", str(tmp / "art"),
     ]  # fmt: skip
@@ -63,7 +65,7 @@ def wait_for_two_running(name: str, url: str, proc, log: Path, timeout: float = 
         running = [t for t in trials if t.state == TrialState.RUNNING and "worker" in t.user_attrs]
         workers = {t.user_attrs["worker"] for t in running}
         # one of them just begun, so it is still computing when the signal arrives (a
-        # warm trial takes 0.2-2 s; two trials about to finish made the check racy).
+        # warm trial takes 0.4-4 s; two trials about to finish made the check racy).
         # "Just" is 0.1 s, or the time this read of the trials took on a loaded machine
         # (0.3 s and more seen with other jobs on both cores: the window was missed)
         now = datetime.datetime.now()

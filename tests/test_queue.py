@@ -290,7 +290,6 @@ def test_a_worker_killed_during_a_trial_of_an_api_study_is_retried_within_the_bu
         first.start()
         try:
             # evaluating: RUNNING with its parameters sampled (the worker attr comes after)
-            # evaluating: RUNNING with its parameters sampled (the worker attr comes after)
             stop_in_a_trial(
                 first.pid,
                 lambda: any(
@@ -304,7 +303,11 @@ def test_a_worker_killed_during_a_trial_of_an_api_study_is_retried_within_the_bu
             first.join(10)
         (killed,) = [t for t in trials_of(url, name) if t.state == TrialState.RUNNING]
         assert first.exitcode == -signal.SIGKILL
-        report = run_worker(None, url, idle_exit=1.0, **kwargs)  # a queue worker takes over
+        # a queue worker takes over; it must still be there when the dead trial turns stale
+        # (the grace period after its last heartbeat), or nobody retries it: idle_exit
+        # above grace + heartbeat (1 s raced that on a loaded machine)
+        idle = FAST["grace_period"] + 2 * FAST["heartbeat_interval"]
+        report = run_worker(None, url, idle_exit=float(idle), **kwargs)
     trials = {t.number: t for t in trials_of(url, name)}
     assert trials[killed.number].state == TrialState.FAIL
     (retry,) = [

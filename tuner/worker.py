@@ -777,7 +777,8 @@ class _Worker:
             self._call(trial.set_user_attr, "seconds", time.perf_counter() - t0, what="attrs")
             self._tell(trial, TrialState.FAIL)
         except optuna.exceptions.UpdateFinishedTrialError:
-            pass  # already finished by another process
+            # another worker failed it as stale meanwhile (its heartbeat was late)
+            logger.debug("trial %d was finished by another process: %s", trial.number, reason)
         except Exception:
             logger.warning("could not record trial %d as failed", trial.number, exc_info=True)
 
@@ -1086,7 +1087,7 @@ class _Worker:
                 retry.call(self._fail_and_enqueue, trial, "interrupt", what="fail the trial")
             logger.warning("trial %d interrupted (%s)", trial.number, signal.Signals(signum).name)
         except optuna.exceptions.UpdateFinishedTrialError:
-            pass  # finished by another process meanwhile
+            logger.debug("trial %d was finished by another process meanwhile", trial.number)
         except Exception:
             logger.warning(
                 "could not record trial %d as interrupted; it is retried once its heartbeat "

@@ -51,7 +51,7 @@ MAX_PAGES = 10_000
 #: the largest trial id (an INTEGER column): `_get_trials` then reads exactly the ids given
 _NO_NEWER = 2**31 - 1
 _FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
-#: indices of the RUNNING, WAITING and COMPLETE counts in :func:`storage.study_version`
+#: indices of the RUNNING, WAITING and COMPLETE counts in `StudySnapshot.version`
 _N_RUNNING, _N_WAITING, _N_COMPLETE = 4, 5, 6
 
 
