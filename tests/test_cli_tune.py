@@ -202,7 +202,7 @@ def test_a_pareto_trials_simulate_command_reproduces_its_closed_loop(
     finished: dict, capsys
 ) -> None:
     """The command pareto.csv gives for a Pareto trial runs the configuration the trial
-    timed: its closed-loop cost Π (deterministic) is the one the trial stored."""
+    timed: its closed-loop cost Π (deterministic) is the one the trial stored, exactly."""
     out_dir = finished["tmp"] / "report-commands"
     code, _, err = run(
         capsys, "report", "--study", finished["name"], "--storage", finished["url"],
@@ -219,8 +219,10 @@ def test_a_pareto_trials_simulate_command_reproduces_its_closed_loop(
     assert code == 0, err
     ran = json.loads(out)
     stored = trial.user_attrs["pendulum1"]
-    assert ran["closed_loop_cost"] == pytest.approx(stored["closed_loop_cost"], rel=1e-6)
-    assert ran["grid_borders"] == pytest.approx(trial.user_attrs["borders"], abs=1e-6)
+    # bit for bit: the command carries the trial's very borders (rounded to 1 µs, Π moved
+    # by 7 % once in CI)
+    assert ran["closed_loop_cost"] == stored["closed_loop_cost"]
+    assert ran["grid_borders"] == trial.user_attrs["borders"]
 
 
 def test_trial_artifacts_are_npz_files_with_names_and_units(finished: dict) -> None:

@@ -33,6 +33,7 @@ from ocptune.sim.runner import OUTCOMES
 from ocptune.tuner import SearchSpace, StudySpec, configuration_params, create_study
 from ocptune.tuner.report import (
     PERIOD_GID,
+    cli_borders,
     recommend,
     recommendation_rule,
     report_figures,
@@ -429,7 +430,9 @@ def test_pareto_csv_borders_parse_with_the_simulate_parser(built, report) -> Non
         trial = study.trials[int(row["number"])]
         assert "[" not in row["borders"] and ";" not in row["borders"]
         borders = _parse_borders(row["borders"])
-        assert borders == pytest.approx(trial.user_attrs["borders"], abs=1e-6)
+        # the very floats the trial ran: rounded to 1 µs, Π of a closed loop that meets the
+        # iteration cap moves by up to 10 % (pendulum1, single-interval grids)
+        assert list(borders) == trial.user_attrs["borders"]
         argv = shlex.split(row[f"simulate_{SCENARIO}"])
         assert argv[:2] == ["ocptune", "simulate"]
         args = parser.parse_args(argv[1:])  # every flag is one of `ocptune simulate`'s
@@ -488,3 +491,14 @@ def test_report_and_validate_default_to_the_storage_of_tune(
     assert code == 2 and "Study 'd' has no trial 7; its trials are numbered 0..0" in err, err
     code = main(["report", "--study", "nope", "--out", "r"])
     assert code == 2 and "No study named 'nope'" in capsys.readouterr().err
+
+
+def test_cli_borders_give_back_the_very_floats() -> None:
+    """A command rebuilt from ``cli_borders`` runs the trial's own grid: every float parses
+    back to itself (sampled borders are sums of sampled shares, not round numbers)."""
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        borders = [0.0, *np.cumsum(rng.uniform(0.01, 3.0, rng.integers(1, 6))).tolist()]
+        assert list(_parse_borders(cli_borders(borders))) == borders
+    assert cli_borders([0, 0.6, 2.1, 4.6]) == "0,0.6,2.1,4.6"  # round numbers stay short
+    assert cli_borders([0, 1 / 3], exact=False) == "0,0.333333"

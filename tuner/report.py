@@ -366,9 +366,19 @@ def _positive(value: Any) -> bool:
     )
 
 
-def cli_borders(borders: Sequence[float]) -> str:
-    """Borders [s] in the form of ``ocptune simulate --borders``: ``0,0.6,2.1,4.6``
-    (to the microsecond, trailing zeros dropped)."""
+def cli_borders(borders: Sequence[float], *, exact: bool = True) -> str:
+    """Borders [s] in the form of ``ocptune simulate --borders``: ``0,0.6,2.1,4.6``.
+
+    ``exact`` (default): each float's shortest decimal that parses back to the same float,
+    so a command rebuilt from it runs the very grid a trial ran. Rounded to the microsecond,
+    a closed loop that meets the iteration cap moved by 7 % once (a CI run of commit
+    a387ca9: Π 0.00757 instead of the trial's 0.00810 on ``pendulum1``). ``exact=False``:
+    to the microsecond, trailing zeros dropped, for tables a person reads.
+    """
+    if exact:
+        return ",".join(
+            np.format_float_positional(float(b), unique=True, trim="-") for b in borders
+        )
     return ",".join(
         np.format_float_positional(round(float(b), 6), precision=6, trim="-") for b in borders
     )

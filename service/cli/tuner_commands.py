@@ -279,7 +279,7 @@ def _print_pareto_table(summary: dict[str, Any]) -> None:
         print(
             f"  {row['number']:>5}  {row['n_nodes']:>3}  {row['n_intervals']:>5}  "
             f"{row['horizon']:>6.3g}  {row['J1']:>6.3f}  {j1_study:>8}  {row['J2']:>6.3f}  "
-            f"{cli_borders(row['borders'])}"
+            f"{cli_borders(row['borders'], exact=False)}"
         )
         for s in scenarios:
             parts = []
