@@ -371,8 +371,9 @@ def cli_borders(borders: Sequence[float], *, exact: bool = True) -> str:
 
     ``exact`` (default): each float's shortest decimal that parses back to the same float,
     so a command rebuilt from it runs the very grid a trial ran. Rounded to the microsecond,
-    a closed loop that meets the iteration cap moved by 7 % once (a CI run of commit
-    a387ca9: Π 0.00757 instead of the trial's 0.00810 on ``pendulum1``). ``exact=False``:
+    Π of 0.1 s ``pendulum1`` runs moved by up to 10 % on single-interval grids (150 random
+    grids, 2026-12-15; a CI run of commit a387ca9 saw 0.00757 for the trial's 0.00810): the
+    warm-started, iteration-capped closed loop amplifies a 1e-7 s change. ``exact=False``:
     to the microsecond, trailing zeros dropped, for tables a person reads.
     """
     if exact:
