@@ -63,8 +63,11 @@ __all__ = [
     "OUTCOMES",
     "OUTCOME_WORDS",
     "ClosedLoopResult",
+    "EarlyStop",
     "RunRecord",
+    "StopRule",
     "check_solver_matches",
+    "planned_steps",
     "simulate",
 ]
 
@@ -90,6 +93,133 @@ _OUTCOME_OF_NOTE = {
     "iterate": "failed",
     "zero": "failed",
 }
+
+
+@dataclass(frozen=True, kw_only=True)
+class StopRule:
+    """When a closed loop may end before its duration: its verdict is already decided.
+
+    A study prunes a candidate whose runs fail more than ``max_failures`` solves or whose
+    plant checks exceed ``check_limit``; once either has happened, simulating on cannot
+    change the verdict, so :func:`simulate` ends there. Tried on ``pendulum3`` with the
+    default space, one trial ran 546 steps of which 497 failed before it was pruned.
+
+    Parameters
+    ----------
+    max_failures : int, optional
+        Failed solves (``previous_plan + failed``, :data:`OUTCOMES`) tolerated over all
+        runs of the :func:`simulate` call; the step that makes one more ends it.
+    check_limit : float, optional
+        Limit on every plant check of the scenario (``Scenario.plant_checks``, the
+        ``<check>_max`` of the summary); a value beyond it ends the run.
+    check_every : int
+        Steps between evaluations of the plant checks. They are vectorised functions of
+        the recorded arrays, evaluated on the run so far (the final evaluation after the
+        loop is unchanged); evaluating them every step would add their cost to the loop.
+    """
+
+    max_failures: int | None = None
+    check_limit: float | None = None
+    check_every: int = 50
+
+    def __post_init__(self) -> None:
+        if self.max_failures is not None and not self.max_failures >= 0:
+            raise InvalidScenarioError(
+                f"`max_failures >= 0` must hold, but got {self.max_failures=}."
+            )
+        if self.check_limit is not None and not self.check_limit >= 0:
+            raise InvalidScenarioError(
+                f"`check_limit >= 0` must hold, but got {self.check_limit=}."
+            )
+        if not self.check_every >= 1:
+            raise InvalidScenarioError(
+                f"`check_every >= 1` must hold, but got {self.check_every=}."
+            )
+
+
+@dataclass(frozen=True, kw_only=True)
+class EarlyStop:
+    """Where and why :func:`simulate` ended before the scenario's duration."""
+
+    #: ``"failures"`` or ``"plant_check"``
+    reason: str
+    #: what was beyond its limit, in words (e.g. ``"3 failed solves > 2"``)
+    detail: str
+    #: index of the run (initial state) it stopped in, and the steps that run made
+    run: int
+    step: int
+    #: simulated time of that run at the stop [s]
+    t: float
+    #: steps the call would have made without the stop (all runs)
+    planned_steps: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "reason": self.reason,
+            "detail": self.detail,
+            "run": self.run,
+            "step": self.step,
+            "t": self.t,
+            "planned_steps": self.planned_steps,
+        }
+
+    def describe(self) -> str:
+        """``"stopped early at t = 3.2 s (run 1, step 32 of 546 planned): ..."``."""
+        return (
+            f"stopped early at t = {self.t:g} s (run {self.run}, step {self.step}; "
+            f"{self.planned_steps} steps planned): {self.detail}"
+        )
+
+
+class _StopWatch:
+    """The running state of a :class:`StopRule` over one :func:`simulate` call."""
+
+    _FAILED = frozenset(n for n, c in _OUTCOME_OF_NOTE.items() if c in ("previous_plan", "failed"))
+
+    def __init__(self, rule: StopRule, scenario: Scenario, planned_steps: int) -> None:
+        self.rule = rule
+        self.scenario = scenario
+        self.planned_steps = planned_steps
+        self.failures = 0
+        self.run = 0
+        self.stopped: EarlyStop | None = None
+
+    def after_step(self, k: int, note: str, xs: np.ndarray, applied: np.ndarray, dt: float) -> bool:
+        """True if the run must end after step ``k`` (``xs[: k + 2]`` recorded)."""
+        rule = self.rule
+        if note in self._FAILED:
+            self.failures += 1
+            if rule.max_failures is not None and self.failures > rule.max_failures:
+                return self._stop(
+                    "failures", f"{self.failures} failed solves > {rule.max_failures}", k, dt
+                )
+        if (
+            rule.check_limit is not None
+            and self.scenario.plant_checks
+            and (k + 1) % rule.check_every == 0
+        ):
+            n = k + 1
+            t = np.arange(1, n + 1) * dt
+            sp = self.scenario.stage_params
+            params = np.asarray(sp(t)) if sp is not None else np.zeros((n, 0))
+            for name, fn in self.scenario.plant_checks.items():
+                value = float(np.max(np.asarray(fn(xs[1 : n + 1], applied[:n], params), float)))
+                if value > rule.check_limit:
+                    return self._stop(
+                        "plant_check", f"{name} {value:.3g} > {rule.check_limit:g}", k, dt
+                    )
+        return False
+
+    def _stop(self, reason: str, detail: str, k: int, dt: float) -> bool:
+        self.stopped = EarlyStop(
+            reason=reason,
+            detail=detail,
+            run=self.run,
+            step=k + 1,
+            t=(k + 1) * dt,
+            planned_steps=self.planned_steps,
+        )
+        return True
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -163,6 +293,8 @@ class ClosedLoopResult:
     state_units: tuple[str, ...] = ()
     input_names: tuple[str, ...] = ()
     input_units: tuple[str, ...] = ()
+    #: set when a :class:`StopRule` ended the call early (the runs are cut there)
+    stopped: EarlyStop | None = None
 
     def stem(self, tag: str | None = None) -> str:
         """A file-name stem that tells runs apart: ``<scenario>_<method>_<tag>``, the tag by
@@ -299,6 +431,7 @@ class ClosedLoopResult:
             "loop_outside_solve_call_share": (loop - solve) / loop if loop > 0 else None,
             "wall_per_simulated_s": loop / sim_time if sim_time > 0 else None,
             "build_time_s": self.build_time,
+            "stopped_early": None if self.stopped is None else self.stopped.as_dict(),
             **self.extra,
         }
 
@@ -462,6 +595,7 @@ def _run_one(
     tick: Callable[[], None] | None,
     borders: Any = None,
     predict_at: frozenset[int] = frozenset(),
+    watch: _StopWatch | None = None,
 ) -> RunRecord:
     """One run. The loop does only what a real controller does (solve, apply, measure);
     references, costs, signals, checks and the predictions of the steps ``predict_at`` are
@@ -532,6 +666,13 @@ def _run_one(
         applied[k] = u if applied_input is None else applied_input()
         if tick is not None:
             tick()
+        if watch is not None:
+            xs[k + 1] = x
+            if watch.after_step(k, note, xs, applied, dt):
+                K = k + 1  # the verdict is decided: the run ends here, cut to its steps
+                xs, us, applied, ureq = xs[: K + 1], us[:K], applied[:K], ureq[:K]
+                wall, bare, cpu, iters, ok = wall[:K], bare[:K], cpu[:K], iters[:K], ok[:K]
+                break
     loop_time = time.perf_counter() - t_start
     xs[K] = x
     times = np.arange(K) * dt
@@ -580,6 +721,16 @@ def _run_one(
     )
 
 
+def planned_steps(scenario: Scenario, sim_time: float | None = None) -> int:
+    """Control steps :func:`simulate` makes over all runs of ``scenario`` (no early stop):
+    ``round(duration / Δt)`` (at least 1) per initial state, the duration cut to
+    ``sim_time`` if given."""
+    duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
+    if not duration > 0:
+        raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
+    return max(1, round(duration / scenario.control_period)) * len(scenario.initial_states)
+
+
 #: points per predicted trajectory (``simulate(predictions=...)``)
 _PREDICTION_SAMPLES = 200
 
@@ -592,6 +743,7 @@ def simulate(
     progress: bool = False,
     solver: Solver | None = None,
     predictions: Sequence[int] = (),
+    stop: StopRule | None = None,
 ) -> ClosedLoopResult:
     """Run ``scenario`` in closed loop under ``config`` (default: the MS baseline).
 
@@ -612,12 +764,15 @@ def simulate(
         the predicted trajectory over the horizon from ``t = k Δt``, from the
         transcription's own interpolation (:meth:`mpc.Solution.state_at`). Steps beyond
         the run are refused.
+    stop : StopRule, optional
+        End the call as soon as its verdict is decided (too many failed solves, a plant
+        check beyond its limit): the run is cut after that step, later runs are not made,
+        and :attr:`ClosedLoopResult.stopped` says where and why. Without it every run
+        goes to its end.
     """
     config = ControllerConfig() if config is None else config
     duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
-    if not duration > 0:
-        raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
-    n_steps = max(1, round(duration / scenario.control_period))
+    n_steps = planned_steps(scenario, sim_time) // len(scenario.initial_states)
     bad = [k for k in predictions if not 0 <= int(k) < n_steps]
     if bad:
         raise InvalidScenarioError(
@@ -649,9 +804,14 @@ def simulate(
         )
         tick = bar.update
     runs = []
+    watch = (
+        None if stop is None else _StopWatch(stop, scenario, n_steps * len(scenario.initial_states))
+    )
     try:
         with scenario.plant_factory() as plant:
-            for x0 in scenario.initial_states:
+            for i, x0 in enumerate(scenario.initial_states):
+                if watch is not None:
+                    watch.run = i
                 runs.append(
                     _run_one(
                         scenario,
@@ -663,8 +823,11 @@ def simulate(
                         tick,
                         borders,
                         frozenset(int(k) for k in predictions),
+                        watch,
                     )
                 )
+                if watch is not None and watch.stopped is not None:
+                    break
     finally:
         if bar is not None:
             bar.close()
@@ -681,7 +844,12 @@ def simulate(
         state_units=tuple(scenario.model.state_units),
         input_names=tuple(scenario.model.input_names),
         input_units=tuple(scenario.model.input_units),
+        stopped=None if watch is None else watch.stopped,
     )
+    if result.stopped is not None:
+        logger.info(
+            "%s %s/%s: %s", scenario.name, config.method, config.solver, result.stopped.describe()
+        )
     logger.info(
         "%s %s/%s: Π=%.4g, failures=%d, q95=%.3g ms",
         scenario.name,

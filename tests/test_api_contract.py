@@ -357,6 +357,7 @@ INVALID: list[Any] = [
     ("max_check_violation-string", {"max_check_violation": "0.5"}, ("body", "max_check_violation")),
     ("n1_as_shooting-string", {"n1_as_shooting": "yes"}, ("body", "n1_as_shooting")),
     ("n1_as_shooting-int", {"n1_as_shooting": 1}, ("body", "n1_as_shooting")),
+    ("stop_early-string", {"stop_early": "no"}, ("body", "stop_early")),
     (
         "enqueue-outside-the-space",
         {"enqueue": [_OK_CONFIG, {"n_nodes": 3, "borders": [0, 0.2, 0.6]}]},

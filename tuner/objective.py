@@ -38,7 +38,7 @@ from ocptune.mpc import (
     make_solver,
     transcribe,
 )
-from ocptune.sim.runner import ClosedLoopResult, simulate
+from ocptune.sim.runner import ClosedLoopResult, StopRule, planned_steps, simulate
 from ocptune.sim.scenario import ControllerConfig, Scenario
 from ocptune.sim.scenarios import get_scenario
 from ocptune.tuner.errors import InfeasibleCandidate
@@ -77,6 +77,7 @@ def _metrics(summary: dict[str, Any]) -> dict[str, Any]:
         if k.startswith(("max_", "final_")) or k.endswith("_max"):
             out[k] = v
     out["checkpoints"] = summary.get("checkpoints", {})
+    out["stopped_early"] = summary.get("stopped_early")
     return out
 
 
@@ -161,15 +162,31 @@ class Evaluator:
             self._solvers[key] = solver
         return solver
 
+    def allowed_failures(self, name: str) -> int:
+        """Failed solves a candidate may have on scenario ``name``: ``max_failure_share``
+        of its steps, and at least one (short quick-check runs are not pruned for a single
+        failure)."""
+        steps = planned_steps(self.scenarios[name], self.spec.sim_time)
+        return max(1, int(self.spec.max_failure_share * steps))
+
     def _simulate(self, name: str, config: ControllerConfig) -> ClosedLoopResult:
         scenario = self.scenarios[name]
         solver = self._solver(name, scenario, config)
+        stop = (
+            StopRule(
+                max_failures=self.allowed_failures(name),
+                check_limit=self.spec.max_check_violation,
+            )
+            if self.spec.stop_early
+            else None
+        )
+        sim_time = self.spec.sim_time
         try:
-            return simulate(scenario, config, sim_time=self.spec.sim_time, solver=solver)
+            return simulate(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
         except GridStructureError:
             # the borders move a control node across Δt: this grid needs its own NLP
             solver = self._solver(name, scenario, config, rebuild=True)
-            return simulate(scenario, config, sim_time=self.spec.sim_time, solver=solver)
+            return simulate(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
 
     def evaluate(
         self, candidate: Candidate, study_baseline: dict[str, dict[str, Any]]
@@ -200,13 +217,12 @@ class Evaluator:
             results[name] = res
             m = _metrics(res.summary())
             attrs[name] = m
-            # at least one failed solve is tolerated, so short quick-check runs are not
-            # pruned for a single failure
-            allowed = max(1, int(spec.max_failure_share * (m["n_steps"] or 0)))
-            if (m["failures"] or 0) > allowed:
+            planned = planned_steps(self.scenarios[name], spec.sim_time)
+            stopped = "" if res.stopped is None else f"; {res.stopped.describe()}"
+            if (m["failures"] or 0) > self.allowed_failures(name):
                 raise InfeasibleCandidate(
-                    f"{name}: {m['failures']} of {m['n_steps']} solves failed "
-                    f"(> {spec.max_failure_share:.0%})",
+                    f"{name}: {m['failures']} of {planned} solves failed "
+                    f"(> {spec.max_failure_share:.0%}){stopped}",
                     attrs,
                 )
             checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]
@@ -215,9 +231,12 @@ class Evaluator:
             }
             if bad_checks:
                 raise InfeasibleCandidate(
-                    f"{name}: plant checks beyond {spec.max_check_violation}: {bad_checks}",
+                    f"{name}: plant checks beyond {spec.max_check_violation}: "
+                    f"{bad_checks}{stopped}",
                     attrs,
                 )
+            if res.stopped is not None:  # a stop rule is a verdict: it cannot end a feasible run
+                raise AssertionError(f"{name}: {res.stopped.describe()}, but the run is feasible")
             cost = m["closed_loop_cost"]
             q95 = m[clock_key]
             if not (

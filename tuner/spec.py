@@ -61,6 +61,12 @@ class StudySpec:
         carries an extra end state per interval and is 2.2-2.6× slower (seed 5.3.1, measured
         in bench/); a user deploys the plain form, so that is what J1 should time. False
         reproduces the seed literally. Trials record the form in ``timed_as``.
+    stop_early : bool
+        End a candidate's closed loop as soon as it is infeasible — one failed solve more
+        than ``max_failure_share`` allows, or a plant check beyond ``max_check_violation``
+        (:class:`sim.runner.StopRule`) — instead of simulating to the end and pruning then
+        (default). The verdict and every completed trial are the same either way; the
+        pruned trial records where it stopped (``stopped_early``).
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -76,6 +82,7 @@ class StudySpec:
     max_failure_share: float = 0.02
     max_check_violation: float = 0.5
     n1_as_shooting: bool = True
+    stop_early: bool = True
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -115,6 +122,10 @@ class StudySpec:
         if not isinstance(self.n1_as_shooting, bool):
             raise InvalidStudySpecError(
                 f"`n1_as_shooting` must be True or False, but got {self.n1_as_shooting!r}."
+            )
+        if not isinstance(self.stop_early, bool):
+            raise InvalidStudySpecError(
+                f"`stop_early` must be True or False, but got {self.stop_early!r}."
             )
         object.__setattr__(self, "scenario_options", self._checked_options())
 
@@ -182,6 +193,7 @@ class StudySpec:
             "max_failure_share": self.max_failure_share,
             "max_check_violation": self.max_check_violation,
             "n1_as_shooting": self.n1_as_shooting,
+            "stop_early": self.stop_early,
         }
 
     @classmethod

@@ -121,6 +121,10 @@ class StudyCreate(_In):
     max_failure_share: float = _SPEC.max_failure_share
     max_check_violation: float = _SPEC.max_check_violation
     n1_as_shooting: bool = _SPEC.n1_as_shooting
+    stop_early: bool = Field(
+        default=_SPEC.stop_early,
+        description="end an infeasible candidate's closed loop at the step that decides it",
+    )
     enqueue: list[Configuration] = Field(
         default_factory=list, description="configurations evaluated first, in this order"
     )

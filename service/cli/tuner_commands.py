@@ -498,6 +498,15 @@ def _add_tune(commands: Any) -> None:
         help=f"solve time of J1: CPU or wall-clock time [{spec.clock}]",
     )
     group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
+    group.add_argument(
+        "--no-stop-early",
+        dest="stop_early",
+        action="store_false",
+        default=None,
+        help="simulate an infeasible candidate to the end before pruning it [off: a closed "
+        "loop ends at the failed solve or plant check that decides its verdict; the "
+        "verdict is the same]",
+    )
     _add_fault_options(tune)
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
@@ -655,6 +664,8 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
             changes[key] = getattr(args, flag)
     if args.seed is not None:
         changes["seed"] = args.seed
+    if getattr(args, "stop_early", None) is not None:
+        changes["stop_early"] = args.stop_early
     return changes, space
 
 
