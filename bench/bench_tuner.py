@@ -39,6 +39,7 @@ import argparse
 import datetime
 import functools
 import json
+import resource
 import sys
 import tempfile
 import time
@@ -103,6 +104,8 @@ def _seconds(evaluate_s: float) -> dict[str, float]:
         "evaluator_init": _clock["init"],
         "solver_builds": _clock["builds"],
         "baseline": _clock["baseline"],
+        # peak resident memory of the evaluating process so far [MiB] (Linux: KiB)
+        "max_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
     }
     _clock["init"] = 0.0
     return out
@@ -189,6 +192,11 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
                 "storage": duration - sec["evaluation"],
             }
         )
+    rss: dict[str, list[float]] = {}  # per worker, in trial order: its peak RSS so far
+    for t in sorted(done, key=lambda t: t.number):
+        value = t.user_attrs[TIMER_ATTR].get("max_rss_mib")
+        if value is not None:
+            rss.setdefault(str(t.user_attrs.get("worker", "?")), []).append(float(value))
     steady = span - max(one_off.values(), default=0.0)
     later = [r for r in rows if not r["first"]]
     among_first = not later  # every trial was a worker's first: split those
@@ -213,6 +221,11 @@ def figures(trials: list[FrozenTrial], spec: StudySpec) -> dict[str, Any]:
         "split_includes_first_trials": among_first,
         "storage_overhead_s_median": med("storage", rows),
         "storage_overhead_s_max": float(max(r["storage"] for r in rows)),
+        # per worker: peak RSS after its first trial, after its 10th (or last) and last
+        "rss_mib": {
+            w: {"first": v[0], "tenth": v[min(9, len(v) - 1)], "last": v[-1], "trials": len(v)}
+            for w, v in rss.items()
+        },
     }
 
 
@@ -269,7 +282,12 @@ def _line(r: dict[str, Any]) -> str:
         f"(closed loops {r['loops_s_median']:.2f}, solver builds "
         f"{r['solver_builds_s_median']:.3f}, rest {r['rest_s_median']:.3f})\n"
         f"  storage overhead per trial (all trials): median "
-        f"{r['storage_overhead_s_median']:.3f} s, max {r['storage_overhead_s_max']:.3f} s"
+        f"{r['storage_overhead_s_median']:.3f} s, max {r['storage_overhead_s_max']:.3f} s\n"
+        "  peak RSS of each evaluation process after its 1st / 10th / last trial: "
+        + "; ".join(
+            f"{v['first']:.0f} / {v['tenth']:.0f} / {v['last']:.0f} MiB ({v['trials']} trials)"
+            for v in r["rss_mib"].values()
+        )
     )
 
 
@@ -285,25 +303,37 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant", default="fmu", choices=("fmu", "rk4"))
     ap.add_argument("--storage", default="sqlite", choices=("sqlite", "postgresql"))
     ap.add_argument("--pg-url", default=PG_URL, help=f"with --storage postgresql ({PG_URL})")
+    ap.add_argument(
+        "--workers",
+        default="1,2",
+        help="worker counts, one study each (default 1,2; the scaling needs both)",
+    )
     ap.add_argument("--json", action="store_true", help="print one JSON object only")
     args = ap.parse_args(argv)
     if args.trials < 2:
         ap.error(f"`--trials >= 2` must hold, but got {args.trials}.")
+    try:
+        counts = [int(v) for v in args.workers.split(",")]
+    except ValueError:
+        ap.error(f"`--workers` must be comma-separated integers such as 1,2, not {args.workers!r}.")
+    if not counts or min(counts) < 1:
+        ap.error(f"`--workers` must be positive integers, but got {args.workers!r}.")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     rows = []
     with tempfile.TemporaryDirectory() as d:
-        for workers in (1, 2):
+        for workers in counts:
             rows.append(_one(workers, args, Path(d)))
             if not args.json:
                 print(_line(rows[-1]), flush=True)
-    out: dict[str, Any] = {
-        "rows": rows,
-        "scaling_1_to_2": rows[1]["trials_per_min"] / rows[0]["trials_per_min"],
-        "scaling_1_to_2_without_one_off": rows[1]["trials_per_min_without_one_off"]
-        / rows[0]["trials_per_min_without_one_off"],
-    }
-    if args.sim_time is None:
-        two = rows[1]
+    out: dict[str, Any] = {"rows": rows}
+    by = {r["workers"]: r for r in rows}
+    if 1 in by and 2 in by:
+        out["scaling_1_to_2"] = by[2]["trials_per_min"] / by[1]["trials_per_min"]
+        out["scaling_1_to_2_without_one_off"] = (
+            by[2]["trials_per_min_without_one_off"] / by[1]["trials_per_min_without_one_off"]
+        )
+    if args.sim_time is None and 2 in by:
+        two = by[2]
         out["minutes_600_trials_2_workers"] = (
             max(two["one_off_s_per_worker"].values(), default=0.0) / 60.0
             + 600 / two["trials_per_min_without_one_off"]
@@ -312,10 +342,11 @@ def main(argv: list[str] | None = None) -> int:
         json.dump(out, sys.stdout, indent=2)
         print()
         return 0
-    print(
-        f"scaling 1 -> 2 workers: {out['scaling_1_to_2']:.2f}x "
-        f"({out['scaling_1_to_2_without_one_off']:.2f}x without the one-off times)"
-    )
+    if "scaling_1_to_2" in out:
+        print(
+            f"scaling 1 -> 2 workers: {out['scaling_1_to_2']:.2f}x "
+            f"({out['scaling_1_to_2_without_one_off']:.2f}x without the one-off times)"
+        )
     if "minutes_600_trials_2_workers" in out:
         print(
             f"600 trials with 2 workers: {out['minutes_600_trials_2_workers']:.0f} min "
