@@ -49,7 +49,9 @@ services:
   worker:
     # scale with `--scale worker=N`; no --study: a queue worker takes the studies' work
     <<: *ocptune
-    command: ["worker", "--storage", "${OCPTUNE_STORAGE}", "--artifacts", "/artifacts"]
+    # the storage URL (with its password) comes from the environment, never from argv:
+    # a process's arguments are visible to every user of the host (`ps`)
+    command: ["worker", "--artifacts", "/artifacts"]
     environment:
       OCPTUNE_STORAGE: ${OCPTUNE_STORAGE}
     restart: on-failure

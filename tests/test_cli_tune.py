@@ -243,3 +243,24 @@ def test_trial_artifacts_are_npz_files_with_names_and_units(finished: dict) -> N
             assert list(data["input_names"]) == list(model.input_names)
             assert list(data["input_units"]) == list(model.input_units)
             assert data["run0_x"].shape[1] == len(model.state_names)
+
+
+def test_every_command_opens_the_storage_of_ocptune_storage(
+    finished: dict, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``$OCPTUNE_STORAGE`` is the default of ``--storage`` in report, validate, tune and
+    worker, as in serve and dashboard (the containers pass the URL so, not in argv)."""
+    monkeypatch.setenv("OCPTUNE_STORAGE", finished["url"])
+    code, out, err = run(capsys, "worker", "--study", finished["name"], "--json")
+    assert code == 0, err
+    report = json.loads(out)
+    assert (report["study"], report["done"], report["budget_met"]) == (finished["name"], 6, True)
+    out_dir = finished["tmp"] / "report-env"
+    code, out, err = run(
+        capsys, "report", "--study", finished["name"], "--out", str(out_dir), "--json"
+    )
+    assert code == 0, err
+    assert json.loads(out)["study"] == finished["name"]
+    monkeypatch.delenv("OCPTUNE_STORAGE")
+    code, _, err = run(capsys, "worker", "--study", finished["name"])
+    assert code == 2 and "`--storage URL` is required (or set OCPTUNE_STORAGE)" in err

@@ -133,8 +133,9 @@ def test_compose_services_share_the_database_and_the_artifacts(compose: dict[str
         assert "--artifacts" not in spec["command"] or "/artifacts" in spec["command"], name
         env = spec["environment"]
         assert env["OCPTUNE_STORAGE"] == "${OCPTUNE_STORAGE}", name
-    assert STORAGE_ENV == "OCPTUNE_STORAGE"  # the dashboard opens it without --storage
-    assert "--storage" not in services["dashboard"]["command"]
+    assert STORAGE_ENV == "OCPTUNE_STORAGE"  # every command opens it without --storage
+    for name in OCPTUNE_SERVICES:  # the URL holds the password; argv is visible to `ps`
+        assert not any("STORAGE" in str(a) for a in services[name]["command"]), name
     # a service to scale must not pin a name or a host port
     worker = services["worker"]
     assert "container_name" not in worker and "ports" not in worker
@@ -187,6 +188,7 @@ def test_k8s_commands_are_ocptune_commands(
 ) -> None:
     container = _container(k8s[kind, name])
     assert "command" not in container, "the image's ENTRYPOINT is ocptune: only args"
+    assert not any("STORAGE" in a for a in container["args"]), "the URL's password in argv"
     env = {e["name"] for e in container["env"]}
     used = set(_K8S_VAR.findall(" ".join(container["args"])))
     assert used <= env, f"$(...) of names the container does not have: {used - env}"

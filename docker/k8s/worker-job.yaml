@@ -21,7 +21,8 @@ spec:
         - name: worker
           image: ocptune:0.1.0
           # $(OCPTUNE_STORAGE): expanded by Kubernetes from the container's env below
-          args: ["worker", "--storage", "$(OCPTUNE_STORAGE)", "--artifacts", "/artifacts"]
+          # the storage URL comes from the environment, not argv (visible to `ps`)
+          args: ["worker", "--artifacts", "/artifacts"]
           env:
             - name: OCPTUNE_STORAGE
               valueFrom: {secretKeyRef: {name: ocptune, key: OCPTUNE_STORAGE}}

@@ -32,7 +32,14 @@ from ocptune.service.cli import (
 )
 from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
 from ocptune.service.cli._common import EXIT_OK as EXIT_OK
-from ocptune.service.cli._common import EXIT_USAGE, UsageError, _env_error, _error, _fill
+from ocptune.service.cli._common import (
+    EXIT_USAGE,
+    STORAGE_ENV,
+    UsageError,
+    _env_error,
+    _error,
+    _fill,
+)
 from ocptune.service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
 from ocptune.sim.errors import SimError
 from ocptune.storage import StorageError
@@ -111,6 +118,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(
         level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
+    if getattr(args, "storage", "") is None and os.environ.get(STORAGE_ENV):
+        args.storage = os.environ[STORAGE_ENV]  # every command's --storage defaults to it
     empty = [name for name, value in vars(args).items() if isinstance(value, str) and not value]
     if empty:  # an empty path would mean the working directory, an empty name nothing
         flag = empty[0] if empty[0] in _POSITIONALS else "--" + empty[0].replace("_", "-")

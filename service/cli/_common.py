@@ -17,6 +17,10 @@ from ocptune.mpc import Discretization
 # the name of the former single module, so log records read as before the split
 logger = logging.getLogger("ocptune.service.cli")
 
+#: the environment variable every ``--storage`` defaults to (also the API's and the
+#: containers')
+STORAGE_ENV = "OCPTUNE_STORAGE"
+
 #: exit codes: 1 is also "a solve ran but did not converge" (``ocptune solve``)
 EXIT_OK, EXIT_NOT_CONVERGED, EXIT_ENVIRONMENT, EXIT_USAGE = 0, 1, 1, 2
 _PLANTS = ("fmu", "rk4")

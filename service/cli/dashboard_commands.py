@@ -19,12 +19,10 @@ from socketserver import ThreadingMixIn
 from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
-from ocptune.service.cli._common import UsageError, _env_error, _fill, logger
+from ocptune.service.cli._common import STORAGE_ENV, UsageError, _env_error, _fill, logger
 
 __all__ = ["STORAGE_ENV", "is_loopback", "register"]
 
-#: the environment variable ``--storage`` defaults to (also the API's and the containers')
-STORAGE_ENV = "OCPTUNE_STORAGE"
 
 _EPILOG = f"""\
 optuna-dashboard has no authentication, and anyone who reaches its port can change the

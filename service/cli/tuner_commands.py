@@ -17,6 +17,7 @@ from ocptune.mpc import SOLVERS
 from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
+    STORAGE_ENV,
     UsageError,
     _env_error,
     _error,
@@ -163,12 +164,13 @@ def _add_validate(commands: Any) -> None:
 
 def _add_storage(parser: Any) -> None:
     """``--storage`` of ``tune``, ``report`` and ``validate``: one default for the three
-    (None, which :func:`storage.resolve_url` turns into :data:`storage.DEFAULT_URL`)."""
+    (``$OCPTUNE_STORAGE``, filled in by :func:`service.cli.main`; else None, which
+    :func:`storage.resolve_url` turns into :data:`storage.DEFAULT_URL`)."""
     parser.add_argument(
         "--storage",
         metavar="URL",
-        help=f"SQLAlchemy URL of the study database (default: {DEFAULT_URL}, in the "
-        "working directory)",
+        help=f"SQLAlchemy URL of the study database (default: ${STORAGE_ENV} if set, else "
+        f"{DEFAULT_URL} in the working directory)",
     )
 
 
@@ -532,7 +534,10 @@ def _add_worker(commands: Any) -> None:
         "--study", metavar="NAME", help="study name (default: serve the queue of studies)"
     )
     worker.add_argument(
-        "--storage", required=True, metavar="URL", help="SQLAlchemy URL of the study database"
+        "--storage",
+        metavar="URL",
+        help=f"SQLAlchemy URL of the study database, the one every worker shares (default: "
+        f"${STORAGE_ENV}; one of the two is required)",
     )
     worker.add_argument(
         "--artifacts",
@@ -749,6 +754,11 @@ def _cmd_worker(args: argparse.Namespace) -> int:
     from ocptune.tuner.study import load_study
     from ocptune.tuner.worker import run_worker
 
+    if args.storage is None:
+        raise UsageError(
+            f"`--storage URL` is required (or set {STORAGE_ENV}): a worker joins the study "
+            "database its other workers share, e.g. postgresql://user@db:5432/ocptune."
+        )
     if args.max_trials is not None and args.max_trials < 1:
         raise UsageError(f"`--max-trials >= 1` must hold, but got {args.max_trials}.")
     if args.idle_exit is not None:
