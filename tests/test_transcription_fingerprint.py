@@ -116,7 +116,7 @@ def fingerprint(nlp: Nlp) -> str:
     put("eval_points", nlp.eval_points.serialize().encode())
     for name in ("lbx", "ubx", "lbg", "ubg"):
         put(name, _array(getattr(nlp, name)))
-    put("equality", repr(nlp.equality).encode())
+    put("equality", repr(tuple(bool(e) for e in nlp.equality)).encode())
     put("row_kind", repr(nlp.row_kind).encode())
     put("structure", repr(None if nlp.structure is None else nlp.structure.as_dict()).encode())
     for name in (
@@ -131,7 +131,7 @@ def fingerprint(nlp: Nlp) -> str:
         put(name, _array(getattr(nlp, name)))
     put("control_hold", repr(nlp.control_hold).encode())
     put("segments", repr(nlp.segments).encode())
-    put("tied", repr(nlp.tied).encode())
+    put("tied", repr(tuple(bool(t) for t in nlp.tied)).encode())  # numpy or Python bools
     put("slack_var", repr(nlp.slack_var).encode())
     put("terminal_point", repr(nlp.terminal_point).encode())
     return h.hexdigest()
