@@ -83,7 +83,9 @@ class Nlp:
         Every state point of the transcription: interval index and local τ ∈ [−1, 1].
     point_var : ndarray, shape (n_points,)
         Offset of the point's state in ``x`` (−1 for points that are expressions, e.g.
-        Hermite-Simpson midpoints).
+        Hermite-Simpson midpoints and the interior and end states of condensed LGR-LOC*;
+        :meth:`shift_matrix` interpolates linearly between the variable-backed states where
+        a segment has such points).
     ref_points : ndarray, shape (n_ref,)
         Points at which a reference (and stage parameters) is supplied.
     control_interval, control_tau : ndarray, shape (n_ctrl,)
@@ -258,13 +260,17 @@ class Nlp:
             t = min(pts_t[j] + shift, T)
             seg = self._segment_at(t, b)
             tau = 2.0 * (t - b[seg.interval]) / (b[seg.interval + 1] - b[seg.interval]) - 1.0
-            if seg.kind == "lagrange":
+            seg_vars = self.point_var[list(seg.points)]
+            if np.any(seg_vars < 0):  # states that are expressions (condensed LGR-LOC*)
+                cols, w = _between_variables(self.point_var, pts_t, t)
+            elif seg.kind == "lagrange":
+                cols = seg_vars
                 w = interpolation_matrix(np.asarray(seg.tau), np.array([tau]))[0]
             else:  # linear guess also for trapezoidal/hermite segments
-                w = np.array([(1.0 - tau) / 2.0, (1.0 + tau) / 2.0])
-                w = _pad(w, len(seg.points))
-            for wk, pk in zip(w, seg.points, strict=True):
-                S[var : var + nx, self.point_var[pk] : self.point_var[pk] + nx] += wk * np.eye(nx)
+                cols = seg_vars
+                w = _pad(np.array([(1.0 - tau) / 2.0, (1.0 + tau) / 2.0]), len(seg.points))
+            for wk, col in zip(w, cols, strict=True):
+                S[var : var + nx, col : col + nx] += wk * np.eye(nx)
         # control rows
         ct = self.control_times(b)
         seen: set[int] = set()
@@ -289,6 +295,21 @@ class Nlp:
             return cands[0]
         # several segments per interval cannot happen with the builders of this package
         raise RuntimeError(f"ambiguous segments for interval {l}")  # pragma: no cover
+
+
+def _between_variables(
+    point_var: np.ndarray, times: np.ndarray, t: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Offsets and weights of the linear interpolation at ``t`` between the two points
+    whose states are decision variables around it (held outside their span)."""
+    keep = point_var >= 0
+    order = np.argsort(times[keep], kind="stable")
+    tv, var = times[keep][order], point_var[keep][order]
+    k = int(np.clip(np.searchsorted(tv, t, side="right") - 1, 0, tv.size - 1))
+    if k == tv.size - 1 or tv[k + 1] <= tv[k]:
+        return var[k : k + 1], np.ones(1)
+    s = float(np.clip((t - tv[k]) / (tv[k + 1] - tv[k]), 0.0, 1.0))
+    return var[k : k + 2], np.array([1.0 - s, s])
 
 
 def _pad(w: np.ndarray, n: int) -> np.ndarray:

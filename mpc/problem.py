@@ -305,6 +305,12 @@ class Discretization:
         Sampling period ``Δt`` of the MPC loop [s]. Control nodes inside ``(0, Δt)`` are tied
         to the first input (seed eq. 3.9) or, where that would break the stage structure, the
         grid is refused.
+    stage_form : str
+        One of :attr:`STAGE_FORMS`. ``"expanded"`` (default): every collocation state is a
+        decision variable and the collocation equations are constraints. ``"condensed"``
+        (``lgr_loc_star`` only, see ``MethodInfo.stage_forms``): inside each interval the
+        collocation equations are solved for the interior and end states by a Newton
+        iteration, so the NLP keeps only the stage states and inputs (the same optimum).
 
     A horizon beyond :attr:`MAX_HORIZON` (10⁶ s, 11.6 days) is refused: no MPC looks that far,
     and in double precision the NLP's numbers overflow. Measured with CasADi 3.8.2 (FATROP
@@ -314,13 +320,21 @@ class Discretization:
 
     #: the longest horizon accepted [s]
     MAX_HORIZON: ClassVar[float] = 1e6
+    #: how a collocation interval enters the NLP (see ``stage_form``)
+    STAGE_FORMS: ClassVar[tuple[str, ...]] = ("expanded", "condensed")
 
     method: str
     borders: Sequence[float]
     control_period: float
     n_nodes: int | None = None
+    stage_form: str = "expanded"
 
     def __post_init__(self) -> None:
+        if self.stage_form not in self.STAGE_FORMS:
+            raise InvalidDiscretizationError(
+                f"`stage_form` must be one of {', '.join(map(repr, self.STAGE_FORMS))}, but got "
+                f"{self.stage_form!r}."
+            )
         b = np.asarray(self.borders, dtype=float).ravel()
         if b.size < 2:
             raise InvalidDiscretizationError(
@@ -365,6 +379,7 @@ class Discretization:
         n_intervals: int,
         control_period: float,
         n_nodes: int | None = None,
+        stage_form: str = "expanded",
     ) -> Discretization:
         """``n_intervals`` equal intervals over ``[0, horizon]``."""
         if not isinstance(n_intervals, int | np.integer) or n_intervals < 1:
@@ -374,7 +389,13 @@ class Discretization:
         if not horizon > 0:
             raise InvalidDiscretizationError(f"`horizon > 0` must hold, but got {horizon=}.")
         borders = tuple(float(v) for v in np.linspace(0.0, horizon, n_intervals + 1))
-        return cls(method=method, borders=borders, control_period=control_period, n_nodes=n_nodes)
+        return cls(
+            method=method,
+            borders=borders,
+            control_period=control_period,
+            n_nodes=n_nodes,
+            stage_form=stage_form,
+        )
 
     @property
     def n_intervals(self) -> int:

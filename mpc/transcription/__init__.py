@@ -27,9 +27,9 @@ from typing import Any
 from ocptune.mpc.errors import InvalidDiscretizationError, UnknownMethodError
 from ocptune.mpc.nlp import Nlp
 from ocptune.mpc.problem import Discretization, OcpProblem
-from ocptune.mpc.transcription.newton_cotes import newton_cotes
-from ocptune.mpc.transcription.pseudospectral import pseudospectral
-from ocptune.mpc.transcription.shooting import euler, rk4, shooting
+from ocptune.mpc.transcription.newton_cotes import newton_cotes_method
+from ocptune.mpc.transcription.pseudospectral import pseudospectral_method
+from ocptune.mpc.transcription.shooting import euler, rk4, shooting_method
 
 __all__ = [
     "TRANSCRIPTIONS",
@@ -43,7 +43,11 @@ __all__ = [
 
 @dataclass(frozen=True)
 class MethodInfo:
-    """A registry entry: what a method is, which parameters it takes, how it is built."""
+    """A registry entry: what a method is, which parameters it takes, how it is built.
+
+    ``stage_forms`` are the :attr:`Discretization.stage_form` values the method accepts
+    (the first is its default).
+    """
 
     name: str
     description: str
@@ -53,6 +57,7 @@ class MethodInfo:
     build: Callable[[OcpProblem, Discretization], Nlp]
     min_nodes: int = 1
     is_global: bool = False
+    stage_forms: tuple[str, ...] = ("expanded",)
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -63,6 +68,7 @@ class MethodInfo:
             "default_nodes": self.default_nodes,
             "min_nodes": self.min_nodes if "n_nodes" in self.parameters else None,
             "global": self.is_global,
+            "stage_forms": list(self.stage_forms),
         }
 
 
@@ -82,7 +88,9 @@ def _ps(
 ) -> MethodInfo:
     """A pseudospectral method: ``lgl*``/``lgr*`` from its name, local unless global."""
     family = name[:3]
-    build = pseudospectral(family, local=not is_global, default_nodes=default_nodes, star=star)
+    build = pseudospectral_method(
+        family, local=not is_global, default_nodes=default_nodes, star=star
+    )
     return MethodInfo(
         name,
         description,
@@ -92,6 +100,7 @@ def _ps(
         build,
         min_nodes,
         is_global,
+        Discretization.STAGE_FORMS if star else ("expanded",),
     )
 
 
@@ -104,7 +113,7 @@ TRANSCRIPTIONS: dict[str, MethodInfo] = {
             ("borders",),
             True,
             None,
-            shooting(euler),
+            shooting_method(euler),
         ),
         MethodInfo(
             "ms_rk4",
@@ -112,7 +121,7 @@ TRANSCRIPTIONS: dict[str, MethodInfo] = {
             ("borders",),
             True,
             None,
-            shooting(rk4),
+            shooting_method(rk4),
         ),
         MethodInfo(
             "trapezoidal",
@@ -120,7 +129,7 @@ TRANSCRIPTIONS: dict[str, MethodInfo] = {
             ("borders",),
             False,
             None,
-            newton_cotes("trapezoidal"),
+            newton_cotes_method("trapezoidal"),
         ),
         MethodInfo(
             "hermite_simpson",
@@ -129,7 +138,7 @@ TRANSCRIPTIONS: dict[str, MethodInfo] = {
             ("borders",),
             False,
             None,
-            newton_cotes("hermite_simpson"),
+            newton_cotes_method("hermite_simpson"),
         ),
         _ps(
             "lgl",
@@ -193,6 +202,7 @@ def check_grid(
     *,
     n_nodes: int | None = None,
     n_intervals: int | None = None,
+    stage_form: str | None = None,
     given: Mapping[str, str] | None = None,
 ) -> None:
     """Refuse a node or interval count that does not apply to ``method``, in words.
@@ -203,6 +213,8 @@ def check_grid(
         A key of :data:`TRANSCRIPTIONS`.
     n_nodes, n_intervals : int or None
         The grid asked for; ``None`` is the method's default (always valid).
+    stage_form : str or None
+        :attr:`Discretization.stage_form` asked for; ``None`` the default (always valid).
     given : mapping, optional
         How the caller's user wrote each value, by parameter name, e.g.
         ``{"n_nodes": "--nodes 3"}`` for a command line; default ``n_nodes=3``.
@@ -217,7 +229,11 @@ def check_grid(
     info = get_method(method)
     spelled = {
         name: f"`{(given or {}).get(name, f'{name}={value}')}`"
-        for name, value in (("n_nodes", n_nodes), ("n_intervals", n_intervals))
+        for name, value in (
+            ("n_nodes", n_nodes),
+            ("n_intervals", n_intervals),
+            ("stage_form", stage_form),
+        )
     }
     with_nodes = [m for m, i in TRANSCRIPTIONS.items() if "n_nodes" in i.parameters]
     if n_nodes is not None and "n_nodes" not in info.parameters:
@@ -244,10 +260,22 @@ def check_grid(
             f"one interval over the whole horizon. Use {' or '.join(local) or 'a local method'} "
             "for several intervals, or leave the interval count out (one interval)."
         )
+    if stage_form is not None and stage_form not in info.stage_forms:
+        takes = [m for m, i in TRANSCRIPTIONS.items() if stage_form in i.stage_forms]
+        raise InvalidDiscretizationError(
+            f"{spelled['stage_form']} does not apply to {method}, which has the stage "
+            f"form{'s' * (len(info.stage_forms) != 1)} {', '.join(info.stage_forms)}. "
+            f"Methods with stage form {stage_form!r}: {', '.join(takes) or 'none'}."
+        )
 
 
 def _check(disc: Discretization) -> None:
-    check_grid(disc.method, n_nodes=disc.n_nodes, n_intervals=disc.n_intervals)
+    check_grid(
+        disc.method,
+        n_nodes=disc.n_nodes,
+        n_intervals=disc.n_intervals,
+        stage_form=disc.stage_form,
+    )
 
 
 def transcribe(problem: OcpProblem, discretization: Discretization) -> Nlp:

@@ -15,10 +15,10 @@ from ocptune.mpc.nlp import Nlp
 from ocptune.mpc.problem import Discretization, OcpProblem
 from ocptune.mpc.transcription._builder import Builder, held, piecewise_linear
 
-__all__ = ["newton_cotes"]
+__all__ = ["newton_cotes_method"]
 
 
-def newton_cotes(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
+def newton_cotes_method(rule: str) -> Callable[[OcpProblem, Discretization], Nlp]:
     """Trapezoidal (NLP 2.3) or compressed Hermite-Simpson (NLP 2.4, eq. 2.37) collocation.
 
     Trapezoidal: inputs are node values, linearly interpolated, the last node reuses the last

@@ -15,7 +15,7 @@ from ocptune.mpc.nlp import Nlp
 from ocptune.mpc.problem import Discretization, OcpProblem
 from ocptune.mpc.transcription._builder import Builder, held
 
-__all__ = ["euler", "rk4", "shooting"]
+__all__ = ["euler", "rk4", "shooting_method"]
 
 
 def euler(f: Callable[[Any, Any], Any], x: Any, u: Any, h: Any) -> Any:
@@ -32,7 +32,7 @@ def rk4(f: Callable[[Any, Any], Any], x: Any, u: Any, h: Any) -> Any:
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-def shooting(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretization], Nlp]:
+def shooting_method(integrator: Callable[..., Any]) -> Callable[[OcpProblem, Discretization], Nlp]:
     """Multiple shooting with one input per interval (seed NLP 2.20)."""
 
     def build(problem: OcpProblem, disc: Discretization) -> Nlp:
