@@ -4,7 +4,8 @@ Run from the repository root::
 
     python bench/bench_mpc.py [--json] [--solves 600] [--methods a,b] \
         [--solvers fatrop,ipopt,sqp] [--jit] [--max-iter 15] [--solver-defaults] \
-        [--warmup 20] [--budget 60]
+        [--warmup 20] [--budget 60] [--stage-forms expanded,condensed \
+        [--grid-nodes 1,2,3,4] [--grid-intervals 1,2,3,4,5]]
 
 1. **Record.** The spacecraft servicer (``get_model("spacecraft")``) starts farther from its
    reference than the set-up's ``x0`` (position offset (0.5, -0.3, 0.2) m, 20° attitude
@@ -31,6 +32,12 @@ solvers' own tolerance and interior-point start instead.
 
 Ratios are relative to ``ms_euler``/``fatrop`` measured in the same run (always measured,
 whatever ``--methods``/``--solvers`` select).
+
+**Stage forms.** ``--stage-forms expanded,condensed`` replaces the variants by LGR-LOC* on
+uniform grids of ``--grid-nodes`` × ``--grid-intervals`` (default N_l = 1..4, N_int = 1..5)
+in each form (labels ``lgr_loc_star[N_l=2,N_int=3,condensed]``), the forms of one grid
+run one after the other so that machine load hits them alike, and prints the ratio
+condensed / expanded of the median and q95 per grid (``Discretization.stage_form``).
 """
 
 from __future__ import annotations
@@ -281,9 +288,10 @@ class Variant:
     aliases: tuple[str, ...] = ()
 
     @property
-    def key(self) -> tuple[str, tuple[float, ...], int | None]:
-        nodes = self.discretization.n_nodes or get_method(self.method).default_nodes
-        return (self.method, tuple(self.discretization.borders), nodes)
+    def key(self) -> tuple[str, tuple[float, ...], int | None, str]:
+        d = self.discretization
+        nodes = d.n_nodes or get_method(self.method).default_nodes
+        return (self.method, tuple(d.borders), nodes, d.stage_form)
 
 
 def variants(setup: ModelSetup) -> list[Variant]:
@@ -315,6 +323,61 @@ def variants(setup: ModelSetup) -> list[Variant]:
                 aliases=(*kept.aliases, v.label),
             )
     return list(unique.values())
+
+
+def stage_form_variants(
+    setup: ModelSetup,
+    forms: Sequence[str],
+    nodes: Sequence[int],
+    intervals: Sequence[int],
+) -> list[Variant]:
+    """LGR-LOC* on uniform grids of the set-up's horizon, each grid in every stage form
+    (adjacent, in the order of ``forms``)."""
+    out = []
+    for n_nodes in nodes:
+        for n_int in intervals:
+            for form in forms:
+                disc = Discretization.uniform(
+                    "lgr_loc_star",
+                    horizon=setup.horizon,
+                    n_intervals=n_int,
+                    control_period=setup.control_period,
+                    n_nodes=n_nodes,
+                    stage_form=form,
+                )
+                label = f"lgr_loc_star[N_l={n_nodes},N_int={n_int},{form}]"
+                out.append(Variant(label=label, method="lgr_loc_star", discretization=disc))
+    return out
+
+
+def stage_form_ratios(rows: list[dict[str, Any]], forms: Sequence[str]) -> list[dict[str, Any]]:
+    """Per grid and solver: median and q95 of every form over the first form's."""
+    by: dict[tuple[int, int, str], dict[str, dict[str, Any]]] = {}
+    for r in rows:
+        form = r.get("stage_form")
+        if form is None or r["method"] == BASELINE[0]:
+            continue
+        by.setdefault((r["n_nodes"], r["n_intervals"], r["solver"]), {})[form] = r
+    out = []
+    ref = forms[0]
+    for (n_nodes, n_int, solver), cells in sorted(by.items()):
+        base = cells.get(ref)
+        for form in forms[1:]:
+            r = cells.get(form)
+            ok = base and r and base["median_ms"] and r["median_ms"]
+            out.append(
+                {
+                    "n_nodes": n_nodes,
+                    "n_intervals": n_int,
+                    "solver": solver,
+                    "form": form,
+                    "over": ref,
+                    "ratio_median": r["median_ms"] / base["median_ms"] if ok else None,
+                    "ratio_q95": r["q95_ms"] / base["q95_ms"] if ok else None,
+                    "iterations": (base["iterations_mean"], r["iterations_mean"]) if ok else None,
+                }
+            )
+    return out
 
 
 def _use_tqdm() -> bool:
@@ -484,6 +547,7 @@ def bench_combination(
         "base_method": variant.method,
         "n_intervals": variant.discretization.n_intervals,
         "n_nodes": variant.discretization.n_nodes or get_method(variant.method).default_nodes,
+        "stage_form": variant.discretization.stage_form,
         "n_x": None,
         "n_g": None,
         "n_solves": 0,
@@ -671,9 +735,49 @@ def _parse(
         help="seconds of timed solving per combination before it is cut "
         "short (default 60; 0 = no limit)",
     )
+    parser.add_argument(
+        "--stage-forms",
+        default=None,
+        help="comma-separated Discretization.stage_form values, e.g. expanded,condensed: "
+        "time LGR-LOC* on the --grid-nodes × --grid-intervals grids in each form instead "
+        "of the variants, and print the ratios to the first form",
+    )
+    parser.add_argument(
+        "--rootfinder",
+        default=None,
+        help="the condensed form's CasADi rootfinder plugin (newton, kinsol, fast_newton); "
+        "default that of mpc.transcription.pseudospectral.ROOTFINDER",
+    )
+    parser.add_argument(
+        "--rootfinder-linsol",
+        default=None,
+        help="its linear solver (csparse, qr, ...; not for fast_newton)",
+    )
+    parser.add_argument("--grid-nodes", default="1,2,3,4", help="N_l for --stage-forms")
+    parser.add_argument("--grid-intervals", default="1,2,3,4,5", help="N_int for --stage-forms")
     args = parser.parse_args(argv)
     if args.solves < 2:
         parser.error(f"`--solves >= 2` must hold, but got {args.solves}.")
+    args.form_list = None
+    if args.stage_forms is not None:
+        forms = [f.strip() for f in args.stage_forms.split(",") if f.strip()]
+        bad = [f for f in forms if f not in Discretization.STAGE_FORMS]
+        if bad or not forms:
+            parser.error(
+                f"unknown stage forms {bad or forms}; valid: "
+                + ", ".join(Discretization.STAGE_FORMS)
+            )
+        if args.methods is not None:
+            parser.error("--stage-forms times LGR-LOC* grids; it does not combine with --methods")
+        try:
+            nodes = [int(v) for v in args.grid_nodes.split(",")]
+            intervals = [int(v) for v in args.grid_intervals.split(",")]
+        except ValueError:
+            parser.error("--grid-nodes and --grid-intervals take comma-separated integers")
+        args.form_list = forms
+        args.solver_list = _solvers(parser, args)
+        _set_rootfinder(args.rootfinder, args.rootfinder_linsol)
+        return args, stage_form_variants(setup, forms, nodes, intervals)
     all_variants = variants(setup)
     if args.methods is None:
         chosen = all_variants
@@ -689,12 +793,30 @@ def _parse(
         if bad:
             parser.error(f"unknown methods {bad}; valid: {', '.join(valid)}")
         chosen = [v for v in all_variants if {v.label, v.method, *v.aliases} & set(names)]
+    args.solver_list = _solvers(parser, args)
+    return args, chosen
+
+
+def _set_rootfinder(plugin: str | None, linsol: str | None) -> None:
+    """Select the condensed form's interval solver for this process (a measurement knob)."""
+    from ocptune.mpc.transcription import pseudospectral
+
+    if plugin is not None:
+        pseudospectral.ROOTFINDER = plugin
+        if plugin == "fast_newton":  # takes no linear solver
+            pseudospectral.ROOTFINDER_OPTIONS.pop("linear_solver", None)
+        if plugin == "kinsol":  # its step tolerance has another name
+            pseudospectral.ROOTFINDER_OPTIONS.pop("abstolStep", None)
+    if linsol is not None:
+        pseudospectral.ROOTFINDER_OPTIONS["linear_solver"] = linsol
+
+
+def _solvers(parser: argparse.ArgumentParser, args: argparse.Namespace) -> list[str]:
     solvers = [s.strip() for s in args.solvers.split(",") if s.strip()]
     bad = [s for s in solvers if s not in SOLVER_NAMES]
     if bad:
         parser.error(f"unknown solvers {bad}; valid: {', '.join(SOLVER_NAMES)}")
-    args.solver_list = solvers
-    return args, chosen
+    return solvers
 
 
 def run(
@@ -744,6 +866,8 @@ def run(
             if r["median_ms"] is not None:
                 r["ratio_median"] = r["median_ms"] / base["median_ms"]
                 r["ratio_q95"] = r["q95_ms"] / base["q95_ms"]
+    if args.form_list:
+        info["stage_form_ratios"] = stage_form_ratios(rows, args.form_list)
     info["total_s"] = time.perf_counter() - t_start
     return rows, info
 
@@ -754,7 +878,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.json:
         with stdout_to_stderr():
             rows, info = run(args, setup, chosen)
-        print(json.dumps(rows, indent=1))
+        if args.form_list:
+            print(json.dumps({"rows": rows, "stage_form_ratios": info["stage_form_ratios"]}))
+        else:
+            print(json.dumps(rows, indent=1))
         return 0
     rows, info = run(args, setup, chosen)
     print(
@@ -793,8 +920,24 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"solves: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
             f"timed from outside {info['adapter_call_median_ms']:.2f} ms"
         )
+    if args.form_list:
+        print(format_ratios(info["stage_form_ratios"]))
     print(f"# total {info['total_s']:.0f} s")
     return 0
+
+
+def format_ratios(ratios: list[dict[str, Any]]) -> str:
+    """The ``--stage-forms`` ratios as a table, one line per grid, solver and form."""
+    lines = ["N_l  N_int  solver  form / over            r_median  r_q95  iterations"]
+    for r in ratios:
+        it = r["iterations"]
+        lines.append(
+            f"{r['n_nodes']:>3}  {r['n_intervals']:>5}  {r['solver']:<6}  "
+            f"{r['form'] + ' / ' + r['over']:<22}  {_fmt(r['ratio_median'], '8.2f')}  "
+            f"{_fmt(r['ratio_q95'], '5.2f')}  "
+            + ("-" if it is None else f"{it[0]:.1f} / {it[1]:.1f}")
+        )
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":
