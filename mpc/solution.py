@@ -86,8 +86,10 @@ class Solution:
     def state_at(self, t: Any) -> np.ndarray:
         """Continuous predicted state at times ``t`` [s] (shape (n,) -> (n, nx)).
 
-        Linear between shooting nodes, the Lagrange polynomial inside collocation intervals,
-        the quadratic (eq. 2.25) / cubic (eq. 2.35) for trapezoidal / Hermite-Simpson.
+        Linear between shooting nodes, the Lagrange polynomial inside collocation intervals
+        (condensed LGR-LOC*: through the interior and end states its interval solve gives at
+        ``x``, which :attr:`states` holds like any other point's), the quadratic (eq. 2.25)
+        / cubic (eq. 2.35) for trapezoidal / Hermite-Simpson.
         """
         t = np.atleast_1d(np.asarray(t, dtype=float))
         b = self.borders

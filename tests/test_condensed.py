@@ -257,3 +257,27 @@ def test_the_condensed_form_needs_a_regular_interval_solve() -> None:
 def test_the_poles_are_those_of_the_stability_function() -> None:
     # N_l = 2: R(z) = (1 + 2z/3 + z²/6) / (1 − z/3) (tests/test_stability.py): pole z = 3
     np.testing.assert_allclose(_poles(2), [3.0])
+
+
+@pytest.mark.parametrize("n_nodes", [2, 3, 4])
+def test_the_continuity_rows_keep_fatrops_exact_identity_at_any_point(n_nodes: int) -> None:
+    # FATROP stops ("gap-closing constraints must be like this") unless every ∂g/∂x_{k+1}
+    # entry of a dynamics row is exactly 1.0, at every iterate; with the rootfinder's
+    # default QR solve 17-118 of them were off by an ulp at such points
+    from ocptune.mpc.sparsity import stage_layout
+
+    s = _setup("spacecraft")
+    nlp = _nlp("spacecraft", n_nodes, (1.0, 2.5, 6.5), "condensed")
+    jac = ca.Function("jac_g", [nlp.x, nlp.p], [ca.jacobian(nlp.g, nlp.x)])
+    layout = stage_layout(nlp)
+    assert layout is not None
+    rows = np.flatnonzero(layout.row_dynamics)
+    cols = np.concatenate(
+        [np.flatnonzero((layout.col_stage == k + 1) & layout.col_state) for k in range(3)]
+    )
+    guess = make_solver(nlp, "ipopt", TIGHT).initial_guess(s.x0)
+    p = nlp.parameters(s.x0, s.reference)
+    rng = np.random.default_rng(1)
+    for _ in range(10):
+        J = np.asarray(ca.densify(jac(guess + 0.05 * rng.standard_normal(nlp.n_x), p)))
+        np.testing.assert_array_equal(J[rows, cols], 1.0)
