@@ -282,6 +282,8 @@ def transcribe(problem: OcpProblem, discretization: Discretization) -> Nlp:
     """Transcribe ``problem`` on ``discretization`` into an :class:`~mpc.nlp.Nlp`.
 
     Stateless: the same inputs give an equivalent NLP, and nothing is cached on objects.
+    The grid is checked here (:func:`check_grid`, including the stage form); a method's
+    ``build`` assumes a grid that passed.
     """
     info = get_method(discretization.method)
     _check(discretization)

@@ -81,7 +81,8 @@ def pseudospectral_method(
     (NLP 2.7/2.8). ``star=True`` is LGR-LOC* (NLP 3.1): the end of every interval is an extra
     variable tied to the next interval's first state by ``x_1^{l+1} = x_{N_l+1}^l`` (eq. 3.17),
     the input is constant per interval (eq. 3.14), and the variables form FATROP stages
-    ``x_l = x_1^l``, ``w_l = (u^l, x_2^l, ..., x_{N_l+1}^l)``. ``default_nodes`` is ``N_l``
+    ``x_l = x_1^l``, ``w_l = (u^l, x_2^l, ..., x_{N_l+1}^l)``, or ``w_l = u^l`` with the
+    grid's ``stage_form="condensed"`` (:func:`_build_star`). ``default_nodes`` is ``N_l``
     when the grid leaves it open.
     """
 
