@@ -12,7 +12,9 @@ The public surface::
 Nothing here knows about simulation, Optuna, HTTP or SQL.
 """
 
+from ocptune.mpc._jit import BuildInfo, find_compiler
 from ocptune.mpc.errors import (
+    CompilationError,
     GridStructureError,
     InvalidDiscretizationError,
     InvalidInputError,
@@ -41,6 +43,8 @@ from ocptune.mpc.transcription import (
 __all__ = [
     "SOLVERS",
     "TRANSCRIPTIONS",
+    "BuildInfo",
+    "CompilationError",
     "Discretization",
     "GridStructureError",
     "InvalidDiscretizationError",
@@ -64,6 +68,7 @@ __all__ = [
     "UnknownSolverError",
     "check_solver",
     "default_solver",
+    "find_compiler",
     "get_method",
     "jacobian_pattern",
     "make_solver",

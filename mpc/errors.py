@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 __all__ = [
+    "CompilationError",
     "GridStructureError",
     "InvalidDiscretizationError",
     "InvalidInputError",
@@ -59,3 +60,7 @@ class StructureMismatchError(MpcError, RuntimeError):
 
 class SolveFailedError(MpcError, RuntimeError):
     """Raised by :meth:`~mpc.SolveResult.raise_for_status` for an unsuccessful solve."""
+
+
+class CompilationError(MpcError, RuntimeError):
+    """The C code of an NLP could not be compiled or cached (``SolverOptions(jit=True)``)."""

@@ -20,23 +20,25 @@ Measured facts this module relies on (CasADi 3.8.2):
 
 from __future__ import annotations
 
-import hashlib
-import os
-import subprocess
-import tempfile
+import logging
 import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Hashable, Mapping
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import casadi as ca
 import numpy as np
 import scipy.sparse
 
-from ocptune.mpc.errors import InvalidProblemError, StructureMismatchError, UnknownSolverError
+from ocptune.mpc._jit import BuildInfo, compiled_library, find_compiler, generate_code
+from ocptune.mpc.errors import (
+    CompilationError,
+    InvalidProblemError,
+    StructureMismatchError,
+    UnknownSolverError,
+)
 from ocptune.mpc.nlp import Nlp, StageStructure
 from ocptune.mpc.solution import Solution, SolveResult
 
@@ -48,6 +50,8 @@ SOLVERS: dict[str, str] = {
     "sqp": "CasADi sqpmethod, exact Hessian; QP by qrqp (default) or OSQP (convexified).",
 }
 _QPSOLS = ("qrqp", "osqp")
+
+logger = logging.getLogger(__name__)
 
 
 def check_solver(name: str) -> str:
@@ -77,11 +81,22 @@ class SolverOptions:
         MPC solves want both small (``mu_init=1e-3, bound_push=1e-6`` with tol 1e-4 on the
         OOS tracking baseline: ``python bench/decisions.py settings``); ``None`` keeps the
         solver's default.
-    jit : bool
-        Generate C code for the NLP functions, compile it with gcc and load it (cached on
-        disk under ``cache_dir`` by the hash of the generated code).
+    jit : bool or "auto"
+        Evaluate the NLP functions as compiled C code: CasADi generates the code, the
+        machine's C compiler builds it (``$CC``, else ``gcc`` or ``cc`` on ``PATH``; flags
+        :data:`mpc._jit.JIT_FLAGS`) and the library is cached on disk under ``cache_dir``
+        by the hash of code, CasADi version, compiler and flags, shared by every process of
+        the machine (:mod:`mpc._jit`). ``"auto"`` (default) compiles where a compiler is
+        found and otherwise runs uncompiled and says so once (a log warning); ``True``
+        raises :class:`~mpc.errors.CompilationError` where it cannot compile; ``False``
+        never compiles. The first use of a structure on a machine compiles (0.3 s for
+        pendulum1, 3.4 s for the OOS baseline, 9 s for LGR-LOC* N_l = 4, N_int = 5), in
+        the constructor, so never inside a solve time; later constructors load it (10 ms).
+        :attr:`Solver.build_info` says what happened. Compiled and uncompiled solvers
+        return the same iterates (``tests/test_jit.py``, 1e-10).
     cache_dir : str or None
-        Where compiled NLPs live; default ``$OCPTUNE_CACHE`` or ``~/.cache/ocptune``.
+        Where compiled NLPs live: ``<cache_dir>/nlp``; default ``$OCPTUNE_CACHE`` or
+        ``~/.cache/ocptune``.
     plugin_options : mapping
         Extra options for the CasADi plugin (merged last).
     """
@@ -91,7 +106,7 @@ class SolverOptions:
     qpsol: str = "qrqp"
     mu_init: float | None = None
     bound_push: float | None = None
-    jit: bool = False
+    jit: bool | str = "auto"
     cache_dir: str | None = None
     plugin_options: Mapping[str, Any] = field(default_factory=dict)
 
@@ -104,6 +119,10 @@ class SolverOptions:
             raise InvalidProblemError(f"`tol > 0` must hold, but got tol={self.tol}.")
         if self.qpsol not in _QPSOLS:
             raise InvalidProblemError(f"`qpsol` must be one of {_QPSOLS}, but got {self.qpsol!r}.")
+        if not (isinstance(self.jit, bool) or self.jit == "auto"):
+            raise InvalidProblemError(
+                f"`jit` must be True, False or 'auto', but got jit={self.jit!r}."
+            )
 
 
 def _ip_start(opts: SolverOptions) -> dict[str, float]:
@@ -207,44 +226,57 @@ def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _cache_dir(opts: SolverOptions) -> Path:
-    base = opts.cache_dir or os.environ.get("OCPTUNE_CACHE") or Path.home() / ".cache" / "ocptune"
-    path = Path(base) / "nlp"
-    path.mkdir(parents=True, exist_ok=True)
-    return path
+#: reasons for running uncompiled that this process has reported (each once)
+_REPORTED: set[str] = set()
 
 
-def _compiled_nlp(
-    nlp_fun: dict[str, Any], plugin: str, options: dict[str, Any], opts: SolverOptions
-) -> str:
-    """C code of the NLP's functions, compiled once per code hash; returns the .so path.
+def _jit_source(
+    nlp: Nlp,
+    name: str,
+    nlp_fun: dict[str, Any],
+    plugin: str,
+    options: dict[str, Any],
+    opts: SolverOptions,
+) -> tuple[Any, BuildInfo]:
+    """What ``nlpsol`` builds from: the compiled library's path, or the symbolic NLP.
 
-    Compilation writes to a temporary file and renames it into place, so concurrent
-    processes never load a half-written library.
+    ``jit="auto"`` without a working compiler (or with one that fails) runs uncompiled and
+    logs why, once per process and reason; ``jit=True`` raises instead.
     """
-    proto = ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options)
-    with tempfile.TemporaryDirectory() as tmp:
-        cwd = os.getcwd()
-        try:
-            os.chdir(tmp)
-            proto.generate_dependencies("ocptune_nlp.c")
-        finally:
-            os.chdir(cwd)
-        code = Path(tmp, "ocptune_nlp.c").read_bytes()
-    digest = hashlib.sha256(code).hexdigest()[:24]
-    target = _cache_dir(opts) / f"nlp_{digest}.so"
-    if not target.exists():
-        src = target.with_suffix(f".{os.getpid()}.c")
-        src.write_bytes(code)
-        tmp_so = target.with_suffix(f".{os.getpid()}.so")
-        subprocess.run(
-            ["gcc", "-O2", "-shared", "-fPIC", "-o", str(tmp_so), str(src)],
-            check=True,
-            capture_output=True,
+    if opts.jit is False:
+        return nlp_fun, BuildInfo(jit=False, compiled=False)
+    label = f"{nlp.method}/{name}"
+    start = time.perf_counter()
+    compiler, reason = find_compiler()
+    try:
+        if compiler is None:
+            raise CompilationError(
+                f"no C compiler to compile the NLP of {label}: {reason}. Install gcc, set CC "
+                "to a C compiler, or pass jit=False (or 'auto', which runs uncompiled)"
+            )
+        code = generate_code(ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options))
+        path, hit = compiled_library(code, compiler, cache_dir=opts.cache_dir, label=label)
+    except CompilationError as exc:
+        if opts.jit is True:
+            raise
+        note = str(exc) if compiler is not None else f"no C compiler: {reason}"
+        if note not in _REPORTED:
+            _REPORTED.add(note)
+            logger.warning("jit='auto': %s; NLPs run uncompiled (slower solves)", note)
+        return nlp_fun, BuildInfo(
+            jit=opts.jit,
+            compiled=False,
+            compiler=None if compiler is None else compiler.identity,
+            note=note,
         )
-        os.replace(tmp_so, target)
-        src.unlink(missing_ok=True)
-    return str(target)
+    return str(path), BuildInfo(
+        jit=opts.jit,
+        compiled=True,
+        cache_hit=hit,
+        compile_time=time.perf_counter() - start,
+        compiler=compiler.identity,
+        library=str(path),
+    )
 
 
 class _CallBuffers:
@@ -341,6 +373,14 @@ class Solver:
     name : str
         ``"fatrop"``, ``"ipopt"`` or ``"sqp"``.
     options : SolverOptions, optional
+
+    Attributes
+    ----------
+    build_info : BuildInfo
+        Whether the NLP functions run compiled, whether the library came from the cache,
+        the seconds the constructor spent compiling (``options.jit``), and the compiler.
+        All of it happens here, before any solve: solve times never include it (the
+        structure probe of FATROP below runs after it, and is not timed either).
     """
 
     def __init__(self, nlp: Nlp, name: str, options: SolverOptions | None = None) -> None:
@@ -352,10 +392,7 @@ class Solver:
         plugin, o = _plugin_options(name, nlp, self.options)
         o = _merge(o, self.options.plugin_options)
         nlp_fun = {"x": nlp.x, "p": nlp.p, "f": nlp.f, "g": nlp.g}
-        if self.options.jit:
-            source: Any = _compiled_nlp(nlp_fun, plugin, o, self.options)
-        else:
-            source = nlp_fun
+        source, self.build_info = _jit_source(nlp, name, nlp_fun, plugin, o, self.options)
         self._fn = ca.nlpsol(f"ocptune_{name}", plugin, source, o)
         self.structured = name == "fatrop" and nlp.structure is not None
         self._lbx = ca.DM(nlp.lbx)

@@ -154,6 +154,12 @@ class ClosedLoopResult:
     n_x: int
     n_g: int
     build_time: float
+    #: the timed solves ran compiled NLP functions (``Solver.build_info.compiled``)
+    compiled: bool = False
+    #: seconds of ``build_time`` spent getting the compiled NLP (``BuildInfo.compile_time``:
+    #: a compile on its first use on this machine, milliseconds from the cache); 0 when a
+    #: prebuilt solver was passed
+    compile_time: float = 0.0
     checkpoints: tuple[tuple[str, float], ...] = ()
     extra: dict[str, Any] = field(default_factory=dict)
     #: Δt [s], the real-time budget of one solve (0: unknown)
@@ -299,6 +305,8 @@ class ClosedLoopResult:
             "loop_outside_solve_call_share": (loop - solve) / loop if loop > 0 else None,
             "wall_per_simulated_s": loop / sim_time if sim_time > 0 else None,
             "build_time_s": self.build_time,
+            "compiled": self.compiled,
+            "compile_time_s": self.compile_time,
             **self.extra,
         }
 
@@ -627,10 +635,12 @@ def simulate(
     t0 = time.perf_counter()
     disc = config.discretization(scenario)
     borders = None
+    compile_time = 0.0
     if solver is None:
         solver = make_solver(
             transcribe(scenario.problem, disc), config.solver, config.solver_options()
         )
+        compile_time = solver.build_info.compile_time
     else:
         check_solver_matches(solver, scenario, config)
         borders = solver.nlp.check_borders(disc.borders)
@@ -675,6 +685,8 @@ def simulate(
         n_x=solver.nlp.n_x,
         n_g=solver.nlp.n_g,
         build_time=build_time,
+        compiled=solver.build_info.compiled,
+        compile_time=compile_time,
         checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
         control_period=scenario.control_period,
         state_names=tuple(scenario.model.state_names),

@@ -133,6 +133,9 @@ class ControllerConfig:
     ``oos_tracking`` baseline (FATROP, RK4 plant) they stop 2 instead of 13 of 1200 solves at
     the iteration cap, with 4.2 instead of 13.1 iterations on average, against the solvers'
     defaults (``python bench/decisions.py settings``, 2026-12-15).
+
+    ``jit`` is :class:`mpc.SolverOptions`' (``"auto"``: compiled NLP functions where a C
+    compiler is found); a run's summary says whether the timed code was ``compiled``.
     """
 
     method: str = "ms_euler"
@@ -146,7 +149,7 @@ class ControllerConfig:
     mu_init: float | None = 1e-3
     bound_push: float | None = 1e-6
     qpsol: str = "qrqp"
-    jit: bool = False
+    jit: bool | str = "auto"
 
     def __post_init__(self) -> None:
         get_method(self.method)
@@ -163,7 +166,7 @@ class ControllerConfig:
             raise InvalidScenarioError(
                 f"`n_intervals >= 1` must hold, but got {self.n_intervals=}."
             )
-        SolverOptions(max_iter=self.max_iter, tol=self.tol, qpsol=self.qpsol)
+        SolverOptions(max_iter=self.max_iter, tol=self.tol, qpsol=self.qpsol, jit=self.jit)
 
     def discretization(self, scenario: Scenario) -> Discretization:
         if self.borders is not None:

@@ -84,7 +84,10 @@ def test_bad_input_exits_2() -> None:
 def test_an_fmu_that_cannot_be_built_is_an_error_of_the_environment(tmp_path: Path) -> None:
     # a fresh cache and no gcc on PATH: the servicer FMU cannot be built
     env = {"PATH": str(tmp_path), "OCPTUNE_CACHE": str(tmp_path / "cache")}
-    proc = run("simulate", "--scenario", "oos_tracking", "--sim-time", "0.3", env=env)
+    # --jit off: without gcc jit="auto" would add its warning that the NLP runs uncompiled
+    proc = run(
+        "simulate", "--scenario", "oos_tracking", "--sim-time", "0.3", "--jit", "off", env=env
+    )
     assert proc.returncode == 1
     assert "gcc" in one_error_line(proc)
 
@@ -230,6 +233,8 @@ def test_a_failed_baseline_leaves_no_study(tmp_path: Path) -> None:
         "2",
         "--artifacts",
         str(tmp_path / "a"),
+        "--jit",  # without gcc jit="auto" would add its warning that NLPs run uncompiled
+        "off",
         env=env,
     )
     assert proc.returncode == 1

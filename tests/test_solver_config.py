@@ -58,7 +58,7 @@ def solver(scenario):
             "bound_push=1e-06, config asks bound_push=None",
         ),
         (dataclasses.replace(CONFIG, qpsol="osqp"), "qpsol='qrqp', config asks qpsol='osqp'"),
-        (dataclasses.replace(CONFIG, jit=True), "jit=False, config asks jit=True"),
+        (dataclasses.replace(CONFIG, jit=False), "jit='auto', config asks jit=False"),
     ],
     ids=["method", "n_nodes", "solver", "max_iter", "tol", "mu_init", "bound_push", "qpsol", "jit"],
 )

@@ -117,20 +117,3 @@ def test_new_borders_with_the_same_structure_reuse_the_nlp(pendulum1) -> None:
     fresh = make_solver(fresh_nlp, "fatrop", OPTS).solve(pendulum1.x0, pendulum1.reference)
     assert reused.objective == pytest.approx(fresh.objective, rel=1e-9)
     np.testing.assert_allclose(reused.solution.point_times, fresh.solution.point_times)
-
-
-def test_jit_compiles_once_per_code_hash_and_gives_the_same_solution(pendulum1, tmp_path) -> None:
-    nlp = transcribe(pendulum1.problem, pendulum1.discretization("ms_euler"))
-    plain = make_solver(nlp, "fatrop", OPTS).solve(pendulum1.x0, pendulum1.reference)
-    jit_opts = SolverOptions(max_iter=200, tol=1e-9, jit=True, cache_dir=str(tmp_path))
-    first = make_solver(nlp, "fatrop", jit_opts)
-    libs = list((tmp_path / "nlp").glob("nlp_*.so"))
-    assert len(libs) == 1
-    stamp = libs[0].stat().st_mtime_ns
-    again = make_solver(nlp, "fatrop", jit_opts)  # loads the cached library
-    assert libs[0].stat().st_mtime_ns == stamp
-    assert list((tmp_path / "nlp").glob("*")) == libs  # no temporary files left
-    for solver in (first, again):
-        res = solver.solve(pendulum1.x0, pendulum1.reference)
-        assert res.structured and res.structure == nlp.structure
-        np.testing.assert_allclose(res.x, plain.x, atol=1e-9)

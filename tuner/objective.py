@@ -64,6 +64,7 @@ METRIC_KEYS = (
     "loop_time_s",
     "loop_overhead_share",
     "real_time",
+    "compiled",
 )
 
 
@@ -139,6 +140,7 @@ class Evaluator:
             borders=candidate.borders,
             solver=candidate.solver or self.spec.solver,
             max_iter=self.spec.max_iter,
+            jit=self.spec.jit,
         )
 
     def config(self, candidate: Candidate) -> ControllerConfig:
@@ -200,6 +202,9 @@ class Evaluator:
             results[name] = res
             m = _metrics(res.summary())
             attrs[name] = m
+            # the timed code ran compiled on every scenario so far (the baseline's too:
+            # both are built with spec.jit on this machine)
+            attrs["compiled"] = bool(attrs.get("compiled", True) and m["compiled"])
             # at least one failed solve is tolerated, so short quick-check runs are not
             # pruned for a single failure
             allowed = max(1, int(spec.max_failure_share * (m["n_steps"] or 0)))
@@ -232,6 +237,7 @@ class Evaluator:
         attrs["J1_study"] = float(np.mean(j1_study))
         attrs["J1_local"] = float(np.mean(j1))
         attrs["local_baseline_q95_s"] = {n: local[n][clock_key] for n in spec.scenarios}
+        attrs["local_baseline_compiled"] = all(local[n].get("compiled") for n in spec.scenarios)
         return Evaluation(
             values=(float(np.mean(j1)), float(np.mean(j2))), attrs=attrs, results=results
         )

@@ -61,6 +61,11 @@ class StudySpec:
         carries an extra end state per interval and is 2.2-2.6× slower (seed 5.3.1, measured
         in bench/); a user deploys the plain form, so that is what J1 should time. False
         reproduces the seed literally. Trials record the form in ``timed_as``.
+    jit : bool or "auto"
+        :class:`mpc.SolverOptions` ``jit`` of the baseline and of every candidate (default
+        ``"auto"``: compiled NLP functions where the worker finds a C compiler), so both
+        sides of J1 are timed the same way; each trial records ``compiled``. A spec stored
+        before the field existed reads as ``"auto"``.
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -76,6 +81,7 @@ class StudySpec:
     max_failure_share: float = 0.02
     max_check_violation: float = 0.5
     n1_as_shooting: bool = True
+    jit: bool | str = "auto"
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -115,6 +121,10 @@ class StudySpec:
         if not isinstance(self.n1_as_shooting, bool):
             raise InvalidStudySpecError(
                 f"`n1_as_shooting` must be True or False, but got {self.n1_as_shooting!r}."
+            )
+        if not (isinstance(self.jit, bool) or self.jit == "auto"):
+            raise InvalidStudySpecError(
+                f"`jit` must be True, False or 'auto', but got jit={self.jit!r}."
             )
         object.__setattr__(self, "scenario_options", self._checked_options())
 
@@ -165,7 +175,9 @@ class StudySpec:
 
     def baseline_config(self) -> ControllerConfig:
         """The seed's baseline (4.1.2): MS Euler on each scenario's uniform baseline grid."""
-        return ControllerConfig(method="ms_euler", solver="fatrop", max_iter=self.max_iter)
+        return ControllerConfig(
+            method="ms_euler", solver="fatrop", max_iter=self.max_iter, jit=self.jit
+        )
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -182,6 +194,7 @@ class StudySpec:
             "max_failure_share": self.max_failure_share,
             "max_check_violation": self.max_check_violation,
             "n1_as_shooting": self.n1_as_shooting,
+            "jit": self.jit,
         }
 
     @classmethod
@@ -189,7 +202,8 @@ class StudySpec:
         """The spec of :meth:`as_dict` (e.g. stored with a study).
 
         Unknown keys are refused with their names. A spec stored before ``n1_as_shooting``
-        existed was evaluated in LGR-LOC*'s literal form, so it reads as False.
+        existed was evaluated in LGR-LOC*'s literal form, so it reads as False; one stored
+        before ``jit`` existed reads as ``"auto"`` (the default).
         """
         if not isinstance(d, Mapping):
             raise InvalidStudySpecError(f"A study spec must be a mapping, but got {d!r}.")

@@ -16,6 +16,7 @@ closed loop whose solves partly fail still exits 0: the failures are part of its
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import os
 import signal
@@ -32,7 +33,14 @@ from ocptune.service.cli import (
 )
 from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
 from ocptune.service.cli._common import EXIT_OK as EXIT_OK
-from ocptune.service.cli._common import EXIT_USAGE, UsageError, _env_error, _error, _fill
+from ocptune.service.cli._common import (
+    EXIT_USAGE,
+    UsageError,
+    _env_error,
+    _error,
+    _fill,
+    compile_progress,
+)
 from ocptune.service.cli.sim_commands import _scenario_with_plant as _scenario_with_plant
 from ocptune.sim.errors import SimError
 from ocptune.storage import StorageError
@@ -116,7 +124,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         flag = empty[0] if empty[0] in _POSITIONALS else "--" + empty[0].replace("_", "-")
         return _error(f"`{flag}` must not be empty.")
     try:
-        status = int(args.handler(args))
+        # a first-use compile of an NLP shows as one line where progress is shown (a
+        # terminal, no --no-progress); elsewhere it is an INFO record of ocptune.mpc.jit
+        show = sys.stderr.isatty() and not getattr(args, "no_progress", False)
+        with compile_progress() if show else contextlib.nullcontext():
+            status = int(args.handler(args))
         sys.stdout.flush()  # a closed pipe shows here, not at interpreter exit
         return status
     except BrokenPipeError:  # `ocptune methods | head -1`: the reader is gone, quietly

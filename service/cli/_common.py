@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import sys
 import tempfile
 import textwrap
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 
@@ -100,3 +102,71 @@ def add_no_progress(parser: Any) -> None:
         action="store_true",
         help="no progress bar (there is none anyway with --json or when stderr is not a terminal)",
     )
+
+
+#: ``--jit`` choices and the ``SolverOptions.jit`` value of each
+JIT_CHOICES: dict[str, bool | str] = {"auto": "auto", "on": True, "off": False}
+
+
+def add_jit(parser: Any, default: str | None = "auto") -> None:
+    """The ``--jit {auto,on,off}`` flag of the commands that build a solver."""
+    parser.add_argument(
+        "--jit",
+        choices=tuple(JIT_CHOICES),
+        default=default,
+        help="compile the NLP functions to C (auto: where a C compiler is found, $CC or "
+        "gcc/cc on PATH; on: fail without one; off: never); compiled once per NLP "
+        "structure and cached in $OCPTUNE_CACHE or ~/.cache/ocptune, outside solve times "
+        f"[{default or 'the stored study spec, else auto'}]",
+    )
+
+
+def jit_option(text: str) -> bool | str:
+    """``SolverOptions.jit`` for a ``--jit`` value."""
+    return JIT_CHOICES[text]
+
+
+class _CompileProgress(logging.Handler):
+    """Writes ``mpc``'s first-use compile events as one stderr line each:
+    ``compiling the NLP of ms_euler/fatrop (first use on this machine) ... 3.2 s``."""
+
+    def __init__(self, stream: TextIO) -> None:
+        super().__init__(logging.INFO)
+        self.stream = stream
+        self.open = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        event = getattr(record, "jit_event", None)
+        if event == "start":
+            self.stream.write(
+                f"compiling the NLP of {record.jit_label} (first use on this machine) ... "  # type: ignore[attr-defined]
+            )
+            self.open = True
+        elif event == "done":
+            self.stream.write(f"{record.jit_seconds:.1f} s\n")  # type: ignore[attr-defined]
+            self.open = False
+        self.stream.flush()
+
+    def finish(self) -> None:
+        if self.open:  # the compile failed: end the line before the error
+            self.stream.write("failed\n")
+            self.stream.flush()
+            self.open = False
+
+
+@contextlib.contextmanager
+def compile_progress(stream: TextIO | None = None) -> Iterator[None]:
+    """Show a progress line on stderr for every first-use compile of an NLP inside."""
+    jit_logger = logging.getLogger("ocptune.mpc.jit")
+    handler = _CompileProgress(stream or sys.stderr)
+    saved = (jit_logger.level, jit_logger.propagate)
+    jit_logger.addHandler(handler)
+    jit_logger.setLevel(logging.INFO)
+    jit_logger.propagate = False  # the line replaces the log records, not twice
+    try:
+        yield
+    finally:
+        handler.finish()
+        jit_logger.removeHandler(handler)
+        jit_logger.setLevel(saved[0])
+        jit_logger.propagate = saved[1]

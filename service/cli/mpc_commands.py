@@ -32,6 +32,8 @@ from ocptune.service.cli._common import (
     _finite_or_none,
     _fmt_list,
     _parse_borders,
+    add_jit,
+    jit_option,
     logger,
 )
 
@@ -149,6 +151,7 @@ def register(commands: Any) -> None:
         help="iteration limit (default: %(default)s — generous for this one-off cold "
         f"solve; the MPC default of SolverOptions is {SolverOptions().max_iter})",
     )
+    add_jit(solve)
     solve.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the readable report"
     )
@@ -210,7 +213,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
     disc = setup.discretization(
         args.method, n_nodes=args.nodes, n_intervals=args.intervals, borders=borders
     )
-    options = SolverOptions(max_iter=args.max_iter)
+    options = SolverOptions(max_iter=args.max_iter, jit=jit_option(args.jit))
     solver_name = check_solver(args.solver) if args.solver else default_solver(args.method)
     if not args.solver:  # say so: the choice depends on the method
         logger.info("no --solver given: %s for %s", solver_name, args.method)
@@ -252,6 +255,7 @@ def _cmd_solve(args: argparse.Namespace) -> int:
         "declared_structure": None if nlp.structure is None else nlp.structure.as_dict(),
         "max_iter": args.max_iter,
         "build_time_s": build_time,
+        "build": solver.build_info.as_dict(),
         **result.summary(),
     }
     if args.json:
@@ -297,7 +301,8 @@ def _print_solve(report: dict[str, Any], result: SolveResult) -> None:
         (
             "solve time",
             f"{1e3 * result.wall_time:.2f} ms wall, {1e3 * result.cpu_time:.2f} ms "
-            f"CPU (solver build {1e3 * report['build_time_s']:.0f} ms)",
+            f"CPU (solver build {1e3 * report['build_time_s']:.0f} ms, NLP functions "
+            f"{'compiled' if report['build']['compiled'] else 'uncompiled'})",
         ),
         ("max violation", f"{result.max_constraint_violation:.2e}"),
         ("u0", _fmt_list(result.u0)),

@@ -27,8 +27,10 @@ from ocptune.service.cli._common import (
     _fmt_list,
     _parse_borders,
     _sentence,
+    add_jit,
     add_no_progress,
     check_writable_dir,
+    jit_option,
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
@@ -205,6 +207,7 @@ def _add_simulate(commands: Any) -> None:
         metavar="SECONDS",
         help="simulate only the first SECONDS of each run (default: the scenario's duration)",
     )
+    add_jit(simulate_)
     simulate_.add_argument(
         "--plant",
         choices=_PLANTS,
@@ -542,6 +545,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         borders=borders,
         solver=solver,
         max_iter=args.max_iter,
+        jit=jit_option(args.jit),
     )
     scenario, plant = _scenario_with_plant(args.scenario, args.plant)
     disc = config.discretization(scenario)  # grid errors before the solver is built
@@ -649,6 +653,16 @@ def _simulate_report(
     }
 
 
+def _compiled_words(report: dict[str, Any]) -> str:
+    """How the timed NLP functions ran (a compile is part of the solver build, not of a
+    solve time)."""
+    if report["compiled"]:
+        return "compiled NLP functions"
+    return "uncompiled NLP functions" + (
+        " (--jit off)" if report["jit"] is False else " (no C compiler)"
+    )
+
+
 def _ms(seconds: float | None) -> str:
     return "-" if seconds is None else f"{1e3 * seconds:.2f} ms"
 
@@ -739,7 +753,7 @@ def _print_simulate(report: dict[str, Any]) -> None:
         (
             "solver",
             f"{report['solver']} (max_iter {report['max_iter']}, tol {report['tol']:g}, "
-            "warm-started)",
+            f"warm-started, {_compiled_words(report)})",
         ),
         ("solver choice", report["solver_choice"]["reason"]),
         (

@@ -24,8 +24,10 @@ from ocptune.service.cli._common import (
     _finite_or_none,
     _fmt_list,
     _sentence,
+    add_jit,
     add_no_progress,
     check_writable_dir,
+    jit_option,
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
@@ -498,6 +500,7 @@ def _add_tune(commands: Any) -> None:
         help=f"solve time of J1: CPU or wall-clock time [{spec.clock}]",
     )
     group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
+    add_jit(group, default=None)
     _add_fault_options(tune)
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
@@ -655,6 +658,8 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
             changes[key] = getattr(args, flag)
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.jit is not None:
+        changes["jit"] = jit_option(args.jit)
     return changes, space
 
 
