@@ -23,6 +23,10 @@ subcommands:
   n1         LGR-LOC* with N_l = 1 against ms_euler on the same grid (the baseline's 10
              intervals and MS* (0, 0.6, 2.1, 4.6) s) on the recorded oos_tracking baseline
              states: median and q95 ratios (wall and CPU clock)
+  jit        the compiler flags of compiled NLPs (mpc._jit.JIT_FLAGS): gcc's time for
+             -O0/-O1/-O2 on the ms_euler baseline NLP and LGR-LOC* N_l = 2 of
+             get_model("spacecraft") (FATROP, fresh cache), and their bare solver call
+             against the uncompiled one on bench_mpc.py's recorded sequence, interleaved
   all        every subcommand with its defaults, in this order
 
 Progress goes to stderr; stdout carries the results only (with ``--json``: one JSON object,
@@ -92,7 +96,8 @@ def interleaved(solvers: Sequence[Solver], steps: Sequence[Step], desc: str) -> 
     times [s], iterations, success flags and first inputs of steps 1 .. n-1.
     """
     out: list[dict[str, list[Any]]] = [
-        {"wall": [], "cpu": [], "iterations": [], "success": [], "u0": []} for _ in solvers
+        {"wall": [], "cpu": [], "solver": [], "iterations": [], "success": [], "u0": []}
+        for _ in solvers
     ]
     last: list[tuple[float, SolveResult] | None] = [None] * len(solvers)
     t_start = time.perf_counter()
@@ -115,6 +120,7 @@ def interleaved(solvers: Sequence[Solver], steps: Sequence[Step], desc: str) -> 
             rec = out[i]
             rec["wall"].append(res.wall_time)
             rec["cpu"].append(res.cpu_time)
+            rec["solver"].append(res.solver_time)
             rec["iterations"].append(res.iterations)
             rec["success"].append(res.success)
             rec["u0"].append(res.u0)
@@ -482,6 +488,68 @@ def cmd_n1(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
 
 
 # ------------------------------------------------------------------------------------------
+# jit
+# ------------------------------------------------------------------------------------------
+
+_JIT_LEVELS = ("-O0", "-O1", "-O2")
+
+
+def cmd_jit(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
+    import tempfile
+
+    from ocptune.mpc import _jit
+
+    setup = get_model("spacecraft")
+    steps = spacecraft_steps(args.solves)
+    base = realtime_options()
+    default_flags = _jit.JIT_FLAGS
+    figs: dict[str, Any] = {"solves": args.solves, "flags": list(default_flags), "methods": {}}
+    lines = [
+        f"jit: spacecraft, FATROP, real-time settings, {args.solves - 1} warm-started solves "
+        "per variant interleaved; compile = gcc in a fresh cache; ratio = median bare "
+        "solver call / uncompiled"
+    ]
+    for method in ("ms_euler", "lgr_loc_star"):
+        nlp = transcribe(setup.problem, setup.discretization(method))
+        solvers = [make_solver(nlp, "fatrop", dataclasses.replace(base, jit=False))]
+        compile_s = []
+        with tempfile.TemporaryDirectory() as cache:
+            try:
+                for level in _JIT_LEVELS:
+                    _jit.JIT_FLAGS = (level, *default_flags[1:])
+                    opts = dataclasses.replace(base, jit=True, cache_dir=cache)
+                    solvers.append(make_solver(nlp, "fatrop", opts))
+                    compile_s.append(solvers[-1].build_info.compile_time)
+                    _log(f"jit: {method} {level} compiled in {compile_s[-1]:.1f} s")
+            finally:
+                _jit.JIT_FLAGS = default_flags
+            runs = interleaved(solvers, steps, f"jit {method}")
+        medians = [float(np.median(r["solver"])) for r in runs]  # the bare solver call
+        row = {
+            "n_x": nlp.n_x,
+            "uncompiled_median_ms": 1e3 * medians[0],
+            **{
+                level: {
+                    "compile_s": compile_s[i],
+                    "median_ms": 1e3 * medians[i + 1],
+                    "ratio": _ratio(medians[i + 1], medians[0]),
+                    "same_iterations": runs[i + 1]["iterations"] == runs[0]["iterations"],
+                }
+                for i, level in enumerate(_JIT_LEVELS)
+            },
+        }
+        figs["methods"][method] = row
+        lines.append(
+            f"  {method} (n_x {nlp.n_x}): uncompiled median {row['uncompiled_median_ms']:.3f} ms; "
+            + "; ".join(
+                f"{lv} {row[lv]['ratio']:.2f}x (compile {row[lv]['compile_s']:.1f} s)"
+                for lv in _JIT_LEVELS
+            )
+        )
+    return figs, lines
+
+
+# ------------------------------------------------------------------------------------------
 # CLI
 # ------------------------------------------------------------------------------------------
 
@@ -491,6 +559,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], tuple[dict[str, Any], list[st
     "settings": cmd_settings,
     "buffer": cmd_buffer,
     "n1": cmd_n1,
+    "jit": cmd_jit,
 }
 
 
@@ -542,6 +611,8 @@ def _parser() -> argparse.ArgumentParser:
     p = add("n1", "LGR-LOC* N_l = 1 against ms_euler on the same grids")
     plant(p)
     sim_time(p)
+    p = add("jit", "compiler flags of compiled NLPs: compile time and solve time")
+    p.add_argument("--solves", type=int, default=300, help="recorded steps (default 300)")
     add("all", "every subcommand with its defaults")
     return ap
 

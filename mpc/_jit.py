@@ -48,13 +48,13 @@ logger = logging.getLogger("ocptune.mpc.solvers")
 #: line listens here
 progress_logger = logging.getLogger("ocptune.mpc.jit")
 
-#: compiler flags of a compiled NLP (part of the cache key). -O1, not -O2: on the OOS
-#: model (FATROP, gcc 12, real-time settings, 280 warm solves interleaved, 2026-12-15) the
-#: bare call is 0.78× (ms_euler baseline) and 0.88× (LGR-LOC* N_l = 2) the uncompiled one
-#: at -O1 against 0.76× and 0.87× at -O2 (-O0: 0.86×, 0.90×), while gcc takes 3.4 s
-#: instead of 6.2 s on the baseline and 9 s instead of 29 s on the largest NLP of the
-#: tuner's space (LGR-LOC* N_l = 4, N_int = 5, 369 variables); a first use is paid inside
-#: a trial's time limit. ``python bench/decisions.py jit`` measures it.
+#: compiler flags of a compiled NLP (part of the cache key). -O1, not -O2: the bare FATROP
+#: call on the OOS model is 0.77× (ms_euler baseline) and 0.89× (LGR-LOC* N_l = 2) the
+#: uncompiled one at -O1, 0.75× and 0.89× at -O2 (-O0: 0.85×, 0.91×), while gcc takes
+#: 6.9 s instead of 10.0 s and 2.1 s instead of 3.6 s (``python bench/decisions.py jit``,
+#: 299 warm solves interleaved, shared 2-core machine, 2026-12-15); on the largest NLP of
+#: the tuner's space (LGR-LOC* N_l = 4, N_int = 5, 369 variables) 9 s instead of 29 s (gcc
+#: alone, machine idle). A first use is paid inside a trial's time limit.
 JIT_FLAGS: tuple[str, ...] = ("-O1", "-shared", "-fPIC")
 #: a compile that takes longer is stuck
 _COMPILE_TIMEOUT = 600.0
@@ -249,7 +249,7 @@ def compiled_library(
     *,
     cache_dir: str | None,
     label: str,
-    flags: tuple[str, ...] = JIT_FLAGS,
+    flags: tuple[str, ...] | None = None,
 ) -> tuple[Path, bool]:
     """The cached library of ``code``, compiled first if it is not there.
 
@@ -262,6 +262,8 @@ def compiled_library(
         See :func:`cache_root`.
     label : str
         What is compiled, for the progress messages (e.g. ``"ms_euler/fatrop"``).
+    flags : tuple of str, optional
+        Compiler flags; default :data:`JIT_FLAGS` (read at the call).
 
     Returns
     -------
@@ -275,6 +277,7 @@ def compiled_library(
     CompilationError
         The cache directory cannot be written or the compiler fails.
     """
+    flags = JIT_FLAGS if flags is None else flags
     root = cache_root(cache_dir)
     key = cache_key(code, compiler, flags)
     stem = f"nlp_{key[:32]}"

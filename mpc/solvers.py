@@ -93,7 +93,12 @@ class SolverOptions:
         pendulum1, 3.4 s for the OOS baseline, 9 s for LGR-LOC* N_l = 4, N_int = 5), in
         the constructor, so never inside a solve time; later constructors load it (10 ms).
         :attr:`Solver.build_info` says what happened. Compiled and uncompiled solvers
-        return the same iterates (``tests/test_jit.py``, 1e-10).
+        return the same iterates (``tests/test_jit.py``, 1e-10). Measured with
+        ``python bench/bench_mpc.py --jit --methods ms_euler --solvers fatrop --solves 150``
+        and the same without ``--jit``, alternated twice (2026-12-15, shared 2-core
+        machine): the bare ``nlpsol`` call's median 0.65 and 0.66 ms compiled against 0.92
+        and 1.02 ms uncompiled (0.65-0.72×), ``Solver.solve`` 0.78 and 0.80 ms against 1.13
+        and 1.02 ms; same iterations (6.1 on average) and failures.
     cache_dir : str or None
         Where compiled NLPs live: ``<cache_dir>/nlp``; default ``$OCPTUNE_CACHE`` or
         ``~/.cache/ocptune``.
