@@ -110,6 +110,20 @@ def test_a_second_solver_loads_the_library_and_leaves_no_temporary_files(cache: 
     assert sorted(p.name for p in cache.iterdir()) == [f"{stem}.json", f"{stem}.lock", lib.name]
 
 
+def test_one_library_per_structure_whatever_the_borders(cache: Path) -> None:
+    # the borders are NLP parameters: the tuner's new lengths reuse the compiled code
+    setup = get_model("pendulum1")
+    infos = []
+    for borders in ((0.0, 0.03, 0.099), (0.0, 0.05, 0.12)):
+        disc = Discretization(
+            method="lgr_loc_star", borders=borders, control_period=0.011, n_nodes=2
+        )
+        nlp = transcribe(setup.problem, disc)
+        infos.append(make_solver(nlp, "fatrop", SolverOptions(jit=True)).build_info)
+    assert [i.cache_hit for i in infos] == [False, True]
+    assert len(_libraries(cache)) == 1
+
+
 # ---- the cache across processes, versions and damage ----------------------------------------
 
 _CHILD = textwrap.dedent(
