@@ -219,7 +219,11 @@ def _key_lock(path: Path) -> Iterator[None]:
     except ImportError:  # not POSIX: the renames and digests keep the cache correct
         yield
         return
-    with open(path, "a+b") as fh:
+    try:
+        fh = open(path, "a+b")  # closed by the with below, on every path
+    except OSError as exc:
+        raise CompilationError(f"cannot write into the JIT cache {path.parent}: {exc}") from exc
+    with fh:
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
         except OSError:
