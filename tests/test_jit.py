@@ -193,13 +193,21 @@ def test_a_casadi_upgrade_compiles_a_new_library(
     )
 
 
-def test_a_corrupt_library_in_the_cache_is_rebuilt_not_loaded(cache: Path) -> None:
+@pytest.mark.parametrize("damage", ["truncated", "foreign"])
+def test_a_corrupt_or_foreign_library_in_the_cache_is_rebuilt_not_loaded(
+    cache: Path, damage: str
+) -> None:
     setup, nlp = _pendulum_nlp()
     first = make_solver(nlp, "fatrop", SolverOptions(**TIGHT, jit=True))
     [lib] = _libraries(cache)
     good = lib.read_bytes()
+    if damage == "truncated":  # e.g. a disk full during a copy
+        bad = good[: len(good) // 2]
+    else:  # a whole, loadable library of another NLP (IPOPT's functions of the same OCP)
+        other = make_solver(nlp, "ipopt", SolverOptions(**TIGHT, jit=True)).build_info
+        bad = Path(other.library or "").read_bytes()
     damaged = lib.with_name("damaged")
-    damaged.write_bytes(good[: len(good) // 2])  # e.g. a disk full during a copy
+    damaged.write_bytes(bad)
     os.replace(damaged, lib)  # a new file: the loaded library's mapping stays intact
     again = make_solver(nlp, "fatrop", SolverOptions(**TIGHT, jit=True))
     assert again.build_info.compiled and not again.build_info.cache_hit
