@@ -67,6 +67,11 @@ class StudySpec:
         (:class:`sim.runner.StopRule`) — instead of simulating to the end and pruning then
         (default). The verdict and every completed trial are the same either way; the
         pruned trial records where it stopped (``stopped_early``).
+    jit : bool or "auto"
+        :class:`mpc.SolverOptions` ``jit`` of the baseline and of every candidate (default
+        ``"auto"``: compiled NLP functions where the worker finds a C compiler), so both
+        sides of J1 are timed the same way; each trial records ``compiled``. A spec stored
+        before the field existed reads as False: its trials were timed uncompiled.
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -83,6 +88,7 @@ class StudySpec:
     max_check_violation: float = 0.5
     n1_as_shooting: bool = True
     stop_early: bool = True
+    jit: bool | str = "auto"
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -126,6 +132,10 @@ class StudySpec:
         if not isinstance(self.stop_early, bool):
             raise InvalidStudySpecError(
                 f"`stop_early` must be True or False, but got {self.stop_early!r}."
+            )
+        if not (isinstance(self.jit, bool) or self.jit == "auto"):
+            raise InvalidStudySpecError(
+                f"`jit` must be True, False or 'auto', but got jit={self.jit!r}."
             )
         object.__setattr__(self, "scenario_options", self._checked_options())
 
@@ -176,7 +186,9 @@ class StudySpec:
 
     def baseline_config(self) -> ControllerConfig:
         """The seed's baseline (4.1.2): MS Euler on each scenario's uniform baseline grid."""
-        return ControllerConfig(method="ms_euler", solver="fatrop", max_iter=self.max_iter)
+        return ControllerConfig(
+            method="ms_euler", solver="fatrop", max_iter=self.max_iter, jit=self.jit
+        )
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -194,6 +206,7 @@ class StudySpec:
             "max_check_violation": self.max_check_violation,
             "n1_as_shooting": self.n1_as_shooting,
             "stop_early": self.stop_early,
+            "jit": self.jit,
         }
 
     @classmethod
@@ -201,7 +214,9 @@ class StudySpec:
         """The spec of :meth:`as_dict` (e.g. stored with a study).
 
         Unknown keys are refused with their names. A spec stored before ``n1_as_shooting``
-        existed was evaluated in LGR-LOC*'s literal form, so it reads as False.
+        existed was evaluated in LGR-LOC*'s literal form, so it reads as False; one stored
+        before ``jit`` existed was timed uncompiled, so it reads as False too (a resumed
+        study goes on timing as its baseline was timed).
         """
         if not isinstance(d, Mapping):
             raise InvalidStudySpecError(f"A study spec must be a mapping, but got {d!r}.")
@@ -213,6 +228,7 @@ class StudySpec:
             )
         d = dict(d)
         d.setdefault("n1_as_shooting", False)
+        d.setdefault("jit", False)
         if "space" in d:
             d["space"] = SearchSpace.from_dict(d["space"])
         if "scenarios" in d:

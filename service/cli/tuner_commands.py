@@ -25,8 +25,10 @@ from ocptune.service.cli._common import (
     _finite_or_none,
     _fmt_list,
     _sentence,
+    add_jit,
     add_no_progress,
     check_writable_dir,
+    jit_option,
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
@@ -509,6 +511,7 @@ def _add_tune(commands: Any) -> None:
         "loop ends at the failed solve or plant check that decides its verdict; the "
         "verdict is the same]",
     )
+    add_jit(group, default=None)
     _add_fault_options(tune)
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
@@ -671,6 +674,8 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
         changes["seed"] = args.seed
     if getattr(args, "stop_early", None) is not None:
         changes["stop_early"] = args.stop_early
+    if args.jit is not None:
+        changes["jit"] = jit_option(args.jit)
     return changes, space
 
 
