@@ -21,6 +21,7 @@ Measured facts this module relies on (CasADi 3.8.2):
 from __future__ import annotations
 
 import logging
+import os
 import time
 import warnings
 from collections import OrderedDict
@@ -235,6 +236,13 @@ def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
 _REPORTED: set[str] = set()
 
 
+#: environment variable that turns ``jit="auto"`` off on a machine (``0``, ``off``,
+#: ``false``, ``no``): e.g. where compile time would dominate, as in the test suite, whose
+#: hundreds of small NLPs are each solved a few times only
+JIT_ENV = "OCPTUNE_JIT"
+_OFF = frozenset({"0", "off", "false", "no"})
+
+
 def _jit_source(
     nlp: Nlp,
     name: str,
@@ -245,15 +253,27 @@ def _jit_source(
 ) -> tuple[Any, BuildInfo]:
     """What ``nlpsol`` builds from: the compiled library's path, or the symbolic NLP.
 
-    ``jit="auto"`` without a working compiler (or with one that fails) runs uncompiled and
-    logs why, once per process and reason; ``jit=True`` raises instead.
+    ``jit="auto"`` without a working compiler (or with one that fails, or on an NLP that
+    cannot be compiled) runs uncompiled and logs why, once per process and reason;
+    ``jit=True`` raises instead. ``$OCPTUNE_JIT=off`` makes ``"auto"`` run uncompiled
+    without a word (``jit=True`` still compiles).
     """
     if opts.jit is False:
         return nlp_fun, BuildInfo(jit=False, compiled=False)
     label = f"{nlp.method}/{name}"
+    off = os.environ.get(JIT_ENV, "").strip().lower()
+    if opts.jit == "auto" and off in _OFF:
+        return nlp_fun, BuildInfo(jit="auto", compiled=False, note=f"{JIT_ENV}={off}")
     start = time.perf_counter()
     compiler, reason = find_compiler()
     try:
+        if nlp.discretization.stage_form == "condensed":
+            # CasADi generates no C code for the Newton rootfinder (nor its csparse
+            # solve): gcc would stop at their `#error` lines after seconds of work
+            raise CompilationError(
+                f"the NLP of {label} has condensed stages, whose rootfinder CasADi cannot "
+                "generate C code for; pass jit=False or 'auto' (which runs it uncompiled)"
+            )
         if compiler is None:
             raise CompilationError(
                 f"no C compiler to compile the NLP of {label}: {reason}. Install gcc, set CC "

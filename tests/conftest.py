@@ -12,6 +12,13 @@ import scipy.linalg
 from ocptune.mpc import OcpProblem, SolverOptions
 from ocptune.mpc.models.registry import get_model
 
+# The suite builds hundreds of small NLPs and solves each a few times, so compiling them
+# (jit="auto", the default) would cost more than it saves: CI starts from an empty cache
+# and spent 2.6x the CPU time on tests/test_solvers.py, test_cli_simulate.py and
+# test_cli_tune.py with it. tests/test_jit.py clears this (and checks that compiled and
+# uncompiled solvers agree to 1e-10); `OCPTUNE_JIT=auto pytest` runs everything compiled.
+os.environ.setdefault("OCPTUNE_JIT", "off")
+
 
 def smooth_ode_problem(u_fixed: float = 0.5) -> OcpProblem:
     """ẋ = (x2, −sin x1 + u), input fixed by its bounds, zero cost: a pure integration."""

@@ -358,6 +358,8 @@ INVALID: list[Any] = [
     ("n1_as_shooting-string", {"n1_as_shooting": "yes"}, ("body", "n1_as_shooting")),
     ("n1_as_shooting-int", {"n1_as_shooting": 1}, ("body", "n1_as_shooting")),
     ("stop_early-string", {"stop_early": "no"}, ("body", "stop_early")),
+    ("jit-word", {"jit": "yes"}, ("body", "jit")),
+    ("jit-int", {"jit": 1}, ("body", "jit")),
     (
         "enqueue-outside-the-space",
         {"enqueue": [_OK_CONFIG, {"n_nodes": 3, "borders": [0, 0.2, 0.6]}]},

@@ -43,6 +43,7 @@ REPO = Path(__file__).resolve().parents[1]
 def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
     """An empty cache of this test (``$OCPTUNE_CACHE``); returns its ``nlp`` directory."""
     monkeypatch.setenv("OCPTUNE_CACHE", str(tmp_path / "cache"))
+    monkeypatch.delenv("OCPTUNE_JIT", raising=False)  # conftest turns "auto" off elsewhere
     return tmp_path / "cache" / "nlp"
 
 
@@ -239,6 +240,40 @@ def test_auto_without_a_compiler_runs_uncompiled_and_says_so_once(
     assert solvers[0].solve(setup.x0, setup.reference).success
     assert not cache.exists()
     with pytest.raises(CompilationError, match=r"no C compiler.*neither gcc nor cc"):
+        make_solver(nlp, "fatrop", SolverOptions(jit=True))
+
+
+def test_ocptune_jit_off_turns_auto_off_but_not_true(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _, nlp = _pendulum_nlp()
+    monkeypatch.setenv("OCPTUNE_JIT", "off")
+    auto = make_solver(nlp, "fatrop", SolverOptions(**TIGHT))
+    assert not auto.build_info.compiled and auto.build_info.note == "OCPTUNE_JIT=off"
+    assert not cache.exists()  # nothing was generated or compiled
+    assert make_solver(nlp, "fatrop", SolverOptions(jit=True, **TIGHT)).build_info.compiled
+
+
+def test_condensed_stages_are_not_compiled_and_jit_true_says_why(
+    cache: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    """CasADi has no C code for the Newton rootfinder of the condensed form: "auto" runs it
+    uncompiled at once (no gcc run that fails at its #error lines), True refuses."""
+    setup = get_model("pendulum1")
+    disc = Discretization(
+        method="lgr_loc_star",
+        borders=(0.0, 0.3, 0.6),
+        control_period=0.011,
+        n_nodes=2,
+        stage_form="condensed",
+    )
+    nlp = transcribe(setup.problem, disc)
+    with caplog.at_level(logging.WARNING, logger="ocptune.mpc.solvers"):
+        solver = make_solver(nlp, "fatrop", SolverOptions(**TIGHT))
+    assert not solver.build_info.compiled and "condensed" in solver.build_info.note
+    assert not cache.exists()
+    assert solver.solve(setup.x0, setup.reference).success
+    with pytest.raises(CompilationError, match="condensed stages"):
         make_solver(nlp, "fatrop", SolverOptions(jit=True))
 
 

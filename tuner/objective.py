@@ -161,6 +161,17 @@ class Evaluator:
         if solver is None or rebuild:
             nlp = transcribe(scenario.problem, config.discretization(scenario))
             solver = make_solver(nlp, config.solver, config.solver_options())
+            info = solver.build_info
+            if info.compiled and not info.cache_hit:  # first use on this machine
+                logger.info(
+                    "compiled the NLP of %s %s/%s N_l=%s N_int=%d in %.1f s (not timed)",
+                    name,
+                    config.method,
+                    config.solver,
+                    config.n_nodes,
+                    len(config.borders or ()) - 1,
+                    info.compile_time,
+                )
             self._solvers[key] = solver
         return solver
 

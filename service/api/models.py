@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ocptune.tuner import SearchSpace, StudySpec
 from ocptune.tuner.lifecycle import STATES
@@ -121,6 +121,11 @@ class StudyCreate(_In):
     max_failure_share: float = _SPEC.max_failure_share
     max_check_violation: float = _SPEC.max_check_violation
     n1_as_shooting: bool = _SPEC.n1_as_shooting
+    jit: bool | str = Field(
+        default=_SPEC.jit,
+        description='true, false or "auto": compile the NLPs (where the worker finds a C '
+        "compiler)",
+    )
     stop_early: bool = Field(
         default=_SPEC.stop_early,
         description="end an infeasible candidate's closed loop at the step that decides it",
@@ -128,6 +133,14 @@ class StudyCreate(_In):
     enqueue: list[Configuration] = Field(
         default_factory=list, description="configurations evaluated first, in this order"
     )
+
+    @field_validator("jit", mode="before")
+    @classmethod
+    def _jit_value(cls, value: Any) -> Any:
+        # one error at the field, not one per member of the union; 1 is not true
+        if value is True or value is False or value == "auto":
+            return value
+        raise ValueError(f'must be true, false or "auto", but got {value!r}')
 
     def spec_fields(self) -> list[str]:
         """Every field an error may name: the spec's and ``space.<field>``."""
