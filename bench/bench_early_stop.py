@@ -1,16 +1,18 @@
 """What stopping infeasible closed loops early saves (issue 11 item 5).
 
 Run ``python bench/bench_early_stop.py [--candidates 40] [--seed 0] [--sim-time full|S]
-[--plant fmu|rk4] [--scenarios a,b] [--json]`` from the repository root.
+[--plant fmu|rk4] [--scenarios a,b] [--timeout S] [--json]`` from the repository root.
 
 It samples ``--candidates`` configurations from the default study space with a seeded
 random sampler (what a study's first, exploring trials look like; TPE later samples fewer
-infeasible ones, so read the saving as that of a study's start), and evaluates each with
-``tuner.objective.Evaluator`` twice in turn — ``StudySpec(stop_early=False)``, then
-``stop_early=True`` — on the same worker process, so machine load affects both alike.
-Per setting it prints the candidates' verdicts (they must agree: the script stops with an
-error otherwise), the control steps simulated (deterministic) and the evaluation seconds,
-and the ratios of the two.
+infeasible ones, so read the saving as that of a study's start), and evaluates each twice
+in turn — ``StudySpec(stop_early=False)``, then ``stop_early=True`` — so machine load
+affects both alike. Each setting evaluates in its own child process, as a worker does
+(``tuner._sandbox.Sandbox``), killed after ``--timeout`` seconds: a FATROP solve can loop
+forever (ARCHITECTURE.md). It prints the candidates' verdicts (they must agree, except that
+a candidate which times out when run to its end may be pruned before it reaches the hang;
+the script stops with an error otherwise), the control steps simulated (deterministic) and
+the evaluation seconds (a timed-out evaluation counts its time limit), and their ratios.
 """
 
 from __future__ import annotations
@@ -18,18 +20,19 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import logging
 import sys
-import time
+import tempfile
+import threading
 import warnings
+from pathlib import Path
 from typing import Any
 
 import optuna
 
 from ocptune.sim.runner import planned_steps
+from ocptune.sim.scenarios import get_scenario
 from ocptune.tuner import StudySpec
-from ocptune.tuner.errors import InfeasibleCandidate
-from ocptune.tuner.objective import Evaluator
+from ocptune.tuner._sandbox import Outcome, Sandbox
 
 
 def _parse() -> argparse.Namespace:
@@ -43,27 +46,27 @@ def _parse() -> argparse.Namespace:
     ap.add_argument(
         "--scenarios", default="oos_tracking,oos_hybrid", help="[oos_tracking,oos_hybrid]"
     )
+    ap.add_argument(
+        "--timeout", type=float, default=120.0, help="seconds per evaluation before a kill [120]"
+    )
     ap.add_argument("--json", action="store_true", help="one JSON object on stdout")
     return ap.parse_args()
 
 
-def _evaluate(ev: Evaluator, candidate: Any, baseline: dict) -> tuple[str, int, float, str]:
-    t0 = time.perf_counter()
-    try:
-        out = ev.evaluate(candidate, baseline)
-        verdict, reason = "complete", ""
-        steps = sum(out.attrs[s]["n_steps"] for s in ev.spec.scenarios)
-    except InfeasibleCandidate as exc:
-        verdict, reason = "pruned", exc.reason
-        steps = sum(
-            exc.attrs[s]["n_steps"] for s in ev.spec.scenarios if isinstance(exc.attrs.get(s), dict)
-        )
-    return verdict, steps, time.perf_counter() - t0, reason
+def _row(outcome: Outcome, scenarios: tuple[str, ...], timeout: float) -> dict[str, Any]:
+    steps = sum(
+        outcome.attrs[s]["n_steps"] for s in scenarios if isinstance(outcome.attrs.get(s), dict)
+    )
+    return {
+        "verdict": "timed_out" if outcome.timed_out else outcome.kind,
+        "steps": steps,
+        "seconds": timeout if outcome.timed_out else outcome.seconds,
+        "reason": outcome.reason,
+    }
 
 
 def main() -> int:
     args = _parse()
-    logging.basicConfig(level=logging.WARNING)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.simplefilter("ignore")
     scenarios = tuple(args.scenarios.split(","))
@@ -73,34 +76,42 @@ def main() -> int:
         sim_time=sim_time,
         scenario_options={s: {"plant": args.plant} for s in scenarios if s.startswith("oos")},
     )
-    evaluators = {
-        flag: Evaluator(dataclasses.replace(base, stop_early=flag)) for flag in (False, True)
+    objs = {s: get_scenario(s, **base.options_of[s]) for s in scenarios}
+    period = next(iter(objs.values())).control_period
+    stop = threading.Event()
+    boxes = {
+        flag: Sandbox(dataclasses.replace(base, stop_early=flag), timeout=args.timeout, stop=stop)
+        for flag in (False, True)
     }
-    period = next(iter(evaluators[True].scenarios.values())).control_period
-    print(f"# baseline of {', '.join(scenarios)} ...", file=sys.stderr)
-    baseline = evaluators[False].run_baseline()
-    for ev in evaluators.values():
-        ev.set_local_baseline(baseline)
     sampler = optuna.samplers.RandomSampler(seed=args.seed)
     study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
     rows = []
-    for i in range(args.candidates):
-        cand = base.space.suggest(study.ask(), period)
-        row: dict[str, Any] = {"n_nodes": cand.n_nodes, "borders": list(cand.borders)}
-        for flag in (False, True):
-            verdict, steps, seconds, reason = _evaluate(evaluators[flag], cand, baseline)
-            key = "stop" if flag else "full"
-            row[key] = {"verdict": verdict, "steps": steps, "seconds": seconds, "reason": reason}
-        if row["full"]["verdict"] != row["stop"]["verdict"]:
-            raise SystemExit(f"verdicts differ for candidate {i}: {row}")
-        rows.append(row)
-        print(
-            f"# {i + 1}/{args.candidates} N_l={cand.n_nodes} N_int={cand.n_intervals} "
-            f"{row['full']['verdict']}: steps {row['full']['steps']} -> {row['stop']['steps']}, "
-            f"{row['full']['seconds']:.2f} -> {row['stop']['seconds']:.2f} s",
-            file=sys.stderr,
-        )
-    planned = sum(planned_steps(evaluators[True].scenarios[s], sim_time) for s in scenarios)
+    with tempfile.TemporaryDirectory() as tmp, boxes[False], boxes[True]:
+        print(f"# baselines of {', '.join(scenarios)} ...", file=sys.stderr)
+        for box in boxes.values():
+            failed = box.start()
+            if failed is not None:
+                raise SystemExit(f"the evaluation process did not start: {failed.reason}")
+        baseline = boxes[False].local_baseline
+        assert baseline is not None
+        for i in range(args.candidates):
+            cand = base.space.suggest(study.ask(), period)
+            row: dict[str, Any] = {"n_nodes": cand.n_nodes, "borders": list(cand.borders)}
+            for flag in (False, True):
+                outcome = boxes[flag].evaluate(cand, baseline, Path(tmp), f"c{i}_{flag}")
+                assert outcome is not None
+                row["stop" if flag else "full"] = _row(outcome, scenarios, args.timeout)
+            a, b = row["full"]["verdict"], row["stop"]["verdict"]
+            if a != b and not (a == "timed_out" and b == "pruned"):
+                raise SystemExit(f"verdicts differ for candidate {i}: {row}")
+            rows.append(row)
+            print(
+                f"# {i + 1}/{args.candidates} N_l={cand.n_nodes} N_int={cand.n_intervals} "
+                f"{a}{'' if a == b else ' -> ' + b}: steps {row['full']['steps']} -> "
+                f"{row['stop']['steps']}, {row['full']['seconds']:.2f} -> "
+                f"{row['stop']['seconds']:.2f} s",
+                file=sys.stderr,
+            )
     tot = {
         k: {
             "steps": sum(r[k]["steps"] for r in rows),
@@ -108,14 +119,16 @@ def main() -> int:
         }
         for k in ("full", "stop")
     }
-    pruned = [r for r in rows if r["full"]["verdict"] == "pruned"]
+    pruned = [r for r in rows if r["stop"]["verdict"] == "pruned"]
     summary = {
         "candidates": len(rows),
         "pruned": len(pruned),
-        "planned_steps_per_candidate": planned,
+        "timed_out_full": sum(r["full"]["verdict"] == "timed_out" for r in rows),
+        "timed_out_stop": sum(r["stop"]["verdict"] == "timed_out" for r in rows),
+        "planned_steps_per_candidate": sum(planned_steps(o, sim_time) for o in objs.values()),
         "full": tot["full"],
         "stop": tot["stop"],
-        "steps_ratio": tot["stop"]["steps"] / tot["full"]["steps"],
+        "steps_ratio": tot["stop"]["steps"] / max(1, tot["full"]["steps"]),
         "seconds_ratio": tot["stop"]["seconds"] / tot["full"]["seconds"],
         "pruned_seconds_full": sum(r["full"]["seconds"] for r in pruned),
         "pruned_seconds_stop": sum(r["stop"]["seconds"] for r in pruned),
@@ -126,7 +139,9 @@ def main() -> int:
         return 0
     print(
         f"{len(rows)} random candidates of the default space on {', '.join(scenarios)} "
-        f"({args.plant} plant, sim time {args.sim_time}), {len(pruned)} pruned, same verdicts"
+        f"({args.plant} plant, sim time {args.sim_time}): {len(pruned)} pruned; timed out "
+        f"(> {args.timeout:g} s, counted at the limit) {summary['timed_out_full']} run to "
+        f"the end, {summary['timed_out_stop']} with the stop"
     )
     print(
         f"  without the stop: {tot['full']['steps']} steps, {tot['full']['seconds']:.1f} s; "
@@ -134,7 +149,7 @@ def main() -> int:
     )
     print(
         f"  ratio with/without: steps {summary['steps_ratio']:.3f}, seconds "
-        f"{summary['seconds_ratio']:.3f}; the pruned candidates alone: "
+        f"{summary['seconds_ratio']:.3f}; the candidates pruned with the stop: "
         f"{summary['pruned_seconds_full']:.1f} s -> {summary['pruned_seconds_stop']:.1f} s"
     )
     return 0
