@@ -216,7 +216,6 @@ class Nlp:
         t0 : float
             Absolute time of the start of the horizon (passed to callables).
         """
-        nx, npar = self.problem.nx, self.problem.n_stage_params
         if _checked_times is not None:  # the caller validated `borders` already
             b, times = np.asarray(borders, dtype=float), t0 + _checked_times
         else:
@@ -226,15 +225,43 @@ class Nlp:
                 else self.check_borders(borders)
             )
             times = t0 + self.reference_times(b)
-        ref = _per_node(reference, times, nx, "reference")
-        parts = [np.asarray(x0, dtype=float).reshape(nx), np.diff(b), ref.ravel()]
+        out = np.empty(self.n_p)
+        self._fill_parameters(out, x0, reference, stage_params, times, np.diff(b))
+        return out
+
+    def _fill_parameters(
+        self,
+        out: np.ndarray,
+        x0: Any,
+        reference: Any,
+        stage_params: Any,
+        times: np.ndarray,
+        steps: np.ndarray,
+    ) -> None:
+        """Write the parameter vector into ``out`` (n_p,): :meth:`parameters` without
+        allocating it, for a solver that keeps ``out`` bound to its CasADi call.
+
+        ``times`` are the absolute reference times (n_ref,) and ``steps`` the interval
+        lengths of validated borders. Each block is copied into its slice of ``out``: the
+        same bits as concatenating the blocks. Measured on the OOS baseline and MS* (2000 calls
+        of each interleaved, median, CPython 3.11; ``oos_hybrid``'s reference and stage
+        parameter callables take 8.0 µs of it): building the pieces, ``np.concatenate``
+        and copying into the buffer 12.2 µs, this 10.2 µs; writing the callables' rows
+        through a 2-D view of ``out`` instead of a flat slice was 12.7 µs.
+        """
+        nx, npar = self.problem.nx, self.problem.n_stage_params
+        n_int, n_ref = steps.size, times.size
+        out[:nx] = np.asarray(x0, dtype=float).reshape(nx)
+        out[nx : nx + n_int] = steps
+        o = nx + n_int
+        _per_node_into(reference, times, nx, "reference", out[o : o + n_ref * nx])
         if npar:
             if stage_params is None:
                 raise InvalidInputError(
                     f"This problem has n_stage_params={npar}; pass `stage_params`."
                 )
-            parts.append(_per_node(stage_params, times, npar, "stage_params").ravel())
-        return np.concatenate(parts)
+            o += n_ref * nx
+            _per_node_into(stage_params, times, npar, "stage_params", out[o : o + n_ref * npar])
 
     # ---- solution evaluation ---------------------------------------------------------------
     def shift_matrix(self, shift: float, borders: Any = None) -> np.ndarray:
@@ -319,19 +346,18 @@ def _tie_pattern(control_times: np.ndarray, control_period: float) -> list[bool]
     return [i > 0 and t < control_period - eps for i, t in enumerate(control_times)]
 
 
-def _per_node(value: Any, times: np.ndarray, width: int, name: str) -> np.ndarray:
-    if callable(value):
-        arr = np.asarray(value(times), dtype=float)
-    else:
-        arr = np.asarray(value, dtype=float)
-    if arr.shape == (width,):
-        arr = np.broadcast_to(arr, (times.size, width))
-    if arr.shape != (times.size, width):
+def _per_node_into(value: Any, times: np.ndarray, width: int, name: str, out: np.ndarray) -> None:
+    """Write ``value`` per reference node into ``out`` (n_ref * width,), row by row."""
+    arr = np.asarray(value(times) if callable(value) else value, dtype=float)
+    if arr.shape != (width,) and arr.shape != (times.size, width):
         raise InvalidInputError(
             f"`{name}` must have shape ({width},) or ({times.size}, {width}) — one row per "
             f"reference node — but got {arr.shape}."
         )
-    return arr
+    if arr.ndim == 2:
+        out[:] = arr.ravel()
+    else:  # one (width,) row for every node
+        out.reshape(times.size, width)[...] = arr
 
 
 EvalFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]

@@ -21,6 +21,7 @@ Measured facts this module relies on (CasADi 3.8.2):
 from __future__ import annotations
 
 import hashlib
+import math
 import os
 import subprocess
 import tempfile
@@ -277,6 +278,8 @@ class _CallBuffers:
         outs = dict(
             x=self.x, f=self.f, g=self.g, lam_x=self.lam_x, lam_g=self.lam_g, lam_p=self.lam_p
         )
+        #: the built grid's borders as a tuple, the shift cache's key for ``borders=None``
+        self.borders_key = tuple(float(v) for v in nlp.discretization.borders)
         self._buf, self.evaluate = fn.buffer()
         self.stats = self._buf.stats  # the buffer's own memory holds the solve's stats
         for i, name in enumerate(fn.name_in()):
@@ -440,17 +443,24 @@ class Solver:
 
     def shifted_guess(self, previous: SolveResult, shift: float, borders: Any = None) -> np.ndarray:
         """``previous`` solution moved ``shift`` seconds ahead (warm start)."""
-        b = tuple(
-            np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
-        )
-        key = (float(shift), b)
-        S = self._shift_cache.get(key)
+        b = np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
+        return self._shift_map(float(shift), tuple(b.tolist()), b) @ previous.x
+
+    def _shift_map(self, shift: float, key: tuple[float, ...], b: np.ndarray) -> Any:
+        """The sparse warm-start map for ``shift`` on the borders ``b`` (``key`` their tuple).
+
+        Sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay in
+        cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204). ``S @ x``
+        is 2.6-3.0 µs for the baseline, MS* and LGR-LOC* maps, of which 2.1-2.2 µs is
+        scipy's own ``csr_matvec``: a gather for the rows that copy one variable (191 of
+        204 rows on the baseline, 32 of 71 on MS*) would save under 1 µs and could not
+        reproduce scipy's summation order exactly on the others.
+        """
+        S = self._shift_cache.get((shift, key))
         if S is None:
-            # sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay
-            # in cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204)
             S = scipy.sparse.csr_matrix(self.nlp.shift_matrix(shift, b))
-            self._shift_cache.put(key, S)
-        return S @ previous.x
+            self._shift_cache.put((shift, key), S)
+        return S
 
     def solve(
         self,
@@ -477,30 +487,41 @@ class Solver:
         warm_start : SolveResult or ndarray, optional
             A previous result (shifted by ``shift``, default the control period) or a
             primal guess; ``None`` is a cold start.
+
+        Notes
+        -----
+        The parameter vector and the guess are written straight into the arrays the
+        CasADi call reads (:class:`_CallBuffers`), so a solve allocates only what its
+        result keeps (``x``, ``p``, ``g`` and the multipliers, copied out once).
         """
         start = (time.perf_counter(), time.process_time())
         nlp = self.nlp
-        key = None if borders is None else tuple(float(v) for v in np.ravel(borders))
+        buf = self._buffers
+        key = None if borders is None else tuple(np.ravel(borders).astype(float).tolist())
         grid = self._grid_cache.get(key)
         if grid is None:  # validated once per grid, then reused in the closed loop
             b = (
-                np.asarray(nlp.discretization.borders)
+                np.asarray(nlp.discretization.borders, float)
                 if borders is None
                 else nlp.check_borders(borders)
             )
-            grid = (b, nlp.reference_times(b))
+            b = np.array(b, dtype=float)  # a copy: the cache outlives the caller's array
+            times = nlp.reference_times(b)
+            b.flags.writeable = times.flags.writeable = False  # shared by every result
+            grid = (b, times)
             self._grid_cache.put(key, grid)
-        p = nlp.parameters(
-            x0, reference, borders=grid[0], stage_params=stage_params, t0=t0, _checked_times=grid[1]
-        )
+        b, ref_times = grid
+        # b[1:] - b[:-1] is what np.diff computes, without its 1 µs of argument handling
+        nlp._fill_parameters(buf.p, x0, reference, stage_params, t0 + ref_times, b[1:] - b[:-1])
         if warm_start is None:
-            guess = self.initial_guess(x0)
+            np.copyto(buf.x0, self.initial_guess(x0))
         elif isinstance(warm_start, SolveResult):
             dt = nlp.discretization.control_period if shift is None else shift
-            guess = self.shifted_guess(warm_start, dt, borders)
+            S = self._shift_map(float(dt), buf.borders_key if key is None else key, b)
+            np.copyto(buf.x0, S @ warm_start.x)
         else:
-            guess = np.asarray(warm_start, dtype=float).reshape(nlp.n_x)
-        return self._call(guess, p, borders, start)
+            np.copyto(buf.x0, np.asarray(warm_start, dtype=float).reshape(nlp.n_x))
+        return self._call(buf.x0, buf.p, b, start)
 
     def _call(
         self,
@@ -509,39 +530,52 @@ class Solver:
         borders: Any,
         start: tuple[float, float] | None = None,
     ) -> SolveResult:
-        nlp = self.nlp
+        """Run the CasADi call on ``guess`` and ``p`` and build the result.
+
+        ``guess`` and ``p`` may be the call buffers themselves (:meth:`solve` fills them in
+        place); anything else is copied in. The solver's statistics are read once per
+        solve (``FunctionBuffer.stats()``: 14-26 µs for FATROP's 30 entries when called
+        again, 30-70 µs as the first call after a solve, whose work has evicted the
+        conversion's code and data from the caches; ``record_time=False`` does not shrink
+        the dict). Nothing else needs them: iterations, status and success are read here.
+        """
         buf = self._buffers
-        np.copyto(buf.x0, guess)
-        np.copyto(buf.p, p)
+        if guess is not buf.x0:
+            np.copyto(buf.x0, guess)
+        if p is not buf.p:
+            np.copyto(buf.p, p)
         w0, c0 = time.perf_counter(), time.process_time()
         buf.evaluate()
         solver_wall = time.perf_counter() - w0
         stats = buf.stats()
-        # FATROP's structure is fixed at construction (probed and checked there)
-        structure = self.detected_structure if self.name == "fatrop" else None
         x = buf.x.copy()
-        g = buf.g.copy()
         success = bool(stats.get("success", False))
         raw = stats.get("return_status", "unknown")
         # FATROP returns an integer code; CasADi's unified status is the readable form
         status = str(raw) if isinstance(raw, str) else str(stats.get("unified_return_status", raw))
         iters = int(stats.get("iter_count", -1))
-        limit = not success and iters >= self.options.max_iter
+        max_iter = self.options.max_iter
+        limit = not success and iters >= max_iter
         # on the scale of max_iter: FATROP counts one more at its cap (16 for a limit of
         # 15); `iteration_limit` says that the cap was reached
-        iters = min(iters, self.options.max_iter)
+        iters = min(iters, max_iter)
         if success:
             message = f"converged in {iters} iterations"
         elif limit:
-            message = f"iteration limit {self.options.max_iter} reached"
+            message = f"iteration limit {max_iter} reached"
         else:
             message = f"solver stopped after {iters} iterations with status {status}"
         objective = float(buf.f[0])
-        if not np.isfinite(objective) or not np.all(np.isfinite(x)):
+        if not (math.isfinite(objective) and np.isfinite(x).all()):
             success = False
             message = "solver returned non-finite values"
-        b = np.asarray(nlp.discretization.borders if borders is None else borders, float)
-        solution = Solution(nlp=nlp, x=x, p=p, borders=b)
+        b = (
+            borders
+            if isinstance(borders, np.ndarray)
+            else np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
+        )
+        p_kept = buf.p.copy() if p is buf.p else np.array(p, dtype=float)
+        solution = Solution(nlp=self.nlp, x=x, p=p_kept, borders=b)
         if start is None:
             start = (w0, c0)
         wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
@@ -555,12 +589,13 @@ class Solver:
             cpu_time=cpu,
             solver_time=solver_wall,
             objective=objective,
-            g=g,
+            g=buf.g.copy(),
             x=x,
-            p=p,
+            p=p_kept,
             raw_lam_g=buf.lam_g.copy(),
             raw_lam_x=buf.lam_x.copy(),
-            structure=structure,
+            # FATROP's structure is fixed at construction (probed and checked there)
+            structure=self.detected_structure if self.name == "fatrop" else None,
             structured=self.structured,
             solver=self.name,
             solution=solution,

@@ -11,16 +11,19 @@ import tempfile
 import weakref
 from collections.abc import Iterator, Mapping
 from types import TracebackType
+from typing import NoReturn
 
 import fmpy
 import numpy as np
-from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (
     FMU2Slave,
     fmi2CallbackAllocateMemoryTYPE,
     fmi2CallbackFreeMemoryTYPE,
     fmi2CallbackFunctions,
     fmi2CallbackLoggerTYPE,
+    fmi2Real,
+    fmi2True,
+    fmi2ValueReference,
 )
 from fmpy.model_description import ScalarVariable
 
@@ -136,6 +139,22 @@ class FmuPlant:
         if missing:
             raise InvalidPlantError(f"the FMU {path} is not a servicer FMU: no {missing}.")
         self._parameters = self._check_parameters(parameters or {})
+        # The hot path (step) passes these ctypes arrays to fmi2SetReal/fmi2GetReal as they
+        # are, and reads and writes their values through numpy views: one FMI call per
+        # direction, no per-call ctypes arrays or lists (fmpy's setReal/getReal build both
+        # every call). State and applied input come from one fmi2GetReal of 19 outputs.
+        # Measured (``FmuPlant.step`` + ``applied_input()``, fastest of 3000, CPython
+        # 3.11, fmpy 0.3): 46 µs through fmpy's wrappers and four ``_fmi`` context managers
+        # (doStep alone 17 µs), 20 µs this way.
+        self._vr_in = (fmi2ValueReference * self.nu)(*self._vrs(INPUTS))
+        self._val_in = (fmi2Real * self.nu)()
+        self._u_in = np.frombuffer(self._val_in, dtype=float)
+        self._vr_out = (fmi2ValueReference * (self.nx + self.nu))(
+            *self._vrs((*STATE_OUTPUTS, *APPLIED))
+        )
+        self._val_out = (fmi2Real * (self.nx + self.nu))()
+        self._outputs = np.frombuffer(self._val_out, dtype=float)
+        self._outputs_read = False  # whether _outputs holds the FMU's current outputs
 
         self._log = _LogBuffer()
         self._callbacks = fmi2CallbackFunctions()
@@ -202,21 +221,33 @@ class FmuPlant:
         dt = float(dt)
         if dt != self._dt:  # times are anchor + k dt, not accumulated
             self._t_anchor, self._dt, self._k = self.t, dt, 0
-        with self._fmi(f"fmi2SetReal(inputs) at t={self.t:g}"):
-            fmu.setReal(self._vrs(INPUTS), u.tolist())
-        with self._fmi(f"fmi2DoStep from t={self.t:g} over dt={dt:g}"):
-            fmu.doStep(currentCommunicationPoint=self.t, communicationStepSize=dt)
-        self._k += 1
-        self.t = self._t_anchor + self._k * dt
-        return self.state()
+        self._u_in[:] = u
+        log = self._log.messages
+        what = f"fmi2SetReal(inputs) at t={self.t:g}"
+        self._outputs_read = False
+        try:  # fmpy's fmi2* methods raise FMICallException on a status above warning
+            log.clear()
+            fmu.fmi2SetReal(fmu.component, self._vr_in, self.nu, self._val_in)
+            what = f"fmi2DoStep from t={self.t:g} over dt={dt:g}"
+            log.clear()
+            fmu.fmi2DoStep(fmu.component, self.t, dt, fmi2True)
+            self._k += 1
+            self.t = self._t_anchor + self._k * dt
+            what = "fmi2GetReal"
+            log.clear()
+            fmu.fmi2GetReal(fmu.component, self._vr_out, self.nx + self.nu, self._val_out)
+        except Exception as e:
+            self._raise(what, FmuError, e)
+        self._outputs_read = True
+        return self._outputs[: self.nx].copy()
 
     def state(self) -> np.ndarray:
         """The measured state (13,): the FMU's outputs ``p, q, v, w``."""
-        return self._get(STATE_OUTPUTS)
+        return self._read()[: self.nx].copy()
 
     def applied_input(self) -> np.ndarray:
         """The applied input (6,) ``(f_act [N], tau_act [N m])`` after saturation and lag."""
-        return self._get(APPLIED)
+        return self._read()[self.nx :].copy()
 
     def close(self) -> None:
         """Free the FMU instance and the extracted files; idempotent."""
@@ -272,10 +303,14 @@ class FmuPlant:
     def _vrs(self, names: tuple[str, ...] | list[str]) -> list[int]:
         return [self._vr[n] for n in names]
 
-    def _get(self, names: tuple[str, ...]) -> np.ndarray:
+    def _read(self) -> np.ndarray:
+        """The FMU's state and applied-input outputs (19,), read once after each change."""
         fmu = self._require_open()
-        with self._fmi("fmi2GetReal"):
-            return np.array(fmu.getReal(self._vrs(names)))
+        if not self._outputs_read:
+            with self._fmi("fmi2GetReal"):
+                fmu.fmi2GetReal(fmu.component, self._vr_out, self.nx + self.nu, self._val_out)
+            self._outputs_read = True
+        return self._outputs
 
     def _require_open(self) -> FMU2Slave:
         if self._fmu is None:
@@ -294,16 +329,19 @@ class FmuPlant:
         self._log.messages.clear()
         try:
             yield
-        except FMICallException as e:
-            self._failed = True
-            detail = " ".join(self._log.messages) or str(e)
-            raise error(f"{what} failed: {detail}") from e
-        except Exception as e:  # fmpy signals some failures (instantiate) with Exception
-            if isinstance(e, SimError):
-                raise
-            self._failed = True
-            detail = " ".join(self._log.messages) or str(e)
-            raise error(f"{what} failed: {detail}") from e
+        except Exception as e:
+            self._raise(what, error, e)
+
+    def _raise(self, what: str, error: type[SimError], e: Exception) -> NoReturn:
+        """Raise ``error`` for the failed FMI call ``what`` (fmpy's exception ``e``), with the
+        FMU's log messages; the plant refuses to step until :meth:`reset`. fmpy signals
+        some failures (instantiate) with a plain Exception; our own errors pass as they are.
+        """
+        if isinstance(e, SimError):
+            raise e
+        self._failed = True
+        detail = " ".join(self._log.messages) or str(e)
+        raise error(f"{what} failed: {detail}") from e
 
     def _initialize(self, x0: np.ndarray | None, t0: float, *, reset: bool) -> None:
         fmu = self._require_open()
@@ -311,6 +349,7 @@ class FmuPlant:
             with self._fmi("fmi2Reset"):
                 fmu.reset()
         self._failed = False
+        self._outputs_read = False
         reals = {k: v for k, v in self._parameters.items() if k not in self._bool_params}
         if x0 is not None:
             reals.update(zip(INITIAL_STATE_PARAMETERS, x0.tolist(), strict=True))
