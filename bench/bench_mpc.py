@@ -433,6 +433,7 @@ def raw_nlpsol_vs_adapter(
         fn(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
     n = len(args)
     raw, wall, call, iters = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+    bare = np.empty(n)
     perf = time.perf_counter
     for i, (x0, p) in enumerate(args):
         t0 = perf()
@@ -447,12 +448,19 @@ def raw_nlpsol_vs_adapter(
         res = solver.solve(ref_x0, _reference_rows(solver, r.p), warm_start=guesses[i])
         call[i] = perf() - t0
         wall[i] = res.wall_time
+        bare[i] = res.solver_time
     return {
         "raw_median_ms": float(1e3 * np.median(raw)),
         "raw_q95_ms": float(1e3 * np.percentile(raw, 95)),
         "adapter_wall_median_ms": float(1e3 * np.median(wall)),
         "adapter_call_median_ms": float(1e3 * np.median(call)),
+        "adapter_solver_median_ms": float(1e3 * np.median(bare)),
         "raw_iterations_mean": float(iters.mean()),
+        # goal of issue 11: Solver.solve (timed from outside) <= 1.10 x the raw call; the
+        # median of the per-solve ratios (each pair ran back to back, so load hits both)
+        "solve_over_raw": float(np.median(call / raw)),
+        # stricter: Solver.solve against its own CasADi call (Function.buffer(), no DM)
+        "solve_over_solver_time": float(np.median(call / bare)),
     }
 
 
@@ -792,6 +800,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{info['raw_iterations_mean']:.1f}); Solver.solve interleaved with it on the same "
             f"solves: SolveResult.wall_time median {info['adapter_wall_median_ms']:.2f} ms, "
             f"timed from outside {info['adapter_call_median_ms']:.2f} ms"
+        )
+        ratio = info["solve_over_raw"]
+        print(
+            f"# goal Solver.solve / raw nlpsol <= 1.10 (median of per-solve ratios, timed from "
+            f"outside): {ratio:.3f} -> {'met' if ratio <= 1.10 else 'NOT met'}; Solver.solve / "
+            f"its own CasADi call (SolveResult.solver_time, Function.buffer()): "
+            f"{info['solve_over_solver_time']:.3f} (buffer call median "
+            f"{info['adapter_solver_median_ms']:.3f} ms)"
         )
     print(f"# total {info['total_s']:.0f} s")
     return 0

@@ -10,7 +10,9 @@ scenario × controller it runs the whole closed loop and prints:
   numerical solver (``SolveResult.solver_time``), the rest of ``Solver.solve`` (parameters,
   warm start, result: ``wall_time - solver_time``) and everything outside ``Solver.solve``
   (plant step, runner),
-* Π and the ratios of q95 and Π to the baseline measured in the same run.
+* Π and the ratios of q95 and Π to the baseline measured in the same run,
+* a last line with issue 11's goal, met or not: at most 15 % of the loop outside the
+  numerical solver for the baseline and the MS* grid (``goal_share_met`` in ``--json``).
 
 Machines are shared and noisy: compare ratios, not absolute numbers; ``--repeat`` keeps the
 fastest of N runs per configuration (the least disturbed one).
@@ -34,6 +36,10 @@ CONFIGS = {
     "MS* ms_euler (0,0.6,2.1,4.6)": ControllerConfig(borders=(0.0, 0.6, 2.1, 4.6)),
     "lgr_loc_star N_l=2 N_int=2": ControllerConfig(method="lgr_loc_star", n_nodes=2, n_intervals=2),
 }
+
+#: issue 11's goal: at most this share of the loop outside the numerical solver, for these
+GOAL_SHARE = 0.15
+GOAL_CONFIGS = ("baseline ms_euler N=10 T=1", "MS* ms_euler (0,0.6,2.1,4.6)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -102,9 +108,23 @@ def main(argv: list[str] | None = None) -> int:
                     f"{row['step_outside_us']:.0f} µs",
                     flush=True,
                 )
+    goal = [r for r in rows if r["config"] in GOAL_CONFIGS]
+    for r in goal:
+        r["goal_share_met"] = r["loop_overhead_share"] <= GOAL_SHARE
     if args.json:
         json.dump(rows, sys.stdout, indent=2)
         print()
+        return 0
+    parts = [
+        f"{r['scenario']} {r['config'].split()[0]} {100 * r['loop_overhead_share']:.1f} % "
+        f"{'met' if r['goal_share_met'] else 'NOT met'}"
+        for r in goal
+    ]
+    print(
+        f"# goal (issue 11): share outside the numerical solver (loop_overhead_share) <= "
+        f"{100 * GOAL_SHARE:.0f} % for the baseline and MS* ({args.plant} plant): "
+        + "; ".join(parts)
+    )
     return 0
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, Literal, get_args
 
 import casadi as ca
@@ -124,6 +125,13 @@ class Nlp:
     eval_points: ca.Function  # (x, p) -> (X (nx, n_points), U (nu, n_points), F (nx, n_points))
 
     # ---- sizes -------------------------------------------------------------------------
+    @cached_property
+    def _dims(self) -> tuple[int, int, int]:
+        """``(nx, nu, offset of the first input in x)``, read once: ``problem.nx`` and
+        ``problem.nu`` ask the CasADi dynamics each time (0.9 µs a call), and a closed-loop
+        step needs them three to four times (parameters, the applied input)."""
+        return self.problem.nx, self.problem.nu, int(self.control_var[0])
+
     @property
     def n_x(self) -> int:
         return int(self.x.numel())
@@ -244,24 +252,21 @@ class Nlp:
         ``times`` are the absolute reference times (n_ref,) and ``steps`` the interval
         lengths of validated borders. Each block is copied into its slice of ``out``: the
         same bits as concatenating the blocks. Measured on the OOS baseline and MS* (2000 calls
-        of each interleaved, median, CPython 3.11; ``oos_hybrid``'s reference and stage
-        parameter callables take 8.0 µs of it): building the pieces, ``np.concatenate``
-        and copying into the buffer 12.2 µs, this 10.2 µs; writing the callables' rows
-        through a 2-D view of ``out`` instead of a flat slice was 12.7 µs.
+        of each interleaved, median, CPython 3.11): building the blocks, ``np.concatenate``
+        and copying into the buffer 12.0 µs, this 10.4 µs, of which ``oos_hybrid``'s
+        reference and stage-parameter callables take 7.9 µs.
         """
-        nx, npar = self.problem.nx, self.problem.n_stage_params
-        n_int, n_ref = steps.size, times.size
+        nx, npar = self._dims[0], self.problem.n_stage_params
+        o = nx + steps.size
         out[:nx] = np.asarray(x0, dtype=float).reshape(nx)
-        out[nx : nx + n_int] = steps
-        o = nx + n_int
-        _per_node_into(reference, times, nx, "reference", out[o : o + n_ref * nx])
+        out[nx:o] = steps
+        o = _per_node_into(reference, times, nx, "reference", out, o)
         if npar:
             if stage_params is None:
                 raise InvalidInputError(
                     f"This problem has n_stage_params={npar}; pass `stage_params`."
                 )
-            o += n_ref * nx
-            _per_node_into(stage_params, times, npar, "stage_params", out[o : o + n_ref * npar])
+            _per_node_into(stage_params, times, npar, "stage_params", out, o)
 
     # ---- solution evaluation ---------------------------------------------------------------
     def shift_matrix(self, shift: float, borders: Any = None) -> np.ndarray:
@@ -346,18 +351,22 @@ def _tie_pattern(control_times: np.ndarray, control_period: float) -> list[bool]
     return [i > 0 and t < control_period - eps for i, t in enumerate(control_times)]
 
 
-def _per_node_into(value: Any, times: np.ndarray, width: int, name: str, out: np.ndarray) -> None:
-    """Write ``value`` per reference node into ``out`` (n_ref * width,), row by row."""
+def _per_node_into(
+    value: Any, times: np.ndarray, width: int, name: str, out: np.ndarray, start: int
+) -> int:
+    """Write ``value`` per reference node into ``out[start:]`` row by row; return the end."""
     arr = np.asarray(value(times) if callable(value) else value, dtype=float)
-    if arr.shape != (width,) and arr.shape != (times.size, width):
+    end = start + times.size * width
+    if arr.shape == (times.size, width):
+        out[start:end] = arr.ravel()
+    elif arr.shape == (width,):  # one row for every node
+        out[start:end].reshape(times.size, width)[...] = arr
+    else:
         raise InvalidInputError(
             f"`{name}` must have shape ({width},) or ({times.size}, {width}) — one row per "
             f"reference node — but got {arr.shape}."
         )
-    if arr.ndim == 2:
-        out[:] = arr.ravel()
-    else:  # one (width,) row for every node
-        out.reshape(times.size, width)[...] = arr
+    return end
 
 
 EvalFn = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -13,6 +13,25 @@ from ocptune.mpc.errors import SolveFailedError
 from ocptune.mpc.nlp import Nlp, StageStructure
 
 __all__ = ["Solution", "SolveResult"]
+
+_T = TypeVar("_T")
+
+
+def _of(cls: type[_T], fields: dict[str, Any]) -> _T:
+    """An instance of the frozen dataclass ``cls`` from *every* field, without ``__init__``.
+
+    A frozen dataclass sets each field through ``object.__setattr__`` in its ``__init__``:
+    3.7 µs for :class:`SolveResult`'s 18 fields and 1.5 µs for :class:`Solution`
+    (CPython 3.11, 100 000 calls), against 0.5 µs for filling ``__dict__`` at once, which
+    gives the same object (neither class has ``__post_init__``; equality, ``repr`` and
+    ``dataclasses.replace`` see the same fields). Given fewer fields than the class has
+    (one added later with a default), it falls back to ``cls(**fields)``.
+    """
+    if len(fields) != len(cls.__dataclass_fields__):  # type: ignore[attr-defined]
+        return cls(**fields)
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -42,6 +61,11 @@ class Solution:
     x: np.ndarray = field(repr=False)
     p: np.ndarray = field(repr=False)
     borders: np.ndarray
+
+    @classmethod
+    def _of(cls, **fields: Any) -> Solution:
+        """The solver's constructor: every field given, no ``__init__`` (see :func:`_of`)."""
+        return _of(cls, fields)
 
     @cached_property
     def _evaluated(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -76,8 +100,8 @@ class Solution:
     @property
     def u0(self) -> np.ndarray:
         """First input, the one an MPC applies, shape (nu,)."""
-        v = int(self.nlp.control_var[0])
-        return self.x[v : v + self.nlp.problem.nu].copy()
+        _, nu, v = self.nlp._dims
+        return self.x[v : v + nu].copy()
 
     @property
     def final_state(self) -> np.ndarray:
@@ -191,6 +215,11 @@ class SolveResult:
     structured: bool
     solver: str
     solution: Solution = field(repr=False)
+
+    @classmethod
+    def _of(cls, **fields: Any) -> SolveResult:
+        """The solver's constructor: every field given, no ``__init__`` (see :func:`_of`)."""
+        return _of(cls, fields)
 
     @property
     def u0(self) -> np.ndarray:

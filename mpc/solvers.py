@@ -41,6 +41,11 @@ from ocptune.mpc.errors import InvalidProblemError, StructureMismatchError, Unkn
 from ocptune.mpc.nlp import Nlp, StageStructure
 from ocptune.mpc.solution import Solution, SolveResult
 
+try:  # the kernel behind scipy's `csr_matrix @ vector`; see _shift_into
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:  # pragma: no cover - a scipy that moved it: use the public operator
+    _csr_matvec = None
+
 __all__ = ["SOLVERS", "Solver", "SolverOptions", "check_solver", "make_solver"]
 
 SOLVERS: dict[str, str] = {
@@ -255,16 +260,38 @@ class _CallBuffers:
     faster per call than converting to ``DM`` and back on the OOS baseline
     (``python bench/decisions.py buffer``); the buffers are scratch memory, every result is
     copied out.
+
+    The outputs a result keeps (``x, g, lam_x, lam_g, f``) are views of one block,
+    followed by the parameter vector ``p`` in the same array, so that a result copies
+    everything it keeps in one ``numpy`` call (:meth:`keep`) and holds views of the copy.
+    In the closed loop the solver's own work has evicted the interpreter's code and data
+    from the caches by the time the result is built, and there every numpy call and line
+    of Python costs several times what it costs in a tight loop (an array copy: 6 µs as
+    the first call after a solve, 0.4 µs as the third). Measured in the closed loop
+    (``oos_hybrid``, FMU plant, baseline and MS*; CPU time between checkpoints, 2 loaded
+    cores): from the statistics to the returned result 43-64 µs per step with five copies
+    (``x, g, lam_x, lam_g, p``), ``isfinite(x).all()`` and the dataclasses' ``__init__``,
+    29-48 µs now, of which this one copy takes 6-10 µs.
     """
 
     def __init__(self, fn: ca.Function, nlp: Nlp) -> None:
         n_x, n_g, n_p = nlp.n_x, nlp.n_g, nlp.n_p
-        self.x0, self.p = np.zeros(n_x), np.zeros(n_p)
+        self.x0 = np.zeros(n_x)
         self.lbx, self.ubx = np.array(nlp.lbx, float), np.array(nlp.ubx, float)
         self.lbg, self.ubg = np.array(nlp.lbg, float), np.array(nlp.ubg, float)
         self.lam_x0, self.lam_g0 = np.zeros(n_x), np.zeros(n_g)
-        self.x, self.f, self.g = np.zeros(n_x), np.zeros(1), np.zeros(n_g)
-        self.lam_x, self.lam_g, self.lam_p = np.zeros(n_x), np.zeros(n_g), np.zeros(n_p)
+        # [x | g | lam_x | lam_g | f | p | lam_p]: what a result keeps is block[: -n_p]
+        sizes = {"x": n_x, "g": n_g, "lam_x": n_x, "lam_g": n_g, "f": 1, "p": n_p}
+        self.slices: dict[str, slice] = {}
+        offset = 0
+        for name, size in sizes.items():
+            self.slices[name] = slice(offset, offset + size)
+            offset += size
+        self.block = np.zeros(offset + n_p)
+        self.kept = self.block[:offset]
+        view = {name: self.block[sl] for name, sl in self.slices.items()}
+        self.p, self.x, self.f, self.g = view["p"], view["x"], view["f"], view["g"]
+        self.lam_x, self.lam_g, self.lam_p = view["lam_x"], view["lam_g"], self.block[offset:]
         ins = dict(
             x0=self.x0,
             p=self.p,
@@ -287,6 +314,12 @@ class _CallBuffers:
             self._buf.set_arg(i, memoryview(ins[name]))  # type: ignore[call-arg, arg-type]
         for j, name in enumerate(fn.name_out()):
             self._buf.set_res(j, memoryview(outs[name]))  # type: ignore[call-arg, arg-type]
+
+    def keep(self) -> tuple[np.ndarray, ...]:
+        """A copy of the outputs and the parameters, as views of one new array:
+        ``(x, g, lam_x, lam_g, f, p)``."""
+        kept = self.kept.copy()
+        return tuple([kept[sl] for sl in self.slices.values()])
 
 
 _K = TypeVar("_K", bound=Hashable)
@@ -367,9 +400,7 @@ class Solver:
         self._ubg = ca.DM(nlp.ubg)
         self._buffers = _CallBuffers(self._fn, nlp)
         self._shift_cache: _Lru[tuple[float, tuple[float, ...]], Any] = _Lru(CACHE_SIZE)
-        self._grid_cache: _Lru[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = _Lru(
-            CACHE_SIZE
-        )
+        self._grid_cache: _Lru[tuple[float, ...] | None, tuple[np.ndarray, ...]] = _Lru(CACHE_SIZE)
         self.detected_structure: StageStructure | None = None
         if self.structured:
             self._check_structure()
@@ -492,7 +523,7 @@ class Solver:
         -----
         The parameter vector and the guess are written straight into the arrays the
         CasADi call reads (:class:`_CallBuffers`), so a solve allocates only what its
-        result keeps (``x``, ``p``, ``g`` and the multipliers, copied out once).
+        result keeps (one array, see :meth:`_CallBuffers.keep`).
         """
         start = (time.perf_counter(), time.process_time())
         nlp = self.nlp
@@ -506,19 +537,19 @@ class Solver:
                 else nlp.check_borders(borders)
             )
             b = np.array(b, dtype=float)  # a copy: the cache outlives the caller's array
-            times = nlp.reference_times(b)
-            b.flags.writeable = times.flags.writeable = False  # shared by every result
-            grid = (b, times)
+            times, steps = nlp.reference_times(b), np.diff(b)
+            for a in (b, times, steps):
+                a.flags.writeable = False  # shared by every result of this grid
+            grid = (b, times, steps)
             self._grid_cache.put(key, grid)
-        b, ref_times = grid
-        # b[1:] - b[:-1] is what np.diff computes, without its 1 µs of argument handling
-        nlp._fill_parameters(buf.p, x0, reference, stage_params, t0 + ref_times, b[1:] - b[:-1])
+        b, ref_times, steps = grid
+        nlp._fill_parameters(buf.p, x0, reference, stage_params, t0 + ref_times, steps)
         if warm_start is None:
             np.copyto(buf.x0, self.initial_guess(x0))
         elif isinstance(warm_start, SolveResult):
             dt = nlp.discretization.control_period if shift is None else shift
             S = self._shift_map(float(dt), buf.borders_key if key is None else key, b)
-            np.copyto(buf.x0, S @ warm_start.x)
+            _shift_into(buf.x0, S, warm_start.x)
         else:
             np.copyto(buf.x0, np.asarray(warm_start, dtype=float).reshape(nlp.n_x))
         return self._call(buf.x0, buf.p, b, start)
@@ -534,10 +565,12 @@ class Solver:
 
         ``guess`` and ``p`` may be the call buffers themselves (:meth:`solve` fills them in
         place); anything else is copied in. The solver's statistics are read once per
-        solve (``FunctionBuffer.stats()``: 14-26 µs for FATROP's 30 entries when called
-        again, 30-70 µs as the first call after a solve, whose work has evicted the
-        conversion's code and data from the caches; ``record_time=False`` does not shrink
-        the dict). Nothing else needs them: iterations, status and success are read here.
+        solve: ``FunctionBuffer.stats()`` converts FATROP's 30 entries (a nested dict of 16
+        and three lists among them) to Python, 14-26 µs when called again but 35-67 µs as
+        the first call after a solve, in the closed loop (``oos_hybrid``, FMU plant), the
+        largest cost of ``Solver.solve`` outside the solver; ``record_time=False`` does
+        not shrink the dict and nothing else reports the iterations. Iterations, status
+        and success are read here, once.
         """
         buf = self._buffers
         if guess is not buf.x0:
@@ -548,7 +581,7 @@ class Solver:
         buf.evaluate()
         solver_wall = time.perf_counter() - w0
         stats = buf.stats()
-        x = buf.x.copy()
+        x, g, lam_x, lam_g, f, p_out = buf.keep()
         success = bool(stats.get("success", False))
         raw = stats.get("return_status", "unknown")
         # FATROP returns an integer code; CasADi's unified status is the readable form
@@ -565,8 +598,12 @@ class Solver:
             message = f"iteration limit {max_iter} reached"
         else:
             message = f"solver stopped after {iters} iterations with status {status}"
-        objective = float(buf.f[0])
-        if not (math.isfinite(objective) and np.isfinite(x).all()):
+        objective = float(f[0])
+        # one reduction instead of isfinite + all: a finite sum means finite values; only a
+        # sum that is not finite (also by overflow of finite values) needs the exact test
+        if not math.isfinite(objective + float(x.sum())) and not (
+            math.isfinite(objective) and np.isfinite(x).all()
+        ):
             success = False
             message = "solver returned non-finite values"
         b = (
@@ -574,12 +611,11 @@ class Solver:
             if isinstance(borders, np.ndarray)
             else np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
         )
-        p_kept = buf.p.copy() if p is buf.p else np.array(p, dtype=float)
-        solution = Solution(nlp=self.nlp, x=x, p=p_kept, borders=b)
+        p_kept = p_out  # a copy of buf.p, which holds p either way
         if start is None:
             start = (w0, c0)
         wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
-        return SolveResult(
+        return SolveResult._of(
             success=success,
             status=status,
             message=message,
@@ -589,17 +625,33 @@ class Solver:
             cpu_time=cpu,
             solver_time=solver_wall,
             objective=objective,
-            g=buf.g.copy(),
             x=x,
             p=p_kept,
-            raw_lam_g=buf.lam_g.copy(),
-            raw_lam_x=buf.lam_x.copy(),
+            g=g,
+            raw_lam_g=lam_g,
+            raw_lam_x=lam_x,
             # FATROP's structure is fixed at construction (probed and checked there)
             structure=self.detected_structure if self.name == "fatrop" else None,
             structured=self.structured,
             solver=self.name,
-            solution=solution,
+            solution=Solution._of(nlp=self.nlp, x=x, p=p_kept, borders=b),
         )
+
+
+def _shift_into(out: np.ndarray, S: scipy.sparse.csr_matrix, x: np.ndarray) -> None:
+    """``out[:] = S @ x`` for the warm-start map ``S`` (CSR), bit for bit.
+
+    ``S @ x`` goes through about ten Python-level calls of scipy's operator dispatch
+    (shape and type checks, the result's allocation) around one ``csr_matvec``; this
+    calls ``csr_matvec`` on ``out`` directly. The closed loop calls it once per step with
+    the interpreter's caches cold after the solve, where those calls cost most.
+    """
+    x = np.ascontiguousarray(x, dtype=float)
+    if _csr_matvec is None or x.shape != (S.shape[1],):  # pragma: no cover - scipy fallback
+        np.copyto(out, S @ x)
+        return
+    out.fill(0.0)  # csr_matvec accumulates into its output, from 0 as scipy's @ does
+    _csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, x, out)
 
 
 def make_solver(nlp: Nlp, name: str, options: SolverOptions | None = None) -> Solver:

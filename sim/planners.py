@@ -119,7 +119,9 @@ class OperationalPointPlanner:
 
     def phase_index(self, t: Any) -> np.ndarray:
         starts = self._starts
-        return np.clip(np.searchsorted(starts, np.atleast_1d(t), side="right") - 1, 0, None)
+        # np.maximum, not np.clip: the same integers without np.clip's Python dispatch (the
+        # closed loop calls this once per MPC step)
+        return np.maximum(np.searchsorted(starts, np.atleast_1d(t), side="right") - 1, 0)
 
     def __call__(self, t: Any) -> np.ndarray:
         return self._poses[self.phase_index(t)]

@@ -512,16 +512,18 @@ def _run_one(
             shift=shift,
             borders=borders,
         )
-        u, note = _applied_input(res, k, last_good, dt)
-        if res.success:
+        u_req = res.u0
+        if res.success:  # what _applied_input returns then, without calling it
+            u, note = u_req, ""
             last_good = usable = (k, res)
-        elif res.iteration_limit and np.all(np.isfinite(res.x)):
-            usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
-        if note:
+        else:
+            u, note = _applied_input(res, k, last_good, dt)
+            if res.iteration_limit and np.all(np.isfinite(res.x)):
+                usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)
         xs[k] = x
-        us[k], ureq[k] = u, res.u0
+        us[k], ureq[k] = u, u_req
         wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
         bare[k] = res.solver_time
         if k in predict_at:

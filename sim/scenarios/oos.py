@@ -83,9 +83,17 @@ def same_hemisphere(x_meas: np.ndarray, rows: np.ndarray) -> np.ndarray:
     """
     rows = np.array(rows, dtype=float)
     q = rows[:, 3:7]
-    prev = np.vstack((x_meas[3:7], q[:-1]))
-    signs = np.cumprod(np.where(np.einsum("ij,ij->i", q, prev) < 0, -1.0, 1.0))
-    rows[:, 3:7] = q * signs[:, None]
+    prev = np.empty_like(q)
+    prev[0], prev[1:] = x_meas[3:7], q[:-1]
+    away = np.einsum("ij,ij->i", q, prev) < 0
+    # Called once per MPC step, after the solve has evicted the interpreter from the
+    # caches, where each numpy call costs several µs: no flip is the common case (rows of
+    # one phase or a slowly turning target), and multiplying by +1 changes no bit, so
+    # return early; ``vstack`` was ``np.empty_like`` and two assignments (its Python
+    # wrapper alone is more). Same results bit for bit on every OOS closed loop.
+    if away.any():
+        signs = np.cumprod(np.where(away, -1.0, 1.0))
+        rows[:, 3:7] = q * signs[:, None]
     return rows
 
 
