@@ -528,7 +528,12 @@ class Solver:
         start = (time.perf_counter(), time.process_time())
         nlp = self.nlp
         buf = self._buffers
-        key = None if borders is None else tuple(np.ravel(borders).astype(float).tolist())
+        if borders is None:
+            key = None
+        elif isinstance(borders, np.ndarray) and borders.ndim == 1 and borders.dtype == float:
+            key = tuple(borders.tolist())  # what the runner passes a prebuilt solver
+        else:
+            key = tuple(np.ravel(borders).astype(float).tolist())
         grid = self._grid_cache.get(key)
         if grid is None:  # validated once per grid, then reused in the closed loop
             b = (
@@ -577,7 +582,9 @@ class Solver:
             np.copyto(buf.x0, guess)
         if p is not buf.p:
             np.copyto(buf.p, p)
-        w0, c0 = time.perf_counter(), time.process_time()
+        if start is None:  # a process_time() is a system call: only when it is needed
+            start = (time.perf_counter(), time.process_time())
+        w0 = time.perf_counter()
         buf.evaluate()
         solver_wall = time.perf_counter() - w0
         stats = buf.stats()
@@ -612,8 +619,6 @@ class Solver:
             else np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
         )
         p_kept = p_out  # a copy of buf.p, which holds p either way
-        if start is None:
-            start = (w0, c0)
         wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
         return SolveResult._of(
             success=success,

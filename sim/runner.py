@@ -471,15 +471,19 @@ def _run_one(
     dt = scenario.control_period
     nx, nu = problem.nx, problem.nu
     K = n_steps
+    # values the loop creates itself go into lists, made arrays after the loop: an append
+    # is a few tens of ns, a store into a numpy row or element a few hundred (more right
+    # after a solve, with the interpreter's caches cold); the arrays hold the same values.
+    # What the plant returns is copied into rows: a plant may reuse its arrays.
     xs = np.empty((K + 1, nx))
-    us = np.empty((K, nu))
     applied = np.empty((K, nu))
-    ureq = np.empty((K, nu))
-    wall = np.empty(K)
-    bare = np.empty(K)
-    cpu = np.empty(K)
-    iters = np.empty(K, dtype=int)
-    ok = np.empty(K, dtype=bool)
+    us_l: list[np.ndarray] = []
+    ureq_l: list[np.ndarray] = []
+    wall_l: list[float] = []
+    bare_l: list[float] = []
+    cpu_l: list[float] = []
+    iters_l: list[int] = []
+    ok_l: list[bool] = []
     status: list[str] = []
     fallback: list[str] = []
     applied_input = getattr(plant, "applied_input", None)
@@ -523,9 +527,13 @@ def _run_one(
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)
         xs[k] = x
-        us[k], ureq[k] = u, u_req
-        wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
-        bare[k] = res.solver_time
+        us_l.append(u)
+        ureq_l.append(u_req)
+        wall_l.append(res.wall_time)
+        cpu_l.append(res.cpu_time)
+        iters_l.append(res.iterations)
+        ok_l.append(res.success)
+        bare_l.append(res.solver_time)
         if k in predict_at:
             kept[k] = res
         status.append(res.status)
@@ -536,6 +544,13 @@ def _run_one(
             tick()
     loop_time = time.perf_counter() - t_start
     xs[K] = x
+    us = np.array(us_l, dtype=float).reshape(K, nu)
+    ureq = np.array(ureq_l, dtype=float).reshape(K, nu)
+    wall = np.array(wall_l, dtype=float)
+    bare = np.array(bare_l, dtype=float)
+    cpu = np.array(cpu_l, dtype=float)
+    iters = np.array(iters_l, dtype=int)
+    ok = np.array(ok_l, dtype=bool)
     times = np.arange(K) * dt
     t_all = np.arange(K + 1) * dt
     refs = np.asarray(reference_fn(t_all), dtype=float)

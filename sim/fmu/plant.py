@@ -145,7 +145,9 @@ class FmuPlant:
         # every call). State and applied input come from one fmi2GetReal of 19 outputs.
         # Measured (``FmuPlant.step`` + ``applied_input()``, mean of 3000, CPython 3.11):
         # 46 µs through fmpy's setReal/doStep/getReal and four ``_fmi`` context managers
-        # (fmpy's doStep alone 17 µs), 16 µs this way.
+        # (fmpy's doStep alone 17 µs), 16 µs this way. Calling the library's functions
+        # without fmpy's two Python frames per call (fmu.dll.fmi2GetReal and our own status
+        # check) saved 0.1 µs of 1.0 µs a call (median of 5000, interleaved): not done.
         self._vr_in = (fmi2ValueReference * self.nu)(*self._vrs(INPUTS))
         self._val_in = (fmi2Real * self.nu)()
         self._u_in = np.frombuffer(self._val_in, dtype=float)
