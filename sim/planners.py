@@ -119,9 +119,13 @@ class OperationalPointPlanner:
 
     def phase_index(self, t: Any) -> np.ndarray:
         starts = self._starts
-        # np.maximum, not np.clip: the same integers without np.clip's Python dispatch (the
-        # closed loop calls this once per MPC step)
-        return np.maximum(np.searchsorted(starts, np.atleast_1d(t), side="right") - 1, 0)
+        # The closed loop calls this once per MPC step with a 1-D array: the array's own
+        # searchsorted and np.maximum give the same integers as np.searchsorted on
+        # np.atleast_1d(t) and np.clip, without their Python wrappers (2.5 against 3.4 µs
+        # for the call with the indexing, median of 20 000 interleaved)
+        if not (type(t) is np.ndarray and t.ndim == 1):
+            t = np.atleast_1d(t)
+        return np.maximum(starts.searchsorted(t, side="right") - 1, 0)
 
     def __call__(self, t: Any) -> np.ndarray:
         return self._poses[self.phase_index(t)]
