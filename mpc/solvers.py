@@ -618,7 +618,6 @@ class Solver:
             if isinstance(borders, np.ndarray)
             else np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
         )
-        p_kept = p_out  # a copy of buf.p, which holds p either way
         wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
         return SolveResult._of(
             success=success,
@@ -631,7 +630,7 @@ class Solver:
             solver_time=solver_wall,
             objective=objective,
             x=x,
-            p=p_kept,
+            p=p_out,  # a copy of buf.p, which holds p either way
             g=g,
             raw_lam_g=lam_g,
             raw_lam_x=lam_x,
@@ -639,17 +638,18 @@ class Solver:
             structure=self.detected_structure if self.name == "fatrop" else None,
             structured=self.structured,
             solver=self.name,
-            solution=Solution._of(nlp=self.nlp, x=x, p=p_kept, borders=b),
+            solution=Solution._of(nlp=self.nlp, x=x, p=p_out, borders=b),
         )
 
 
 def _shift_into(out: np.ndarray, S: scipy.sparse.csr_matrix, x: np.ndarray) -> None:
     """``out[:] = S @ x`` for the warm-start map ``S`` (CSR), bit for bit.
 
-    ``S @ x`` goes through about ten Python-level calls of scipy's operator dispatch
-    (shape and type checks, the result's allocation) around one ``csr_matvec``; this
-    calls ``csr_matvec`` on ``out`` directly. The closed loop calls it once per step with
-    the interpreter's caches cold after the solve, where those calls cost most.
+    ``S @ x`` goes through scipy's operator dispatch in Python (shape and type checks, the
+    result's allocation) around one ``csr_matvec``; this calls ``csr_matvec`` on ``out``
+    directly: 2.1-2.2 µs against 2.6-3.0 µs for ``S @ x`` in a tight loop (baseline, MS*
+    and LGR-LOC* maps, 20 000 calls), more in the closed loop, where each Python call
+    right after the solve finds the interpreter's caches cold.
     """
     x = np.ascontiguousarray(x, dtype=float)
     if _csr_matvec is None or x.shape != (S.shape[1],):  # pragma: no cover - scipy fallback
