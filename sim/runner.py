@@ -471,10 +471,11 @@ def _run_one(
     dt = scenario.control_period
     nx, nu = problem.nx, problem.nu
     K = n_steps
-    # values the loop creates itself go into lists, made arrays after the loop: an append
-    # is a few tens of ns, a store into a numpy row or element a few hundred (more right
-    # after a solve, with the interpreter's caches cold); the arrays hold the same values.
-    # What the plant returns is copied into rows: a plant may reuse its arrays.
+    # values the loop creates itself go into lists, made arrays after the loop (the same
+    # values): a list append 0.04 µs against 0.11 µs for a store into a numpy element and
+    # 0.24 µs into a row (timeit, warm, the call included; seven per step, more right
+    # after a solve with the interpreter's caches cold). What the plant returns is copied
+    # into rows: a plant may reuse its arrays.
     xs = np.empty((K + 1, nx))
     applied = np.empty((K, nu))
     us_l: list[np.ndarray] = []
