@@ -21,6 +21,7 @@ Measured facts this module relies on (CasADi 3.8.2):
 from __future__ import annotations
 
 import logging
+import math
 import os
 import time
 import warnings
@@ -42,6 +43,11 @@ from ocptune.mpc.errors import (
 )
 from ocptune.mpc.nlp import Nlp, StageStructure
 from ocptune.mpc.solution import Solution, SolveResult
+
+try:  # the kernel behind scipy's `csr_matrix @ vector`; see _shift_into
+    from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
+except ImportError:  # pragma: no cover - a scipy that moved it: use the public operator
+    _csr_matvec = None
 
 __all__ = ["SOLVERS", "Solver", "SolverOptions", "check_solver", "make_solver"]
 
@@ -311,16 +317,38 @@ class _CallBuffers:
     faster per call than converting to ``DM`` and back on the OOS baseline
     (``python bench/decisions.py buffer``); the buffers are scratch memory, every result is
     copied out.
+
+    The outputs a result keeps (``x, g, lam_x, lam_g, f``) are views of one block,
+    followed by the parameter vector ``p`` in the same array, so that a result copies
+    everything it keeps in one ``numpy`` call (:meth:`keep`) and holds views of the copy.
+    In the closed loop the solver's own work has evicted the interpreter's code and data
+    from the caches by the time the result is built, and there every numpy call and line
+    of Python costs several times what it costs in a tight loop (an array copy: 6 µs as
+    the first call after a solve, 0.4 µs as the third). Measured in the closed loop
+    (``oos_hybrid``, FMU plant, baseline and MS*; CPU time between checkpoints, 2 loaded
+    cores): from the statistics to the returned result 43-64 µs per step with five copies
+    (``x, g, lam_x, lam_g, p``), ``isfinite(x).all()`` and the dataclasses' ``__init__``,
+    29-48 µs now, of which this one copy takes 6-10 µs.
     """
 
     def __init__(self, fn: ca.Function, nlp: Nlp) -> None:
         n_x, n_g, n_p = nlp.n_x, nlp.n_g, nlp.n_p
-        self.x0, self.p = np.zeros(n_x), np.zeros(n_p)
+        self.x0 = np.zeros(n_x)
         self.lbx, self.ubx = np.array(nlp.lbx, float), np.array(nlp.ubx, float)
         self.lbg, self.ubg = np.array(nlp.lbg, float), np.array(nlp.ubg, float)
         self.lam_x0, self.lam_g0 = np.zeros(n_x), np.zeros(n_g)
-        self.x, self.f, self.g = np.zeros(n_x), np.zeros(1), np.zeros(n_g)
-        self.lam_x, self.lam_g, self.lam_p = np.zeros(n_x), np.zeros(n_g), np.zeros(n_p)
+        # [x | g | lam_x | lam_g | f | p | lam_p]: what a result keeps is block[: -n_p]
+        sizes = {"x": n_x, "g": n_g, "lam_x": n_x, "lam_g": n_g, "f": 1, "p": n_p}
+        self.slices: dict[str, slice] = {}
+        offset = 0
+        for name, size in sizes.items():
+            self.slices[name] = slice(offset, offset + size)
+            offset += size
+        self.block = np.zeros(offset + n_p)
+        self.kept = self.block[:offset]
+        view = {name: self.block[sl] for name, sl in self.slices.items()}
+        self.p, self.x, self.f, self.g = view["p"], view["x"], view["f"], view["g"]
+        self.lam_x, self.lam_g, self.lam_p = view["lam_x"], view["lam_g"], self.block[offset:]
         ins = dict(
             x0=self.x0,
             p=self.p,
@@ -334,6 +362,8 @@ class _CallBuffers:
         outs = dict(
             x=self.x, f=self.f, g=self.g, lam_x=self.lam_x, lam_g=self.lam_g, lam_p=self.lam_p
         )
+        #: the built grid's borders as a tuple, the shift cache's key for ``borders=None``
+        self.borders_key = tuple(float(v) for v in nlp.discretization.borders)
         self._buf, self.evaluate = fn.buffer()
         self.stats = self._buf.stats  # the buffer's own memory holds the solve's stats
         for i, name in enumerate(fn.name_in()):
@@ -341,6 +371,12 @@ class _CallBuffers:
             self._buf.set_arg(i, memoryview(ins[name]))  # type: ignore[call-arg, arg-type]
         for j, name in enumerate(fn.name_out()):
             self._buf.set_res(j, memoryview(outs[name]))  # type: ignore[call-arg, arg-type]
+
+    def keep(self) -> tuple[np.ndarray, ...]:
+        """A copy of the outputs and the parameters, as views of one new array:
+        ``(x, g, lam_x, lam_g, f, p)``."""
+        kept = self.kept.copy()
+        return tuple([kept[sl] for sl in self.slices.values()])
 
 
 _K = TypeVar("_K", bound=Hashable)
@@ -426,9 +462,7 @@ class Solver:
         self._ubg = ca.DM(nlp.ubg)
         self._buffers = _CallBuffers(self._fn, nlp)
         self._shift_cache: _Lru[tuple[float, tuple[float, ...]], Any] = _Lru(CACHE_SIZE)
-        self._grid_cache: _Lru[tuple[float, ...] | None, tuple[np.ndarray, np.ndarray]] = _Lru(
-            CACHE_SIZE
-        )
+        self._grid_cache: _Lru[tuple[float, ...] | None, tuple[np.ndarray, ...]] = _Lru(CACHE_SIZE)
         self.detected_structure: StageStructure | None = None
         if self.structured:
             self._check_structure()
@@ -502,17 +536,24 @@ class Solver:
 
     def shifted_guess(self, previous: SolveResult, shift: float, borders: Any = None) -> np.ndarray:
         """``previous`` solution moved ``shift`` seconds ahead (warm start)."""
-        b = tuple(
-            np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
-        )
-        key = (float(shift), b)
-        S = self._shift_cache.get(key)
+        b = np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
+        return self._shift_map(float(shift), tuple(b.tolist()), b) @ previous.x
+
+    def _shift_map(self, shift: float, key: tuple[float, ...], b: np.ndarray) -> Any:
+        """The sparse warm-start map for ``shift`` on the borders ``b`` (``key`` their tuple).
+
+        Sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay in
+        cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204). ``S @ x``
+        is 2.6-3.0 µs for the baseline, MS* and LGR-LOC* maps, of which 2.1-2.2 µs is
+        scipy's own ``csr_matvec``: a gather for the rows that copy one variable (191 of
+        204 rows on the baseline, 32 of 71 on MS*) would save under 1 µs and could not
+        reproduce scipy's summation order exactly on the others.
+        """
+        S = self._shift_cache.get((shift, key))
         if S is None:
-            # sparse: the map is identity blocks, and a dense (n_x, n_x) matrix does not stay
-            # in cache between solves (measured 25 µs dense vs ~5 µs sparse for n_x = 204)
             S = scipy.sparse.csr_matrix(self.nlp.shift_matrix(shift, b))
-            self._shift_cache.put(key, S)
-        return S @ previous.x
+            self._shift_cache.put((shift, key), S)
+        return S
 
     def solve(
         self,
@@ -539,30 +580,48 @@ class Solver:
         warm_start : SolveResult or ndarray, optional
             A previous result (shifted by ``shift``, default the control period) or a
             primal guess; ``None`` is a cold start.
+
+        Notes
+        -----
+        The parameter vector and the guess are written straight into the arrays the
+        CasADi call reads (:class:`_CallBuffers`), so a solve allocates only what its
+        result keeps (one array, see :meth:`_CallBuffers.keep`).
         """
         start = (time.perf_counter(), time.process_time())
         nlp = self.nlp
-        key = None if borders is None else tuple(float(v) for v in np.ravel(borders))
+        buf = self._buffers
+        if borders is None:
+            key = None
+        elif isinstance(borders, np.ndarray) and borders.ndim == 1 and borders.dtype == float:
+            # what the runner passes a prebuilt solver: 0.13 µs against 0.62 µs for the
+            # general conversion below (timeit, 4 borders)
+            key = tuple(borders.tolist())
+        else:
+            key = tuple(np.ravel(borders).astype(float).tolist())
         grid = self._grid_cache.get(key)
         if grid is None:  # validated once per grid, then reused in the closed loop
             b = (
-                np.asarray(nlp.discretization.borders)
+                np.asarray(nlp.discretization.borders, float)
                 if borders is None
                 else nlp.check_borders(borders)
             )
-            grid = (b, nlp.reference_times(b))
+            b = np.array(b, dtype=float)  # a copy: the cache outlives the caller's array
+            times, steps = nlp.reference_times(b), np.diff(b)
+            for a in (b, times, steps):
+                a.flags.writeable = False  # shared by every result of this grid
+            grid = (b, times, steps)
             self._grid_cache.put(key, grid)
-        p = nlp.parameters(
-            x0, reference, borders=grid[0], stage_params=stage_params, t0=t0, _checked_times=grid[1]
-        )
+        b, ref_times, steps = grid
+        nlp._fill_parameters(buf.p, x0, reference, stage_params, t0 + ref_times, steps)
         if warm_start is None:
-            guess = self.initial_guess(x0)
+            np.copyto(buf.x0, self.initial_guess(x0))
         elif isinstance(warm_start, SolveResult):
             dt = nlp.discretization.control_period if shift is None else shift
-            guess = self.shifted_guess(warm_start, dt, borders)
+            S = self._shift_map(float(dt), buf.borders_key if key is None else key, b)
+            _shift_into(buf.x0, S, warm_start.x)
         else:
-            guess = np.asarray(warm_start, dtype=float).reshape(nlp.n_x)
-        return self._call(guess, p, borders, start)
+            np.copyto(buf.x0, np.asarray(warm_start, dtype=float).reshape(nlp.n_x))
+        return self._call(buf.x0, buf.p, b, start)
 
     def _call(
         self,
@@ -571,43 +630,60 @@ class Solver:
         borders: Any,
         start: tuple[float, float] | None = None,
     ) -> SolveResult:
-        nlp = self.nlp
+        """Run the CasADi call on ``guess`` and ``p`` and build the result.
+
+        ``guess`` and ``p`` may be the call buffers themselves (:meth:`solve` fills them in
+        place); anything else is copied in. The solver's statistics are read once per
+        solve: ``FunctionBuffer.stats()`` converts FATROP's 30 entries (a nested dict of 16
+        and three lists among them) to Python, 14-26 µs when called again but 35-67 µs as
+        the first call after a solve, in the closed loop (``oos_hybrid``, FMU plant), the
+        largest cost of ``Solver.solve`` outside the solver; ``record_time=False`` does
+        not shrink the dict and nothing else reports the iterations. Iterations, status
+        and success are read here, once.
+        """
         buf = self._buffers
-        np.copyto(buf.x0, guess)
-        np.copyto(buf.p, p)
-        w0, c0 = time.perf_counter(), time.process_time()
+        if guess is not buf.x0:
+            np.copyto(buf.x0, guess)
+        if p is not buf.p:
+            np.copyto(buf.p, p)
+        if start is None:  # process_time() is a system call (0.25 µs warm): only if needed
+            start = (time.perf_counter(), time.process_time())
+        w0 = time.perf_counter()
         buf.evaluate()
         solver_wall = time.perf_counter() - w0
         stats = buf.stats()
-        # FATROP's structure is fixed at construction (probed and checked there)
-        structure = self.detected_structure if self.name == "fatrop" else None
-        x = buf.x.copy()
-        g = buf.g.copy()
+        x, g, lam_x, lam_g, f, p_out = buf.keep()
         success = bool(stats.get("success", False))
         raw = stats.get("return_status", "unknown")
         # FATROP returns an integer code; CasADi's unified status is the readable form
         status = str(raw) if isinstance(raw, str) else str(stats.get("unified_return_status", raw))
         iters = int(stats.get("iter_count", -1))
-        limit = not success and iters >= self.options.max_iter
+        max_iter = self.options.max_iter
+        limit = not success and iters >= max_iter
         # on the scale of max_iter: FATROP counts one more at its cap (16 for a limit of
         # 15); `iteration_limit` says that the cap was reached
-        iters = min(iters, self.options.max_iter)
+        iters = min(iters, max_iter)
         if success:
             message = f"converged in {iters} iterations"
         elif limit:
-            message = f"iteration limit {self.options.max_iter} reached"
+            message = f"iteration limit {max_iter} reached"
         else:
             message = f"solver stopped after {iters} iterations with status {status}"
-        objective = float(buf.f[0])
-        if not np.isfinite(objective) or not np.all(np.isfinite(x)):
+        objective = float(f[0])
+        # one reduction instead of isfinite + all: a finite sum means finite values; only a
+        # sum that is not finite (also by overflow of finite values) needs the exact test
+        if not math.isfinite(objective + float(x.sum())) and not (
+            math.isfinite(objective) and np.isfinite(x).all()
+        ):
             success = False
             message = "solver returned non-finite values"
-        b = np.asarray(nlp.discretization.borders if borders is None else borders, float)
-        solution = Solution(nlp=nlp, x=x, p=p, borders=b)
-        if start is None:
-            start = (w0, c0)
+        b = (
+            borders
+            if isinstance(borders, np.ndarray)
+            else np.asarray(self.nlp.discretization.borders if borders is None else borders, float)
+        )
         wall, cpu = time.perf_counter() - start[0], time.process_time() - start[1]
-        return SolveResult(
+        return SolveResult._of(
             success=success,
             status=status,
             message=message,
@@ -617,16 +693,34 @@ class Solver:
             cpu_time=cpu,
             solver_time=solver_wall,
             objective=objective,
-            g=g,
             x=x,
-            p=p,
-            raw_lam_g=buf.lam_g.copy(),
-            raw_lam_x=buf.lam_x.copy(),
-            structure=structure,
+            p=p_out,  # a copy of buf.p, which holds p either way
+            g=g,
+            raw_lam_g=lam_g,
+            raw_lam_x=lam_x,
+            # FATROP's structure is fixed at construction (probed and checked there)
+            structure=self.detected_structure if self.name == "fatrop" else None,
             structured=self.structured,
             solver=self.name,
-            solution=solution,
+            solution=Solution._of(nlp=self.nlp, x=x, p=p_out, borders=b),
         )
+
+
+def _shift_into(out: np.ndarray, S: scipy.sparse.csr_matrix, x: np.ndarray) -> None:
+    """``out[:] = S @ x`` for the warm-start map ``S`` (CSR), bit for bit.
+
+    ``S @ x`` goes through scipy's operator dispatch in Python (shape and type checks, the
+    result's allocation) around one ``csr_matvec``; this calls ``csr_matvec`` on ``out``
+    directly: 2.1-2.2 µs against 2.6-3.0 µs for ``S @ x`` in a tight loop (baseline, MS*
+    and LGR-LOC* maps, 20 000 calls), more in the closed loop, where each Python call
+    right after the solve finds the interpreter's caches cold.
+    """
+    x = np.ascontiguousarray(x, dtype=float)
+    if _csr_matvec is None or x.shape != (S.shape[1],):  # pragma: no cover - scipy fallback
+        np.copyto(out, S @ x)
+        return
+    out.fill(0.0)  # csr_matvec accumulates into its output, from 0 as scipy's @ does
+    _csr_matvec(S.shape[0], S.shape[1], S.indptr, S.indices, S.data, x, out)
 
 
 def make_solver(nlp: Nlp, name: str, options: SolverOptions | None = None) -> Solver:

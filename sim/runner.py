@@ -613,15 +613,20 @@ def _run_one(
     dt = scenario.control_period
     nx, nu = problem.nx, problem.nu
     K = n_steps
+    # values the loop creates itself go into lists, made arrays after the loop (the same
+    # values): a list append 0.04 µs against 0.11 µs for a store into a numpy element and
+    # 0.24 µs into a row (timeit, warm, the call included; seven per step, more right
+    # after a solve with the interpreter's caches cold). What the plant returns is copied
+    # into rows: a plant may reuse its arrays.
     xs = np.empty((K + 1, nx))
-    us = np.empty((K, nu))
     applied = np.empty((K, nu))
-    ureq = np.empty((K, nu))
-    wall = np.empty(K)
-    bare = np.empty(K)
-    cpu = np.empty(K)
-    iters = np.empty(K, dtype=int)
-    ok = np.empty(K, dtype=bool)
+    us_l: list[np.ndarray] = []
+    ureq_l: list[np.ndarray] = []
+    wall_l: list[float] = []
+    bare_l: list[float] = []
+    cpu_l: list[float] = []
+    iters_l: list[int] = []
+    ok_l: list[bool] = []
     status: list[str] = []
     fallback: list[str] = []
     applied_input = getattr(plant, "applied_input", None)
@@ -654,18 +659,24 @@ def _run_one(
             shift=shift,
             borders=borders,
         )
-        u, note = _applied_input(res, k, last_good, dt)
-        if res.success:
+        u_req = res.u0
+        if res.success:  # what _applied_input returns then, without calling it
+            u, note = u_req, ""
             last_good = usable = (k, res)
-        elif res.iteration_limit and np.all(np.isfinite(res.x)):
-            usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
-        if note:
+        else:
+            u, note = _applied_input(res, k, last_good, dt)
+            if res.iteration_limit and np.all(np.isfinite(res.x)):
+                usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
             logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
         u = np.minimum(np.maximum(u, u_min), u_max)
         xs[k] = x
-        us[k], ureq[k] = u, res.u0
-        wall[k], cpu[k], iters[k], ok[k] = res.wall_time, res.cpu_time, res.iterations, res.success
-        bare[k] = res.solver_time
+        us_l.append(u)
+        ureq_l.append(u_req)
+        wall_l.append(res.wall_time)
+        cpu_l.append(res.cpu_time)
+        iters_l.append(res.iterations)
+        ok_l.append(res.success)
+        bare_l.append(res.solver_time)
         if k in predict_at:
             kept[k] = res
         status.append(res.status)
@@ -678,11 +689,17 @@ def _run_one(
             xs[k + 1] = x
             if watch.after_step(k, note, xs, applied, dt):
                 K = k + 1  # the verdict is decided: the run ends here, cut to its steps
-                xs, us, applied, ureq = xs[: K + 1], us[:K], applied[:K], ureq[:K]
-                wall, bare, cpu, iters, ok = wall[:K], bare[:K], cpu[:K], iters[:K], ok[:K]
+                xs, applied = xs[: K + 1], applied[:K]
                 break
     loop_time = time.perf_counter() - t_start
     xs[K] = x
+    us = np.array(us_l, dtype=float).reshape(K, nu)
+    ureq = np.array(ureq_l, dtype=float).reshape(K, nu)
+    wall = np.array(wall_l, dtype=float)
+    bare = np.array(bare_l, dtype=float)
+    cpu = np.array(cpu_l, dtype=float)
+    iters = np.array(iters_l, dtype=int)
+    ok = np.array(ok_l, dtype=bool)
     times = np.arange(K) * dt
     t_all = np.arange(K + 1) * dt
     refs = np.asarray(reference_fn(t_all), dtype=float)
