@@ -12,6 +12,7 @@ from __future__ import annotations
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic_core import PydanticCustomError
 
 from ocptune.tuner import SearchSpace, StudySpec
 from ocptune.tuner.lifecycle import STATES
@@ -140,7 +141,9 @@ class StudyCreate(_In):
         # one error at the field, not one per member of the union; 1 is not true
         if value is True or value is False or value == "auto":
             return value
-        raise ValueError(f'must be true, false or "auto", but got {value!r}')
+        raise PydanticCustomError(
+            "jit_value", 'must be true, false or "auto", but got {value}', {"value": repr(value)}
+        )
 
     def spec_fields(self) -> list[str]:
         """Every field an error may name: the spec's and ``space.<field>``."""
