@@ -1,6 +1,7 @@
 """Closed-loop speed: the baseline OOS scenarios, and the seed's MS* grid against them.
 
-Run ``python bench/bench_sim.py [--json] [--plant fmu|rk4] [--repeat N]``. For every
+Run ``python bench/bench_sim.py [--json] [--plant fmu|rk4] [--repeat N] [--jit
+auto|on|off]``. For every
 scenario × controller it runs the whole closed loop and prints:
 
 * wall time of the loop per simulated second,
@@ -21,6 +22,7 @@ fastest of N runs per configuration (the least disturbed one).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -48,12 +50,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--plant", default="fmu", choices=("fmu", "rk4"))
     ap.add_argument("--repeat", type=int, default=1, help="keep the fastest of N runs")
     ap.add_argument("--scenarios", default="oos_tracking,oos_hybrid")
+    ap.add_argument(
+        "--jit",
+        default="auto",
+        choices=("auto", "on", "off"),
+        help="ControllerConfig.jit: compiled NLP functions (auto: where gcc is found, the "
+        "default of every configuration)",
+    )
     args = ap.parse_args(argv)
+    jit = {"auto": "auto", "on": True, "off": False}[args.jit]
     rows = []
     for name in args.scenarios.split(","):
         scenario = get_scenario(name, plant=args.plant)
         base = None
         for label, cfg in CONFIGS.items():
+            cfg = dataclasses.replace(cfg, jit=jit)
             best = None
             for _ in range(args.repeat):
                 t0 = time.perf_counter()
@@ -70,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
             row = {
                 "scenario": name,
                 "config": label,
+                "compiled": s["compiled"],
                 "loop_time_s": s["loop_time_s"],
                 "wall_per_simulated_s": s["wall_per_simulated_s"],
                 "loop_overhead_share": s["loop_overhead_share"],
@@ -101,7 +113,8 @@ def main(argv: list[str] | None = None) -> int:
                     f"{row['median_ms']:.3f} q95 {row['q95_ms']:.3f} max {row['max_ms']:.2f} "
                     f"ms  it {row['iterations_mean']:.2f}  Π {row['closed_loop_cost']:.4g}  "
                     f"q95/base {row['ratio_q95']:.2f}  Π/base {row['ratio_cost']:.2f}  "
-                    f"fail {row['failures']} itlim {row['iteration_limit']}\n"
+                    f"fail {row['failures']} itlim {row['iteration_limit']}"
+                    f"{'  compiled' if row['compiled'] else ''}\n"
                     f"{'':13s} {'':30s} per step {row['step_us']:.0f} µs = solver "
                     f"{row['step_solver_us']:.0f} + rest of Solver.solve "
                     f"{row['step_adapter_us']:.0f} + plant and runner "
@@ -122,8 +135,8 @@ def main(argv: list[str] | None = None) -> int:
     ]
     print(
         f"# goal (issue 11): share outside the numerical solver (loop_overhead_share) <= "
-        f"{100 * GOAL_SHARE:.0f} % for the baseline and MS* ({args.plant} plant): "
-        + "; ".join(parts)
+        f"{100 * GOAL_SHARE:.0f} % for the baseline and MS* ({args.plant} plant, jit "
+        f"{args.jit}): " + "; ".join(parts)
     )
     return 0
 

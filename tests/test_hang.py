@@ -143,7 +143,11 @@ def test_a_trial_that_never_returns_times_out_and_is_retried_once(tmp_path: Path
     space = SearchSpace(
         nodes=(2,), intervals=(2, 2), length_bounds=(0.5, 3.0), horizon_bounds=(1.0, 6.0)
     )
-    spec = StudySpec(scenarios=("pendulum3",), sim_time=1.0, space=space, n_trials=1)
+    # stop_early=False: with it, this candidate is pruned for its failed solves before it
+    # reaches the solve that hangs (what early stop is for; here the hang is under test)
+    spec = StudySpec(
+        scenarios=("pendulum3",), sim_time=1.0, space=space, n_trials=1, stop_early=False
+    )
     study = create_study(name, make_storage(url, create_tables=True), spec)
     lengths = np.diff(BORDERS)
     study.enqueue_trial(space.params_for(lengths, study.user_attrs["control_period"], n_nodes=2))
