@@ -42,6 +42,9 @@ def tune_args(name: str, url: str, tmp: Path) -> list[str]:
         "--sim-time", "8", "--nodes", "2", "--intervals", "1,3",
         "--length-bounds", "0.1,1", "--horizon-bounds", "0.3,2",
         "--artifacts", str(tmp / "art"),
+        # a candidate stopped early can end within the window the signal needs: every
+        # trial here runs its whole 8 s so that a just-begun one is still running
+        "--no-stop-early",
     ]  # fmt: skip
 
 
