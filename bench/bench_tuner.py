@@ -129,15 +129,40 @@ _install_timers()
 # ------------------------------------------------------------------------------------------
 
 
-def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+def _spec(args: argparse.Namespace) -> StudySpec:
     opts = {"plant": args.plant}
-    spec = StudySpec(
+    return StudySpec(
         scenarios=("oos_tracking", "oos_hybrid"),
         scenario_options={"oos_tracking": opts, "oos_hybrid": opts},
         sim_time=args.sim_time,
         n_trials=args.trials,
         seed=1,
     )
+
+
+def compile_first(spec: StudySpec, n: int) -> dict[str, Any]:
+    """Build (and so compile, ``jit="auto"``) every solver the ``n`` candidates need, once,
+    in this process: the NLP cache on disk is then warm for every worker of both runs, so
+    neither run's trials pay a first-use compile and the two compare. What it cost is the
+    one-off time of a first study on a machine."""
+    ev = Evaluator(spec)
+    period = next(iter(ev.scenarios.values())).control_period
+    t0 = time.perf_counter()
+    built = compiled = 0
+    for params in _candidates(spec, n):
+        config = ev.config(spec.space.candidate(params, period))
+        for name, scenario in ev.scenarios.items():
+            key = len(ev._solvers)
+            solver = ev._solver(name, scenario, config)
+            if len(ev._solvers) > key:
+                built += 1
+                info = solver.build_info
+                compiled += bool(info.compiled and not info.cache_hit)
+    return {"structures": built, "compiled": compiled, "seconds": time.perf_counter() - t0}
+
+
+def _one(workers: int, args: argparse.Namespace, tmp: Path) -> dict[str, Any]:
+    spec = _spec(args)
     url = f"sqlite:///{tmp}/bench_{workers}.db" if args.storage == "sqlite" else args.pg_url
     name = f"bench-{workers}-{uuid.uuid4().hex[:8]}"
     print(f"bench_tuner: {workers} worker(s), study {name}", file=sys.stderr, flush=True)
@@ -320,12 +345,20 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"`--workers` must be positive integers, but got {args.workers!r}.")
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     rows = []
+    first = compile_first(_spec(args), args.trials)
+    if not args.json:
+        print(
+            f"solvers of the {first['structures']} structures the candidates need built first "
+            f"in {first['seconds']:.1f} s ({first['compiled']} compiled now, the rest from the "
+            "machine's NLP cache): neither run below pays a first-use compile",
+            flush=True,
+        )
     with tempfile.TemporaryDirectory() as d:
         for workers in counts:
             rows.append(_one(workers, args, Path(d)))
             if not args.json:
                 print(_line(rows[-1]), flush=True)
-    out: dict[str, Any] = {"rows": rows}
+    out: dict[str, Any] = {"rows": rows, "compile_first": first}
     by = {r["workers"]: r for r in rows}
     if 1 in by and 2 in by:
         out["scaling_1_to_2"] = by[2]["trials_per_min"] / by[1]["trials_per_min"]
