@@ -9,10 +9,12 @@ infeasible ones, so read the saving as that of a study's start), and evaluates e
 in turn — ``StudySpec(stop_early=False)``, then ``stop_early=True`` — so machine load
 affects both alike. Each setting evaluates in its own child process, as a worker does
 (``tuner._sandbox.Sandbox``), killed after ``--timeout`` seconds: a FATROP solve can loop
-forever (ARCHITECTURE.md). It prints the candidates' verdicts (they must agree, except that
-a candidate which times out when run to its end may be pruned before it reaches the hang;
-the script stops with an error otherwise), the control steps simulated (deterministic) and
-the evaluation seconds (a timed-out evaluation counts its time limit), and their ratios.
+forever (ARCHITECTURE.md); every structure's solver is built once first, so that the JIT
+cache is warm and neither setting pays a first-use compile. It prints the candidates'
+verdicts (they must agree, except that a candidate which times out when run to its end may
+be pruned before it reaches the hang; the script stops with an error otherwise), the
+control steps simulated (deterministic) and the evaluation seconds (a timed-out evaluation
+counts its time limit), and their ratios.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from ocptune.sim.runner import planned_steps
 from ocptune.sim.scenarios import get_scenario
 from ocptune.tuner import StudySpec
 from ocptune.tuner._sandbox import Outcome, Sandbox
+from ocptune.tuner.objective import Evaluator
 
 
 def _parse() -> argparse.Namespace:
@@ -85,6 +88,13 @@ def main() -> int:
     }
     sampler = optuna.samplers.RandomSampler(seed=args.seed)
     study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
+    candidates = [base.space.suggest(study.ask(), period) for _ in range(args.candidates)]
+    # every structure's NLP built (compiled, jit="auto") once here first: the cache on disk
+    # is then warm for both children, or the first to meet a structure would pay its compile
+    warm = Evaluator(base)
+    for cand in candidates:
+        for name, scenario in warm.scenarios.items():
+            warm._solver(name, scenario, warm.config(cand))
     rows = []
     with tempfile.TemporaryDirectory() as tmp, boxes[False], boxes[True]:
         print(f"# baselines of {', '.join(scenarios)} ...", file=sys.stderr)
@@ -94,8 +104,7 @@ def main() -> int:
                 raise SystemExit(f"the evaluation process did not start: {failed.reason}")
         baseline = boxes[False].local_baseline
         assert baseline is not None
-        for i in range(args.candidates):
-            cand = base.space.suggest(study.ask(), period)
+        for i, cand in enumerate(candidates):
             row: dict[str, Any] = {"n_nodes": cand.n_nodes, "borders": list(cand.borders)}
             for flag in (False, True):
                 outcome = boxes[flag].evaluate(cand, baseline, Path(tmp), f"c{i}_{flag}")
