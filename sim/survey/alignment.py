@@ -222,7 +222,7 @@ def sample_terminal_region(problem: OcpProblem, n: int, seed: int, center: Any) 
 def discretization_for(
     method: str, config: SurveyConfig, n_nodes: int, control_period: float
 ) -> Discretization:
-    """The grid of ``method`` with the seed's node count ``N^m = n_nodes`` over ``config``'s horizon.
+    """The grid of ``method`` with the seed's node count ``N^m = n_nodes`` over ``config.horizon``.
 
     What the seed's ``N`` counts (table 3.3, NLPs 2.3-2.8):
 
@@ -328,7 +328,9 @@ def _weighted_error(problem: OcpProblem, X: np.ndarray, X_ref: np.ndarray) -> fl
     if problem.error is None:
         D = X - X_ref
     else:
-        D = np.stack([np.asarray(problem.error(x, r)).ravel() for x, r in zip(X, X_ref)])
+        D = np.stack(
+            [np.asarray(problem.error(x, r)).ravel() for x, r in zip(X, X_ref, strict=True)]
+        )
     return float(np.einsum("ij,jk,ik->", D, problem.Q, D))
 
 
@@ -362,7 +364,7 @@ def method_error(
 ) -> float:
     """Mean over the initial states of the cumulated error (eq. 3.7); ``inf`` on a failure."""
     total = 0.0
-    for sol, X_ref in zip(_solve_all(problem, disc, x0s, reference), ref.states):
+    for sol, X_ref in zip(_solve_all(problem, disc, x0s, reference), ref.states, strict=True):
         if sol is None:
             return math.inf
         total += _weighted_error(problem, sol.state_at(ref.times), X_ref)
@@ -380,7 +382,7 @@ def reference_solution(
     disc = discretization_for("ms_rk4", config, n_steps + 1, config.horizon / n_steps)
     times = np.asarray(disc.borders, dtype=float)
     states = []
-    for x0, sol in zip(x0s, _solve_all(problem, disc, x0s, reference)):
+    for x0, sol in zip(x0s, _solve_all(problem, disc, x0s, reference), strict=True):
         if sol is None:
             raise InvalidScenarioError(
                 f"The MS-RK4 reference ({n_steps} steps over {config.horizon} s) failed from "
@@ -606,14 +608,14 @@ def write_alignment(
     for c in configs:
         cells = []
         for m in methods:
-            a = cell.get((c, m))
-            if a is None:
+            hit = cell.get((c, m))
+            if hit is None:
                 cells.append("")
                 continue
-            text = f"{a.n_nodes}{'' if a.met or a.method in BASELINES else ' †'}"
-            seed_n = seed_table.get(c, {}).get(m)
-            if seed_n is not None:
-                text += f" (seed {seed_n})"
+            text = f"{hit.n_nodes}{'' if hit.met or hit.method in BASELINES else ' †'}"
+            seed_value = seed_table.get(c, {}).get(m)
+            if seed_value is not None:
+                text += f" (seed {seed_value})"
             cells.append(text)
         lines.append(f"| {c} | " + " | ".join(cells) + " |")
     md_path = out_dir / "alignment.md"
