@@ -18,6 +18,7 @@ from __future__ import annotations
 import dataclasses
 import time
 import traceback
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -133,18 +134,30 @@ class SurveyTask:
         return out
 
 
-def survey_scenario(name: str, n_cl: int, seed: int, sim_time: float) -> Scenario:
+def survey_scenario(
+    name: str, n_cl: int, seed: int, sim_time: float, control_period: float | None = None
+) -> Scenario:
     """Scenario ``name`` with ``n_cl`` initial states sampled uniformly in its terminal
-    region (seed 3.2.2 step 1) around its reference at t = 0, each run ``sim_time`` long."""
+    region (seed 3.2.2 step 1) around its reference at t = 0, each run ``sim_time`` long,
+    the MPC sampled at ``control_period`` (default: the scenario's).
+
+    The survey samples at the configuration's MS step ``T/(N^MS − 1)``
+    (:attr:`SurveyConfig.control_period`: 0.0111 s for 0110, 0.0103 s for 0330, 0.0102 s
+    for 0550), not at the scenario's rounded 0.011 s: the structured methods refuse a first
+    interval shorter than Δt, and MS's steps are its intervals. The plant takes its RK4
+    substeps per period (the pendulums' ``Rk4Plant``: ten, Δt_sim = Δt/10).
+    """
     from ocptune.sim.survey.alignment import sample_terminal_region
 
     base = get_scenario(name)
     center = np.asarray(base.reference(np.zeros(1)), dtype=float)[0]
     x0s = np.asarray(sample_terminal_region(base.problem, n_cl, seed, center), dtype=float)
+    dt = base.control_period if control_period is None else float(control_period)
     return dataclasses.replace(
         base,
+        control_period=dt,
         initial_states=tuple(np.array(x) for x in x0s),
-        duration=max(float(sim_time), base.control_period),
+        duration=max(float(sim_time), dt),
     )
 
 
@@ -156,13 +169,16 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
     variables/constraints), ``compiled``, ``build_time_s``, per run ``cold_solve_s`` (the
     first solve of the run, from the cold start), ``warm_solve_s`` (the others) and
     ``iterations``, ``cost`` (Π per run, eq. 3.10), ``outcomes`` (solves per class over
-    all runs) and ``wall_time_s`` of the whole task.
+    all runs), ``warnings`` (e.g. FATROP on an NLP without stage structure) and
+    ``wall_time_s`` of the whole task.
     """
     t0 = time.perf_counter()
     record: dict[str, Any] = {"format": RECORD_FORMAT, "task": task.as_dict(), "ok": False}
     try:
-        scenario = survey_scenario(task.scenario, task.n_cl, task.seed, task.sim_time)
         disc = disc_from_dict(task.discretization)
+        scenario = survey_scenario(
+            task.scenario, task.n_cl, task.seed, task.sim_time, disc.control_period
+        )
         config = ControllerConfig(
             method=disc.method,
             borders=tuple(disc.borders),
@@ -170,7 +186,9 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
             solver=task.solver,
             jit=task.jit,
         )
-        result = simulate(scenario, config, sim_time=task.sim_time)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            result = simulate(scenario, config, sim_time=task.sim_time)
     except Exception as exc:  # a task's failure is data of the survey (module docstring)
         record["error"] = f"{type(exc).__name__}: {exc}"
         record["traceback"] = traceback.format_exc(limit=8)
@@ -192,6 +210,7 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
         iterations=[[int(v) for v in r.iterations] for r in result.runs],
         cost=[float(r.closed_loop_cost) for r in result.runs],
         outcomes=outcomes,
+        warnings=sorted({str(w.message) for w in caught}),
         wall_time_s=time.perf_counter() - t0,
     )
     return record

@@ -54,6 +54,7 @@ def write_json_atomic(path: Path, data: Any) -> None:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=1, allow_nan=True)
             fh.write("\n")
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would hide the results from the user's group
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

@@ -1,0 +1,442 @@
+"""The survey end to end: alignment, closed-loop tasks, table, figures, findings.
+
+:func:`run_survey` (what ``ocptune survey`` calls):
+
+1. validates every name (scenarios, configuration codes, methods, solvers) before any work;
+2. per scenario and configuration, the open-loop alignment (seed 3.2.1, :func:`align`) once,
+   stored in ``DIR/<scenario>/alignment.json`` (and ``alignment.csv``/``.md``); a stored one
+   is reused;
+3. one task per method × solver × configuration (:mod:`.closed_loop`), plus the LGR-LOC*
+   grids of seed table 3.5 when ``lgr_loc_star`` is among the methods; tasks whose record is
+   stored already are skipped (``DIR/<scenario>/tasks/``), the others run in ``workers``
+   processes (``spawn``), each writing its record atomically when done, so an interrupted
+   survey resumes where it stopped;
+4. ``results.csv`` and ``summary.md`` over every scenario in ``DIR``, the figures per scenario
+   (``DIR/<scenario>/solve_times.png``, ``q95_over_n.png``, ``cost.png``,
+   ``lgr_loc_star.png``) and, with two scenarios in ``DIR``, ``models.png``.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from ocptune.mpc import check_solver, get_method
+from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.scenarios import get_scenario
+from ocptune.sim.survey import store
+from ocptune.sim.survey.closed_loop import (
+    LGR_LOC_STAR,
+    RECORD_FORMAT,
+    SurveyTask,
+    disc_to_dict,
+    lgr_loc_star_discretization,
+    run_task,
+)
+
+__all__ = [
+    "DEFAULT_CONFIGS",
+    "DEFAULT_SOLVERS",
+    "SurveyReport",
+    "default_methods",
+    "plan_tasks",
+    "run_survey",
+]
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_CONFIGS: tuple[str, ...] = ("0110", "0330", "0550")
+DEFAULT_SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqp")
+#: initial states of the open-loop alignment (seed 3.3.1: N_OL,init = 5)
+ALIGN_INITIAL = 5
+
+
+def default_methods() -> tuple[str, ...]:
+    """The seed's table 3.3 methods and LGR-LOC* (seed 3.4)."""
+    from ocptune.sim.survey.alignment import SURVEY_METHODS
+
+    return (*SURVEY_METHODS, LGR_LOC_STAR)
+
+
+@dataclass(kw_only=True)
+class SurveyReport:
+    """What :func:`run_survey` did (``--json`` prints :meth:`as_dict`)."""
+
+    out: Path
+    scenarios: tuple[str, ...]
+    tasks_total: int = 0
+    tasks_skipped: int = 0
+    tasks_run: int = 0
+    tasks_failed: int = 0
+    alignments_computed: int = 0
+    alignments_reused: int = 0
+    files: list[Path] = field(default_factory=list)
+    wall_time_s: float = 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "out": str(self.out),
+            "scenarios": list(self.scenarios),
+            "tasks_total": self.tasks_total,
+            "tasks_skipped": self.tasks_skipped,
+            "tasks_run": self.tasks_run,
+            "tasks_failed": self.tasks_failed,
+            "alignments_computed": self.alignments_computed,
+            "alignments_reused": self.alignments_reused,
+            "files": [str(p) for p in self.files],
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+def _check_names(
+    scenarios: Sequence[str], configs: Sequence[str], methods: Sequence[str], solvers: Sequence[str]
+) -> None:
+    from ocptune.sim.survey.alignment import SURVEY_METHODS, parse_config
+
+    for label, values in (
+        ("scenario", scenarios),
+        ("config", configs),
+        ("method", methods),
+        ("solver", solvers),
+    ):
+        if not values:
+            raise InvalidScenarioError(f"Give at least one {label}.")
+        dup = sorted({v for v in values if list(values).count(v) > 1})
+        if dup:
+            raise InvalidScenarioError(f"The {label}s {dup} are given more than once.")
+    for s in scenarios:
+        get_scenario(s)
+    for c in configs:
+        parse_config(c)
+    allowed = (*SURVEY_METHODS, LGR_LOC_STAR)
+    for m in methods:
+        get_method(m)
+        if m not in allowed:
+            raise InvalidScenarioError(
+                f"Method {m!r} is not one the survey compares; choose from {', '.join(allowed)}."
+            )
+    for s in solvers:
+        check_solver(s)
+
+
+def alignment_key(code: str, n_initial: int, seed: int) -> str:
+    """The key of an alignment in ``alignment.json``: what changes its result."""
+    return f"{code} n_initial={n_initial} seed={seed}"
+
+
+def _align_job(
+    scenario: str, code: str, methods: tuple[str, ...], n_initial: int, seed: int
+) -> list[dict[str, Any]]:
+    from ocptune.sim.survey.alignment import align, parse_config
+
+    rows = align(
+        get_scenario(scenario), parse_config(code), methods, n_initial=n_initial, seed=seed
+    )
+    return [store.alignment_to_dict(r) for r in rows]
+
+
+def _task_job(task: SurveyTask, out: str) -> dict[str, Any]:
+    record = run_task(task)
+    store.save_task(Path(out), task, record)
+    return record
+
+
+def plan_tasks(
+    scenario: str,
+    configs: Sequence[str],
+    methods: Sequence[str],
+    solvers: Sequence[str],
+    alignments: dict[str, list[Any]],
+    *,
+    n_cl: int,
+    seed: int,
+    sim_time: float,
+    jit: bool | str = "auto",
+) -> list[SurveyTask]:
+    """The tasks of one scenario: every method × solver × configuration.
+
+    A method's grid is its alignment's (``alignments[code]``), with the MPC's sampling
+    period ``T/(N^MS − 1)`` as control period (the alignment solves its open-loop NLPs
+    with a tenth of it, so no input is tied there; the closed loop ties the inputs inside
+    the first period, seed eq. 3.9). LGR-LOC* takes the grid of seed table 3.5.
+    """
+    from ocptune.sim.survey.alignment import parse_config
+
+    tasks = []
+    for code in configs:
+        cfg = parse_config(code)
+        dt = cfg.control_period
+        rows = {r.method: r for r in alignments.get(code, [])}
+        for method in methods:
+            if method == LGR_LOC_STAR:
+                disc = lgr_loc_star_discretization(cfg.horizon, dt)
+                n_nodes = (len(disc.borders) - 1) * int(disc.n_nodes or 0)
+            else:
+                row = rows.get(method)
+                if row is None:
+                    raise InvalidScenarioError(
+                        f"The alignment of {scenario} {code} has no row for {method!r}."
+                    )
+                disc = replace(row.discretization, control_period=dt)
+                n_nodes = int(row.n_nodes)
+            for solver in solvers:
+                tasks.append(
+                    SurveyTask(
+                        scenario=scenario,
+                        config=code,
+                        method=method,
+                        solver=solver,
+                        n_nodes=n_nodes,
+                        discretization=disc_to_dict(disc),
+                        n_cl=n_cl,
+                        seed=seed,
+                        sim_time=float(sim_time),
+                        jit=jit,
+                    )
+                )
+    return tasks
+
+
+def _pool(workers: int) -> ProcessPoolExecutor:
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _run_jobs(
+    jobs: Sequence[tuple[Callable[..., Any], tuple[Any, ...], str]],
+    workers: int,
+    on_done: Callable[[str, Any, float], None],
+    *,
+    progress: bool,
+    desc: str,
+) -> None:
+    """Run ``(fn, args, name)`` jobs in-process (``workers == 1``) or in a process pool;
+    ``on_done(name, result, seconds)`` after each, in completion order."""
+    bar = None
+    if progress and jobs:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(jobs), desc=desc, unit="task", file=sys.stderr)
+    try:
+        if workers <= 1:
+            for fn, args, name in jobs:
+                t0 = time.perf_counter()
+                result = fn(*args)
+                on_done(name, result, time.perf_counter() - t0)
+                if bar is not None:
+                    bar.update()
+            return
+        with _pool(workers) as pool:
+            started: dict[Future[Any], tuple[str, float]] = {}
+            for fn, args, name in jobs:
+                started[pool.submit(fn, *args)] = (name, time.perf_counter())
+            pending = set(started)
+            try:
+                while pending:
+                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in done:
+                        name, t0 = started[fut]
+                        on_done(name, fut.result(), time.perf_counter() - t0)
+                        if bar is not None:
+                            bar.update()
+            except BaseException:
+                for fut in pending:
+                    fut.cancel()
+                raise
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _stored_records(out: Path, skip: Iterable[str]) -> list[dict[str, Any]]:
+    """Task records of the scenarios in ``out`` that this run does not cover."""
+    import json
+
+    records = []
+    skip = set(skip)
+    for path in sorted(Path(out).glob("*/tasks/*.json")):
+        if path.parent.parent.name in skip:
+            continue
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        if isinstance(data, dict) and data.get("format") == RECORD_FORMAT and "task" in data:
+            records.append(data)
+    return records
+
+
+def run_survey(
+    scenarios: Sequence[str],
+    *,
+    out: Path,
+    configs: Sequence[str] = DEFAULT_CONFIGS,
+    methods: Sequence[str] | None = None,
+    solvers: Sequence[str] = DEFAULT_SOLVERS,
+    n_cl: int = 10,
+    sim_time: float = 2.0,
+    workers: int = 1,
+    seed: int = 0,
+    n_align: int = ALIGN_INITIAL,
+    jit: bool | str = "auto",
+    progress: bool = False,
+    echo: Callable[[str], None] | None = None,
+) -> SurveyReport:
+    """Run (or resume) the survey into ``out``; see the module docstring.
+
+    Parameters
+    ----------
+    scenarios : sequence of str
+        Registered scenarios (``pendulum3``, ``pendulum1``, a user's own).
+    configs : sequence of str
+        Configuration codes (seed table 3.2: ``"0110"`` is T = 0.1 s, N^MS = 10).
+    methods : sequence of str, optional
+        Default: the eight methods of seed table 3.3 and ``lgr_loc_star``.
+    solvers : sequence of str
+        Every method runs on each.
+    n_cl : int
+        Closed loops per task, from initial states sampled in the terminal region.
+    sim_time : float
+        Simulated time of each closed loop [s] (seed: 2).
+    workers : int
+        Processes the alignments and tasks run in (1: in this process).
+    seed : int
+        Seed of the closed loops' and the alignment's initial states.
+    n_align : int
+        Initial states of the alignment (seed: 5).
+    progress : bool
+        Progress bars (tqdm) on stderr; otherwise ``echo`` gets one line per task.
+    echo : callable, optional
+        Receives the survey's lines (what was skipped, each task's end).
+    """
+    t_start = time.perf_counter()
+    methods = default_methods() if methods is None else tuple(methods)
+    scenarios, configs, solvers = tuple(scenarios), tuple(configs), tuple(solvers)
+    _check_names(scenarios, configs, methods, solvers)
+    if n_cl < 1:
+        raise InvalidScenarioError(f"`n_cl >= 1` must hold, but got {n_cl=}.")
+    if not sim_time > 0:
+        raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
+    if workers < 1:
+        raise InvalidScenarioError(f"`workers >= 1` must hold, but got {workers=}.")
+    say = echo if echo is not None else (lambda text: logger.info("%s", text))
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = SurveyReport(out=out, scenarios=scenarios)
+    aligned = tuple(m for m in methods if m != LGR_LOC_STAR)
+
+    # 1. alignments
+    alignments: dict[str, dict[str, list[Any]]] = {s: {} for s in scenarios}
+    jobs = []
+    for s in scenarios:
+        for code in configs:
+            rows = store.load_alignment(out, s, alignment_key(code, n_align, seed))
+            if rows is not None and {r.method for r in rows} >= set(aligned):
+                alignments[s][code] = rows
+                report.alignments_reused += 1
+            elif aligned:
+                jobs.append((_align_job, (s, code, aligned, n_align, seed), f"{s}/{code}"))
+    if report.alignments_reused:
+        say(f"{report.alignments_reused} alignments stored before: reused")
+
+    def aligned_done(name: str, rows: list[dict[str, Any]], seconds: float) -> None:
+        s, code = name.split("/")
+        objs = [store.alignment_from_dict(r) for r in rows]
+        alignments[s][code] = objs
+        store.save_alignment(out, s, alignment_key(code, n_align, seed), objs)
+        report.alignments_computed += 1
+        if not progress:
+            say(f"aligned {name} in {seconds:.1f} s")
+
+    _run_jobs(jobs, workers, aligned_done, progress=progress, desc="alignment")
+    from ocptune.sim.survey.alignment import write_alignment
+
+    for s in scenarios:
+        rows_all = [r for code in configs for r in alignments[s].get(code, [])]
+        sdir = store.scenario_dir(out, s)
+        fresh = report.alignments_computed or not (sdir / "alignment.csv").exists()
+        if rows_all and fresh:  # else they are as written before (a resumed survey)
+            report.files += write_alignment(rows_all, sdir)
+
+    # 2. tasks
+    tasks = [
+        t
+        for s in scenarios
+        for t in plan_tasks(
+            s,
+            configs,
+            methods,
+            solvers,
+            alignments[s],
+            n_cl=n_cl,
+            seed=seed,
+            sim_time=sim_time,
+            jit=jit,
+        )
+    ]
+    records: dict[str, dict[str, Any]] = {}
+    todo = []
+    for t in tasks:
+        rec = store.load_task(out, t)
+        if rec is None:
+            todo.append(t)
+        else:
+            records[f"{t.scenario}/{t.key}"] = rec
+    report.tasks_total = len(tasks)
+    report.tasks_skipped = len(tasks) - len(todo)
+    say(f"{report.tasks_skipped} of {len(tasks)} tasks done before: skipped")
+    n_todo = len(todo)
+
+    def task_done(name: str, rec: dict[str, Any], seconds: float) -> None:
+        records[name] = rec
+        report.tasks_run += 1
+        if not rec.get("ok"):
+            report.tasks_failed += 1
+        if not progress:
+            what = "ok" if rec.get("ok") else f"failed: {rec.get('error')}"
+            say(f"task {report.tasks_run}/{n_todo} {name}: {what} ({seconds:.1f} s)")
+
+    _run_jobs(
+        [(_task_job, (t, str(out)), f"{t.scenario}/{t.key}") for t in todo],
+        workers,
+        task_done,
+        progress=progress,
+        desc="closed loops",
+    )
+
+    # 3. outputs
+    from ocptune.sim.survey import plots, summary
+
+    mine = [records[f"{t.scenario}/{t.key}"] for t in tasks]
+    others = _stored_records(out, scenarios)
+    every = mine + others
+    all_scenarios = list(scenarios) + sorted({r["task"]["scenario"] for r in others})
+    rows = summary.results_rows(every)
+    report.files.append(summary.write_results_csv(out / "results.csv", rows))
+    for s in scenarios:
+        report.files += plots.write_scenario_figures(
+            [r for r in mine if r["task"]["scenario"] == s], store.scenario_dir(out, s)
+        )
+    if len(all_scenarios) >= 2:
+        report.files += plots.write_models_figure(every, all_scenarios, out / "models.png")
+    settings = {
+        "scenarios": ", ".join(all_scenarios),
+        "configurations": ", ".join(configs),
+        "methods": ", ".join(methods),
+        "solvers": ", ".join(solvers),
+        "N_CL": n_cl,
+        "T_sim": f"{sim_time:g} s",
+        "seed": seed,
+        "alignment initial states": n_align,
+    }
+    report.files.append(
+        summary.write_summary(out / "summary.md", rows, all_scenarios, settings=settings)
+    )
+    report.wall_time_s = time.perf_counter() - t_start
+    return report

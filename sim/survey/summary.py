@@ -1,0 +1,541 @@
+"""The survey's table (``results.csv``) and findings (``summary.md``), computed from the tasks.
+
+Each finding restates one of the seed's remarks 3.3.1–3.4.2, the seed's claim beside what
+the data say and a verdict: ``reproduced``, ``partly reproduced``, ``not reproduced``, or
+``cannot be decided`` when the survey lacks what the remark compares (a reduced run: one
+configuration, no IPOPT, no global method, ...), saying what is missing.
+
+Thresholds, stated once: two solve times are "comparable" within a factor
+:data:`COMPARABLE` (1.5×) either way; a method's closed-loop cost is at "parity" with MS
+when the median of ``(Π^m − Π^MS)/Π^MS`` over the runs is within :data:`COST_PARITY`
+(±20 %, the spread the seed reports for N = 10 in remark 3.3.6).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ocptune.sim.survey.closed_loop import LGR_LOC_STAR, warm_times
+
+__all__ = [
+    "COLUMNS",
+    "COMPARABLE",
+    "COST_PARITY",
+    "Finding",
+    "findings",
+    "relative_costs",
+    "results_rows",
+    "write_results_csv",
+    "write_summary",
+]
+
+#: two solve times within this factor either way are "comparable"
+COMPARABLE = 1.5
+#: |median relative cost| within this share is "parity" with MS
+COST_PARITY = 0.20
+#: the shooting baseline every cost is normalised to (seed fig. 3.5)
+BASELINE = "ms_euler"
+SHOOTING = ("ms_euler", "ms_rk4")
+#: collocation methods with a sparse Jacobian FATROP cannot exploit (seed remark 3.3.2)
+SPARSE_COLLOCATION = ("trapezoidal", "hermite_simpson", "lgl_loc", "lgr_loc")
+GLOBAL_PS = ("lgl", "lgr")
+
+#: results.csv: column name -> what it counts (the header is the name; the units are in it)
+COLUMNS: dict[str, str] = {
+    "scenario": "scenario name",
+    "config": "configuration code TTNN (T = TT/10 s, N^MS = NN)",
+    "horizon_s": "prediction horizon T [s]",
+    "n_ms": "MS steps N^MS of the configuration",
+    "method": "transcription (registry name)",
+    "solver": "NLP solver",
+    "n_nodes": "the method's node count N^m (seed table 3.3; LGR-LOC*: sum of N_l)",
+    "n_intervals": "intervals of the grid",
+    "nlp_variables": "NLP decision variables n_x",
+    "nlp_constraints": "NLP constraints n_g",
+    "runs": "closed loops (initial states) N_CL",
+    "warm_solves": "warm-started solves timed (all runs, cold first ones left out)",
+    "solve_p05_ms": "5 % quantile of the warm solve times [ms]",
+    "solve_median_ms": "median warm solve time [ms]",
+    "solve_q95_ms": "95 % quantile of the warm solve times [ms]",
+    "solve_max_ms": "longest warm solve [ms]",
+    "cold_solve_max_ms": "longest cold first solve of a run [ms]",
+    "control_period_ms": "MPC sampling period Δt, the real-time budget [ms]",
+    "q95_over_period": "solve_q95_ms / control_period_ms [-]",
+    "cost_mean": "closed-loop cost Π (eq. 3.10), mean over runs [-]",
+    "cost_rel_ms_median": "median over runs of (Π^m - Π^MS)/Π^MS, same solver [-]",
+    "solves_converged": "solves that converged",
+    "solves_iteration_limit": "solves stopped at the iteration cap, iterate applied",
+    "solves_failed": "failed solves (previous plan or no plan applied)",
+    "task_wall_s": "wall time of the task (build and all runs) [s]",
+    "error": "why the task failed (empty: it ran)",
+}
+
+
+def _key(rec: Mapping[str, Any]) -> tuple[str, str, str, str]:
+    t = rec["task"]
+    return (t["scenario"], t["config"], t["method"], t["solver"])
+
+
+def _q(values: np.ndarray, q: float) -> float:
+    return float(np.quantile(values, q)) if values.size else math.nan
+
+
+def relative_costs(
+    records: Sequence[Mapping[str, Any]],
+) -> dict[tuple[str, str, str, str], np.ndarray]:
+    """Per task, ``(Π^m_k − Π^MS_k)/Π^MS_k`` for each run ``k`` against MS (``ms_euler``) on
+    the same scenario, configuration and initial states, with the same solver if that task
+    ran, else FATROP's, IPOPT's or any MS task that ran."""
+    ms: dict[tuple[str, str, str], np.ndarray] = {}
+    for rec in records:
+        s, c, m, solver = _key(rec)
+        if m == BASELINE and rec.get("ok"):
+            ms[(s, c, solver)] = np.asarray(rec["cost"], dtype=float)
+    out = {}
+    for rec in records:
+        if not rec.get("ok"):
+            continue
+        s, c, _m, solver = _key(rec)
+        base = ms.get((s, c, solver))
+        for other in ("fatrop", "ipopt", *sorted(x for (ss, cc, x) in ms if (ss, cc) == (s, c))):
+            if base is None:
+                base = ms.get((s, c, other))
+        cost = np.asarray(rec["cost"], dtype=float)
+        if base is not None and base.shape == cost.shape:
+            out[_key(rec)] = (cost - base) / base
+    return out
+
+
+def results_rows(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per task with the columns of :data:`COLUMNS`."""
+    from ocptune.sim.survey.alignment import parse_config
+
+    rel = relative_costs(records)
+    rows = []
+    for rec in sorted(records, key=_key):
+        t = rec["task"]
+        cfg = parse_config(t["config"])
+        warm = warm_times(rec)
+        ok = bool(rec.get("ok"))
+        dt = float(rec.get("control_period_s") or t["discretization"]["control_period"])
+        outcomes = rec.get("outcomes") or {}
+        r = rel.get(_key(rec))
+        q95 = _q(warm, 0.95)
+        rows.append(
+            {
+                "scenario": t["scenario"],
+                "config": t["config"],
+                "horizon_s": cfg.horizon,
+                "n_ms": cfg.n_steps,
+                "method": t["method"],
+                "solver": t["solver"],
+                "n_nodes": t["n_nodes"],
+                "n_intervals": len(t["discretization"]["borders"]) - 1,
+                "nlp_variables": rec.get("n_x", ""),
+                "nlp_constraints": rec.get("n_g", ""),
+                "runs": len(rec.get("cost") or []) if ok else 0,
+                "warm_solves": int(warm.size),
+                "solve_p05_ms": 1e3 * _q(warm, 0.05),
+                "solve_median_ms": 1e3 * _q(warm, 0.5),
+                "solve_q95_ms": 1e3 * q95,
+                "solve_max_ms": 1e3 * float(warm.max()) if warm.size else math.nan,
+                "cold_solve_max_ms": 1e3 * max(rec["cold_solve_s"]) if ok else math.nan,
+                "control_period_ms": 1e3 * dt,
+                "q95_over_period": q95 / dt,
+                "cost_mean": float(np.mean(rec["cost"])) if ok else math.nan,
+                "cost_rel_ms_median": float(np.median(r)) if r is not None else math.nan,
+                "solves_converged": outcomes.get("converged", ""),
+                "solves_iteration_limit": outcomes.get("iteration_limit", ""),
+                "solves_failed": (outcomes.get("previous_plan", 0) + outcomes.get("failed", 0))
+                if ok
+                else "",
+                "task_wall_s": rec.get("wall_time_s", math.nan),
+                "error": "" if ok else str(rec.get("error", "unknown error")),
+            }
+        )
+    return rows
+
+
+def _fmt(value: Any) -> Any:
+    if isinstance(value, float):
+        return "" if math.isnan(value) else f"{value:.6g}"
+    return value
+
+
+def write_results_csv(path: Path, rows: Sequence[Mapping[str, Any]]) -> Path:
+    """``results.csv``: the header row names the columns of :data:`COLUMNS` (units inside)."""
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=list(COLUMNS), lineterminator="\n")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: _fmt(row.get(k, "")) for k in COLUMNS})
+    return write_text_if_changed(path, buf.getvalue())
+
+
+def write_text_if_changed(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` (atomically) unless the file holds it already."""
+    path = Path(path)
+    if path.exists() and path.read_text(encoding="utf-8") == text:
+        return path
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    tmp.replace(path)
+    return path
+
+
+# ---- findings ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True)
+class Finding:
+    """One remark of the seed checked on the data."""
+
+    remark: str
+    seed_claim: str
+    verdict: str  # reproduced | partly reproduced | not reproduced | cannot be decided
+    detail: str
+
+    def markdown(self) -> str:
+        return (
+            f"### Remark {self.remark}: {self.verdict}\n\n"
+            f"- **Seed:** {self.seed_claim}\n- **Here:** {self.detail}\n"
+        )
+
+
+class _Table:
+    """q95 and relative cost looked up by (config, method, solver) for one scenario."""
+
+    def __init__(self, rows: Iterable[Mapping[str, Any]], scenario: str) -> None:
+        self.rows = [r for r in rows if r["scenario"] == scenario and not r["error"]]
+        self.q95 = {
+            (r["config"], r["method"], r["solver"]): float(r["solve_q95_ms"]) for r in self.rows
+        }
+        self.rel = {
+            (r["config"], r["method"], r["solver"]): float(r["cost_rel_ms_median"])
+            for r in self.rows
+        }
+        self.n_ms = {r["config"]: int(r["n_ms"]) for r in self.rows}
+        self.configs = sorted(self.n_ms, key=self.n_ms.__getitem__)
+
+    def get(self, config: str, method: str, solver: str) -> float | None:
+        v = self.q95.get((config, method, solver))
+        return None if v is None or math.isnan(v) else v
+
+
+def _verdict(hits: int, total: int) -> str:
+    if hits == total:
+        return "reproduced"
+    return "not reproduced" if hits == 0 else "partly reproduced"
+
+
+def _undecided(remark: str, claim: str, why: str) -> Finding:
+    return Finding(remark=remark, seed_claim=claim, verdict="cannot be decided", detail=why)
+
+
+def _remark_331(t: _Table) -> Finding:
+    claim = "MS + FATROP has the lowest 95 % quantile (and maximum) of the solve time for N ≤ 50."
+    if not t.configs or not any(t.get(c, BASELINE, "fatrop") for c in t.configs):
+        return _undecided("3.3.1", claim, "no MS + FATROP task ran.")
+    parts, hits, total = [], 0, 0
+    for c in t.configs:
+        ms = t.get(c, BASELINE, "fatrop")
+        others = {
+            (m, s): v
+            for (cc, m, s), v in t.q95.items()
+            if cc == c and (m, s) != (BASELINE, "fatrop")
+        }
+        others = {k: v for k, v in others.items() if not math.isnan(v)}
+        if ms is None or not others:
+            continue
+        total += 1
+        (bm, bs), best = min(others.items(), key=lambda kv: kv[1])
+        hits += ms < best
+        parts.append(
+            f"{c} (N^MS = {t.n_ms[c]}): {'yes' if ms < best else 'no'}, "
+            f"{ms / best:.2f}× the next best ({bm} + {bs}, {best:.3g} ms)"
+        )
+    if total == 0:
+        return _undecided("3.3.1", claim, "only MS + FATROP ran: nothing to compare with.")
+    return Finding(
+        remark="3.3.1", seed_claim=claim, verdict=_verdict(hits, total), detail="; ".join(parts)
+    )
+
+
+def _remark_332(t: _Table) -> Finding:
+    claim = (
+        "FATROP is the best solver for shooting (MS, MS-RK4); IPOPT for the sparse collocation "
+        "methods (TC, HS, LGL-LOC, LGR-LOC), which FATROP cannot exploit. MS-RK4 is 2.75× "
+        "(N = 10) to 3.5× (N = 30, 50) slower than MS on FATROP."
+    )
+    pairs = []
+    for c in t.configs:
+        for m in (*SHOOTING, *SPARSE_COLLOCATION):
+            f, i = t.get(c, m, "fatrop"), t.get(c, m, "ipopt")
+            if f is not None and i is not None:
+                pairs.append((c, m, f, i))
+    if not pairs:
+        return _undecided("3.3.2", claim, "no method ran on both FATROP and IPOPT.")
+    shoot = [(c, m, f, i) for c, m, f, i in pairs if m in SHOOTING]
+    coll = [(c, m, f, i) for c, m, f, i in pairs if m in SPARSE_COLLOCATION]
+    parts, hits = [], 0
+    if shoot:
+        good = sum(f < i for _c, _m, f, i in shoot)
+        hits += good
+        ratios = ", ".join(f"{m} {c} {i / f:.2f}×" for c, m, f, i in shoot)
+        parts.append(
+            f"shooting: FATROP faster in {good} of {len(shoot)} (IPOPT/FATROP q95: {ratios})"
+        )
+    if coll:
+        good = sum(i < f for _c, _m, f, i in coll)
+        hits += good
+        ratios = ", ".join(f"{m} {c} {f / i:.2f}×" for c, m, f, i in coll)
+        parts.append(
+            f"sparse collocation: IPOPT faster in {good} of {len(coll)} "
+            f"(FATROP/IPOPT q95: {ratios})"
+        )
+    rk4 = [
+        f"{c} {t.get(c, 'ms_rk4', 'fatrop') / t.get(c, BASELINE, 'fatrop'):.2f}×"  # type: ignore[operator]
+        for c in t.configs
+        if t.get(c, "ms_rk4", "fatrop") and t.get(c, BASELINE, "fatrop")
+    ]
+    if rk4:
+        parts.append("MS-RK4/MS on FATROP: " + ", ".join(rk4))
+    return Finding(
+        remark="3.3.2",
+        seed_claim=claim,
+        verdict=_verdict(hits, len(shoot) + len(coll)),
+        detail="; ".join(parts),
+    )
+
+
+def _remark_333(t: _Table) -> Finding:
+    claim = (
+        "Global pseudospectral methods (LGL, LGR) scale better over the horizon than shooting: "
+        "their q95 grows less from the shortest to the longest configuration."
+    )
+    if len(t.configs) < 2:
+        return _undecided("3.3.3", claim, "one configuration only: no scaling over N to compare.")
+    lo, hi = t.configs[0], t.configs[-1]
+    parts, hits, total = [], 0, 0
+    for s in ("fatrop", "ipopt", "sqp"):
+        ref = [t.get(lo, m, s) for m in SHOOTING], [t.get(hi, m, s) for m in SHOOTING]
+        growth_shoot = [b / a for a, b in zip(*ref, strict=True) if a and b]
+        for m in GLOBAL_PS:
+            a, b = t.get(lo, m, s), t.get(hi, m, s)
+            if not (a and b and growth_shoot):
+                continue
+            total += 1
+            g = b / a
+            hits += g < min(growth_shoot)
+            parts.append(
+                f"{m} + {s}: ×{g:.2f} from {lo} to {hi} against shooting's "
+                + "/".join(f"×{x:.2f}" for x in growth_shoot)
+            )
+    if total == 0:
+        return _undecided(
+            "3.3.3", claim, "no global PS and shooting method ran in two configurations."
+        )
+    return Finding(
+        remark="3.3.3", seed_claim=claim, verdict=_verdict(hits, total), detail="; ".join(parts)
+    )
+
+
+def _remark_335(t: _Table) -> Finding:
+    claim = "HS and TC take comparable solve times at similar accuracy."
+    parts, hits, total = [], 0, 0
+    for c in t.configs:
+        for s in ("fatrop", "ipopt", "sqp"):
+            hs, tc = t.get(c, "hermite_simpson", s), t.get(c, "trapezoidal", s)
+            if hs and tc:
+                total += 1
+                r = hs / tc
+                hits += 1 / COMPARABLE <= r <= COMPARABLE
+                parts.append(f"{c} {s}: HS/TC q95 {r:.2f}")
+    if total == 0:
+        return _undecided("3.3.5", claim, "HS and TC did not both run.")
+    return Finding(
+        remark="3.3.5",
+        seed_claim=claim,
+        verdict=_verdict(hits, total),
+        detail=f"comparable (within {COMPARABLE}×) in {hits} of {total}: " + "; ".join(parts),
+    )
+
+
+def _remark_336(t: _Table) -> Finding:
+    claim = (
+        "Closed-loop cost: collocation at the aligned node counts is at parity with MS (median "
+        "10–20 % better at N = 10, the methods align as N grows): not generally better."
+    )
+    parts, hits, total = [], 0, 0
+    for c in t.configs:
+        vals = {
+            (m, s): v
+            for (cc, m, s), v in t.rel.items()
+            if cc == c and m not in (BASELINE, LGR_LOC_STAR) and not math.isnan(v)
+        }
+        if not vals:
+            continue
+        total += len(vals)
+        good = sum(abs(v) <= COST_PARITY for v in vals.values())
+        hits += good
+        lo, hi = min(vals.values()), max(vals.values())
+        parts.append(
+            f"{c}: {good} of {len(vals)} within ±{COST_PARITY:.0%}, medians {lo:+.1%} to {hi:+.1%}"
+        )
+    if total == 0:
+        return _undecided("3.3.6", claim, "no method beside MS ran with MS on the same states.")
+    return Finding(
+        remark="3.3.6", seed_claim=claim, verdict=_verdict(hits, total), detail="; ".join(parts)
+    )
+
+
+def _remark_34(t: _Table) -> list[Finding]:
+    claim1 = "LGR-LOC* and MS on FATROP are comparable at N^MS ≈ 10 (q95 and Π)."
+    claim2 = (
+        "LGR-LOC* on FATROP beats MS for N^MS > 10: q95 1.75× lower at N = 30, 2.45× at N = 50, "
+        "at comparable cost; and it is faster on FATROP than on IPOPT."
+    )
+    pairs = [(c, t.get(c, LGR_LOC_STAR, "fatrop"), t.get(c, BASELINE, "fatrop")) for c in t.configs]
+    pairs = [(c, a, b) for c, a, b in pairs if a and b]
+    if not pairs:
+        why = "LGR-LOC* and MS did not both run on FATROP."
+        return [_undecided("3.4.1", claim1, why), _undecided("3.4.2", claim2, why)]
+    out = []
+    short = [(c, a, b) for c, a, b in pairs if t.n_ms[c] <= 10]
+    if short:
+        hits = 0
+        parts = []
+        for c, a, b in short:
+            rel = t.rel.get((c, LGR_LOC_STAR, "fatrop"), math.nan)
+            ok = 1 / COMPARABLE <= b / a <= COMPARABLE
+            hits += ok
+            parts.append(f"{c}: MS/LGR-LOC* q95 {b / a:.2f}×, Π {rel:+.1%} against MS")
+        out.append(
+            Finding(
+                remark="3.4.1",
+                seed_claim=claim1,
+                verdict=_verdict(hits, len(short)),
+                detail="; ".join(parts),
+            )
+        )
+    else:
+        out.append(_undecided("3.4.1", claim1, "no configuration with N^MS ≤ 10 ran."))
+    long = [(c, a, b) for c, a, b in pairs if t.n_ms[c] > 10]
+    if long:
+        hits = 0
+        parts = []
+        for c, a, b in long:
+            rel = t.rel.get((c, LGR_LOC_STAR, "fatrop"), math.nan)
+            hits += a < b
+            ip = t.get(c, LGR_LOC_STAR, "ipopt")
+            vs = f", IPOPT/FATROP {ip / a:.2f}×" if ip else ""
+            parts.append(f"{c}: MS/LGR-LOC* q95 {b / a:.2f}×, Π {rel:+.1%}{vs}")
+        out.append(
+            Finding(
+                remark="3.4.2",
+                seed_claim=claim2,
+                verdict=_verdict(hits, len(long)),
+                detail="; ".join(parts),
+            )
+        )
+    else:
+        out.append(_undecided("3.4.2", claim2, "no configuration with N^MS > 10 ran."))
+    return out
+
+
+def _remark_3311(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> Finding:
+    claim = (
+        "MS + FATROP grows least in solve time from the 1-joint to the 3-joint pendulum "
+        "(q95 of configuration 0330) and is the fastest on both."
+    )
+    if len(scenarios) < 2:
+        return _undecided("3.3.11", claim, "one scenario only: no model comparison.")
+    a, b = _Table(rows, scenarios[0]), _Table(rows, scenarios[1])
+    common = [c for c in a.configs if c in b.configs]
+    if not common:
+        return _undecided("3.3.11", claim, "the two scenarios share no configuration.")
+    c = "0330" if "0330" in common else common[len(common) // 2]
+    growth = {}
+    for (cc, m, s), v in a.q95.items():
+        w = b.get(cc, m, s)
+        if cc == c and w and not math.isnan(v):
+            growth[(m, s)] = v / w
+    if (BASELINE, "fatrop") not in growth:
+        return _undecided("3.3.11", claim, f"MS + FATROP did not run on both in {c}.")
+    least = min(growth, key=growth.__getitem__)
+    ok = least == (BASELINE, "fatrop")
+    words = ", ".join(f"{m} + {s} ×{g:.2f}" for (m, s), g in sorted(growth.items()))
+    return Finding(
+        remark="3.3.11",
+        seed_claim=claim,
+        verdict="reproduced" if ok else "not reproduced",
+        detail=f"q95 {scenarios[0]}/{scenarios[1]} in {c}: {words}",
+    )
+
+
+def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> list[Finding]:
+    """The seed's remarks checked on the table's rows; per scenario for one-model remarks."""
+    out: list[Finding] = []
+    for s in scenarios:
+        t = _Table(rows, s)
+        for f in (
+            _remark_331(t),
+            _remark_332(t),
+            _remark_333(t),
+            _remark_335(t),
+            _remark_336(t),
+            *_remark_34(t),
+        ):
+            out.append(
+                Finding(
+                    remark=f.remark,
+                    seed_claim=f.seed_claim,
+                    verdict=f.verdict,
+                    detail=f"[{s}] {f.detail}" if len(scenarios) > 1 else f.detail,
+                )
+            )
+    out.append(_remark_3311(rows, scenarios))
+    return out
+
+
+def write_summary(
+    path: Path,
+    rows: Sequence[Mapping[str, Any]],
+    scenarios: Sequence[str],
+    *,
+    settings: Mapping[str, Any],
+) -> Path:
+    """``summary.md``: the run's settings, every finding, the failed tasks."""
+    lines = [
+        "# Survey of methods × solvers (seed ch. 3)",
+        "",
+        "Settings: " + ", ".join(f"{k} = {v}" for k, v in settings.items()) + ".",
+        "",
+        f"Solve times are wall-clock, warm solves only (the cold first solve of each run is "
+        f"left out). 'Comparable' means within {COMPARABLE}× either way; cost 'parity' a "
+        f"median (Π^m − Π^MS)/Π^MS within ±{COST_PARITY:.0%}. Times measured on a shared "
+        "machine: compare ratios within one run.",
+        "",
+        "## Findings",
+        "",
+    ]
+    for f in findings(rows, scenarios):
+        lines.append(f.markdown())
+    failed = [r for r in rows if r["error"]]
+    lines += ["## Failed tasks", ""]
+    if failed:
+        for r in failed:
+            lines.append(
+                f"- {r['scenario']} {r['config']} {r['method']} + {r['solver']}: {r['error']}"
+            )
+    else:
+        lines.append("None.")
+    return write_text_if_changed(path, "\n".join(lines) + "\n")
