@@ -29,6 +29,7 @@ from ocptune.service.cli import (
     dashboard_commands,
     mpc_commands,
     sim_commands,
+    survey_commands,
     tuner_commands,
 )
 from ocptune.service.cli._common import EXIT_NOT_CONVERGED as EXIT_NOT_CONVERGED
@@ -67,6 +68,7 @@ examples:
   ocptune scenarios
   ocptune simulate --scenario oos_tracking --plant rk4 --sim-time 20
   ocptune plant export servicer.fmu
+  ocptune survey --scenario pendulum3 --workers 2 --out survey/
   ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
   ocptune worker --study quick --storage sqlite:///ocptune.db
 
@@ -97,6 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
     # in this order in `ocptune --help`
     mpc_commands.register(commands)  # methods, solve
     sim_commands.register(commands)  # scenarios, simulate, plant
+    survey_commands.register(commands)  # survey
     tuner_commands.register(commands)  # report, validate, tune, worker
     dashboard_commands.register(commands)  # dashboard
     api_commands.register(commands)  # serve
