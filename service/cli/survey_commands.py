@@ -157,7 +157,7 @@ def _names(flag: str, text: str) -> list[str]:
 
 
 def _cmd_survey(args: argparse.Namespace) -> int:
-    from ocptune.sim.survey.run import run_survey
+    from ocptune.sim.survey.run import check_names, default_methods, run_survey
 
     for flag, value, low in (
         ("--n-cl", args.n_cl, 1),
@@ -168,6 +168,11 @@ def _cmd_survey(args: argparse.Namespace) -> int:
             raise UsageError(f"`{flag}` must be at least {low}, but got {value}.")
     if not args.sim_time > 0:
         raise UsageError(f"`--sim-time` must be positive, but got {args.sim_time}.")
+    scenarios = _names("--scenario", args.scenario)
+    configs = _names("--configs", args.configs)
+    methods = default_methods() if args.methods is None else _names("--methods", args.methods)
+    solvers = _names("--solvers", args.solvers)
+    check_names(scenarios, configs, methods, solvers)  # before DIR is created
     check_writable_dir("--out", args.out)
     progress = sys.stderr.isatty() and not args.no_progress and not args.json
 
@@ -175,11 +180,11 @@ def _cmd_survey(args: argparse.Namespace) -> int:
         print(text, file=sys.stderr, flush=True)
 
     report = run_survey(
-        _names("--scenario", args.scenario),
+        scenarios,
         out=args.out,
-        configs=_names("--configs", args.configs),
-        methods=None if args.methods is None else _names("--methods", args.methods),
-        solvers=_names("--solvers", args.solvers),
+        configs=configs,
+        methods=methods,
+        solvers=solvers,
         n_cl=args.n_cl,
         sim_time=args.sim_time,
         workers=args.workers,

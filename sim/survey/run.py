@@ -45,6 +45,7 @@ __all__ = [
     "DEFAULT_CONFIGS",
     "DEFAULT_SOLVERS",
     "SurveyReport",
+    "check_names",
     "default_methods",
     "plan_tasks",
     "run_survey",
@@ -95,9 +96,11 @@ class SurveyReport:
         }
 
 
-def _check_names(
+def check_names(
     scenarios: Sequence[str], configs: Sequence[str], methods: Sequence[str], solvers: Sequence[str]
 ) -> None:
+    """Refuse an unknown scenario, configuration code, method or solver, or one given twice
+    (:class:`InvalidScenarioError`, or the registries' own errors, naming the value)."""
     from ocptune.sim.survey.alignment import SURVEY_METHODS, parse_config
 
     for label, values in (
@@ -318,7 +321,7 @@ def run_survey(
     t_start = time.perf_counter()
     methods = default_methods() if methods is None else tuple(methods)
     scenarios, configs, solvers = tuple(scenarios), tuple(configs), tuple(solvers)
-    _check_names(scenarios, configs, methods, solvers)
+    check_names(scenarios, configs, methods, solvers)
     if n_cl < 1:
         raise InvalidScenarioError(f"`n_cl >= 1` must hold, but got {n_cl=}.")
     if not sim_time > 0:

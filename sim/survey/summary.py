@@ -53,7 +53,7 @@ COLUMNS: dict[str, str] = {
     "scenario": "scenario name",
     "config": "configuration code TTNN (T = TT/10 s, N^MS = NN)",
     "horizon_s": "prediction horizon T [s]",
-    "n_ms": "MS steps N^MS of the configuration",
+    "ms_nodes": "MS nodes N^MS of the configuration (N^MS - 1 steps)",
     "method": "transcription (registry name)",
     "solver": "NLP solver",
     "n_nodes": "the method's node count N^m (seed table 3.3; LGR-LOC*: sum of N_l)",
@@ -134,7 +134,7 @@ def results_rows(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "scenario": t["scenario"],
                 "config": t["config"],
                 "horizon_s": cfg.horizon,
-                "n_ms": cfg.n_steps,
+                "ms_nodes": cfg.n_steps,
                 "method": t["method"],
                 "solver": t["solver"],
                 "n_nodes": t["n_nodes"],
@@ -222,7 +222,7 @@ class _Table:
             (r["config"], r["method"], r["solver"]): float(r["cost_rel_ms_median"])
             for r in self.rows
         }
-        self.n_ms = {r["config"]: int(r["n_ms"]) for r in self.rows}
+        self.n_ms = {r["config"]: int(r["ms_nodes"]) for r in self.rows}
         self.configs = sorted(self.n_ms, key=self.n_ms.__getitem__)
 
     def get(self, config: str, method: str, solver: str) -> float | None:
@@ -403,8 +403,11 @@ def _remark_34(t: _Table) -> list[Finding]:
         "LGR-LOC* on FATROP beats MS for N^MS > 10: q95 1.75× lower at N = 30, 2.45× at N = 50, "
         "at comparable cost; and it is faster on FATROP than on IPOPT."
     )
-    pairs = [(c, t.get(c, LGR_LOC_STAR, "fatrop"), t.get(c, BASELINE, "fatrop")) for c in t.configs]
-    pairs = [(c, a, b) for c, a, b in pairs if a and b]
+    pairs: list[tuple[str, float, float]] = []
+    for c in t.configs:
+        star, ms = t.get(c, LGR_LOC_STAR, "fatrop"), t.get(c, BASELINE, "fatrop")
+        if star and ms:
+            pairs.append((c, star, ms))
     if not pairs:
         why = "LGR-LOC* and MS did not both run on FATROP."
         return [_undecided("3.4.1", claim1, why), _undecided("3.4.2", claim2, why)]

@@ -1,0 +1,337 @@
+"""``ocptune survey`` end to end on a reduced pendulum1 survey, its resume, its outputs.
+
+The reduced survey: pendulum1, configuration 0110, MS, HS and LGR-LOC* on FATROP and IPOPT,
+2 closed loops of 0.3 s, alignment from 2 initial states, 2 worker processes (the real
+``align`` of ``sim/survey/alignment.py``, nothing mocked). A second scenario (pendulum3, MS
+on FATROP only) goes into the same directory for the model comparison.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from ocptune.service.cli import main
+from ocptune.sim.survey import parse_config, plots, store, summary
+from ocptune.sim.survey.closed_loop import (
+    SurveyTask,
+    disc_to_dict,
+    lgr_loc_star_discretization,
+    run_task,
+)
+
+N_CL, SIM_TIME = 2, 0.3
+BASE = [
+    "survey",
+    "--scenario",
+    "pendulum1",
+    "--configs",
+    "0110",
+    "--methods",
+    "ms_euler,hermite_simpson,lgr_loc_star",
+    "--solvers",
+    "fatrop,ipopt",
+    "--n-cl",
+    str(N_CL),
+    "--sim-time",
+    str(SIM_TIME),
+    "--n-align",
+    "2",
+    "--no-progress",
+    "--json",
+]
+N_TASKS = 3 * 2
+
+
+def _run(argv: list[str]) -> tuple[int, str, str]:
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = main(argv)
+    return code, out.getvalue(), err.getvalue()
+
+
+def _mtimes(directory: Path) -> dict[str, int]:
+    return {str(p): p.stat().st_mtime_ns for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    out = tmp_path_factory.mktemp("survey")
+    code, stdout, stderr = _run([*BASE, "--workers", "2", "--out", str(out)])
+    assert code == 0, stderr
+    first = json.loads(stdout)
+    return {"out": out, "first": first, "stderr": stderr}
+
+
+def _records(out: Path, scenario: str = "pendulum1") -> list[dict[str, Any]]:
+    return [json.loads(p.read_text()) for p in sorted((out / scenario / "tasks").glob("*.json"))]
+
+
+def test_end_to_end_writes_every_output(survey: dict[str, Any]) -> None:
+    out: Path = survey["out"]
+    first = survey["first"]
+    assert (first["tasks_total"], first["tasks_run"], first["tasks_skipped"]) == (
+        N_TASKS,
+        N_TASKS,
+        0,
+    )
+    assert first["tasks_failed"] == 0
+    assert first["alignments_computed"] == 1
+    for name in ("results.csv", "summary.md"):
+        assert (out / name).stat().st_size > 0, name
+    for name in (
+        "alignment.json",
+        "alignment.csv",
+        "alignment.md",
+        "solve_times.png",
+        "q95_over_n.png",
+        "cost.png",
+        "lgr_loc_star.png",
+    ):
+        assert (out / "pendulum1" / name).stat().st_size > 0, name
+    assert len(list((out / "pendulum1" / "tasks").glob("*.json"))) == N_TASKS
+    assert "0 of 6 tasks done before: skipped" in survey["stderr"]
+
+
+def test_task_records_follow_the_seed_scheme(survey: dict[str, Any]) -> None:
+    """Seed 3.2.2: Δt = T/(N^MS − 1) of 0110, N_CL runs, one cold solve per run, the rest
+    warm; MS's Π against itself is 0; the stored tasks carry their grids."""
+    cfg = parse_config("0110")
+    dt = cfg.horizon / (cfg.n_steps - 1)
+    steps = round(SIM_TIME / dt)
+    for rec in _records(survey["out"]):
+        assert rec["ok"], rec.get("error")
+        assert rec["control_period_s"] == pytest.approx(dt)
+        assert len(rec["cold_solve_s"]) == len(rec["cost"]) == N_CL
+        assert [len(w) for w in rec["warm_solve_s"]] == [steps - 1] * N_CL
+        assert sum(rec["outcomes"].values()) == N_CL * steps
+        assert rec["n_x"] > 0 and rec["n_g"] > 0
+        disc = rec["task"]["discretization"]
+        assert disc["control_period"] == pytest.approx(dt)
+        if rec["task"]["method"] == "lgr_loc_star":
+            assert disc["borders"] == pytest.approx([0.0, dt, 0.1])
+            assert rec["task"]["n_nodes"] == 4  # ΣN of seed table 3.5
+    rel = summary.relative_costs(_records(survey["out"]))
+    for key, values in rel.items():
+        if key[2] == "ms_euler":
+            np.testing.assert_allclose(values, 0.0, atol=1e-12)
+
+
+def test_results_csv_columns_say_what_they_count(survey: dict[str, Any]) -> None:
+    with (survey["out"] / "results.csv").open() as fh:
+        reader = csv.DictReader(fh)
+        rows = list(reader)
+        header = reader.fieldnames
+    assert header == list(summary.COLUMNS)
+    for name, what in summary.COLUMNS.items():
+        unit = re.search(r"\[(.+?)\]\s*$", what)
+        if name.endswith("_ms"):
+            assert unit and unit.group(1) == "ms", name
+        elif name.endswith("_s"):
+            assert unit and unit.group(1) == "s", name
+    assert len(rows) == N_TASKS
+    # the table's q95 is the task record's: 95 % quantile of the warm solves, in ms
+    by_key = {(r["config"], r["method"], r["solver"]): r for r in rows}
+    for rec in _records(survey["out"]):
+        t = rec["task"]
+        row = by_key[(t["config"], t["method"], t["solver"])]
+        warm = np.concatenate([np.asarray(w) for w in rec["warm_solve_s"]])
+        assert float(row["solve_q95_ms"]) == pytest.approx(1e3 * np.quantile(warm, 0.95), rel=1e-5)
+        assert int(row["warm_solves"]) == warm.size
+        assert float(row["cost_mean"]) == pytest.approx(np.mean(rec["cost"]), rel=1e-5)
+
+
+def test_summary_states_seed_claim_and_verdict(survey: dict[str, Any]) -> None:
+    text = (survey["out"] / "summary.md").read_text()
+    for remark in ("3.3.1", "3.3.2", "3.3.3", "3.3.5", "3.3.6", "3.4.1", "3.4.2"):
+        assert f"### Remark {remark}: " in text, remark
+    verdicts = re.findall(r"### Remark [\d.]+: (.+)", text)
+    assert set(verdicts) <= {
+        "reproduced",
+        "partly reproduced",
+        "not reproduced",
+        "cannot be decided",
+    }
+    assert text.count("**Seed:**") == len(verdicts)
+    # one configuration cannot show scaling over N: said, not guessed
+    assert re.search(
+        r"Remark 3\.3\.3: cannot be decided\n\n.*\n- \*\*Here:\*\* one configuration", text
+    )
+
+
+def _axes_labelled(fig: Any) -> None:
+    axes = [ax for ax in fig.axes if ax.get_visible()]
+    assert axes
+    for ax in axes:
+        xl, yl = ax.get_xlabel(), ax.get_ylabel()
+        if not yl and ax.get_shared_y_axes().get_siblings(ax) != [ax]:
+            yl = next(
+                a.get_ylabel() for a in ax.get_shared_y_axes().get_siblings(ax) if a.get_ylabel()
+            )
+        assert xl and yl, (xl, yl)
+        assert re.search(r"\[[^\]]+\]", yl), yl  # every quantity axis has its unit
+        assert re.search(r"\[[^\]]+\]", xl) or xl.startswith("method"), xl
+
+
+def test_every_figure_has_labelled_axes_with_units(survey: dict[str, Any]) -> None:
+    records = _records(survey["out"])
+    figures = {
+        "solve_times": plots.plot_solve_times(records),
+        "q95_over_n": plots.plot_q95_over_n(records),
+        "cost": plots.plot_cost(records),
+        "lgr_loc_star": plots.plot_lgr_loc_star(records),
+        "models": plots.plot_models(records, ["pendulum1"]),
+    }
+    for name, fig in figures.items():
+        _axes_labelled(fig)
+        if name != "cost":  # every solve-time figure draws the Δt budget
+            assert any(line.get_gid() == "budget" for ax in fig.axes for line in ax.get_lines()), (
+                name
+            )
+    # the budget is Δt of 0110 in ms
+    ax = figures["solve_times"].axes[0]
+    budget = next(line for line in ax.get_lines() if line.get_gid() == "budget")
+    assert budget.get_ydata()[0] == pytest.approx(1e3 * 0.1 / 9)
+
+
+def test_second_run_does_no_work_and_touches_no_file(survey: dict[str, Any]) -> None:
+    out: Path = survey["out"]
+    before = _mtimes(out)
+    code, stdout, stderr = _run([*BASE, "--out", str(out)])
+    assert code == 0, stderr
+    again = json.loads(stdout)
+    assert (again["tasks_run"], again["tasks_skipped"]) == (0, N_TASKS)
+    assert (again["alignments_computed"], again["alignments_reused"]) == (0, 1)
+    assert "6 of 6 tasks done before: skipped" in stderr
+    assert _mtimes(out) == before
+
+
+def test_corrupted_and_missing_tasks_are_computed_again(survey: dict[str, Any]) -> None:
+    out: Path = survey["out"]
+    tasks = sorted((out / "pendulum1" / "tasks").glob("*.json"))
+    corrupt, missing = tasks[0], tasks[1]
+    corrupt.write_text(corrupt.read_text()[:50])  # an interrupted write of another tool
+    missing.unlink()
+    untouched = {p: p.stat().st_mtime_ns for p in tasks[2:]}
+    code, stdout, stderr = _run([*BASE, "--out", str(out)])
+    assert code == 0, stderr
+    report = json.loads(stdout)
+    assert (report["tasks_run"], report["tasks_skipped"]) == (2, N_TASKS - 2)
+    for p in (corrupt, missing):
+        assert json.loads(p.read_text())["ok"]
+    assert {p: p.stat().st_mtime_ns for p in tasks[2:]} == untouched
+
+
+def test_second_scenario_adds_the_model_comparison(survey: dict[str, Any]) -> None:
+    out: Path = survey["out"]
+    argv = [
+        "survey",
+        "--scenario",
+        "pendulum3",
+        "--configs",
+        "0110",
+        "--methods",
+        "ms_euler",
+        "--solvers",
+        "fatrop",
+        "--n-cl",
+        "1",
+        "--sim-time",
+        "0.1",
+        "--n-align",
+        "1",
+        "--no-progress",
+        "--json",
+        "--out",
+        str(out),
+    ]
+    code, stdout, stderr = _run(argv)
+    assert code == 0, stderr
+    assert json.loads(stdout)["tasks_run"] == 1
+    assert (out / "models.png").stat().st_size > 0
+    with (out / "results.csv").open() as fh:
+        scenarios = {r["scenario"] for r in csv.DictReader(fh)}
+    assert scenarios == {"pendulum1", "pendulum3"}
+    records = _records(out) + _records(out, "pendulum3")
+    fig = plots.plot_models(records, ["pendulum3", "pendulum1"])
+    _axes_labelled(fig)
+    # the FATROP panel: MS of 0110 for each model, its height that model's q95 [ms]
+    ms_bars = sorted((p.get_x(), p.get_height()) for p in fig.axes[0].patches if p.get_x() < 0.5)
+    expected = []
+    for scenario in ("pendulum3", "pendulum1"):
+        rec = next(
+            r
+            for r in records
+            if r["task"]["scenario"] == scenario
+            and (r["task"]["method"], r["task"]["solver"]) == ("ms_euler", "fatrop")
+        )
+        warm = np.concatenate([np.asarray(w) for w in rec["warm_solve_s"]])
+        expected.append(1e3 * np.quantile(warm, 0.95))
+    assert [h for _x, h in ms_bars] == pytest.approx(expected)
+
+
+@pytest.mark.parametrize(
+    ("flag", "value", "expected"),
+    [
+        ("--configs", "01x0", "'01x0'"),
+        ("--methods", "ms_euler,shooting", "'shooting'"),
+        ("--methods", "lgr_loc_star,lgr_loc_star", "more than once"),
+        ("--solvers", "fatrop,knitro", "'knitro'"),
+        ("--scenario", "pendulum7", "'pendulum7'"),
+        ("--n-cl", "0", "--n-cl"),
+    ],
+)
+def test_invalid_input_is_refused_with_exit_2(
+    tmp_path: Path, flag: str, value: str, expected: str
+) -> None:
+    args = {"--scenario": "pendulum1", "--configs": "0110", "--methods": "ms_euler"}
+    args[flag] = value
+    argv = ["survey", *[x for kv in args.items() for x in kv], "--out", str(tmp_path / "d")]
+    code, stdout, stderr = _run(argv)
+    assert code == 2
+    assert stderr.startswith("error: ") and expected in stderr, stderr
+    assert stdout == ""
+    assert not (tmp_path / "d").exists()  # refused before anything is written
+
+
+def test_a_failing_task_is_stored_with_its_error(tmp_path: Path) -> None:
+    """A grid the method refuses (MS takes no node count) is a failed task with its error,
+    not an exception that would lose the survey."""
+    disc = lgr_loc_star_discretization(0.1, 0.1 / 9)
+    bad = {**disc_to_dict(disc), "method": "ms_euler"}
+    task = SurveyTask(
+        scenario="pendulum1",
+        config="0110",
+        method="ms_euler",
+        solver="fatrop",
+        n_nodes=4,
+        discretization=bad,
+        n_cl=1,
+        seed=0,
+        sim_time=0.05,
+    )
+    record = run_task(task)
+    assert not record["ok"]
+    assert "n_nodes" in record["error"]
+    store.save_task(tmp_path, task, record)
+    assert store.load_task(tmp_path, task) == json.loads(json.dumps(record))
+    rows = summary.results_rows([record])
+    assert rows[0]["error"] == record["error"]
+
+
+def test_lgr_loc_star_grids_are_the_seed_table_3_5() -> None:
+    dt = 0.011
+    assert lgr_loc_star_discretization(0.1, dt).borders == pytest.approx((0, dt, 0.1))
+    assert lgr_loc_star_discretization(0.3, dt).borders == pytest.approx((0, dt, 0.05, 0.1, 0.3))
+    assert lgr_loc_star_discretization(0.5, dt).borders == pytest.approx(
+        (0, dt, 0.05, 0.1, 0.3, 0.5)
+    )
+    assert lgr_loc_star_discretization(0.5, dt).n_nodes == 2
