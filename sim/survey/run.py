@@ -24,12 +24,13 @@ import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from ocptune.mpc import check_solver, get_method
-from ocptune.sim.errors import InvalidScenarioError
+from ocptune.sim.errors import InvalidScenarioError, SimError
 from ocptune.sim.scenarios import get_scenario
 from ocptune.sim.survey import store
 from ocptune.sim.survey.closed_loop import (
@@ -45,6 +46,7 @@ __all__ = [
     "DEFAULT_CONFIGS",
     "DEFAULT_SOLVERS",
     "SurveyReport",
+    "SurveyWorkerError",
     "check_names",
     "default_methods",
     "plan_tasks",
@@ -57,6 +59,10 @@ DEFAULT_CONFIGS: tuple[str, ...] = ("0110", "0330", "0550")
 DEFAULT_SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqp")
 #: initial states of the open-loop alignment (seed 3.3.1: N_OL,init = 5)
 ALIGN_INITIAL = 5
+
+
+class SurveyWorkerError(SimError, RuntimeError):
+    """A worker process of the survey died (killed, or a crash inside a solver)."""
 
 
 def default_methods() -> tuple[str, ...]:
@@ -245,7 +251,15 @@ def _run_jobs(
                     done, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in done:
                         name, t0 = started[fut]
-                        on_done(name, fut.result(), time.perf_counter() - t0)
+                        try:
+                            result = fut.result()
+                        except BrokenProcessPool as exc:  # a crash, not a task's error
+                            raise SurveyWorkerError(
+                                f"A survey worker process died while running {name} ({exc}); "
+                                "the tasks that ended are stored: run the survey again to "
+                                "resume."
+                            ) from exc
+                        on_done(name, result, time.perf_counter() - t0)
                         if bar is not None:
                             bar.update()
             except BaseException:
