@@ -17,12 +17,32 @@ accurate as the multiple-shooting baseline's (``ms_euler`` with the configuratio
 4. from the method's minimum node count, ``N ← N + 1`` (local methods: one node more in
    every interval) until ``|e − e_MS| / e_MS <= 0.1`` (seed eq. 3.8), see :func:`align`.
 
-Run on pendulum3 (see the bottom of this docstring for the numbers)::
+Run on pendulum3 (5 initial states, seed 0)::
 
-    python -c "from ocptune.sim.scenarios import get_scenario; \\
+    python -c "import pathlib; from ocptune.sim.scenarios import get_scenario; \\
     from ocptune.sim.survey.alignment import align, parse_config, write_alignment; \\
-    import pathlib; rows = align(get_scenario('pendulum3'), parse_config('0110'), \\
-    progress=True); write_alignment(rows, pathlib.Path('out'))"
+    rows = align(get_scenario('pendulum3'), parse_config('0110'), progress=True); \\
+    write_alignment(rows, pathlib.Path('out'))"
+
+gave (2026-12-15, 25 s for 0110 and 140 s for 0330 on a shared 2-core machine; † = the
+first ``N`` at least as accurate as MS lies below the band of eq. 3.8, see :func:`align`)::
+
+    config  MS       MS-RK4   TC       HS       LGL      LGL-LOC    LGR       LGR-LOC
+    0110    10 (10)  10 (10)  6 (11)   8 (6)    6 (9)    10 † (14)  5 † (8)   6 (12)
+    0330    30 (30)  30 (30)  17 (23)  23 (13)  10 (10)  16 † (22)  9 (16)    12 (22)
+
+(the seed's table 3.3 in parentheses). Only LGL at 0330 agrees. Everything else needs
+fewer nodes than the seed found, except HS, which needs more, and more than TC, the
+reverse of the seed's order. What the error measures explains a good part of it:
+MS-RK4 at ``N^MS`` has 2.1× (0110) and 1.6× (0330) the error of MS-Euler, and at the
+MS nodes alone 4.3× (0110: 0.0189 against 0.0044, the sum of eq. 3.7 over every tenth
+reference time); the reference's own nodes, interpolated linearly, already give 0.085 of
+MS-Euler's 0.087. So ``e`` is dominated by the linear interpolation between shooting
+nodes and by what the reference's ten times finer inputs do, not by the integrator's
+error. A likely reading (not tested here): a method whose inputs are finer (TC: linear
+inputs; LGR/LGL: one input per node, dense near t = 0) follows the reference with few
+nodes, while HS holds one input per step as MS does. The seed's pendulum parameters and
+solver tolerances are not known here, so the remaining difference is not accounted for.
 """
 
 from __future__ import annotations
@@ -440,7 +460,10 @@ def align(
     more nodes only lower ``e``. The first ``N`` at least as accurate as MS (within tol) is
     then reported with ``met=False`` and its signed relative difference, rather than
     refining to ``max_nodes`` in vain. The seed's own reasoning is one-sided ("less than
-    or equal to 10 % of the cumulated shooting error").
+    or equal to 10 % of the cumulated shooting error"). It happens on pendulum3 (see the
+    module docstring): at 0110, LGR from 4 to 5 nodes goes from e/e_MS = 1.29 to 0.83,
+    LGL-LOC from 8 to 10 from 1.91 to 0.88, and at 0330 LGL-LOC from 14 to 16 from 1.27
+    to 0.88; eq. 3.8 taken literally is met by no N of these.
 
     **Open-loop grids.** The alignment solves the seed's NLPs as they stand, without the
     MPC constraint 3.9, which the seed introduces afterwards for the closed loop: every
