@@ -88,13 +88,25 @@ METHODS = ("trapezoidal", "hermite_simpson", "lgr", "lgl_loc")
 CASES = ("1006", "0608")
 
 
-@pytest.fixture(scope="module", params=CASES)
-def case(request) -> tuple[SurveyConfig, list[Alignment], tuple]:
-    """A configuration, what :func:`align` found, and the exact reference of the test."""
-    config = parse_config(request.param)
+@pytest.fixture(
+    scope="module",
+    params=[("1006", True), ("0608", True), ("1006", False)],
+    ids=["1006", "0608", "1006-untied"],
+)
+def case(request) -> tuple[SurveyConfig, list[Alignment], tuple, float]:
+    """A configuration, what :func:`align` found, the exact reference of the test, and the
+    control period of the aligned grids (Δt^MS with eq. 3.9, else the reference step)."""
+    code, tied = request.param
+    config = parse_config(code)
     sc = linear_scenario()
     rows = align(
-        sc, config, ("ms_euler", "ms_rk4", *METHODS), n_initial=N_INITIAL, seed=3, max_nodes=30
+        sc,
+        config,
+        ("ms_euler", "ms_rk4", *METHODS),
+        n_initial=N_INITIAL,
+        seed=3,
+        max_nodes=30,
+        mpc_constraint=tied,
     )
     x0s = sample_terminal_region(sc.problem, N_INITIAL, 3, np.zeros(2))
     n_ref = 10 * config.n_intervals
@@ -109,7 +121,8 @@ def case(request) -> tuple[SurveyConfig, list[Alignment], tuple]:
     for x0 in x0s:
         sol = solve(sc.problem, disc, x0)
         exact.append(exact_states(x0, times, sol.control_values))
-    return config, rows, (x0s, times, exact)
+    period = config.control_period if tied else config.horizon / n_ref
+    return config, rows, (x0s, times, exact), period
 
 
 def error_of(disc: Discretization, reference) -> float:
@@ -125,7 +138,7 @@ def error_of(disc: Discretization, reference) -> float:
 
 def test_reference_converges_to_the_exact_solution(case) -> None:
     """MS-RK4 with 10 (N^MS − 1) steps vs the matrix exponential under its own inputs."""
-    config, _, (x0s, times, exact) = case
+    config, _, (x0s, times, exact), _ = case
     sc = linear_scenario()
     disc = Discretization.uniform(
         "ms_rk4", horizon=config.horizon, n_intervals=times.size - 1, control_period=times[1]
@@ -137,9 +150,8 @@ def test_reference_converges_to_the_exact_solution(case) -> None:
 
 
 def test_align_stops_at_the_first_node_count_that_meets_the_criterion(case) -> None:
-    config, found_rows, reference = case
+    config, found_rows, reference, period = case
     rows = {a.method: a for a in found_rows}
-    period = config.horizon / (10 * config.n_intervals)
     ms = discretization_for("ms_euler", config, config.n_steps, period)
     e_ms = error_of(ms, reference)
     assert rows["ms_euler"].error == pytest.approx(e_ms, rel=1e-4)
@@ -177,7 +189,7 @@ def test_both_sides_of_the_band_are_exercised() -> None:
 
 
 def test_local_methods_grow_every_interval_together(case) -> None:
-    config, rows, _ = case
+    config, rows, _, _ = case
     lgl_loc = next(a for a in rows if a.method == "lgl_loc")
     d = lgl_loc.discretization
     assert d.borders == (0.0, config.horizon / 2, config.horizon)

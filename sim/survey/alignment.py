@@ -48,6 +48,7 @@ solver tolerances are not known here, so the remaining difference is not account
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import sys
 from collections.abc import Callable, Mapping, Sequence
@@ -422,6 +423,7 @@ def align(
     tolerance: float = 0.10,
     max_nodes: int | None = None,
     progress: bool = False,
+    mpc_constraint: bool = True,
 ) -> list[Alignment]:
     """Aligned node counts of ``methods`` in ``config`` (seed 3.2.1, table 3.3).
 
@@ -444,6 +446,10 @@ def align(
         Largest ``N^m`` tried; default ``3 N^MS``.
     progress : bool
         One line per tried grid on stderr.
+    mpc_constraint : bool
+        Align the grids the closed loop runs: inputs at control nodes inside
+        ``(0, Δt^MS)`` tied to the first one (seed eq. 3.9). ``False``: the seed's NLPs as
+        they stand (see Notes).
 
     Returns
     -------
@@ -465,12 +471,19 @@ def align(
     LGL-LOC from 8 to 10 from 1.91 to 0.88, and at 0330 LGL-LOC from 14 to 16 from 1.27
     to 0.88; eq. 3.8 taken literally is met by no N of these.
 
-    **Open-loop grids.** The alignment solves the seed's NLPs as they stand, without the
-    MPC constraint 3.9, which the seed introduces afterwards for the closed loop: every
-    grid gets the reference's step ``Δt^MS / 10`` as control period, so no input is tied
-    (except one closer than that to 0). Solves: IPOPT, tol 1e-10, up to 3000 iterations,
-    cold-started (states at ``x0``, inputs 0); a failed solve makes that ``N``'s error
-    ``inf`` (not met).
+    **Which OCP is aligned.** By default each method's grid carries the MPC constraint
+    (eq. 3.9) at the configuration's ``Δt^MS``, as in the closed loop that uses the
+    counts: the alignment then measures the accuracy of the OCP the MPC solves. The seed
+    introduces eq. 3.9 after the alignment, which can be read either way;
+    ``mpc_constraint=False`` gives every grid the reference's step ``Δt^MS / 10`` as
+    control period, so no input is tied (except one closer than that to 0). On pendulum3
+    0110 the two differ only for LGL-LOC: 14 nodes with eq. 3.9 (the seed's 14), 10
+    without; every other count is the same. The reference (MS-RK4, ten times the steps)
+    never ties: its inputs are the fine ones of the seed's reference, and a structured
+    method cannot tie inputs inside a stage.
+
+    Solves: IPOPT, tol 1e-10, up to 3000 iterations, cold-started (states at ``x0``,
+    inputs 0); a failed solve makes that ``N``'s error ``inf`` (not met).
     """
     if not 0 < tolerance < 1:
         raise InvalidScenarioError(f"`0 < tolerance < 1` must hold, but got {tolerance=}.")
@@ -483,7 +496,11 @@ def align(
     x0s = sample_terminal_region(problem, n_initial, seed, center)
     reference = scenario.reference
     ref = reference_solution(problem, config, x0s, reference)
-    period = config.horizon / (REFERENCE_REFINEMENT * config.n_intervals)
+    period = (
+        config.control_period
+        if mpc_constraint
+        else config.horizon / (REFERENCE_REFINEMENT * config.n_intervals)
+    )
     cap = 3 * config.n_steps if max_nodes is None else max_nodes
 
     def say(text: str) -> None:
@@ -540,7 +557,7 @@ def align(
                 raise InvalidScenarioError(
                     f"max_nodes={cap} is below {method}'s minimum node count {_min_nodes(method)}."
                 )
-            found = Alignment(**{**last.__dict__, "met": False})
+            found = dataclasses.replace(last, met=False)
         rows.append(found)
     return rows
 
