@@ -75,10 +75,13 @@ __all__ = [
     "SEED_TABLE_3_3",
     "SURVEY_METHODS",
     "Alignment",
+    "Reference",
     "SurveyConfig",
     "align",
     "discretization_for",
+    "method_error",
     "parse_config",
+    "reference_solution",
     "sample_terminal_region",
     "write_alignment",
 ]
@@ -356,9 +359,19 @@ def _weighted_error(problem: OcpProblem, X: np.ndarray, X_ref: np.ndarray) -> fl
 
 
 @dataclass(frozen=True)
-class _Reference:
-    times: np.ndarray  # (n_ref,)
-    states: list[np.ndarray]  # per initial state, (n_ref, nx)
+class Reference:
+    """The reference solutions of step 2.
+
+    Attributes
+    ----------
+    times : ndarray, shape (n_ref,)
+        The reference's nodes [s], ``0 .. T``.
+    states : list of ndarray, shape (n_ref, nx)
+        Its states there, one array per initial state.
+    """
+
+    times: np.ndarray
+    states: list[np.ndarray]
 
 
 def _solve_all(
@@ -381,9 +394,10 @@ def method_error(
     disc: Discretization,
     x0s: np.ndarray,
     reference: Callable[[np.ndarray], np.ndarray] | np.ndarray,
-    ref: _Reference,
+    ref: Reference,
 ) -> float:
-    """Mean over the initial states of the cumulated error (eq. 3.7); ``inf`` on a failure."""
+    """Mean over the initial states of the cumulated error (eq. 3.7) of the grid ``disc``
+    to ``ref`` at ``ref.times``; ``inf`` if a solve fails (step 3)."""
     total = 0.0
     for sol, X_ref in zip(_solve_all(problem, disc, x0s, reference), ref.states, strict=True):
         if sol is None:
@@ -397,8 +411,15 @@ def reference_solution(
     config: SurveyConfig,
     x0s: np.ndarray,
     reference: Callable[[np.ndarray], np.ndarray] | np.ndarray,
-) -> _Reference:
-    """The MS-RK4 solutions with ``10 (N^MS − 1)`` steps, at their nodes."""
+) -> Reference:
+    """The MS-RK4 solutions with ``10 (N^MS − 1)`` steps, at their nodes (step 2).
+
+    The seed says ``N^ref = 10 N^MS`` shooting points; ten times the MS *steps* is taken
+    instead so that every MS node is a reference node (91 points for 0110 instead of 100).
+    On the test's linear system it is within 1e-7 (relative) of the exact solution under
+    its own inputs (``tests/test_survey_alignment.py``).
+    Raises :class:`~sim.errors.InvalidScenarioError` if a reference solve fails.
+    """
     n_steps = REFERENCE_REFINEMENT * config.n_intervals
     disc = discretization_for("ms_rk4", config, n_steps + 1, config.horizon / n_steps)
     times = np.asarray(disc.borders, dtype=float)
@@ -410,7 +431,7 @@ def reference_solution(
                 f"x0={np.asarray(x0).tolist()}; the alignment needs it to converge."
             )
         states.append(sol.state_at(times))
-    return _Reference(times=times, states=states)
+    return Reference(times=times, states=states)
 
 
 def align(
