@@ -55,6 +55,26 @@ N_MS_LABEL = "MS nodes N^MS [-]"
 COST_LABEL = "(Π^m − Π^MS)/Π^MS [%]"
 
 
+#: line colours of the methods: matplotlib's cycle without its red, which is the budget's
+_METHOD_COLOURS = (
+    "tab:blue",
+    "tab:orange",
+    "tab:green",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:gray",
+    "tab:olive",
+    "tab:cyan",
+)
+
+
+def _method_colour(method: str) -> str:
+    names = list(_LABELS)
+    i = names.index(method) if method in names else len(names)
+    return _METHOD_COLOURS[i % len(_METHOD_COLOURS)]
+
+
 def _label(method: str) -> str:
     return _LABELS.get(method, method)
 
@@ -263,7 +283,14 @@ def plot_q95_over_n(records: Sequence[Mapping[str, Any]]) -> Figure:
             pts = [p for p in pts if not math.isnan(p[1])]
             if pts:
                 xs, ys = zip(*pts, strict=True)
-                ax.plot(xs, ys, marker="o", label=_label(m), ls="--" if m == LGR_LOC_STAR else "-")
+                ax.plot(
+                    xs,
+                    ys,
+                    marker="o",
+                    color=_method_colour(m),
+                    label=_label(m),
+                    ls="--" if m == LGR_LOC_STAR else "-",
+                )
                 drawn = True
         dts = [(_n_ms(c), _period(records, c)) for c in configs]
         if dts:
@@ -326,6 +353,14 @@ def plot_cost(records: Sequence[Mapping[str, Any]]) -> Figure:
         ax.set_xlim(-0.6, max(0, len(methods) - 1) + 0.6)
         ax.set_ylabel(COST_LABEL)
         ax.set_xlabel(f"method (configuration {code}; box colour: solver)")
+    from matplotlib.patches import Patch
+
+    axes[0].legend(
+        handles=[Patch(color=_colour(s), alpha=0.6, label=s) for s in solvers],
+        fontsize="x-small",
+        loc="upper left",
+        ncol=max(1, len(solvers)),
+    )
     fig.suptitle("Closed-loop cost against MS (positive: worse than MS)", fontsize="small")
     return fig
 
@@ -348,7 +383,7 @@ def plot_lgr_loc_star(records: Sequence[Mapping[str, Any]]) -> Figure:
             continue
         drawn = True
         xs, ys = zip(*pts, strict=True)
-        ax_t.plot(xs, ys, marker="o", ls=ls, label=f"{_label(m)} + {s}")
+        ax_t.plot(xs, ys, marker="o", ls=ls, color=_method_colour(m), label=f"{_label(m)} + {s}")
         cpts = sorted(
             (_n_ms(r["task"]["config"]), 100 * float(np.median(rel[k])))
             for r in sel
@@ -356,7 +391,9 @@ def plot_lgr_loc_star(records: Sequence[Mapping[str, Any]]) -> Figure:
         )
         if cpts:
             cx, cy = zip(*cpts, strict=True)
-            ax_c.plot(cx, cy, marker="o", ls=ls, label=f"{_label(m)} + {s}")
+            ax_c.plot(
+                cx, cy, marker="o", ls=ls, color=_method_colour(m), label=f"{_label(m)} + {s}"
+            )
     dts = [(_n_ms(c), 1e3 * _period(records, c)) for c in configs]
     if dts:
         bx, by = zip(*dts, strict=True)
