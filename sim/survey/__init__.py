@@ -20,6 +20,10 @@ _EXPORTS: dict[str, str] = {
     "Alignment": "alignment",
     "align": "alignment",
     "write_alignment": "alignment",
+    "SurveyTask": "closed_loop",
+    "run_task": "closed_loop",
+    "SurveyReport": "run",
+    "run_survey": "run",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -13,7 +13,16 @@
    survey resumes where it stopped;
 4. ``results.csv`` and ``summary.md`` over every scenario in ``DIR``, the figures per scenario
    (``DIR/<scenario>/solve_times.png``, ``q95_over_n.png``, ``cost.png``,
-   ``lgr_loc_star.png``) and, with two scenarios in ``DIR``, ``models.png``.
+   ``lgr_loc_star.png``) and, with two scenarios in ``DIR``, ``models.png``; figures and
+   tables are rewritten only when their bytes change, so a resumed survey with nothing new
+   touches no file.
+
+Each scenario is aligned on its own model (the seed took pendulum3's node counts for
+pendulum1 in 3.3.5; here a user's model gets its own). Cost, measured 2026-12-15 on the
+shared 2-core machine (``--jit off``, 1 worker; ``ocptune survey --scenario pendulum3
+--configs 0110,0330 --solvers fatrop,ipopt --n-cl 2 --sim-time 0.5 --n-align 2 --jit off
+--out DIR``): 244 s, of which the alignments 22 s (0110) and 84 s (0330) and the 36 tasks
+138 s, MS-RK4 and HS of 0330 the longest (23 s, 13 s).
 """
 
 from __future__ import annotations

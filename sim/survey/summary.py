@@ -484,6 +484,40 @@ def _remark_3311(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) ->
     )
 
 
+def _remark_3312(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> Finding:
+    claim = (
+        "Collocation methods are best solved by FATROP on the simple model (1-joint) and by "
+        "IPOPT on the complex one (3-joint), configuration 0330."
+    )
+    names = [s for s in scenarios if s in ("pendulum1", "pendulum3")]
+    if sorted(names) != ["pendulum1", "pendulum3"]:
+        return _undecided("3.3.12", claim, "needs both pendulum1 and pendulum3.")
+    simple, complex_ = _Table(rows, "pendulum1"), _Table(rows, "pendulum3")
+    common = [c for c in simple.configs if c in complex_.configs]
+    if not common:
+        return _undecided("3.3.12", claim, "the two scenarios share no configuration.")
+    c = "0330" if "0330" in common else common[len(common) // 2]
+    parts, hits, total = [], 0, 0
+    for m in (*SPARSE_COLLOCATION, *GLOBAL_PS):
+        fs, is_ = simple.get(c, m, "fatrop"), simple.get(c, m, "ipopt")
+        fc, ic = complex_.get(c, m, "fatrop"), complex_.get(c, m, "ipopt")
+        if not (fs and is_ and fc and ic):
+            continue
+        total += 1
+        hits += fs < is_ and ic < fc
+        parts.append(
+            f"{m}: IPOPT/FATROP q95 {is_ / fs:.2f}× on pendulum1, {ic / fc:.2f}× on pendulum3"
+        )
+    if total == 0:
+        return _undecided("3.3.12", claim, f"no collocation method ran on FATROP and IPOPT in {c}.")
+    return Finding(
+        remark="3.3.12",
+        seed_claim=claim,
+        verdict=_verdict(hits, total),
+        detail=f"{c}, as claimed for {hits} of {total}: " + "; ".join(parts),
+    )
+
+
 def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> list[Finding]:
     """The seed's remarks checked on the table's rows; per scenario for one-model remarks."""
     out: list[Finding] = []
@@ -506,6 +540,7 @@ def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> lis
                 )
             )
     out.append(_remark_3311(rows, scenarios))
+    out.append(_remark_3312(rows, scenarios))
     return out
 
 
