@@ -138,6 +138,9 @@ def test_results_csv_columns_say_what_they_count(survey: dict[str, Any]) -> None
         elif name.endswith("_s"):
             assert unit and unit.group(1) == "s", name
     assert len(rows) == N_TASKS
+    text = (survey["out"] / "summary.md").read_text()
+    for name, what in summary.COLUMNS.items():  # each column explained beside the findings
+        assert f"| `{name}` | {what} |" in text
     # the table's q95 is the task record's: 95 % quantile of the warm solves, in ms
     by_key = {(r["config"], r["method"], r["solver"]): r for r in rows}
     for rec in _records(survey["out"]):

@@ -151,13 +151,14 @@ def alignment_key(code: str, n_initial: int, seed: int) -> str:
 
 def _align_job(
     scenario: str, code: str, methods: tuple[str, ...], n_initial: int, seed: int
-) -> list[dict[str, Any]]:
+) -> tuple[list[dict[str, Any]], float]:
     from ocptune.sim.survey.alignment import align, parse_config
 
+    t0 = time.perf_counter()
     rows = align(
         get_scenario(scenario), parse_config(code), methods, n_initial=n_initial, seed=seed
     )
-    return [store.alignment_to_dict(r) for r in rows]
+    return [store.alignment_to_dict(r) for r in rows], time.perf_counter() - t0
 
 
 def _task_job(task: SurveyTask, out: str) -> dict[str, Any]:
@@ -229,13 +230,14 @@ def _pool(workers: int) -> ProcessPoolExecutor:
 def _run_jobs(
     jobs: Sequence[tuple[Callable[..., Any], tuple[Any, ...], str]],
     workers: int,
-    on_done: Callable[[str, Any, float], None],
+    on_done: Callable[[str, Any], None],
     *,
     progress: bool,
     desc: str,
 ) -> None:
     """Run ``(fn, args, name)`` jobs in-process (``workers == 1``) or in a process pool;
-    ``on_done(name, result, seconds)`` after each, in completion order."""
+    ``on_done(name, result)`` after each, in completion order (each job times itself:
+    in a pool the time since submission would count the wait for a free worker)."""
     bar = None
     if progress and jobs:
         from tqdm import tqdm
@@ -244,22 +246,20 @@ def _run_jobs(
     try:
         if workers <= 1:
             for fn, args, name in jobs:
-                t0 = time.perf_counter()
-                result = fn(*args)
-                on_done(name, result, time.perf_counter() - t0)
+                on_done(name, fn(*args))
                 if bar is not None:
                     bar.update()
             return
         with _pool(workers) as pool:
-            started: dict[Future[Any], tuple[str, float]] = {}
+            started: dict[Future[Any], str] = {}
             for fn, args, name in jobs:
-                started[pool.submit(fn, *args)] = (name, time.perf_counter())
+                started[pool.submit(fn, *args)] = name
             pending = set(started)
             try:
                 while pending:
                     done, pending = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in done:
-                        name, t0 = started[fut]
+                        name = started[fut]
                         try:
                             result = fut.result()
                         except BrokenProcessPool as exc:  # a crash, not a task's error
@@ -268,7 +268,7 @@ def _run_jobs(
                                 "the tasks that ended are stored: run the survey again to "
                                 "resume."
                             ) from exc
-                        on_done(name, result, time.perf_counter() - t0)
+                        on_done(name, result)
                         if bar is not None:
                             bar.update()
             except BaseException:
@@ -371,7 +371,8 @@ def run_survey(
     if report.alignments_reused:
         say(f"{report.alignments_reused} alignments stored before: reused")
 
-    def aligned_done(name: str, rows: list[dict[str, Any]], seconds: float) -> None:
+    def aligned_done(name: str, result: tuple[list[dict[str, Any]], float]) -> None:
+        rows, seconds = result
         s, code = name.split("/")
         objs = [store.alignment_from_dict(r) for r in rows]
         alignments[s][code] = objs
@@ -419,7 +420,8 @@ def run_survey(
     say(f"{report.tasks_skipped} of {len(tasks)} tasks done before: skipped")
     n_todo = len(todo)
 
-    def task_done(name: str, rec: dict[str, Any], seconds: float) -> None:
+    def task_done(name: str, rec: dict[str, Any]) -> None:
+        seconds = float(rec.get("wall_time_s", float("nan")))
         records[name] = rec
         report.tasks_run += 1
         if not rec.get("ok"):

@@ -567,6 +567,9 @@ def write_summary(
     ]
     for f in findings(rows, scenarios):
         lines.append(f.markdown())
+    lines += ["## Columns of results.csv", "", "| column | what it counts |", "|---|---|"]
+    lines += [f"| `{name}` | {what} |" for name, what in COLUMNS.items()]
+    lines.append("")
     failed = [r for r in rows if r["error"]]
     lines += ["## Failed tasks", ""]
     if failed:
