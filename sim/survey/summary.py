@@ -461,7 +461,8 @@ def _remark_3311(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) ->
     )
     if len(scenarios) < 2:
         return _undecided("3.3.11", claim, "one scenario only: no model comparison.")
-    a, b = _Table(rows, scenarios[0]), _Table(rows, scenarios[1])
+    simple, complex_ = _by_size(rows, scenarios)
+    b, a = _Table(rows, simple), _Table(rows, complex_)
     common = [c for c in a.configs if c in b.configs]
     if not common:
         return _undecided("3.3.11", claim, "the two scenarios share no configuration.")
@@ -474,25 +475,51 @@ def _remark_3311(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) ->
     if (BASELINE, "fatrop") not in growth:
         return _undecided("3.3.11", claim, f"MS + FATROP did not run on both in {c}.")
     least = min(growth, key=growth.__getitem__)
-    ok = least == (BASELINE, "fatrop")
-    words = ", ".join(f"{m} + {s} ×{g:.2f}" for (m, s), g in sorted(growth.items()))
+    fastest = all(
+        t.get(c, BASELINE, "fatrop") == min(v for (cc, _m, _s), v in t.q95.items() if cc == c)
+        for t in (a, b)
+    )
+    hits = (least == (BASELINE, "fatrop")) + fastest
+    words = ", ".join(
+        f"{m} + {s} ×{g:.2f}" for (m, s), g in sorted(growth.items(), key=lambda kv: kv[1])
+    )
     return Finding(
         remark="3.3.11",
         seed_claim=claim,
-        verdict="reproduced" if ok else "not reproduced",
-        detail=f"q95 {scenarios[0]}/{scenarios[1]} in {c}: {words}",
+        verdict=_verdict(hits, 2),
+        detail=(
+            f"q95 {complex_}/{simple} in {c}, least growth first: {words}; MS + FATROP "
+            f"{'is' if fastest else 'is not'} the fastest on both"
+        ),
     )
+
+
+def _by_size(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> tuple[str, str]:
+    """The first two scenarios, the smaller model first (fewer NLP variables of MS in its
+    shortest configuration)."""
+
+    def size(scenario: str) -> float:
+        ms = [
+            (int(r["ms_nodes"]), float(r["nlp_variables"]))
+            for r in rows
+            if r["scenario"] == scenario and r["method"] == BASELINE and not r["error"]
+        ]
+        return min(ms)[1] if ms else math.inf
+
+    first, second = sorted(scenarios[:2], key=size)
+    return first, second
 
 
 def _remark_3312(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> Finding:
     claim = (
         "Collocation methods are best solved by FATROP on the simple model (1-joint) and by "
-        "IPOPT on the complex one (3-joint), configuration 0330."
+        "IPOPT on the complex one (3-joint), configuration 0330 (IPOPT/FATROP > 1 on the "
+        "simple, < 1 on the complex model)."
     )
-    names = [s for s in scenarios if s in ("pendulum1", "pendulum3")]
-    if sorted(names) != ["pendulum1", "pendulum3"]:
-        return _undecided("3.3.12", claim, "needs both pendulum1 and pendulum3.")
-    simple, complex_ = _Table(rows, "pendulum1"), _Table(rows, "pendulum3")
+    if len(scenarios) < 2:
+        return _undecided("3.3.12", claim, "one scenario only: no model comparison.")
+    names = _by_size(rows, scenarios)
+    simple, complex_ = _Table(rows, names[0]), _Table(rows, names[1])
     common = [c for c in simple.configs if c in complex_.configs]
     if not common:
         return _undecided("3.3.12", claim, "the two scenarios share no configuration.")
