@@ -17,32 +17,35 @@ accurate as the multiple-shooting baseline's (``ms_euler`` with the configuratio
 4. from the method's minimum node count, ``N ← N + 1`` (local methods: one node more in
    every interval) until ``|e − e_MS| / e_MS <= 0.1`` (seed eq. 3.8), see :func:`align`.
 
-Run on pendulum3 (5 initial states, seed 0)::
+Run on pendulum3 (5 initial states, seed 0; '0330' likewise)::
 
     python -c "import pathlib; from ocptune.sim.scenarios import get_scenario; \\
     from ocptune.sim.survey.alignment import align, parse_config, write_alignment; \\
     rows = align(get_scenario('pendulum3'), parse_config('0110'), progress=True); \\
     write_alignment(rows, pathlib.Path('out'))"
 
-gave (2026-12-15, 25 s for 0110 and 140 s for 0330 on a shared 2-core machine; † = the
+gave (2026-12-15, 36 s for 0110 and 118 s for 0330 on a shared 2-core machine; † = the
 first ``N`` at least as accurate as MS lies below the band of eq. 3.8, see :func:`align`)::
 
     config  MS       MS-RK4   TC       HS       LGL      LGL-LOC    LGR       LGR-LOC
-    0110    10 (10)  10 (10)  6 (11)   8 (6)    6 (9)    10 † (14)  5 † (8)   6 (12)
-    0330    30 (30)  30 (30)  17 (23)  23 (13)  10 (10)  16 † (22)  9 (16)    12 (22)
+    0110    10 (10)  10 (10)  6 (11)   8 (6)    6 (9)    14 † (14)  5 † (8)   6 (12)
+    0330    30 (30)  30 (30)  17 (23)  23 (13)  10 (10)  22 (22)    9 (16)    12 (22)
 
-(the seed's table 3.3 in parentheses). Only LGL at 0330 agrees. Everything else needs
-fewer nodes than the seed found, except HS, which needs more, and more than TC, the
-reverse of the seed's order. What the error measures explains a good part of it:
-MS-RK4 at ``N^MS`` has 2.1× (0110) and 1.6× (0330) the error of MS-Euler, and at the
-MS nodes alone 4.3× (0110: 0.0189 against 0.0044, the sum of eq. 3.7 over every tenth
-reference time); the reference's own nodes, interpolated linearly, already give 0.085 of
-MS-Euler's 0.087. So ``e`` is dominated by the linear interpolation between shooting
-nodes and by what the reference's ten times finer inputs do, not by the integrator's
-error. A likely reading (not tested here): a method whose inputs are finer (TC: linear
-inputs; LGR/LGL: one input per node, dense near t = 0) follows the reference with few
-nodes, while HS holds one input per step as MS does. The seed's pendulum parameters and
-solver tolerances are not known here, so the remaining difference is not accounted for.
+(the seed's table 3.3 in parentheses). LGL-LOC agrees at both, LGL at 0330; the other
+methods need fewer nodes than the seed found, except HS, which needs more, and more than
+TC, the reverse of the seed's order. Without the MPC constraint (``mpc_constraint=False``)
+every count is the same except LGL-LOC's, 10 and 16.
+
+What the error measures explains a good part of the differences: MS-RK4 at ``N^MS`` has 2.1×
+(0110) and 1.6× (0330) the error of MS-Euler, and at the MS nodes alone 4.3× (0110: 0.0189
+against 0.0044, the sum of eq. 3.7 over every tenth reference time); the reference's own
+nodes, interpolated linearly, already give 0.085 of MS-Euler's 0.087. So ``e`` is dominated
+by the linear interpolation between shooting nodes and by what the reference's ten times
+finer inputs do, not by the integrator's error. A likely reading (not tested here): a method
+whose inputs are finer (TC: linear inputs; LGR/LGL: one input per node, dense near t = 0)
+follows the reference with few nodes, while HS holds one input per step as MS does. The
+seed's pendulum parameters and solver tolerances are not known here, so the remaining
+difference is not accounted for.
 """
 
 from __future__ import annotations
@@ -488,20 +491,23 @@ def align(
     then reported with ``met=False`` and its signed relative difference, rather than
     refining to ``max_nodes`` in vain. The seed's own reasoning is one-sided ("less than
     or equal to 10 % of the cumulated shooting error"). It happens on pendulum3 (see the
-    module docstring): at 0110, LGR from 4 to 5 nodes goes from e/e_MS = 1.29 to 0.83,
-    LGL-LOC from 8 to 10 from 1.91 to 0.88, and at 0330 LGL-LOC from 14 to 16 from 1.27
-    to 0.88; eq. 3.8 taken literally is met by no N of these.
+    module docstring): at 0110, LGR from 4 to 5 nodes goes from e/e_MS = 1.29 to 0.83 and
+    LGL-LOC from 12 to 14 from 1.23 to 0.85 (``mpc_constraint=False``: from 8 to 10, 1.91
+    to 0.88, and at 0330 from 14 to 16, 1.27 to 0.88); eq. 3.8 taken literally is met by
+    no N of these. The error need not fall monotonically: with eq. 3.9 LGL-LOC at 0330
+    goes 1.27, 1.95, 1.58, 1.28, 1.03 for N = 14..22, when its first node comes below
+    ``Δt^MS`` and its input is tied; the first N is kept, as the seed's procedure does.
 
-    **Which OCP is aligned.** By default each method's grid carries the MPC constraint
-    (eq. 3.9) at the configuration's ``Δt^MS``, as in the closed loop that uses the
-    counts: the alignment then measures the accuracy of the OCP the MPC solves. The seed
-    introduces eq. 3.9 after the alignment, which can be read either way;
-    ``mpc_constraint=False`` gives every grid the reference's step ``Δt^MS / 10`` as
-    control period, so no input is tied (except one closer than that to 0). On pendulum3
-    0110 the two differ only for LGL-LOC: 14 nodes with eq. 3.9 (the seed's 14), 10
-    without; every other count is the same. The reference (MS-RK4, ten times the steps)
-    never ties: its inputs are the fine ones of the seed's reference, and a structured
-    method cannot tie inputs inside a stage.
+    **Which OCP is aligned.** By default each method's grid carries the MPC constraint (eq.
+    3.9) at the configuration's ``Δt^MS``, as in the closed loop that uses the counts: the
+    alignment then measures the accuracy of the OCP the MPC solves. The seed introduces eq.
+    3.9 after the alignment, which can be read either way; ``mpc_constraint=False`` gives
+    every grid the reference's step ``Δt^MS / 10`` as control period, so no input is tied
+    (except one closer than that to 0). On pendulum3 the two differ only for LGL-LOC: 14 and
+    22 nodes with eq. 3.9 at 0110 and 0330 (the seed's 14 and 22), 10 and 16 without; every
+    other count is the same. The reference (MS-RK4, ten times the steps) never ties: its
+    inputs are the fine ones of the seed's reference, and a structured method cannot tie
+    inputs inside a stage.
 
     Solves: IPOPT, tol 1e-10, up to 3000 iterations, cold-started (states at ``x0``,
     inputs 0); a failed solve makes that ``N``'s error ``inf`` (not met).
