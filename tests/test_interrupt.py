@@ -1,9 +1,9 @@
 """Ctrl-C and SIGTERM stop every worker of a `tune`; the interrupted trials are retried.
 
 `ocptune tune --workers 2` runs as a real subprocess in its own process group on a SQLite
-study of ``pendulum1`` (8 s simulated with N_l = 2: trials of 0.4-4 s, so a trial that just
-began is still computing when the signal lands — with 4 s, both trials held at the signal
-had finished in one full-suite run; the signal is sent
+study of ``pendulum1`` (its whole 2 s, N_l = 2, IPOPT: trials of 0.6-0.8 s, so a trial
+that just began is still computing when the signal lands — FATROP's 0.1 s trials had both
+finished before it in CI; the signal is sent
 when both workers hold a trial, one of them past its first). SIGTERM goes to `tune` alone
 (as a service manager sends it), SIGINT to the whole group (as a terminal sends Ctrl-C);
 then `tune` resumes the study to its budget. Every run has its own timeout and its group
@@ -42,9 +42,10 @@ def tune_args(name: str, url: str, tmp: Path) -> list[str]:
         "--sim-time", "8", "--nodes", "2", "--intervals", "1,3",
         "--length-bounds", "0.1,1", "--horizon-bounds", "0.3,2",
         "--artifacts", str(tmp / "art"),
-        # a candidate stopped early can end within the window the signal needs: every
-        # trial here runs its whole 8 s so that a just-begun one is still running
-        "--no-stop-early",
+        # trials must outlast the signal's handling: with FATROP a trial of these runs
+        # 0.1 s since the hot-path work (CI saw both held trials finish before the
+        # signal), with IPOPT 0.6-0.8 s; and a candidate stopped early could end at once
+        "--solvers", "ipopt", "--no-stop-early",
     ]  # fmt: skip
 
 
