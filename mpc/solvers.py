@@ -242,6 +242,12 @@ def _merge(a: dict[str, Any], b: Mapping[str, Any]) -> dict[str, Any]:
 _REPORTED: set[str] = set()
 
 
+#: the largest generated C code ``jit="auto"`` compiles [bytes]. gcc -O1 takes about 6 s
+#: per MB: the OOS NLPs of the tuner's space are 0.5-1.5 MB (2-9 s); pendulum3's ms_rk4 on
+#: 29 steps is 115 MB, and its compile had not finished after 600 s in a survey run
+#: (2026-12-15, ``ocptune survey --scenario pendulum3``), its ms_euler on 29 steps 13 MB
+AUTO_MAX_CODE_BYTES = 8_000_000
+
 #: environment variable that turns ``jit="auto"`` off on a machine (``0``, ``off``,
 #: ``false``, ``no``): e.g. where compile time would dominate, as in the test suite, whose
 #: hundreds of small NLPs are each solved a few times only
@@ -286,6 +292,12 @@ def _jit_source(
                 "to a C compiler, or pass jit=False (or 'auto', which runs uncompiled)"
             )
         code = generate_code(ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options))
+        if opts.jit == "auto" and len(code) > AUTO_MAX_CODE_BYTES:
+            raise CompilationError(
+                f"the NLP of {label} is {len(code) / 1e6:.0f} MB of C, more than jit='auto' "
+                f"compiles ({AUTO_MAX_CODE_BYTES / 1e6:.0f} MB: gcc would take minutes); "
+                "pass jit=True to compile it anyway"
+            )
         path, hit = compiled_library(code, compiler, cache_dir=opts.cache_dir, label=label)
     except CompilationError as exc:
         if opts.jit is True:

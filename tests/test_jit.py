@@ -254,6 +254,19 @@ def test_ocptune_jit_off_turns_auto_off_but_not_true(
     assert make_solver(nlp, "fatrop", SolverOptions(jit=True, **TIGHT)).build_info.compiled
 
 
+def test_auto_does_not_compile_code_beyond_its_size_limit(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """gcc takes minutes on huge generated code (pendulum3's ms_rk4 on 29 steps: 115 MB,
+    not compiled after 600 s): "auto" runs such an NLP uncompiled at once, True compiles."""
+    _, nlp = _pendulum_nlp()
+    monkeypatch.setattr("ocptune.mpc.solvers.AUTO_MAX_CODE_BYTES", 10_000)  # pendulum1: ~70 kB
+    auto = make_solver(nlp, "fatrop", SolverOptions(**TIGHT))
+    assert not auto.build_info.compiled and "MB of C" in auto.build_info.note
+    assert not cache.exists() or not any(cache.glob("*.so"))
+    assert make_solver(nlp, "fatrop", SolverOptions(jit=True, **TIGHT)).build_info.compiled
+
+
 def test_condensed_stages_are_not_compiled_and_jit_true_says_why(
     cache: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
