@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ocptune.sim.survey.alignment import SEED_NAMES
 from ocptune.sim.survey.closed_loop import LGR_LOC_STAR, warm_times
 from ocptune.sim.survey.summary import BASELINE, relative_costs
 
@@ -38,17 +39,8 @@ __all__ = [
 _DPI = 100
 _BUDGET_COLOUR = "tab:red"
 _SOLVER_COLOURS = {"fatrop": "tab:blue", "ipopt": "tab:orange", "sqp": "tab:green"}
-_LABELS = {
-    "ms_euler": "MS",
-    "ms_rk4": "MS-RK4",
-    "trapezoidal": "TC",
-    "hermite_simpson": "HS",
-    "lgl": "LGL",
-    "lgl_loc": "LGL-LOC",
-    "lgr": "LGR",
-    "lgr_loc": "LGR-LOC",
-    LGR_LOC_STAR: "LGR-LOC*",
-}
+#: the seed's name of each method (its table 3.3), in the table's order
+_LABELS = SEED_NAMES
 SOLVE_TIME_LABEL = "wall-clock solve time [ms]"
 Q95_LABEL = "95 % quantile of the solve time [ms]"
 N_MS_LABEL = "MS nodes N^MS [-]"
