@@ -30,7 +30,6 @@ the baseline), about what the worker spent on its baseline before.
 
 from __future__ import annotations
 
-import ctypes
 import logging
 import multiprocessing
 import multiprocessing.connection
@@ -43,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ocptune.sim._procs import die_with_parent
 from ocptune.tuner.errors import InfeasibleCandidate, InvalidOptionError
 from ocptune.tuner.objective import Evaluator
 from ocptune.tuner.space import Candidate
@@ -55,7 +55,6 @@ logger = logging.getLogger(__name__)
 _POLL_S = 0.2  # how often a waiting worker looks at its stop flag [s]
 _MIN_START_TIMEOUT_S = 300.0  # starting a child: imports, scenarios, the baseline [s]
 _CLOSE_WAIT_S = 5.0  # how long a child gets to exit when asked [s]
-_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
 def timed_out_reason(seconds: float) -> str:
@@ -306,17 +305,6 @@ class Sandbox:
                 return Outcome(kind="failed", reason=f"the evaluation process died ({what})")
 
 
-def _die_with_parent(parent_pid: int) -> None:
-    """SIGKILL this process when its parent dies (Linux; elsewhere a no-op)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
-    except (OSError, AttributeError):  # not Linux
-        return
-    if os.getppid() != parent_pid:  # it died before prctl took effect
-        os._exit(1)
-
-
 def _child_main(
     conn: Any,
     spec: dict[str, Any],
@@ -327,7 +315,7 @@ def _child_main(
     """Entry point of the evaluation process."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the worker decides about interrupts
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    _die_with_parent(parent_pid)
+    die_with_parent(parent_pid)
     logging.basicConfig(
         level=log_level, format="%(asctime)s %(levelname)s %(processName)s %(name)s: %(message)s"
     )

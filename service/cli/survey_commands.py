@@ -43,7 +43,10 @@ What it does (seed ch. 3):
 Resume: every task's result is written to DIR/<scenario>/tasks/<config>_<method>_<solver>.json
 when it ends; a run into the same DIR skips the tasks stored there ("12 of 48 tasks done
 before: skipped"), so an interrupted survey continues where it stopped. A task that fails
-(a refused grid, a solver error) is stored with its error and listed in summary.md.
+(a refused grid, a solver error) is stored with its error and listed in summary.md. A task
+that takes longer than --task-timeout (a solve that never returns) has its worker process
+killed and is stored as "timed out after N s"; a run with a longer limit computes it again,
+and a task whose worker process died is tried again by the next run.
 
 Configuration codes TTNN (seed table 3.2): T = TT/10 s, N^MS = NN; e.g. 0110 = 0.1 s, 10 nodes.
 
@@ -61,7 +64,7 @@ examples:
 
 def register(commands: Any) -> None:
     """Add the ``survey`` subparser to ``commands``."""
-    from ocptune.sim.survey.run import DEFAULT_CONFIGS, DEFAULT_SOLVERS
+    from ocptune.sim.survey.run import DEFAULT_CONFIGS, DEFAULT_SOLVERS, DEFAULT_TASK_TIMEOUT
 
     p = commands.add_parser(
         "survey",
@@ -127,7 +130,16 @@ def register(commands: Any) -> None:
         type=int,
         default=1,
         metavar="K",
-        help="processes the alignments and tasks run in (1: this process) [%(default)s]",
+        help="worker processes the alignments and tasks run in [%(default)s]",
+    )
+    p.add_argument(
+        "--task-timeout",
+        type=float,
+        default=DEFAULT_TASK_TIMEOUT,
+        metavar="SECONDS",
+        help="seconds an alignment or a task may take before its process is killed (a "
+        "solve that never returns); the task is stored as failed, 'timed out after N s', "
+        "and a run with a longer limit computes it again [%(default)g]",
     )
     p.add_argument(
         "--seed",
@@ -142,7 +154,8 @@ def register(commands: Any) -> None:
         "--json",
         action="store_true",
         help="print what was done as JSON (tasks_total, tasks_skipped, tasks_run, "
-        "tasks_failed, alignments_computed, alignments_reused, files, wall_time_s)",
+        "tasks_failed, alignments_computed, alignments_reused, alignments_failed, files, "
+        "wall_time_s)",
     )
     add_no_progress(p)
     add_jit(p)
@@ -168,6 +181,8 @@ def _cmd_survey(args: argparse.Namespace) -> int:
             raise UsageError(f"`{flag}` must be at least {low}, but got {value}.")
     if not args.sim_time > 0:
         raise UsageError(f"`--sim-time` must be positive, but got {args.sim_time}.")
+    if not args.task_timeout > 0:  # nan too
+        raise UsageError(f"`--task-timeout` must be positive, but got {args.task_timeout}.")
     scenarios = _names("--scenario", args.scenario)
     configs = _names("--configs", args.configs)
     methods = default_methods() if args.methods is None else _names("--methods", args.methods)
@@ -191,6 +206,7 @@ def _cmd_survey(args: argparse.Namespace) -> int:
         seed=args.seed,
         n_align=args.n_align,
         jit=jit_option(args.jit),
+        task_timeout=args.task_timeout,
         progress=progress,
         echo=echo,
     )

@@ -37,6 +37,7 @@ __all__ = [
     "SurveyTask",
     "disc_from_dict",
     "disc_to_dict",
+    "failure_record",
     "lgr_loc_star_discretization",
     "run_task",
     "survey_scenario",
@@ -214,6 +215,25 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
         wall_time_s=time.perf_counter() - t0,
     )
     return record
+
+
+def failure_record(task: SurveyTask, failure: Any, *, timeout: float | None) -> dict[str, Any]:
+    """The record of a task that gave no result: it hit its time limit or its process died
+    (a :class:`~ocptune.sim.survey._pool.JobFailure`).
+
+    ``timed_out`` and ``timeout_s`` let a later survey with a longer limit compute it
+    again; ``crashed`` makes the next survey try it again (the crash may be the machine's).
+    """
+    return {
+        "format": RECORD_FORMAT,
+        "task": task.as_dict(),
+        "ok": False,
+        "error": failure.reason,
+        "timed_out": bool(failure.timed_out),
+        "timeout_s": timeout,
+        "crashed": not failure.timed_out,
+        "wall_time_s": float(failure.seconds),
+    }
 
 
 def warm_times(record: Mapping[str, Any]) -> np.ndarray:

@@ -9,8 +9,9 @@
 3. one task per method × solver × configuration (:mod:`.closed_loop`), plus the LGR-LOC*
    grids of seed table 3.5 when ``lgr_loc_star`` is among the methods; tasks whose record is
    stored already are skipped (``DIR/<scenario>/tasks/``), the others run in ``workers``
-   processes (``spawn``), each writing its record atomically when done, so an interrupted
-   survey resumes where it stopped;
+   processes (``spawn``, :mod:`._pool`), each writing its record atomically when done, so
+   an interrupted survey resumes where it stopped; a task that exceeds ``task_timeout``
+   (a solve that never returns) has its process killed and is stored as failed;
 4. ``results.csv`` and ``summary.md`` over every scenario in ``DIR``, the figures per scenario
    (``DIR/<scenario>/solve_times.png``, ``q95_over_n.png``, ``cost.png``,
    ``lgr_loc_star.png``) and, with two scenarios in ``DIR``, ``models.png``; figures and
@@ -28,25 +29,23 @@ shared 2-core machine (``--jit off``, 1 worker; ``ocptune survey --scenario pend
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from ocptune.mpc import check_solver, get_method
-from ocptune.sim.errors import InvalidScenarioError, SimError
+from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.scenarios import get_scenario
 from ocptune.sim.survey import store
+from ocptune.sim.survey._pool import JobFailure, SurveyWorkerError, run_jobs
 from ocptune.sim.survey.closed_loop import (
     LGR_LOC_STAR,
     RECORD_FORMAT,
     SurveyTask,
     disc_to_dict,
+    failure_record,
     lgr_loc_star_discretization,
     run_task,
 )
@@ -54,6 +53,7 @@ from ocptune.sim.survey.closed_loop import (
 __all__ = [
     "DEFAULT_CONFIGS",
     "DEFAULT_SOLVERS",
+    "DEFAULT_TASK_TIMEOUT",
     "SurveyReport",
     "SurveyWorkerError",
     "check_names",
@@ -68,10 +68,10 @@ DEFAULT_CONFIGS: tuple[str, ...] = ("0110", "0330", "0550")
 DEFAULT_SOLVERS: tuple[str, ...] = ("fatrop", "ipopt", "sqp")
 #: initial states of the open-loop alignment (seed 3.3.1: N_OL,init = 5)
 ALIGN_INITIAL = 5
-
-
-class SurveyWorkerError(SimError, RuntimeError):
-    """A worker process of the survey died (killed, or a crash inside a solver)."""
+#: seconds an alignment or a task may take (``--task-timeout``): the longest tasks of a
+#: pendulum3 survey took 213-229 s (0110 MS-RK4, 10 closed loops of 2 s, 2026-12-15), so
+#: the limit ends only a solve that never returns, at 30 min of one worker's time
+DEFAULT_TASK_TIMEOUT = 1800.0
 
 
 def default_methods() -> tuple[str, ...]:
@@ -93,6 +93,7 @@ class SurveyReport:
     tasks_failed: int = 0
     alignments_computed: int = 0
     alignments_reused: int = 0
+    alignments_failed: list[str] = field(default_factory=list)
     files: list[Path] = field(default_factory=list)
     wall_time_s: float = 0.0
 
@@ -106,6 +107,7 @@ class SurveyReport:
             "tasks_failed": self.tasks_failed,
             "alignments_computed": self.alignments_computed,
             "alignments_reused": self.alignments_reused,
+            "alignments_failed": list(self.alignments_failed),
             "files": [str(p) for p in self.files],
             "wall_time_s": self.wall_time_s,
         }
@@ -223,63 +225,6 @@ def plan_tasks(
     return tasks
 
 
-def _pool(workers: int) -> ProcessPoolExecutor:
-    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
-
-
-def _run_jobs(
-    jobs: Sequence[tuple[Callable[..., Any], tuple[Any, ...], str]],
-    workers: int,
-    on_done: Callable[[str, Any], None],
-    *,
-    progress: bool,
-    desc: str,
-) -> None:
-    """Run ``(fn, args, name)`` jobs in-process (``workers == 1``) or in a process pool;
-    ``on_done(name, result)`` after each, in completion order (each job times itself:
-    in a pool the time since submission would count the wait for a free worker)."""
-    bar = None
-    if progress and jobs:
-        from tqdm import tqdm
-
-        bar = tqdm(total=len(jobs), desc=desc, unit="task", file=sys.stderr)
-    try:
-        if workers <= 1:
-            for fn, args, name in jobs:
-                on_done(name, fn(*args))
-                if bar is not None:
-                    bar.update()
-            return
-        with _pool(workers) as pool:
-            started: dict[Future[Any], str] = {}
-            for fn, args, name in jobs:
-                started[pool.submit(fn, *args)] = name
-            pending = set(started)
-            try:
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        name = started[fut]
-                        try:
-                            result = fut.result()
-                        except BrokenProcessPool as exc:  # a crash, not a task's error
-                            raise SurveyWorkerError(
-                                f"A survey worker process died while running {name} ({exc}); "
-                                "the tasks that ended are stored: run the survey again to "
-                                "resume."
-                            ) from exc
-                        on_done(name, result)
-                        if bar is not None:
-                            bar.update()
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
-    finally:
-        if bar is not None:
-            bar.close()
-
-
 def _stored_records(out: Path, skip: Iterable[str]) -> list[dict[str, Any]]:
     """Task records of the scenarios in ``out`` that this run does not cover."""
     import json
@@ -311,6 +256,7 @@ def run_survey(
     seed: int = 0,
     n_align: int = ALIGN_INITIAL,
     jit: bool | str = "auto",
+    task_timeout: float | None = DEFAULT_TASK_TIMEOUT,
     progress: bool = False,
     echo: Callable[[str], None] | None = None,
 ) -> SurveyReport:
@@ -336,6 +282,14 @@ def run_survey(
         Seed of the closed loops' and the alignment's initial states.
     n_align : int
         Initial states of the alignment (seed: 5).
+    jit : bool or "auto"
+        Compile the NLPs' functions (:class:`ocptune.mpc.SolverOptions`).
+    task_timeout : float or None
+        Seconds an alignment or a task may take before its process is killed (a solve
+        that never returns, see :mod:`._pool`): the task is stored as failed with
+        ``"timed out after N s"`` and a later survey with a longer limit computes it
+        again; a timed-out alignment leaves its configuration out. ``None``: no limit
+        (with one worker the jobs then run in this process).
     progress : bool
         Progress bars (tqdm) on stderr; otherwise ``echo`` gets one line per task.
     echo : callable, optional
@@ -351,6 +305,8 @@ def run_survey(
         raise InvalidScenarioError(f"`sim_time > 0` must hold, but got {sim_time=}.")
     if workers < 1:
         raise InvalidScenarioError(f"`workers >= 1` must hold, but got {workers=}.")
+    if task_timeout is not None and not task_timeout > 0:
+        raise InvalidScenarioError(f"`task_timeout > 0` must hold, but got {task_timeout=}.")
     say = echo if echo is not None else (lambda text: logger.info("%s", text))
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -381,7 +337,19 @@ def run_survey(
         if not progress:
             say(f"aligned {name} in {seconds:.1f} s")
 
-    _run_jobs(jobs, workers, aligned_done, progress=progress, desc="alignment")
+    def aligned_failed(name: str, failure: JobFailure) -> None:
+        report.alignments_failed.append(name)
+        say(f"alignment {name} {failure.reason}: its configuration is left out")
+
+    run_jobs(
+        jobs,
+        workers,
+        aligned_done,
+        aligned_failed,
+        timeout=task_timeout,
+        progress=progress,
+        desc="alignment",
+    )
     from ocptune.sim.survey.alignment import write_alignment
 
     for s in scenarios:
@@ -397,7 +365,7 @@ def run_survey(
         for s in scenarios
         for t in plan_tasks(
             s,
-            configs,
+            [c for c in configs if f"{s}/{c}" not in report.alignments_failed],
             methods,
             solvers,
             alignments[s],
@@ -410,7 +378,7 @@ def run_survey(
     records: dict[str, dict[str, Any]] = {}
     todo = []
     for t in tasks:
-        rec = store.load_task(out, t)
+        rec = store.load_task(out, t, timeout=task_timeout)
         if rec is None:
             todo.append(t)
         else:
@@ -430,10 +398,20 @@ def run_survey(
             what = "ok" if rec.get("ok") else f"failed: {rec.get('error')}"
             say(f"task {report.tasks_run}/{n_todo} {name}: {what} ({seconds:.1f} s)")
 
-    _run_jobs(
-        [(_task_job, (t, str(out)), f"{t.scenario}/{t.key}") for t in todo],
+    by_name = {f"{t.scenario}/{t.key}": t for t in todo}
+
+    def task_failed(name: str, failure: JobFailure) -> None:
+        task = by_name[name]
+        rec = failure_record(task, failure, timeout=task_timeout)
+        store.save_task(out, task, rec)
+        task_done(name, rec)
+
+    run_jobs(
+        [(_task_job, (t, str(out)), name) for name, t in by_name.items()],
         workers,
         task_done,
+        task_failed,
+        timeout=task_timeout,
         progress=progress,
         desc="closed loops",
     )

@@ -9,7 +9,9 @@ Layout of ``DIR`` (one sub-directory per scenario)::
 Every file is written atomically (a temporary file in the same directory, then
 ``os.replace``), so an interrupted write leaves the old file or none, never half of one. A
 task record that is missing, unreadable, of another format or of another task definition
-(other initial states, grid, simulated time) counts as not done and is computed again.
+(other initial states, grid, simulated time) counts as not done and is computed again, as
+does one whose process died and one that timed out under a shorter limit than this
+survey's.
 """
 
 from __future__ import annotations
@@ -85,8 +87,14 @@ def save_task(out: Path, task: SurveyTask, record: Mapping[str, Any]) -> Path:
     return path
 
 
-def load_task(out: Path, task: SurveyTask) -> dict[str, Any] | None:
-    """The stored record of ``task``, or None when it must be computed (module docstring)."""
+def load_task(
+    out: Path, task: SurveyTask, *, timeout: float | None = None
+) -> dict[str, Any] | None:
+    """The stored record of ``task``, or None when it must be computed (module docstring).
+
+    A task that timed out is computed again when ``timeout`` (this survey's limit, None:
+    none) is longer than the one it hit; a task whose process died, always.
+    """
     path = task_path(out, task)
     data = _read_json(path)
     if data is None:
@@ -105,6 +113,19 @@ def load_task(out: Path, task: SurveyTask) -> dict[str, Any] | None:
     if "ok" not in data or (data["ok"] and "warm_solve_s" not in data):
         logger.warning("%s is incomplete: computed again", path)
         return None
+    if data.get("crashed"):
+        logger.info("%s: its process died (%s): computed again", path, data.get("error"))
+        return None
+    if data.get("timed_out"):
+        before = data.get("timeout_s")
+        if timeout is None or (isinstance(before, (int, float)) and timeout > before):
+            logger.info(
+                "%s timed out after %s s before: computed again with %s",
+                path,
+                before,
+                "no limit" if timeout is None else f"a limit of {timeout:g} s",
+            )
+            return None
     return data
 
 
