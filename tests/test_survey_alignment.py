@@ -28,6 +28,7 @@ from ocptune.sim.survey.alignment import (
     SurveyConfig,
     align,
     discretization_for,
+    overconstrained,
     parse_config,
     sample_terminal_region,
     write_alignment,
@@ -315,3 +316,19 @@ def test_pendulum1_two_methods_quick() -> None:
     ms, lgr = rows
     assert ms.n_nodes == 10 and ms.met and np.isfinite(ms.error) and ms.error > 0
     assert lgr.error <= 1.1 * ms.error and 2 <= lgr.n_nodes < 10
+
+
+def test_node_counts_with_more_equality_rows_than_variables_are_skipped_unsolved(capfd) -> None:
+    """pendulum3, 0110: LGL-LOC's smallest count (2 nodes in each of 2 intervals) has more
+    equality rows than variables; IPOPT cannot solve it and CasADi warns "NLP is
+    overconstrained". The alignment skips it without a solve (no warning) and goes on."""
+    scenario, cfg = get_scenario("pendulum3"), parse_config("0110")
+    small = transcribe(scenario.problem, discretization_for("lgl_loc", cfg, 4, cfg.control_period))
+    n_eq = int(np.sum(np.asarray(small.lbg) == np.asarray(small.ubg)))
+    assert n_eq > small.n_x  # what CasADi's check compares
+    assert overconstrained(small) == (n_eq, small.n_x)
+    capfd.readouterr()
+    (row,) = align(scenario, cfg, ("lgl_loc",), n_initial=1, max_nodes=6)
+    err = capfd.readouterr().err
+    assert "overconstrained" not in err, err
+    assert row.n_nodes == 6 and np.isfinite(row.error)  # the next count was solved

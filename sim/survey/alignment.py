@@ -377,14 +377,34 @@ class Reference:
     states: list[np.ndarray]
 
 
+def overconstrained(nlp: Any) -> tuple[int, int] | None:
+    """``(equality rows, variables)`` of a transcription with more equality constraints
+    than variables, else None.
+
+    The smallest node counts of some methods give such NLPs (pendulum3, 0110: LGL-LOC with
+    2 nodes per interval has 30 equality rows on 27 variables): no grid of them can meet
+    its collocation equations, so IPOPT would only fail (and CasADi warn "NLP is
+    overconstrained"); the alignment counts them as failed (``e = inf``) without solving.
+    """
+    lbg = np.asarray(nlp.lbg, dtype=float).ravel()
+    ubg = np.asarray(nlp.ubg, dtype=float).ravel()
+    n_eq = int(np.count_nonzero(lbg == ubg))
+    n_x = int(nlp.n_x)
+    return (n_eq, n_x) if n_eq > n_x else None
+
+
 def _solve_all(
     problem: OcpProblem,
     disc: Discretization,
     x0s: np.ndarray,
     reference: Callable[[np.ndarray], np.ndarray] | np.ndarray,
 ) -> list[Solution | None]:
-    """The open-loop OCP from every initial state, cold-started; ``None`` where it failed."""
-    solver = make_solver(transcribe(problem, disc), "ipopt", OPEN_LOOP_OPTIONS)
+    """The open-loop OCP from every initial state, cold-started; ``None`` where it failed
+    (every one for an :func:`overconstrained` NLP, which is not solved)."""
+    nlp = transcribe(problem, disc)
+    if overconstrained(nlp) is not None:
+        return [None] * len(x0s)
+    solver = make_solver(nlp, "ipopt", OPEN_LOOP_OPTIONS)
     out: list[Solution | None] = []
     for x0 in x0s:
         res = solver.solve(x0, reference)
@@ -574,7 +594,13 @@ def align(
         while n <= cap:
             disc, e = error_of(method, n)
             last = row(method, n, disc, e)
-            say(f"{method} N={n}: e={e:.4e}, e/e_MS={e / e_ms:.3f}")
+            sizes = (
+                overconstrained(transcribe(problem, disc)) if progress and math.isinf(e) else None
+            )
+            if sizes is not None:
+                say(f"{method} N={n}: {sizes[0]} equality rows on {sizes[1]} variables, skipped")
+            else:
+                say(f"{method} N={n}: e={e:.4e}, e/e_MS={e / e_ms:.3f}")
             if e <= (1.0 + tolerance) * e_ms:
                 found = last
                 break
