@@ -114,6 +114,9 @@ def test_task_records_follow_the_seed_scheme(survey: dict[str, Any]) -> None:
         assert [len(w) for w in rec["warm_solve_s"]] == [steps - 1] * N_CL
         assert sum(rec["outcomes"].values()) == N_CL * steps
         assert rec["n_x"] > 0 and rec["n_g"] > 0
+        # how far the state moved before each warm solve, one value per warm solve
+        assert [len(v) for v in rec["state_step"]] == [steps - 1] * N_CL
+        assert all(v >= 0 and np.isfinite(v) for run in rec["state_step"] for v in run)
         disc = rec["task"]["discretization"]
         assert disc["control_period"] == pytest.approx(dt)
         if rec["task"]["method"] == "lgr_loc_star":
@@ -154,7 +157,18 @@ def test_results_csv_columns_say_what_they_count(survey: dict[str, Any]) -> None
 
 def test_summary_states_seed_claim_and_verdict(survey: dict[str, Any]) -> None:
     text = (survey["out"] / "summary.md").read_text()
-    for remark in ("3.3.1", "3.3.2", "3.3.3", "3.3.5", "3.3.6", "3.4.1", "3.4.2"):
+    for remark in (
+        "3.3.1",
+        "3.3.2",
+        "3.3.3",
+        "3.3.4",
+        "3.3.5",
+        "3.3.6",
+        "3.3.7",
+        "3.3.10",
+        "3.4.1",
+        "3.4.2",
+    ):
         assert f"### Remark {remark}: " in text, remark
     verdicts = re.findall(r"### Remark [\d.]+: (.+)", text)
     assert set(verdicts) <= {
@@ -338,3 +352,96 @@ def test_lgr_loc_star_grids_are_the_seed_table_3_5() -> None:
         (0, dt, 0.05, 0.1, 0.3, 0.5)
     )
     assert lgr_loc_star_discretization(0.5, dt).n_nodes == 2
+
+
+def _record(config: str, method: str, solver: str, warm: list[float], **extra: Any) -> dict:
+    """A task record as run_task writes it, with given warm solve times [s] (one run)."""
+    return {
+        "format": 1,
+        "ok": True,
+        "task": {
+            "scenario": extra.pop("scenario", "pendulum3"),
+            "config": config,
+            "method": method,
+            "solver": solver,
+            "n_nodes": extra.pop("n_nodes", 10),
+            "discretization": {"borders": [0.0, 0.05, 0.1], "control_period": 0.0111},
+        },
+        "control_period_s": 0.0111,
+        "n_x": extra.pop("n_x", 60),
+        "n_g": 50,
+        "cold_solve_s": [0.01],
+        "warm_solve_s": [warm],
+        "cost": [1.0],
+        "outcomes": {"converged": len(warm) + 1},
+        **extra,
+    }
+
+
+def _finding(records: list[dict], remark: str, scenarios: tuple[str, ...] = ("pendulum3",)):
+    rows = summary.results_rows(records)
+    (f,) = [f for f in summary.findings(rows, scenarios, records) if f.remark == remark]
+    return f
+
+
+def test_remark_3_3_4_compares_lgl_and_lgr_node_counts_and_times() -> None:
+    ms = 1e-3
+    finer_slower = [
+        _record("0330", "lgl", "ipopt", [2 * ms] * 5, n_nodes=10),
+        _record("0330", "lgr", "ipopt", [3 * ms] * 5, n_nodes=16),
+    ]
+    f = _finding(finer_slower, "3.3.4")
+    assert f.verdict == "reproduced", f.detail
+    assert "N^LGL = 10, N^LGR = 16 (seed 10, 16)" in f.detail and "LGR/LGL q95" in f.detail
+    finer_faster = [
+        _record("0330", "lgl", "ipopt", [4 * ms] * 5, n_nodes=10),
+        _record("0330", "lgr", "ipopt", [3 * ms] * 5, n_nodes=16),
+    ]
+    assert _finding(finer_faster, "3.3.4").verdict == "partly reproduced"
+    same = [
+        _record("0330", "lgl", "ipopt", [2 * ms] * 5, n_nodes=12),
+        _record("0330", "lgr", "ipopt", [2 * ms] * 5, n_nodes=12),
+    ]
+    assert _finding(same, "3.3.4").verdict == "not reproduced"
+    assert _finding(same[:1], "3.3.4").verdict == "cannot be decided"
+
+
+def test_remark_3_3_7_correlates_solve_times_with_the_state_steps() -> None:
+    rng = np.random.default_rng(0)
+    moved = rng.uniform(0.0, 1.0, 200)
+    follows = 1e-3 * (1.0 + 5.0 * moved)  # SQP: its time grows with the state's step
+    flat = 1e-3 * (1.0 + 0.01 * rng.uniform(size=200))  # FATROP: constant level
+    sqp = _record("0110", "ms_euler", "sqp", list(follows), state_step=[list(moved)])
+    fat = _record("0110", "ms_euler", "fatrop", list(flat), state_step=[list(moved)])
+    f = _finding([sqp, fat], "3.3.7")
+    assert f.verdict == "reproduced", f.detail
+    assert "ρ +1.00 SQP" in f.detail
+    swapped_sqp = {**sqp, "warm_solve_s": [list(flat)]}
+    swapped_fat = {**fat, "warm_solve_s": [list(follows)]}
+    assert _finding([swapped_sqp, swapped_fat], "3.3.7").verdict == "not reproduced"
+    without = {k: v for k, v in sqp.items() if k != "state_step"}  # a record of before
+    assert _finding([without, fat], "3.3.7").verdict == "cannot be decided"
+
+
+def test_remark_3_3_10_checks_median_q95_and_worst_case_of_sqp_on_the_simpler_model() -> None:
+    ms = 1e-3
+
+    def three(scenario: str, n_x: int, sqp: list[float]) -> list[dict]:
+        return [
+            _record(
+                "0110", "ms_euler", "fatrop", [2 * ms] * 19 + [4 * ms], scenario=scenario, n_x=n_x
+            ),
+            _record(
+                "0110", "ms_euler", "ipopt", [3 * ms] * 19 + [9 * ms], scenario=scenario, n_x=n_x
+            ),
+            _record("0110", "ms_euler", "sqp", sqp, scenario=scenario, n_x=n_x),
+        ]
+
+    good = [1 * ms] * 19 + [6 * ms]  # lowest median, q95 within 1.5x, max between 4 and 9
+    bad = [5 * ms] * 19 + [20 * ms]
+    records = three("pendulum1", 20, good) + three("pendulum3", 60, bad)
+    f = _finding(records, "3.3.10", ("pendulum3", "pendulum1"))
+    assert f.verdict == "reproduced", f.detail
+    assert f.detail.startswith("[pendulum1] 0110, 3 of 3 checks hold")
+    records = three("pendulum1", 20, bad) + three("pendulum3", 60, good)
+    assert _finding(records, "3.3.10", ("pendulum3", "pendulum1")).verdict == "not reproduced"

@@ -40,6 +40,7 @@ __all__ = [
     "failure_record",
     "lgr_loc_star_discretization",
     "run_task",
+    "state_steps",
     "survey_scenario",
     "warm_times",
 ]
@@ -169,7 +170,8 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
     ``traceback`` when not ok; otherwise ``control_period_s``, ``n_x``/``n_g`` (NLP
     variables/constraints), ``compiled``, ``build_time_s``, per run ``cold_solve_s`` (the
     first solve of the run, from the cold start), ``warm_solve_s`` (the others) and
-    ``iterations``, ``cost`` (Π per run, eq. 3.10), ``outcomes`` (solves per class over
+    ``iterations``, ``state_step`` (per warm solve, :func:`state_steps`), ``cost`` (Π per
+    run, eq. 3.10), ``outcomes`` (solves per class over
     all runs), ``warnings`` (e.g. FATROP on an NLP without stage structure) and
     ``wall_time_s`` of the whole task.
     """
@@ -195,6 +197,7 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
         record["traceback"] = traceback.format_exc(limit=8)
         record["wall_time_s"] = time.perf_counter() - t0
         return record
+    Q = np.asarray(scenario.problem.Q, dtype=float)
     outcomes = dict.fromkeys(OUTCOMES, 0)
     for run in result.runs:
         for c, n in run.outcome_counts().items():
@@ -209,12 +212,24 @@ def run_task(task: SurveyTask) -> dict[str, Any]:
         cold_solve_s=[float(r.solve_wall[0]) for r in result.runs],
         warm_solve_s=[[float(v) for v in r.solve_wall[1:]] for r in result.runs],
         iterations=[[int(v) for v in r.iterations] for r in result.runs],
+        state_step=[state_steps(r.x, Q, len(r.solve_wall)) for r in result.runs],
         cost=[float(r.closed_loop_cost) for r in result.runs],
         outcomes=outcomes,
         warnings=sorted({str(w.message) for w in caught}),
         wall_time_s=time.perf_counter() - t0,
     )
     return record
+
+
+def state_steps(x: np.ndarray, Q: np.ndarray, n_solves: int) -> list[float]:
+    """How far the measured state moved before each warm solve: ``‖x_k − x_{k−1}‖_Q`` for
+    the solves ``k = 1 .. n_solves − 1`` (the Q of the OCP weighs the states' units, the
+    identity if Q weighs another error; seed remark 3.3.7 relates SQP's solve times to it)."""
+    X = np.asarray(x, dtype=float)[:n_solves]
+    D = np.diff(X, axis=0)
+    if Q.shape != (X.shape[1], X.shape[1]):  # Q weighs a tracking error other than x − x_ref
+        Q = np.eye(X.shape[1])
+    return [float(v) for v in np.sqrt(np.einsum("ij,jk,ik->i", D, Q, D))]
 
 
 def failure_record(task: SurveyTask, failure: Any, *, timeout: float | None) -> dict[str, Any]:

@@ -442,7 +442,9 @@ def run_survey(
         "alignment initial states": n_align,
     }
     report.files.append(
-        summary.write_summary(out / "summary.md", rows, all_scenarios, settings=settings)
+        summary.write_summary(
+            out / "summary.md", rows, all_scenarios, settings=settings, records=every
+        )
     )
     report.wall_time_s = time.perf_counter() - t_start
     return report

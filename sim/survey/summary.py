@@ -73,7 +73,8 @@ COLUMNS: dict[str, str] = {
     "cost_rel_ms_median": "median over runs of (Π^m - Π^MS)/Π^MS, same solver [-]",
     "solves_converged": "solves that converged",
     "solves_iteration_limit": "solves stopped at the iteration cap, iterate applied",
-    "solves_failed": "failed solves (previous plan or no plan applied)",
+    "solves_previous_plan": "failed solves, the previous plan's input applied",
+    "solves_failed": "failed solves with no previous plan to apply",
     "task_wall_s": "wall time of the task (build and all runs) [s]",
     "error": "why the task failed (empty: it ran)",
 }
@@ -154,9 +155,8 @@ def results_rows(records: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "cost_rel_ms_median": float(np.median(r)) if r is not None else math.nan,
                 "solves_converged": outcomes.get("converged", ""),
                 "solves_iteration_limit": outcomes.get("iteration_limit", ""),
-                "solves_failed": (outcomes.get("previous_plan", 0) + outcomes.get("failed", 0))
-                if ok
-                else "",
+                "solves_previous_plan": outcomes.get("previous_plan", ""),
+                "solves_failed": outcomes.get("failed", ""),
                 "task_wall_s": rec.get("wall_time_s", math.nan),
                 "error": "" if ok else str(rec.get("error", "unknown error")),
             }
@@ -218,6 +218,13 @@ class _Table:
         self.q95 = {
             (r["config"], r["method"], r["solver"]): float(r["solve_q95_ms"]) for r in self.rows
         }
+        self.median = {
+            (r["config"], r["method"], r["solver"]): float(r["solve_median_ms"]) for r in self.rows
+        }
+        self.max = {
+            (r["config"], r["method"], r["solver"]): float(r["solve_max_ms"]) for r in self.rows
+        }
+        self.nodes = {(r["config"], r["method"]): int(r["n_nodes"]) for r in self.rows}
         self.rel = {
             (r["config"], r["method"], r["solver"]): float(r["cost_rel_ms_median"])
             for r in self.rows
@@ -345,6 +352,148 @@ def _remark_333(t: _Table) -> Finding:
         )
     return Finding(
         remark="3.3.3", seed_claim=claim, verdict=_verdict(hits, total), detail="; ".join(parts)
+    )
+
+
+def _remark_334(t: _Table) -> Finding:
+    from ocptune.sim.survey.alignment import SEED_TABLE_3_3
+
+    seed = {c: (v["lgl"], v["lgr"]) for c, v in SEED_TABLE_3_3.items()}
+    claim = (
+        "LGL and LGR need different node counts for the same accuracy (LGL 9, 10, 13; LGR 8, "
+        "16, 20 for 0110, 0330, 0550), and the finer grid takes the longer solve."
+    )
+    parts, hits, total = [], 0, 0
+    for c in t.configs:
+        n_lgl, n_lgr = t.nodes.get((c, "lgl")), t.nodes.get((c, "lgr"))
+        if n_lgl is None or n_lgr is None:
+            continue
+        total += 1
+        differ = n_lgl != n_lgr
+        hits += differ
+        in_seed = f" (seed {seed[c][0]}, {seed[c][1]})" if c in seed else ""
+        text = f"{c}: N^LGL = {n_lgl}, N^LGR = {n_lgr}{in_seed}"
+        if differ:
+            finer = "lgl" if n_lgl > n_lgr else "lgr"
+            coarser = "lgr" if finer == "lgl" else "lgl"
+            for solver in ("fatrop", "ipopt", "sqp"):
+                a, b = t.get(c, finer, solver), t.get(c, coarser, solver)
+                if a and b:
+                    total += 1
+                    hits += a > b
+                    text += f"; {finer.upper()}/{coarser.upper()} q95 on {solver} {a / b:.2f}×"
+        parts.append(text)
+    if total == 0:
+        return _undecided("3.3.4", claim, "LGL and LGR did not both run.")
+    return Finding(
+        remark="3.3.4",
+        seed_claim=claim,
+        verdict=_verdict(hits, total),
+        detail=f"as claimed in {hits} of {total} comparisons: " + "; ".join(parts),
+    )
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman's rank correlation of two samples (no ties expected: measured times)."""
+    if a.size < 3:
+        return math.nan
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _sensitivity(rec: Mapping[str, Any]) -> tuple[float, float] | None:
+    """``(ρ, spread)`` of a task: Spearman's ρ of its warm solve times against how far the
+    state moved before each (``state_step``), and ``q95 / median`` of those times."""
+    steps = rec.get("state_step")
+    if not rec.get("ok") or not steps:
+        return None
+    times = warm_times(rec)
+    moved = np.concatenate([np.asarray(r, dtype=float) for r in steps])
+    if moved.size != times.size or times.size < 3:
+        return None
+    return _spearman(times, moved), _q(times, 0.95) / _q(times, 0.5)
+
+
+def _remark_337(records: Sequence[Mapping[str, Any]], scenario: str) -> Finding:
+    claim = (
+        "SQP's solve times follow how much the state changes from one MPC step to the next; "
+        "FATROP's stay at a constant level."
+    )
+    by_key = {_key(r): r for r in records if r["task"]["scenario"] == scenario}
+    parts, hits, total = [], 0, 0
+    for (sc, c, m, solver), rec in sorted(by_key.items()):
+        if solver != "sqp":
+            continue
+        other = by_key.get((sc, c, m, "fatrop"))
+        sqp, fat = _sensitivity(rec), _sensitivity(other) if other else None
+        if sqp is None or fat is None:
+            continue
+        total += 1
+        hits += sqp[0] > fat[0] and sqp[1] > fat[1]
+        parts.append(
+            f"{c} {m}: ρ {sqp[0]:+.2f} SQP / {fat[0]:+.2f} FATROP, q95/median "
+            f"{sqp[1]:.2f} / {fat[1]:.2f}"
+        )
+    if total == 0:
+        return _undecided(
+            "3.3.7", claim, "no method ran on both SQP and FATROP (with the state steps recorded)."
+        )
+    return Finding(
+        remark="3.3.7",
+        seed_claim=claim,
+        verdict=_verdict(hits, total),
+        detail=(
+            f"SQP more sensitive (larger Spearman ρ of solve time against ‖x_k − x_(k−1)‖_Q "
+            f"and larger spread) in {hits} of {total}: " + "; ".join(parts)
+        ),
+    )
+
+
+def _remark_3310(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> Finding:
+    claim = (
+        "On the simpler model SQP is a comparable alternative at N^MS = 10: the lowest median "
+        "solve time, q95 comparable to or below FATROP's and IPOPT's for every method but "
+        "LGL-LOC, and a worst case between FATROP's and IPOPT's."
+    )
+    simple = _by_size(rows, scenarios)[0] if len(scenarios) >= 2 else scenarios[0]
+    t = _Table(rows, simple)
+    short = [c for c in t.configs if t.n_ms[c] <= 10]
+    if not short:
+        return _undecided("3.3.10", claim, f"no configuration with N^MS ≤ 10 ran on {simple}.")
+    c = short[-1]
+    parts, hits, total = [], 0, 0
+    for m in sorted({m for (cc, m, _s) in t.q95 if cc == c}):
+        if m == "lgl_loc":
+            continue
+        got = [
+            (
+                t.median.get((c, m, s), math.nan),
+                t.q95.get((c, m, s), math.nan),
+                t.max.get((c, m, s), math.nan),
+            )
+            for s in ("sqp", "fatrop", "ipopt")
+        ]
+        if not all(math.isfinite(v) for triple in got for v in triple):
+            continue
+        (sm, sq, sx), (fm, fq, fx), (im, iq, ix) = got
+        checks = (
+            sm <= min(fm, im),
+            sq <= COMPARABLE * min(fq, iq),
+            min(fx, ix) <= sx <= max(fx, ix),
+        )
+        total += 3
+        hits += sum(checks)
+        parts.append(
+            f"{m}: median SQP {sm:.3g} ms (FATROP {fm:.3g}, IPOPT {im:.3g}), q95 {sq:.3g} "
+            f"({fq:.3g}, {iq:.3g}), max {sx:.3g} ({fx:.3g}, {ix:.3g})"
+        )
+    if total == 0:
+        return _undecided("3.3.10", claim, f"no method ran on SQP, FATROP and IPOPT in {c}.")
+    return Finding(
+        remark="3.3.10",
+        seed_claim=claim,
+        verdict=_verdict(hits, total),
+        detail=f"[{simple}] {c}, {hits} of {total} checks hold: " + "; ".join(parts),
     )
 
 
@@ -545,8 +694,13 @@ def _remark_3312(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) ->
     )
 
 
-def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> list[Finding]:
-    """The seed's remarks checked on the table's rows; per scenario for one-model remarks."""
+def findings(
+    rows: Sequence[Mapping[str, Any]],
+    scenarios: Sequence[str],
+    records: Sequence[Mapping[str, Any]] = (),
+) -> list[Finding]:
+    """The seed's remarks checked on the table's rows (and, for remark 3.3.7, the task
+    records' solve and state sequences); per scenario for one-model remarks."""
     out: list[Finding] = []
     for s in scenarios:
         t = _Table(rows, s)
@@ -554,8 +708,10 @@ def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> lis
             _remark_331(t),
             _remark_332(t),
             _remark_333(t),
+            _remark_334(t),
             _remark_335(t),
             _remark_336(t),
+            _remark_337(records, s),
             *_remark_34(t),
         ):
             out.append(
@@ -566,6 +722,7 @@ def findings(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) -> lis
                     detail=f"[{s}] {f.detail}" if len(scenarios) > 1 else f.detail,
                 )
             )
+    out.append(_remark_3310(rows, scenarios))
     out.append(_remark_3311(rows, scenarios))
     out.append(_remark_3312(rows, scenarios))
     return out
@@ -577,6 +734,7 @@ def write_summary(
     scenarios: Sequence[str],
     *,
     settings: Mapping[str, Any],
+    records: Sequence[Mapping[str, Any]] = (),
 ) -> Path:
     """``summary.md``: the run's settings, every finding, the failed tasks."""
     lines = [
@@ -592,7 +750,7 @@ def write_summary(
         "## Findings",
         "",
     ]
-    for f in findings(rows, scenarios):
+    for f in findings(rows, scenarios, records):
         lines.append(f.markdown())
     lines += ["## Columns of results.csv", "", "| column | what it counts |", "|---|---|"]
     lines += [f"| `{name}` | {what} |" for name, what in COLUMNS.items()]
