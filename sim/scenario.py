@@ -79,6 +79,11 @@ class Scenario:
     phases : sequence of (str, float)
         Named phases by their start time [s] (``oos_hybrid``: approach, escape, return),
         marked on plots.
+    search_bounds : mapping or None
+        The scenario's own bounds of a tuner's search space, ``{"length_bounds": (min,
+        max), "horizon_bounds": (min, max)}`` [s] (either may be left out); None: the tuner
+        derives them from ``control_period`` and ``baseline_horizon``
+        (:func:`ocptune.tuner.space.default_bounds`).
     """
 
     name: str
@@ -100,6 +105,7 @@ class Scenario:
     input_labels: Sequence[str] = ()
     quantities: Mapping[str, Quantity] = field(default_factory=dict)
     phases: Sequence[tuple[str, float]] = ()
+    search_bounds: Mapping[str, tuple[float, float]] | None = None
 
     def __post_init__(self) -> None:
         if not self.control_period > 0 or not self.duration >= self.control_period:
@@ -115,6 +121,18 @@ class Scenario:
                 )
         if not self.initial_states:
             raise InvalidScenarioError(f"Scenario {self.name!r} has no initial state.")
+        for key, bounds in (self.search_bounds or {}).items():
+            if key not in ("length_bounds", "horizon_bounds"):
+                raise InvalidScenarioError(
+                    f"Scenario {self.name!r}: `search_bounds` takes length_bounds and "
+                    f"horizon_bounds, but got {key!r}."
+                )
+            lo, hi = (float(v) for v in bounds)
+            if not 0 < lo < hi < np.inf:
+                raise InvalidScenarioError(
+                    f"Scenario {self.name!r}: `search_bounds[{key!r}]` must be (min, max) "
+                    f"with 0 < min < max, but got {tuple(bounds)!r}."
+                )
 
     @property
     def baseline_horizon(self) -> float:

@@ -46,11 +46,30 @@ import numpy as np
 from ocptune.mpc import SOLVERS
 from ocptune.tuner.errors import InvalidStudySpecError
 
-__all__ = ["MAX_INTERVALS", "Candidate", "SearchSpace"]
+__all__ = [
+    "HORIZON_PER_BASELINE",
+    "LENGTH_MAX_PER_BASELINE",
+    "MAX_INTERVALS",
+    "Candidate",
+    "SearchSpace",
+    "bounds_for",
+    "default_bounds",
+    "derive_space",
+]
 
 #: Upper bound of N_int: the seed samples 1..5; a study of 100 intervals per candidate is
 #: already far beyond an MPC's budget, and each interval count is one TPE group.
 MAX_INTERVALS = 100
+
+#: A study's default bounds, as multiples of its scenarios' baseline horizon T_b (the MS
+#: grid's N_b Δt): each length in [Δt, 5 T_b], the horizon in [T_b / 2, 8 T_b]. On the OOS
+#: servicer (Δt = 0.1 s, 10 steps: T_b = 1 s) these are the seed's bounds (5.2: lengths
+#: 0.1-5 s, horizons 0.5-8 s); on pendulum3 (Δt = 0.011 s, 9 steps: T_b = 0.099 s) they
+#: are 0.011-0.495 s and 0.0495-0.792 s, which hold the seed's horizons of ch. 3 (0.1, 0.3,
+#: 0.5 s), where the seed's seconds-long OOS bounds had put almost every sample at a
+#: multi-second horizon whose solves fail.
+LENGTH_MAX_PER_BASELINE = 5.0
+HORIZON_PER_BASELINE = (0.5, 8.0)
 
 #: [s] how far a grid given from outside (``params_for``, ``contains``) may stray from a
 #: bound: lengths read back from rounded borders or summed in another order
@@ -426,3 +445,57 @@ class SearchSpace:
             horizon_bounds=tuple(d["horizon_bounds"]),
             solvers=None if d.get("solvers") is None else tuple(d["solvers"]),
         )
+
+
+def default_bounds(
+    control_period: float, baseline_horizon: float
+) -> dict[str, tuple[float, float]]:
+    """The derived bounds of one scenario (see :data:`LENGTH_MAX_PER_BASELINE`) [s]."""
+    t_b = float(baseline_horizon)
+
+    def clean(v: float) -> float:  # 0.495, not 0.49499999999999994
+        return float(f"{v:.12g}")
+
+    return {
+        "length_bounds": (clean(control_period), clean(LENGTH_MAX_PER_BASELINE * t_b)),
+        "horizon_bounds": (
+            clean(HORIZON_PER_BASELINE[0] * t_b),
+            clean(HORIZON_PER_BASELINE[1] * t_b),
+        ),
+    }
+
+
+def bounds_for(scenarios: Sequence[Any]) -> dict[str, tuple[float, float]]:
+    """The bounds of a study of ``scenarios`` (:class:`ocptune.sim.scenario.Scenario`):
+    each scenario's own ``search_bounds`` where it states them, else :func:`default_bounds`;
+    over several scenarios the smallest interval that holds every scenario's."""
+    if not scenarios:
+        raise InvalidStudySpecError("A study needs at least one scenario to derive its space.")
+    out: dict[str, tuple[float, float]] = {}
+    for sc in scenarios:
+        own = dict(default_bounds(sc.control_period, sc.baseline_horizon))
+        own.update({k: tuple(v) for k, v in (sc.search_bounds or {}).items()})
+        for key, (lo, hi) in own.items():
+            if key in out:
+                lo, hi = min(lo, out[key][0]), max(hi, out[key][1])
+            out[key] = (float(lo), float(hi))
+    return out
+
+
+def derive_space(
+    scenarios: Sequence[str],
+    scenario_options: Mapping[str, Mapping[str, Any]] | None = None,
+    given: Mapping[str, Any] | None = None,
+) -> SearchSpace:
+    """A new study's space: the fields ``given``, the bounds not given from the scenarios
+    (:func:`bounds_for`; building a scenario builds its model and OCP, it simulates
+    nothing)."""
+    from ocptune.sim.scenarios import get_scenario
+
+    fields = dict(given or {})
+    if "length_bounds" not in fields or "horizon_bounds" not in fields:
+        options = scenario_options or {}
+        built = [get_scenario(name, **dict(options.get(name, {}))) for name in scenarios]
+        for key, value in bounds_for(built).items():
+            fields.setdefault(key, value)
+    return SearchSpace(**fields)

@@ -36,7 +36,10 @@ class StudySpec:
     sim_time : float or None
         Simulate only the first seconds of each scenario (quick studies).
     space : SearchSpace
-        The search space.
+        The search space; the default is the seed's (the OOS servicer's). ``ocptune tune``
+        and ``POST /studies`` give a new study the bounds of its scenarios instead
+        (:func:`tuner.space.derive_space`); do the same when building a spec for other
+        scenarios: ``StudySpec(scenarios=s, space=derive_space(s))``.
     method : str
         The transcription searched (LGR-LOC*).
     solver : str

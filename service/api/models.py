@@ -9,6 +9,8 @@ errors become 422 at the field they name (:func:`errors.spec_error`).
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping, Sequence
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
@@ -16,6 +18,7 @@ from pydantic_core import PydanticCustomError
 
 from ocptune.tuner import SearchSpace, StudySpec
 from ocptune.tuner.lifecycle import STATES
+from ocptune.tuner.space import derive_space
 
 __all__ = [
     "Configuration",
@@ -48,24 +51,36 @@ class SpaceIn(_In):
 
     nodes: list[int] = Field(default=list(_SPACE.nodes), description="N_l values searched")
     intervals: list[int] = Field(default=list(_SPACE.intervals), description="[min, max] of N_int")
-    length_bounds: list[float] = Field(
-        default=list(_SPACE.length_bounds), description="[min, max] interval length [s]"
+    length_bounds: list[float] | None = Field(
+        default=None,
+        description="[min, max] interval length [s]; null: derived from the scenarios, "
+        "[Δt, 5 T_b] with T_b the baseline's horizon (the OOS servicer: "
+        f"{list(_SPACE.length_bounds)}, the seed's), or a problem package's own",
     )
-    horizon_bounds: list[float] = Field(
-        default=list(_SPACE.horizon_bounds), description="[min, max] horizon T [s]"
+    horizon_bounds: list[float] | None = Field(
+        default=None,
+        description="[min, max] horizon T [s]; null: derived from the scenarios, "
+        f"[T_b/2, 8 T_b] (the OOS servicer: {list(_SPACE.horizon_bounds)})",
     )
     solvers: list[str] | None = Field(
         default=None, description="solvers searched (null: the spec's `solver` only)"
     )
 
-    def to_space(self) -> SearchSpace:
-        return SearchSpace(
-            nodes=tuple(self.nodes),
-            intervals=tuple(self.intervals),  # type: ignore[arg-type]
-            length_bounds=tuple(self.length_bounds),  # type: ignore[arg-type]
-            horizon_bounds=tuple(self.horizon_bounds),  # type: ignore[arg-type]
-            solvers=None if self.solvers is None else tuple(self.solvers),
-        )
+    def to_space(
+        self, scenarios: Sequence[str], options: Mapping[str, Mapping[str, Any]]
+    ) -> SearchSpace:
+        """The space, its bounds not given derived from ``scenarios``
+        (:func:`tuner.space.derive_space`)."""
+        given: dict[str, Any] = {
+            "nodes": tuple(self.nodes),
+            "intervals": tuple(self.intervals),
+            "solvers": None if self.solvers is None else tuple(self.solvers),
+        }
+        for key in ("length_bounds", "horizon_bounds"):
+            value = getattr(self, key)
+            if value is not None:
+                given[key] = tuple(value)
+        return derive_space(scenarios, options, given)
 
 
 class Configuration(_In):
@@ -124,8 +139,7 @@ class StudyCreate(_In):
     n1_as_shooting: bool = _SPEC.n1_as_shooting
     jit: bool | str = Field(
         default=_SPEC.jit,
-        description='true, false or "auto": compile the NLPs (where the worker finds a C '
-        "compiler)",
+        description='true, false or "auto": compile the NLPs (where the worker finds a C compiler)',
     )
     stop_early: bool = Field(
         default=_SPEC.stop_early,
@@ -153,7 +167,10 @@ class StudyCreate(_In):
         """The ``StudySpec`` (raises the spec's own errors)."""
         fields = self.model_dump(exclude={"name", "space", "enqueue"})
         fields["scenarios"] = tuple(fields["scenarios"])
-        return StudySpec(space=self.space.to_space(), **fields)
+        spec = StudySpec(**fields)  # the scenarios and their options checked first
+        return dataclasses.replace(
+            spec, space=self.space.to_space(spec.scenarios, spec.scenario_options)
+        )
 
 
 class Links(BaseModel):

@@ -34,6 +34,7 @@ from ocptune.service.cli._common import (
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
 from ocptune.sim.scenarios import SCENARIOS, get_scenario
 from ocptune.storage import DEFAULT_URL
+from ocptune.tuner.space import SearchSpace, derive_space
 from ocptune.tuner.spec import CLOCKS, StudySpec
 
 # ------------------------------------------------------------------------------------------
@@ -466,12 +467,14 @@ def _add_tune(commands: Any) -> None:
     group.add_argument(
         "--length-bounds",
         metavar="MIN,MAX",
-        help=f"bounds of each interval length [s] [{_csv(space.length_bounds)}]",
+        help="bounds of each interval length [s] [derived from the scenarios: Δt to 5 T_b, T_b "
+        f"the baseline's horizon; on the OOS servicer {_csv(space.length_bounds)}, the seed's]",
     )
     group.add_argument(
         "--horizon-bounds",
         metavar="MIN,MAX",
-        help=f"bounds of the horizon, the sum of the lengths [s] [{_csv(space.horizon_bounds)}]",
+        help="bounds of the horizon, the sum of the lengths [s] [derived: T_b/2 to 8 T_b; on the "
+        f"OOS servicer {_csv(space.horizon_bounds)}]",
     )
     group.add_argument(
         "--solvers",
@@ -679,8 +682,10 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
     return changes, space
 
 
-def _tune_spec(args: argparse.Namespace, base: StudySpec) -> StudySpec:
-    """``base`` (a stored spec, or the defaults of a new study) changed by the options."""
+def _tune_spec(args: argparse.Namespace, base: StudySpec, *, new: bool = False) -> StudySpec:
+    """``base`` (a stored spec, or the defaults of a ``new`` study) changed by the options;
+    a new study's space bounds not given are derived from its scenarios
+    (:func:`tuner.space.derive_space`)."""
     changes, space = _spec_changes(args)
     scenarios = changes.get("scenarios", base.scenarios)
     if args.plant is not None:
@@ -689,9 +694,17 @@ def _tune_spec(args: argparse.Namespace, base: StudySpec) -> StudySpec:
         changes["scenario_options"] = {
             k: v for k, v in base.scenario_options.items() if k in scenarios
         }
-    if space:
+    if new:
+        options = changes.get("scenario_options", base.scenario_options)
+        changes["space"] = derive_space(scenarios, options, {**_space_fields(base.space), **space})
+    elif space:
         changes["space"] = dataclasses.replace(base.space, **space)
     return dataclasses.replace(base, **changes)
+
+
+def _space_fields(space: SearchSpace) -> dict[str, Any]:
+    """The fields of ``space`` that are not bounds (those a new study derives)."""
+    return {"nodes": space.nodes, "intervals": space.intervals, "solvers": space.solvers}
 
 
 def _plant_options(scenarios: Sequence[str], plant: str | None) -> dict[str, dict[str, Any]]:
@@ -726,7 +739,11 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         # options change the stored spec of an existing study: equal means resume, and
         # tune() names the fields that differ
         stored = existing_spec(args.study, args.storage)
-        spec = _tune_spec(args, stored if stored is not None else StudySpec())
+        spec = (
+            _tune_spec(args, stored)
+            if stored is not None
+            else _tune_spec(args, StudySpec(), new=True)
+        )
         summary = tune(
             args.study,
             args.storage,
