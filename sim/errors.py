@@ -7,6 +7,7 @@ __all__ = [
     "FmuError",
     "InvalidPlantError",
     "InvalidScenarioError",
+    "PackageError",
     "SimError",
     "SolverMismatchError",
     "UnknownScenarioError",
@@ -31,6 +32,21 @@ class FmuError(SimError, RuntimeError):
 
 class InvalidScenarioError(SimError, ValueError):
     """Scenario or controller options are invalid."""
+
+
+class PackageError(InvalidScenarioError):
+    """A problem package (``ocptune.toml`` and its files) is invalid.
+
+    The message starts with the file and the field, e.g. ``cartpole/ocptune.toml: [ocp] Q:
+    ...``; :attr:`file`, :attr:`field` and :attr:`detail` hold the three parts.
+    """
+
+    def __init__(self, file: str, field: str, detail: str) -> None:
+        self.file, self.field, self.detail = file, field, detail
+        super().__init__(f"{file}: {field}: {detail}" if field else f"{file}: {detail}")
+
+    def __reduce__(self) -> tuple[type, tuple[str, str, str]]:  # picklable across processes
+        return (type(self), (self.file, self.field, self.detail))
 
 
 class UnknownScenarioError(SimError, ValueError):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -84,3 +85,12 @@ TIGHT_OPTIONS = SolverOptions(max_iter=200, tol=1e-9)
 def pendulum1():
     """The registered 1-joint pendulum set-up (model, OCP, x0, reference)."""
     return get_model("pendulum1")
+
+
+@pytest.fixture(scope="session")
+def cartpole_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    """The cart-pole plant exported by pythonfmu (``"2.0"``) and pythonfmu3 (``"3.0"``),
+    built once per session (tests/_cartpole.py)."""
+    from tests._cartpole import build_cartpole_fmus
+
+    return build_cartpole_fmus(tmp_path_factory.mktemp("cartpole-fmus"))
