@@ -2,7 +2,9 @@
 
 ``MODELS`` is the first entry point for users' own problems: register a function that
 returns a :class:`ModelSetup` and every layer above (CLI, simulation, tuner) can use it by
-name. Nothing above ``mpc`` special-cases the entries registered here.
+name. Nothing above ``mpc`` special-cases the entries registered here. Installed packages
+add theirs in every process through the ``ocptune.models`` entry-point group
+(``name = "module:factory"``, loaded when first looked up; see :mod:`mpc._entry_points`).
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from ocptune.mpc._entry_points import Registry
 from ocptune.mpc.errors import InvalidDiscretizationError, InvalidModelError, UnknownModelError
 from ocptune.mpc.models._model import Model
 from ocptune.mpc.models.pendulum import pendulum1, pendulum3, upright_equilibrium
@@ -269,11 +272,17 @@ def _spacecraft() -> ModelSetup:
     )
 
 
-MODELS: dict[str, Callable[[], ModelSetup]] = {
-    "pendulum1": _pendulum1,
-    "pendulum3": _pendulum3,
-    "spacecraft": _spacecraft,
-}
+#: the builtin and registered set-ups, then the ``ocptune.models`` entry points
+MODELS: Registry = Registry(
+    "ocptune.models",
+    {
+        "pendulum1": _pendulum1,
+        "pendulum3": _pendulum3,
+        "spacecraft": _spacecraft,
+    },
+    broken=InvalidModelError,
+    what="model",
+)
 
 
 def register_model(name: str, factory: Callable[[], ModelSetup]) -> None:
@@ -291,4 +300,17 @@ def get_model(name: str) -> ModelSetup:
         raise UnknownModelError(
             f"Unknown model {name!r}. Valid models: {', '.join(sorted(MODELS))}."
         ) from None
-    return factory()
+    if not MODELS.is_entry_point(name):
+        return factory()
+    try:
+        setup = factory()
+    except Exception as e:
+        raise InvalidModelError(
+            f"{MODELS.describe_entry_point(name)} failed: {type(e).__name__}: {e}"
+        ) from e
+    if not isinstance(setup, ModelSetup):
+        raise InvalidModelError(
+            f"{MODELS.describe_entry_point(name)} returned {type(setup).__name__}, not a "
+            "ModelSetup (ocptune.mpc.models.registry.ModelSetup)."
+        )
+    return setup

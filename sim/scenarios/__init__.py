@@ -4,6 +4,22 @@ Options (the keyword parameters of a scenario's factory, e.g. ``plant="rk4"`` or
 ``n_runs=1``) are checked here, before the factory runs, so that a wrong one is reported in
 the words of the scenario — which option, which scenario, which options it takes and of
 what type — and never as a Python ``TypeError`` from inside the factory.
+
+Besides the registered names, every function here takes
+
+- ``package:<sha256>``: a problem package in this machine's cache
+  (:func:`ocptune.sim.problems.install_archive`; a worker fetches it from the study's
+  storage), and
+- a path to a problem package: anything with a ``/``, ending in ``.zip``, or an existing
+  directory (:func:`ocptune.sim.problems.load_package`).
+
+A package's scenario takes the options ``plant`` (``"fmu"`` or ``"rk4"``; a package with
+``kind = "model"`` has no such option), ``duration`` and ``plant_parameters``.
+
+Installed packages add scenarios in every process through the ``ocptune.scenarios``
+entry-point group (``name = "module:factory"``, a factory returning a :class:`Scenario`,
+keyword options allowed); they are listed by name and imported when first looked up, and a
+broken one raises an error naming it (see :mod:`ocptune.mpc._entry_points`).
 """
 
 from __future__ import annotations
@@ -11,13 +27,21 @@ from __future__ import annotations
 import functools
 import inspect
 import logging
+import os
+import pathlib
 import types
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from ocptune.sim.errors import InvalidScenarioError, SimError, UnknownScenarioError
+from ocptune.mpc._entry_points import Registry
+from ocptune.sim.errors import (
+    InvalidScenarioError,
+    PackageError,
+    SimError,
+    UnknownScenarioError,
+)
 from ocptune.sim.scenario import Scenario
 from ocptune.sim.scenarios.oos import PLANTS, hybrid_scenario, tracking_scenario
 from ocptune.sim.scenarios.pendulum import pendulum_scenario
@@ -28,23 +52,32 @@ __all__ = [
     "PlantInfo",
     "check_options",
     "get_scenario",
+    "is_package_name",
+    "package_of",
     "plant_info",
     "register_scenario",
+    "scenario_names",
     "scenario_options",
 ]
 
 logger = logging.getLogger(__name__)
 
-# partials, not lambdas: their signatures tell which options a scenario takes
-SCENARIOS: dict[str, Callable[..., Scenario]] = {
-    "oos_tracking": tracking_scenario,
-    "oos_hybrid": hybrid_scenario,
-    "oos_hybrid_offset": functools.partial(
-        hybrid_scenario, offset=(0.4, -0.3, 0.25), name="oos_hybrid_offset"
-    ),
-    "pendulum1": functools.partial(pendulum_scenario, "pendulum1"),
-    "pendulum3": functools.partial(pendulum_scenario, "pendulum3"),
-}
+#: the builtin and registered scenarios, then the ``ocptune.scenarios`` entry points;
+#: partials, not lambdas: their signatures tell which options a scenario takes
+SCENARIOS: Registry = Registry(
+    "ocptune.scenarios",
+    {
+        "oos_tracking": tracking_scenario,
+        "oos_hybrid": hybrid_scenario,
+        "oos_hybrid_offset": functools.partial(
+            hybrid_scenario, offset=(0.4, -0.3, 0.25), name="oos_hybrid_offset"
+        ),
+        "pendulum1": functools.partial(pendulum_scenario, "pendulum1"),
+        "pendulum3": functools.partial(pendulum_scenario, "pendulum3"),
+    },
+    broken=InvalidScenarioError,
+    what="scenario",
+)
 
 #: the plant of each scenario without a ``plant`` option, by the name ``--plant`` would
 #: give it (``rk4``: the prediction model integrated by RK4)
@@ -72,13 +105,137 @@ def register_scenario(
         _FIXED_PLANTS[name] = plant
 
 
+def scenario_names() -> list[str]:
+    """Every scenario name to list: builtin, registered, then entry points (by name only:
+    nothing is imported)."""
+    return list(SCENARIOS)
+
+
+def _is_entry_point(name: str) -> bool:
+    return isinstance(SCENARIOS, Registry) and SCENARIOS.is_entry_point(name)
+
+
+def is_package_name(name: str) -> bool:
+    """Whether ``name`` names a problem package rather than a registered scenario:
+    ``package:<sha256>``, a path (with ``/``, or ending in ``.zip``), or an existing
+    directory. A registered name wins."""
+    if not isinstance(name, str) or name in SCENARIOS:
+        return False
+    return (
+        name.startswith("package:")
+        or "/" in name
+        or os.sep in name
+        or name.endswith(".zip")
+        or os.path.isdir(name)
+    )
+
+
+_PACKAGES: dict[Any, Any] = {}  # loaded packages: by checksum, or by path and file stamps
+
+
+def _stamp(path: pathlib.Path) -> tuple[Any, ...]:
+    """What changes when a package's files change (names, sizes, modification times)."""
+    if path.is_file():
+        st = path.stat()
+        return (st.st_size, st.st_mtime_ns)
+    out = []
+    for dirpath, dirs, files in os.walk(path):
+        dirs[:] = sorted(d for d in dirs if d not in ("__pycache__", ".git"))
+        for f in sorted(files):
+            try:
+                st = os.stat(os.path.join(dirpath, f))
+            except OSError:
+                continue
+            out.append(
+                (os.path.relpath(os.path.join(dirpath, f), path), st.st_size, st.st_mtime_ns)
+            )
+    return tuple(out)
+
+
+def package_of(name: str) -> Any:
+    """The :class:`~ocptune.sim.problems.ProblemPackage` a package name or path stands for
+    (loaded once per process while its files stay the same).
+
+    Raises
+    ------
+    UnknownScenarioError
+        ``package:<sha256>`` not in this machine's cache, or a path that does not exist.
+    PackageError
+        The package is invalid (the message names the file and the field).
+    """
+    from ocptune.sim.problems import cache_dir, installed, load_package
+
+    if name.startswith("package:"):
+        sha = name.split(":", 1)[1].strip().lower()
+        if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+            raise UnknownScenarioError(
+                f"{name!r} is not a problem package name: `package:` takes the package's "
+                "sha256 checksum (64 hex digits)."
+            )
+        key: Any = ("sha", sha)
+        if key in _PACKAGES:
+            return _PACKAGES[key]
+        root = installed(sha)
+        if root is None:
+            raise UnknownScenarioError(
+                f"problem package {sha[:12]} is not in this machine's cache ({cache_dir()}): a "
+                "worker fetches it from the study's storage; elsewhere, give the package's "
+                "path instead."
+            )
+        pkg = load_package(root)
+        if pkg.checksum != sha:
+            raise PackageError(
+                pkg.spec.label,
+                "",
+                f"the cached copy of package {sha[:12]} was changed (its checksum is now "
+                f"{pkg.checksum[:12]}); delete {root} so that it is fetched again",
+            )
+        _PACKAGES[key] = pkg
+        return pkg
+    path = pathlib.Path(name).expanduser()
+    if not path.exists():
+        raise UnknownScenarioError(
+            f"Unknown scenario {name!r}: no such problem package (a directory with "
+            "ocptune.toml, or a .zip of one)."
+        )
+    key = ("path", str(path.resolve()), _stamp(path))
+    if key not in _PACKAGES:
+        _PACKAGES[key] = load_package(path)
+    return _PACKAGES[key]
+
+
+def _package_factory(pkg: Any) -> Callable[..., Scenario]:
+    """A factory with the package scenario's options as its signature (checked here)."""
+    if pkg.spec.plant.kind == "fmu":
+
+        def package_scenario(
+            *,
+            plant: str = "fmu",
+            duration: float | None = None,
+            plant_parameters: dict[str, float] | None = None,
+        ) -> Scenario:
+            return pkg.scenario(plant=plant, duration=duration, plant_parameters=plant_parameters)
+
+        return package_scenario
+
+    def model_package_scenario(*, duration: float | None = None) -> Scenario:
+        return pkg.scenario(duration=duration)
+
+    return model_package_scenario
+
+
 def _factory(name: str) -> Callable[..., Scenario]:
     try:
         return SCENARIOS[name]
     except KeyError:
-        raise UnknownScenarioError(
-            f"Unknown scenario {name!r}. Valid scenarios: {', '.join(sorted(SCENARIOS))}."
-        ) from None
+        pass
+    if is_package_name(name):
+        return _package_factory(package_of(name))
+    raise UnknownScenarioError(
+        f"Unknown scenario {name!r}. Valid scenarios: {', '.join(sorted(SCENARIOS))}; or a "
+        "problem package: its path (a directory with ocptune.toml, or a .zip) or "
+        "package:<sha256>."
+    ) from None
 
 
 def _parameters(name: str) -> list[inspect.Parameter] | None:
@@ -126,6 +283,10 @@ def plant_info(name: str) -> PlantInfo:
 
     Raises :class:`~sim.errors.UnknownScenarioError` for an unregistered name.
     """
+    if is_package_name(name):
+        pkg = package_of(name)
+        others = pkg.plant_choices if len(pkg.plant_choices) > 1 else ()
+        return PlantInfo(default=pkg.default_plant, choices=tuple(others))
     options = scenario_options(name)
     if options is not None and "plant" in options:
         default = options["plant"]
@@ -267,11 +428,15 @@ def get_scenario(name: str, /, **options: Any) -> Scenario:
     """
     factory = _factory(name)
     check_options(name, options)
+    if _is_entry_point(name):
+        return _from_entry_point(name, factory, options)
     if not options:
         return factory()  # an error now is a bug of the factory: let it show
     given = ", ".join(f"{k}={v!r}" for k, v in options.items())
     try:
         return factory(**options)
+    except PackageError:
+        raise
     except InvalidScenarioError as exc:
         text = str(exc).rstrip().rstrip(".")
         if name in text:  # "Scenario 'pendulum1' has no initial state"
@@ -285,3 +450,19 @@ def get_scenario(name: str, /, **options: Any) -> Scenario:
         raise InvalidScenarioError(
             f"Scenario {name!r} cannot be built with {given}: {text}."
         ) from None
+
+
+def _from_entry_point(name: str, factory: Callable[..., Scenario], options: Any) -> Scenario:
+    where = SCENARIOS.describe_entry_point(name)
+    try:
+        scenario = factory(**options)
+    except SimError:
+        raise
+    except Exception as exc:
+        raise InvalidScenarioError(f"{where} failed: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(scenario, Scenario):
+        raise InvalidScenarioError(
+            f"{where} returned {type(scenario).__name__}, not a Scenario "
+            "(ocptune.sim.scenario.Scenario)."
+        )
+    return scenario
