@@ -10,6 +10,7 @@ import shutil
 import stat
 import tempfile
 import zipfile
+import zlib
 from collections.abc import Iterator
 
 from ocptune.sim.errors import PackageError
@@ -189,14 +190,25 @@ def _unpack(
                 continue
             target = dest.joinpath(*rel.split("/"))
             target.parent.mkdir(parents=True, exist_ok=True)
-            with zf.open(info) as src, open(target, "wb") as out:
-                while chunk := src.read(1 << 20):
-                    written += len(chunk)
-                    if written > max_unpacked:  # sizes declared in the zip can lie
-                        raise refuse(
-                            f"the archive unpacks to more than the limit of {max_unpacked} bytes"
-                        )
-                    out.write(chunk)
+            try:
+                with zf.open(info) as src, open(target, "wb") as out:
+                    while chunk := src.read(1 << 20):
+                        written += len(chunk)
+                        if written > max_unpacked:  # sizes declared in the zip can lie
+                            raise refuse(
+                                f"the archive unpacks to more than the limit of {max_unpacked} "
+                                "bytes"
+                            )
+                        out.write(chunk)
+            except (
+                zipfile.BadZipFile,
+                zlib.error,
+                EOFError,
+                NotImplementedError,
+                RuntimeError,
+            ) as e:
+                # a wrong CRC or size, an unknown compression, an encrypted entry
+                raise refuse(f"the entry {info.filename!r} cannot be unpacked: {e}") from None
     return dest
 
 
