@@ -8,6 +8,8 @@ scipy's DOP853 at tight tolerances, not anything of ocptune.
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -189,3 +191,33 @@ def test_close_frees_everything_and_is_idempotent(cartpole_fmus: dict[str, Path]
     with _plant(cartpole_fmus["3.0"]) as p3:
         with pytest.raises(FmuError, match="reset"):
             p3.step(np.array([0.0]), DT)  # not initialised yet
+
+
+def test_an_fmu_that_does_not_instantiate_says_why(tmp_path: Path) -> None:
+    """A slave whose constructor fails once it runs outside the exporter (a licence check,
+    say): the plant fails when built, with the FMU's own message."""
+    (tmp_path / "Broken2.py").write_text(
+        "from pythonfmu import Fmi2Causality, Fmi2Slave, Real\n\n\n"
+        "class Broken2(Fmi2Slave):\n"
+        "    def __init__(self, **kwargs):\n"
+        "        super().__init__(**kwargs)\n"
+        "        self.y, self.u = 0.0, 0.0\n"
+        '        self.register_variable(Real("y", causality=Fmi2Causality.output))\n'
+        '        self.register_variable(Real("u", causality=Fmi2Causality.input))\n'
+        '        if kwargs["instance_name"] != "dummyInstance":  # the exporter\'s own call\n'
+        '            raise RuntimeError("no licence for this machine")\n\n'
+        "    def do_step(self, t, dt):\n"
+        "        return True\n"
+    )
+    subprocess.run(
+        [sys.executable, "-m", "pythonfmu", "build", "-f", "Broken2.py"],
+        cwd=tmp_path,
+        check=True,
+        capture_output=True,
+        timeout=120,
+    )
+    describe_fmu(tmp_path / "Broken2.fmu")
+    with pytest.raises(
+        InvalidPlantError, match=r"(?s)instantiating Broken2\.fmu failed: .*no licence"
+    ):
+        FmuMappedPlant(tmp_path / "Broken2.fmu", ["u"], ["y"])
