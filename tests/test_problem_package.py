@@ -138,6 +138,23 @@ def test_lqr_terminal_weight_solves_the_riccati_equation(pkg_dir: Path) -> None:
     assert pkg.problem.terminal_penalty == 1e3
 
 
+def test_given_and_no_terminal_ingredients(pkg_dir: Path) -> None:
+    text = (pkg_dir / "ocptune.toml").read_text()
+    given = text.replace("[plant]", "[ocp.terminal]\nP = {theta = 50.0}\nalpha = 0.5\n\n[plant]")
+    (pkg_dir / "ocptune.toml").write_text(given)
+    pkg = load_package(pkg_dir)
+    np.testing.assert_array_equal(pkg.problem.P, np.diag([0.0, 50.0, 0.0, 0.0]))
+    assert (pkg.problem.terminal_alpha, pkg.problem.terminal_penalty) == (0.5, 1e3)
+    assert pkg.terminal is None and pkg.describe()["terminal"]["kind"] == "given"
+    (pkg_dir / "ocptune.toml").write_text(
+        text.replace("terminal_penalty = 1e3", 'terminal = "none"').replace(
+            "reference = [0.0, 0.0, 0.0, 0.0]", "reference = [0.0, 0.1, 0.0, 0.0]"
+        )
+    )  # no LQR: the reference need not be an equilibrium
+    pkg = load_package(pkg_dir)
+    assert not np.asarray(pkg.problem.P).any() and pkg.problem.terminal_alpha is None
+
+
 def test_path_constraint_bounds_the_cart_speed(pkg_dir: Path) -> None:
     """g(x, u) = v saved with Function.save, -0.6 <= g <= 0.6: unconstrained the cart
     reaches 0.84 m/s; constrained it stays at 0.6 on the plant (up to the MS Euler

@@ -418,13 +418,21 @@ def _options_in_words(name: str) -> str:
 def get_scenario(name: str, /, **options: Any) -> Scenario:
     """Build scenario ``name`` with ``options`` (e.g. ``plant="rk4"``).
 
+    ``name`` is a registered name, an ``ocptune.scenarios`` entry point, a problem
+    package's path or ``package:<sha256>`` (see the module docstring). A package's plant
+    is not started here (the plant factory is lazy).
+
     Raises
     ------
     UnknownScenarioError
-        ``name`` is not registered (the message lists the registered ones).
+        ``name`` is not registered (the message lists the registered ones), or names a
+        package that is not in this machine's cache or a path that does not exist.
+    PackageError
+        The problem package is invalid (the message names the file and the field).
     InvalidScenarioError
         An option the scenario does not take, a value of the wrong type, or one the
-        scenario refuses; the message names the scenario and the options given.
+        scenario refuses; the message names the scenario and the options given. A broken
+        entry point (the message names it).
     """
     factory = _factory(name)
     check_options(name, options)
