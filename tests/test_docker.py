@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -192,7 +193,13 @@ def test_k8s_commands_are_ocptune_commands(
     env = {e["name"] for e in container["env"]}
     used = set(_K8S_VAR.findall(" ".join(container["args"])))
     assert used <= env, f"$(...) of names the container does not have: {used - env}"
-    _check_command(_expand(container["args"], {v: "value" for v in used}, _K8S_VAR), capsys)
+    argv = _expand(container["args"], {v: "value" for v in used}, _K8S_VAR)
+    _check_command(argv, capsys)
+    if kind == "Job":
+        # a Job completes when its pods have ended: a queue worker ends only when idle
+        idle_exit = _parse(argv, capsys).idle_exit
+        assert idle_exit is not None, f"the Job's workers wait for ever: no --idle-exit in {argv}"
+        assert math.isfinite(idle_exit) and idle_exit > 0, argv
 
 
 def test_k8s_env_and_ports_agree_with_compose(

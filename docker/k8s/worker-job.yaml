@@ -1,5 +1,6 @@
 # Queue workers (`ocptune worker` without --study): `parallelism` pods at once, each taking
-# the studies' work until there is none; the Job completes when they have all ended.
+# the studies' work until there is none; a worker that found nothing to do for
+# --idle-exit seconds exits 0, and the Job completes when they have all ended.
 apiVersion: batch/v1
 kind: Job
 metadata:
@@ -20,9 +21,8 @@ spec:
       containers:
         - name: worker
           image: ocptune:0.1.0
-          # $(OCPTUNE_STORAGE): expanded by Kubernetes from the container's env below
           # the storage URL comes from the environment, not argv (visible to `ps`)
-          args: ["worker", "--artifacts", "/artifacts"]
+          args: ["worker", "--artifacts", "/artifacts", "--idle-exit", "300"]
           env:
             - name: OCPTUNE_STORAGE
               valueFrom: {secretKeyRef: {name: ocptune, key: OCPTUNE_STORAGE}}
