@@ -1,17 +1,14 @@
 """``docker/``: what can be checked without a container engine.
 
 The YAML parses; every command that compose and Kubernetes run is an ``ocptune``
-subcommand whose own parser accepts its arguments; ports, environment names, volumes and
-the database credentials agree between ``compose.yaml``, ``k8s/``, ``.env.example``, the
-Dockerfile, the CLI and (once it exists) the API's settings class
+subcommand whose own parser accepts its arguments (the queue worker: ``ocptune worker``
+without ``--study``; the Kubernetes Job's with an ``--idle-exit``, or the Job never
+completes); no command line holds the storage URL (it has the database password, and
+argv is visible to ``ps``: every command reads ``$OCPTUNE_STORAGE``); ports, environment
+names, volumes and the database credentials agree between ``compose.yaml``, ``k8s/``,
+``.env.example``, the Dockerfile, the CLI and the API's settings class
 ``ocptune.service.api.settings``; the Dockerfile copies every package folder that
 ``pyproject.toml`` installs.
-
-Two commands are still being written elsewhere: ``ocptune serve`` (the API) and the queue
-worker (``ocptune worker`` without ``--study``). While ``serve`` is not registered its
-command must be exactly the agreed one (docker/README.md); once it is, its parser must
-accept it. While ``worker`` still requires ``--study`` the worker's other arguments must
-parse; once it does not, the command must parse as it is.
 """
 
 from __future__ import annotations
@@ -87,7 +84,8 @@ def _parse(argv: list[str], capsys: pytest.CaptureFixture[str]) -> argparse.Name
 
 
 def _check_command(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    """``argv`` is a command line ``ocptune`` accepts (see the module docstring)."""
+    """``argv`` is a command line ``ocptune`` accepts (a dashboard on a non-loopback host
+    only with ``--allow-remote``)."""
     commands = _subcommands()
     name = argv[0]
     assert name in commands, f"{name!r} is no ocptune command ({', '.join(commands)})"
