@@ -31,6 +31,7 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -101,12 +102,14 @@ def _api(storage: str, log: Path, **kwargs: Any) -> Iterator[Api]:
 
 @pytest.fixture(scope="module")
 def postgresql_api(pg_db: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
-    """PostgreSQL, writes need the token, reads open, a 2 KiB body limit, an artifact dir."""
+    """PostgreSQL, writes need the token, reads open, a 2 KiB body limit, an artifact dir
+    and a figure cache of its own."""
     tmp = tmp_path_factory.mktemp("pg_api")
     env = {
         "OCPTUNE_MAX_BODY_BYTES": str(BODY_LIMIT),
         "OCPTUNE_PROTECT_READS": "false",
         "OCPTUNE_ARTIFACTS": str(tmp / "artifacts"),
+        "OCPTUNE_FIGURE_CACHE": str(tmp / "figures"),
     }
     (tmp / "artifacts").mkdir()
     yield from _api(pg_db, tmp / "serve.log", token=TOKEN, env=env)
@@ -686,6 +689,58 @@ def test_an_unknown_figure_is_404_listing_the_figures(
     png = api.c.get(figures["pareto"])
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content.startswith(b"\x89PNG\r\n\x1a\n")
+
+
+def figure_dirs(api: Api, study: int) -> list[Path]:
+    """The directories of study id ``study`` in the server's OCPTUNE_FIGURE_CACHE (one per
+    study state, ``<id>-<state>``; ``.<id>-...`` while a report is drawn)."""
+    root = api.log.parent / "figures"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.name.lstrip(".").startswith(f"{study}-"))
+
+
+def test_a_figure_is_drawn_once_per_study_state_and_older_states_are_removed(
+    postgresql_api: Api,
+) -> None:
+    api = postgresql_api
+    name = unique("cache")
+    r = api.c.post("/studies", json={"name": name, **copy.deepcopy(VALID)})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    period, sp = period_of(api, name), study_space()
+    add_trials(api, name, [synthetic_trial(sp, period, k) for k in range(2)])
+    url = f"/studies/{name}/report/pareto"
+
+    # four requests at once on a new state: one draws, the others wait for it
+    with ThreadPoolExecutor(4) as pool:
+        first = list(pool.map(lambda _: api.c.get(url), range(4)))
+    assert [r.status_code for r in first] == [200] * 4, [r.text for r in first]
+    assert len({r.content for r in first}) == 1 and first[0].content.startswith(b"\x89PNG")
+    assert sorted(r.headers["x-ocptune-cache"] for r in first) == ["hit", "hit", "hit", "miss"]
+    (drawn,) = figure_dirs(api, sid)  # no half-drawn directory left
+    before = (drawn / "pareto.png").stat()
+
+    again = api.c.get(url)  # the same state: served from the cache, not drawn again
+    assert again.status_code == 200 and again.headers["x-ocptune-cache"] == "hit"
+    assert again.content == first[0].content
+    after = (drawn / "pareto.png").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    listing = api.c.get(f"/studies/{name}/report")
+    assert listing.headers["x-ocptune-cache"] == "hit" and "pareto" in listing.json()["figures"]
+
+    # a new finished trial is a new state: drawn anew, the older state's directory removed
+    add_trials(api, name, [synthetic_trial(sp, period, 2)])
+    redrawn = api.c.get(url)
+    assert redrawn.status_code == 200 and redrawn.headers["x-ocptune-cache"] == "miss"
+    assert redrawn.content != first[0].content
+    (current,) = figure_dirs(api, sid)
+    assert current != drawn and not drawn.exists()
+    assert api.c.get(url).headers["x-ocptune-cache"] == "hit"
+
+    # deleting the study removes its figures
+    assert api.c.delete(f"/studies/{name}").status_code == 200
+    assert figure_dirs(api, sid) == []
 
 
 # ---- 409 -------------------------------------------------------------------------------------

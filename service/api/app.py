@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from importlib.metadata import PackageNotFoundError, version
@@ -120,6 +121,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         storage = getattr(app.state, "storage", None)
         if storage is not None:
             storage.engine.dispose()
+        figures_tmp = getattr(app.state, "figure_tmp", None)  # not OCPTUNE_FIGURE_CACHE
+        if figures_tmp is not None:
+            shutil.rmtree(figures_tmp, ignore_errors=True)
 
     app = FastAPI(
         title="ocptune",

@@ -38,8 +38,10 @@ class Settings(BaseSettings):
     max_body_bytes : int
         Larger request bodies are refused with 413 (``OCPTUNE_MAX_BODY_BYTES``).
     figure_cache : Path or None
-        Where report figures are cached per study state (``OCPTUNE_FIGURE_CACHE``; default
-        a temporary directory of the process).
+        Where report figures are cached, one directory per study state (a study's older
+        states and a deleted study's are removed, :mod:`service.api.routers.figures`)
+        (``OCPTUNE_FIGURE_CACHE``; default a temporary directory of the process, removed
+        when it stops).
     """
 
     model_config = SettingsConfigDict(env_prefix="OCPTUNE_", extra="ignore")

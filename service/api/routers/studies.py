@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Response, status
+from fastapi import APIRouter, Query, Request, Response, status
 
 from ocptune.service.api.deps import CacheDep, ReadAccess, SettingsDep, StorageDep, WriteAccess
 from ocptune.service.api.errors import ApiError, responses, spec_error
@@ -22,6 +22,7 @@ from ocptune.service.api.models import (
     StudyOut,
 )
 from ocptune.service.api.routers._common import finite, study_id, study_links, study_path
+from ocptune.service.api.routers.figures import forget_figures
 from ocptune.tuner import create_study
 from ocptune.tuner.lifecycle import (
     StudyStatus,
@@ -157,6 +158,7 @@ for _action in ("pause", "resume", "stop"):
 )
 def remove_study(
     name: str,
+    request: Request,
     storage: StorageDep,
     settings: SettingsDep,
     cache: CacheDep,
@@ -165,8 +167,9 @@ def remove_study(
     ] = False,
 ) -> DeletedOut:
     """Delete the study, its trials and their trajectory files. Refused (409) while workers
-    hold running trials, unless `force=true`."""
+    hold running trials, unless `force=true`. Its cached report figures go too."""
     sid = study_id(storage, name)
     deleted = delete_study(storage, name, force=force, artifact_dir=settings.artifacts)
     cache.forget(sid)
+    forget_figures(request, sid)
     return DeletedOut.model_validate(deleted.as_dict())
