@@ -2,9 +2,11 @@
 
 What a client relies on and can check without reading the code: status codes, error
 bodies that name the field (``detail[i].loc``), the bearer token, 404/409/413, pages of
-trials against what Optuna itself reads from the storage, the OpenAPI document against the
-app's routes, ``/ready`` with the database down (and no password anywhere), and
-``ocptune serve``'s refusal of a non-loopback host without a token.
+trials against what Optuna itself reads from the storage, the links and times a study and
+a trial carry, the figure cache (drawn once per study state, older states removed), a 500
+in words when a table of the storage is gone, the OpenAPI document against the app's
+routes, ``/ready`` with the database down (and no password anywhere), and ``ocptune
+serve``'s start-up line and its refusal of a non-loopback host without a token.
 
 One server per configuration and module (``served``): PostgreSQL in a database of its own
 (``own_database``: the queue workers of other tests must not take these studies; a small
@@ -33,12 +35,14 @@ import uuid
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import httpx
 import optuna
 import pytest
+import sqlalchemy
 from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
 from optuna.trial import TrialState
 
@@ -464,6 +468,64 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     assert [t["state"] for t in page["trials"]] == ["waiting"]  # the enqueued grid
 
 
+def test_the_201_body_has_the_study_id_and_links_that_answer(postgresql_api: Api) -> None:
+    api = postgresql_api
+    name = unique("created")
+    r = api.c.post("/studies", json={"name": name, **copy.deepcopy(VALID)})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    storage = make_storage(api.storage)
+    try:
+        assert body["id"] == storage.get_study_id_from_name(name)  # the storage's own id
+    finally:
+        storage.engine.dispose()
+    assert (body["name"], body["state"]) == (name, "waiting")
+    links = body["links"]
+    assert links["self"] == r.headers["location"]
+    for rel in ("self", "trials", "pareto", "report"):  # the reads answer
+        got = api.c.get(links[rel])
+        assert got.status_code == 200, (rel, got.text)
+    status = api.c.get(links["self"]).json()
+    assert status["name"] == name and status["links"] == links
+    for rel in ("pause", "resume", "stop"):  # the writes exist: refused for the token only
+        got = api.anon.post(links[rel])
+        assert got.status_code == 401, (rel, got.text)
+    assert api.c.get(links["self"]).json()["state"] == "waiting"
+
+
+def utc_time(text: str) -> datetime:
+    value = datetime.fromisoformat(text)
+    assert value.utcoffset() == timedelta(0), text  # ISO 8601 in UTC
+    return value
+
+
+def test_a_status_says_when_the_study_was_created_and_last_changed(postgresql_api: Api) -> None:
+    api = postgresql_api
+    slack = timedelta(milliseconds=100)  # the server's clock is this machine's
+    before = datetime.now(UTC)
+    name = create(api, unique("times"))
+    after = datetime.now(UTC)
+    s = api.c.get(f"/studies/{name}").json()
+    created = utc_time(s["created"])
+    assert before - slack <= created <= after + slack
+    assert created <= utc_time(s["updated"]) <= after + slack
+
+    time.sleep(0.3)
+    added = datetime.now(UTC)
+    add_trials(api, name, [synthetic_trial(study_space(), period_of(api, name), 0)])
+    s = api.c.get(f"/studies/{name}").json()
+    assert utc_time(s["created"]) == created
+    assert added - slack <= utc_time(s["updated"]) <= datetime.now(UTC) + slack  # the trial
+
+    time.sleep(0.3)
+    set_baseline(api, name)
+    paused = datetime.now(UTC)
+    assert api.c.post(f"/studies/{name}/pause").status_code == 200
+    s = api.c.get(f"/studies/{name}").json()
+    assert s["state"] == "paused" and utc_time(s["created"]) == created
+    assert paused - slack <= utc_time(s["updated"]) <= datetime.now(UTC) + slack  # the pause
+
+
 # ---- 401 -------------------------------------------------------------------------------------
 
 BAD_AUTH = {
@@ -666,6 +728,24 @@ def test_artifacts_by_scenario(postgresql_api: Api, with_trials: dict[str, Any])
     assert r.status_code == 404 and "artifact" in detail(r)
     r = api.c.get(f"/studies/{name}/trials/2/artifacts/pendulum1")  # a pruned trial has none
     assert r.status_code == 404 and "none" in detail(r)
+
+
+def test_a_trial_view_links_its_trajectory_files(
+    postgresql_api: Api, with_trials: dict[str, Any]
+) -> None:
+    api, name = postgresql_api, with_trials["name"]
+    view = api.c.get(f"/studies/{name}/trials/0").json()
+    assert set(view["artifacts"]) == {"pendulum1"}
+    r = api.c.get(view["artifacts"]["pendulum1"])
+    assert r.status_code == 200 and r.content == with_trials["stored"].read_bytes()
+    assert api.c.get(view["links"]["self"]).json() == view
+    assert api.c.get(view["links"]["study"]).json()["name"] == name
+    # a page shows the same links; the trial whose file is gone links it (404), a pruned
+    # trial has none
+    page = api.c.get(f"/studies/{name}/trials").json()["trials"]
+    assert page[0]["artifacts"] == view["artifacts"]
+    assert api.c.get(page[1]["artifacts"]["pendulum1"]).status_code == 404
+    assert page[2]["state"] == "pruned" and page[2]["artifacts"] == {}
 
 
 def test_an_unknown_figure_is_404_listing_the_figures(
@@ -1036,6 +1116,46 @@ def test_every_operation_documents_its_errors_and_schemas(postgresql_api: Api) -
     assert create["properties"]["max_iter"]["default"] == 15
 
 
+# ---- 500 -------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def table_away(url: str, table: str) -> Iterator[None]:
+    """The storage's ``table`` renamed while the block runs (a schema another program
+    damaged under the server), renamed back afterwards."""
+    engine = sqlalchemy.create_engine(url, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            conn.execute(sqlalchemy.text(f"ALTER TABLE {table} RENAME TO {table}_away"))
+        try:
+            yield
+        finally:
+            with engine.connect() as conn:
+                conn.execute(sqlalchemy.text(f"ALTER TABLE {table}_away RENAME TO {table}"))
+    finally:
+        engine.dispose()
+
+
+def test_an_internal_error_is_a_json_500_without_a_traceback(postgresql_api: Api) -> None:
+    """A table of the storage gone in the middle of the server's life: not a database that
+    is down (503), a query that cannot work (a bug, as far as the server knows): 500, JSON
+    in words, the details in the server's log only."""
+    api = postgresql_api
+    name = create(api, unique("broken"))
+    add_trials(api, name, [synthetic_trial(study_space(), period_of(api, name), 0)])
+    logged = len(api.log.read_text())
+    with table_away(api.storage, "trials"):
+        r = api.c.get(f"/studies/{name}/trials")
+    assert r.status_code == 500, r.text
+    assert r.headers["content-type"] == "application/json"
+    assert r.json() == {"detail": "Internal error; the server's log has the details."}
+    for word in ("Traceback", "trials_away", "sqlalchemy", "psycopg", "SELECT", api.storage):
+        assert word not in r.text, word
+    log = api.log.read_text()[logged:]
+    assert "Traceback" in log and "trials" in log, log[-2000:]
+    assert api.c.get(f"/studies/{name}/trials").status_code == 200  # back once it is
+
+
 # ---- the storage down ------------------------------------------------------------------------
 
 
@@ -1121,6 +1241,7 @@ def test_serve_on_a_remote_host_with_a_token(tmp_path: Path) -> None:
         line = proc.stdout.readline()
         assert f"http://0.0.0.0:{port}/" in line, (line, (tmp_path / "serve.log").read_text())
         assert "t0k" not in line
+        assert "writes need the bearer token" in line and "refused" not in line, line
         deadline = time.monotonic() + 30
         while True:
             try:
@@ -1130,6 +1251,12 @@ def test_serve_on_a_remote_host_with_a_token(tmp_path: Path) -> None:
                 assert time.monotonic() < deadline and proc.poll() is None
                 time.sleep(0.05)
         assert r.status_code == 200
+
+
+def test_serve_without_a_token_says_at_start_that_writes_are_refused(down_api: Down) -> None:
+    first = down_api.out[0]  # the start-up line, before any request
+    assert first.startswith("ocptune API on http://127.0.0.1:"), first
+    assert "writes refused (no OCPTUNE_API_TOKEN)" in first, first
 
 
 def test_serve_help_names_the_token(capsys: pytest.CaptureFixture[str]) -> None:

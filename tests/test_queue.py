@@ -5,7 +5,8 @@ configurations), as real processes on the real PostgreSQL.
   once, and both use it;
 * one ``ocptune worker`` without ``--study`` serving two studies: the oldest first, pause,
   resume and stop honoured, the enqueued configurations first, exit when idle;
-* a worker SIGKILLed during a trial of such a study: the trial ends FAIL and is retried.
+* a worker SIGKILLed during a trial of such a study: the trial ends FAIL and is retried;
+* a queue worker on an empty storage: growing waits, then it leaves after --idle-exit.
 
 A queue worker serves every study of its storage, and the shared test database holds
 other tests' studies: those tests get a database of their own on the same server. While
@@ -18,15 +19,18 @@ never more than the budget. Cheap studies (``pendulum1``, 0.3 s simulated: trial
 from __future__ import annotations
 
 import contextlib
+import itertools
 import json
 import multiprocessing
 import os
+import re
 import signal
 import socket
 import threading
 import time
 import uuid
 from collections.abc import Callable, Iterator
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -48,7 +52,7 @@ from ocptune.tuner import (
 from ocptune.tuner.study import load_study
 from ocptune.tuner.worker import run_worker
 from tests._api import own_database
-from tests._procs import left_in_group, started
+from tests._procs import left_in_group, run, started
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
@@ -250,6 +254,40 @@ def test_a_queue_worker_serves_the_oldest_study_first_and_honours_pause_resume_s
     assert trials[1].params["n_nodes"] == 2
     last_older = max(t.datetime_start for t in after_pause)
     assert min(t.datetime_start for t in trials) > last_older  # it moved on after the pause
+
+
+_WAIT = re.compile(
+    r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) DEBUG \S+: queue: nothing to do; "
+    r"looking again in (\d+) s$",
+    re.MULTILINE,
+)
+
+
+def test_a_queue_worker_with_nothing_to_do_backs_off_and_leaves_after_idle_exit(
+    own_db: str, tmp_path: Path
+) -> None:
+    """An empty storage: the worker looks again after growing waits, the last one cut to
+    end at --idle-exit (its DEBUG log, whole seconds; each wait as long as it says: the
+    log's time stamps), and exits 0 then."""
+    idle_exit, log = 4.0, tmp_path / "worker.log"
+    args = worker_args(own_db, tmp_path, "--idle-exit", f"{idle_exit:g}")
+    args[args.index("--log-level") + 1] = "DEBUG"
+    start = time.monotonic()
+    code, out = run(args, timeout=60, log=log)
+    took = time.monotonic() - start
+    text = log.read_text()
+    assert code == 0, text[-3000:]
+    report = json.loads(out)["worker"]
+    assert (report["stop_reason"], report["evaluated"], report["served"]) == ("idle", 0, [])
+    found = _WAIT.findall(text)
+    waits = [float(w) for _, w in found]
+    grown = waits[:-1]
+    assert len(grown) >= 2 and all(b > a for a, b in itertools.pairwise(grown)), waits
+    assert sum(waits) <= idle_exit + 0.5, waits  # it leaves once idle that long
+    stamps = [datetime.strptime(t, "%Y-%m-%d %H:%M:%S,%f") for t, _ in found]
+    for wait, (a, b) in zip(waits, itertools.pairwise(stamps), strict=False):
+        assert (b - a).total_seconds() >= wait - 0.5, (waits, stamps)  # it did wait
+    assert idle_exit <= took < idle_exit + 30, took  # (+ the start of the process)
 
 
 def oos_spec(n_trials: int) -> StudySpec:
