@@ -23,7 +23,9 @@ Per backend:
    ``pareto_front`` in its own process, one call at a time (no HTTP): the floor of the
    matching endpoints.
 2. **Writers**: ``--writers`` processes that write like ``ocptune worker`` does, into a
-   second study of the same database, together ``--write-rate`` trials per second: per
+   second study of the same database (**the study being written**: built as the first,
+   ``--trials`` synthetic COMPLETE trials, but with a budget it never reaches, so it stays
+   ``running``), together ``--write-rate`` trials per second: per
    trial, under the budget lock, the study attrs, orphaned and stale trials, the trial
    counts, ``ask`` and the first heartbeat, the sampled parameters; then the ``worker``
    attr, the "evaluation" (a sleep), each user attr in its own transaction, ``tell``.
@@ -31,8 +33,8 @@ Per backend:
    2 cores of this machine on CasADi and sample with TPE (CPU in the worker); a writer that
    does a worker's storage writes at a realistic rate, and not its computing, is the
    bounded choice: the reads contend with the writes (SQLite's file lock, PostgreSQL's
-   row locks and WAL), not with simulations. The measured study keeps exactly
-   ``--trials`` trials.
+   row locks and WAL), not with simulations. The first study keeps exactly ``--trials``
+   trials.
 3. **The server**: ``ocptune serve --host 127.0.0.1 --port P --storage URL`` as a
    subprocess (without ``OCPTUNE_API_TOKEN``: reads are open and it binds loopback only),
    started after the study is built, ready when ``GET /ready`` answers 200.
@@ -47,6 +49,14 @@ Per backend:
    reconnects). ``GET /health`` is measured first, as the floor of the server and of this
    harness. The trials endpoint is read page by page (``offset`` 0, 100, ..., ``limit``
    100), so no single page is favoured.
+5. **The study being written** (with writers only): the same three endpoints (rows
+   ``written: ...``) on the study the writers write into, whose status, trials and front
+   change while it is read: a status is made anew on each change of the study's version
+   (a trial claimed, finished, a heartbeat), the front on each new COMPLETE trial, and a
+   page of a study with running trials on every request (its finished trials' views are
+   kept). Its pages: ``offset`` 0, 100, ..., of the synthetic trials and
+   ``?state=running`` (the trials the writers hold). The first answers are checked
+   against at least ``--trials`` COMPLETE trials, ``running``, and a non-empty front.
 
 Printed per backend: requests, errors, requests per second (counted requests over the
 measurement's wall time), p50, p95 and max latency [ms], the mean size of an answer [kB],
@@ -212,9 +222,12 @@ def create_bench_study(url: str, name: str, n_trials: int) -> tuple[Any, Any]:
     return optuna.load_study(study_name=name, storage=storage), storage
 
 
-def build_study(url: str, name: str, n: int, seed: int) -> dict[str, Any]:
-    """Study ``name`` with ``n`` COMPLETE synthetic trials; what it holds, and in-process
-    times of the library calls behind the endpoints."""
+def build_study(
+    url: str, name: str, n: int, seed: int, *, budget: int | None = None, timed_calls: bool = True
+) -> dict[str, Any]:
+    """Study ``name`` with ``n`` COMPLETE synthetic trials (of a budget of ``budget``,
+    default ``n``); what it holds, and (``timed_calls``) in-process times of the library
+    calls behind the endpoints."""
     import optuna
     import sqlalchemy
 
@@ -222,7 +235,7 @@ def build_study(url: str, name: str, n: int, seed: int) -> dict[str, Any]:
     from ocptune.tuner.study import PERIOD_ATTR
 
     t0 = time.perf_counter()
-    study, rdb = create_bench_study(url, name, n)
+    study, rdb = create_bench_study(url, name, budget or n)
     period = float(study.user_attrs[PERIOD_ATTR])
     space = bench_spec(n).space
     rng = np.random.default_rng(seed)
@@ -260,11 +273,16 @@ def build_study(url: str, name: str, n: int, seed: int) -> dict[str, Any]:
             times.append(time.perf_counter() - t)
         return 1e3 * float(np.median(times)), out
 
-    status_ms, status = timed(lambda: study_status(rdb, name).as_dict())
-    front_ms, front = timed(
-        lambda: pareto_front(optuna.load_study(study_name=name, storage=rdb)).as_dict()
-    )
-    trials_ms, _ = timed(lambda: rdb.get_all_trials(study_id, deepcopy=False))
+    if not timed_calls:
+        status = study_status(rdb, name).as_dict()
+        front = pareto_front(optuna.load_study(study_name=name, storage=rdb)).as_dict()
+        status_ms = front_ms = trials_ms = float("nan")
+    else:
+        status_ms, status = timed(lambda: study_status(rdb, name).as_dict())
+        front_ms, front = timed(
+            lambda: pareto_front(optuna.load_study(study_name=name, storage=rdb)).as_dict()
+        )
+        trials_ms, _ = timed(lambda: rdb.get_all_trials(study_id, deepcopy=False))
     if status["counts"].get("complete") != n:
         raise RuntimeError(f"the synthetic study holds {status['counts']}, not {n} COMPLETE trials")
     if len(front["trials"]) < 2:
@@ -521,14 +539,23 @@ class Server:
 # ------------------------------------------------------------------------------------------
 
 
+#: the study being written: the writers' study, ``<name>-writes``
+WRITTEN = "-writes"
+
+
 def _paths(endpoint: str, name: str, n_trials: int) -> list[str]:
-    if endpoint == "health":
+    kind, written = endpoint.removesuffix("_written"), endpoint.endswith("_written")
+    name = name + WRITTEN if written else name
+    if kind == "health":
         return ["/health"]
-    if endpoint == "status":
+    if kind == "status":
         return [f"/studies/{name}"]
-    if endpoint == "trials":
+    if kind == "trials":
         pages = max(1, -(-n_trials // PAGE))
-        return [f"/studies/{name}/trials?offset={k * PAGE}&limit={PAGE}" for k in range(pages)]
+        paths = [f"/studies/{name}/trials?offset={k * PAGE}&limit={PAGE}" for k in range(pages)]
+        # the study being written: also the page of its running trials
+        running = f"/studies/{name}/trials?state=running&limit={PAGE}"
+        return [*paths, running] if written else paths
     return [f"/studies/{name}/pareto"]
 
 
@@ -537,28 +564,38 @@ LABELS = {
     "status": "GET /studies/{name}",
     "trials": f"GET /studies/{{name}}/trials (limit {PAGE})",
     "pareto": "GET /studies/{name}/pareto",
+    "status_written": "written: GET /studies/{name}",
+    "trials_written": f"written: GET .../trials (limit {PAGE})",
+    "pareto_written": "written: GET /studies/{name}/pareto",
 }
 
 
 def _check(endpoint: str, body: bytes, name: str, n_trials: int, front: int) -> str | None:
-    """Why the first answer of ``endpoint`` is wrong, or None."""
+    """Why the first answer of ``endpoint`` is wrong, or None. The study being written
+    has at least ``n_trials`` COMPLETE trials, and a front of its own."""
     try:
         data = json.loads(body)
     except ValueError:
         return f"not JSON: {body[:200]!r}"
-    if endpoint == "health":
+    kind, written = endpoint.removesuffix("_written"), endpoint.endswith("_written")
+    name = name + WRITTEN if written else name
+    if kind == "health":
         return None if data.get("status") == "ok" else f"/health answered {data!r}"
-    if endpoint == "status":
-        complete = (data.get("counts") or {}).get("complete")
-        if data.get("name") != name or complete != n_trials:
+    if kind == "status":
+        complete = (data.get("counts") or {}).get("complete") or 0
+        if data.get("name") != name or not (
+            complete >= n_trials if written else complete == n_trials
+        ):
             return f"status of {data.get('name')!r} counts {data.get('counts')!r}"
-    if endpoint == "trials":
-        got = len(data.get("trials") or ())
-        if data.get("total") != n_trials or got != min(PAGE, n_trials):
+        if written and data.get("state") != "running":
+            return f"the study being written is {data.get('state')!r}, not running"
+    if kind == "trials":
+        got, total = len(data.get("trials") or ()), data.get("total") or 0
+        if not (total > n_trials if written else total == n_trials) or got != min(PAGE, n_trials):
             return f"page total {data.get('total')!r}, {got} trials"
-    if endpoint == "pareto":
+    if kind == "pareto":
         got = len(data.get("trials") or ())
-        if got != front:
+        if not (got >= 1 if written else got == front):
             return f"{got} Pareto trials, expected {front} (tuner.report.pareto_front)"
     return None
 
@@ -734,6 +771,8 @@ def _postgresql(base: str) -> Iterator[str]:
 
 
 ENDPOINTS = ("health", "status", "trials", "pareto")
+#: on the study the writers write into (only with writers)
+WRITTEN_ENDPOINTS = ("status_written", "trials_written", "pareto_written")
 
 
 def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -755,10 +794,17 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
             f"{ms['pareto_front']:.0f} ms"
         )
         writes: dict[str, Any] | None = None
+        written: dict[str, Any] | None = None
         writers = None
         if args.writers and args.write_rate > 0:
-            create_bench_study(url, f"{name}-writes", 10**6)
-            writers = Writers(url, f"{name}-writes", args.writers, args.write_rate, args.seed)
+            # the study being written: as many synthetic trials, a budget the writers never
+            # reach (it stays running), its trials read while they write
+            _progress(f"{backend}: building study {name}{WRITTEN}: {args.trials} trials")
+            built = build_study(
+                url, name + WRITTEN, args.trials, args.seed + 1, budget=10**6, timed_calls=False
+            )
+            written = {"trials": built["trials"], "front": built["front"]}
+            writers = Writers(url, name + WRITTEN, args.writers, args.write_rate, args.seed)
         server = Server(url, tmp / "server.log")
         try:
             ready_s = server.wait_ready(args.startup_timeout)
@@ -769,11 +815,16 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
                     f"{backend}: {args.writers} writer(s) writing {args.write_rate:g} trials/s"
                 )
             rows = []
-            for endpoint in ENDPOINTS:
+            for endpoint in ENDPOINTS + (WRITTEN_ENDPOINTS if writers is not None else ()):
                 _progress(f"{backend}: {LABELS[endpoint]}, {args.clients} clients")
                 rows.append(measure(endpoint, server.port, name, info, args))
                 if rows[-1]["check"]:
                     _progress(f"{backend}: {LABELS[endpoint]}: WRONG ANSWER: {rows[-1]['check']}")
+            if written is not None:
+                from ocptune.tuner import study_status
+
+                counts = study_status(url, name + WRITTEN).counts
+                written.update(complete_at_end=counts["complete"], running_at_end=counts["running"])
         finally:
             if writers is not None:
                 writes = writers.stop()
@@ -788,6 +839,7 @@ def run_backend(backend: str, args: argparse.Namespace) -> dict[str, Any]:
             "clients": args.clients,
             "rows": rows,
             "writers": writes,
+            "written_study": written,
             "server_log_error_lines": log_errors,
         }
 
@@ -804,20 +856,21 @@ def _f(v: float | None, spec: str) -> str:
 def table(r: dict[str, Any], args: argparse.Namespace) -> str:
     info, w = r["study"], r["writers"]
     ms = info["in_process_ms"]
+    width = max(len(row["label"]) for row in r["rows"])
     lines = [
         f"# bench_api: {r['backend']}, study of {info['trials']} COMPLETE trials (Pareto "
         f"front {info['front']}, state {info['state']}), {r['clients']} clients, "
         f"{args.seconds:g} s or {args.requests} requests per endpoint, warm-up "
         f"{args.warmup} per client",
-        f"{'endpoint':<38}  {'requests':>8}  {'errors':>6}  {'req/s':>7}  {'p50_ms':>7}  "
+        f"{'endpoint':<{width}}  {'requests':>8}  {'errors':>6}  {'req/s':>7}  {'p50_ms':>7}  "
         f"{'p95_ms':>7}  {'max_ms':>8}  {'kB':>6}  goal",
-        f"{'-' * 38}  {'-' * 8}  {'-' * 6}  {'-' * 7}  {'-' * 7}  {'-' * 7}  {'-' * 8}  {'-' * 6}  "
-        "----",
+        f"{'-' * width}  {'-' * 8}  {'-' * 6}  {'-' * 7}  {'-' * 7}  {'-' * 7}  {'-' * 8}  "
+        f"{'-' * 6}  ----",
     ]
     for row in r["rows"]:
         goal = {None: "-", True: "yes", False: "NO"}[row["goal_met"]]
         lines.append(
-            f"{row['label']:<38}  {row['requests']:>8}  {row['errors']:>6}  "
+            f"{row['label']:<{width}}  {row['requests']:>8}  {row['errors']:>6}  "
             f"{_f(row['requests_per_s'], '.1f'):>7}  {_f(row['p50_ms'], '.1f'):>7}  "
             f"{_f(row['p95_ms'], '.1f'):>7}  {_f(row['max_ms'], '.1f'):>8}  "
             f"{_f(row['kb_per_answer'], '.1f'):>6}  {goal}"
@@ -836,12 +889,21 @@ def table(r: dict[str, Any], args: argparse.Namespace) -> str:
         rate = w["trials_per_s"]
         lines.append(
             f"# writers: {w['processes']} processes, {w['trials_while_measured']} trials written "
-            f"into another study of the same database during the {w['seconds']:.0f} s measured "
+            f"into the study being written during the {w['seconds']:.0f} s measured "
             f"({_f(rate, '.1f')}/s of {args.write_rate:g}), {w['errors']} errors; a trial's "
             f"storage calls took p50 {_f(w['storage_ms_per_trial_p50'], '.0f')} ms, p95 "
             f"{_f(w['storage_ms_per_trial_p95'], '.0f')} ms, max "
             f"{_f(w['storage_ms_per_trial_max'], '.0f')} ms"
             + (f" (last: {'; '.join(w['last_errors'])})" if w["last_errors"] else "")
+        )
+    ws = r.get("written_study")
+    if ws is not None:
+        lines.append(
+            f"# written: the study the writers write into, {ws['trials']} synthetic COMPLETE "
+            f"trials at the start (Pareto front {ws['front']}); after its reads "
+            f"{ws.get('complete_at_end', '-')} COMPLETE, {ws.get('running_at_end', '-')} "
+            "running; its trial pages: offsets 0-"
+            f"{(max(1, -(-info['trials'] // PAGE)) - 1) * PAGE} and ?state=running"
         )
     lines.append(
         f"# in-process, no HTTP, one call at a time (median of 3): study_status "
