@@ -227,6 +227,45 @@ def test_pareto_trials_are_optunas_best_trials_and_non_dominated(built, report) 
         assert row["oos_tracking_cost_ratio"] == t.user_attrs["oos_tracking_cost_ratio"]
 
 
+def test_a_front_with_ties_is_optunas_best_trials() -> None:
+    """``pareto_front_of`` on 600 trials whose objectives lie on a coarse grid (equal J1,
+    equal J2, equal pairs, a J2 that stops falling as J1 grows), with and without a memo,
+    and after trials were added: the trials Optuna calls best, and no other."""
+    import random
+
+    from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
+
+    from ocptune.tuner.report import pareto_front_of
+
+    space, period = SearchSpace(intervals=(1, 1), length_bounds=(0.1, 1.0)), 0.1
+    t_lo, t_hi = space.horizon_range(1, period)
+    dists = {
+        "n_nodes": CategoricalDistribution(list(space.nodes)),
+        "n_intervals": IntDistribution(1, 1),
+        "horizon_k1": FloatDistribution(t_lo, t_hi),
+    }
+    params = space.params_for([0.5], period, n_nodes=space.nodes[0])
+    rng = random.Random(3)
+    study = optuna.create_study(directions=["minimize", "minimize"])
+    memo: dict[int, Any] = {}
+    for n in (300, 300):
+        study.add_trials(
+            [
+                optuna.trial.create_trial(
+                    params=params, distributions=dists, values=[a / 4, (max(12 - a, 4) + b) / 4]
+                )
+                for a, b in ((rng.randint(0, 12), rng.randint(0, 3)) for _ in range(n))
+            ]
+        )
+        trials = complete(study)
+        best = sorted(t.number for t in study.best_trials)
+        for kept in (None, memo):
+            front = pareto_front_of("ties", trials, space, period, memo=kept)
+            assert sorted(t.number for t in front.trials) == best
+    values = [tuple(t.values) for t in study.best_trials]
+    assert len(memo) == 600 and 1 < len(set(values)) < len(values)  # ties on the front
+
+
 def test_best_group_has_the_most_filtered_pareto_trials(hand_made) -> None:
     """The best (N_l, N_int) from outside the report: the brute-force front of the trials
     the filter keeps, counted per group, ties to the lowest J2."""

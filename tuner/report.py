@@ -172,15 +172,30 @@ def _point(trial: FrozenTrial, space: SearchSpace, period: float) -> _Point | No
 
 
 def _pareto(points: Sequence[_Point]) -> list[_Point]:
-    """The non-dominated points (both objectives minimised), in the order given."""
-    out = []
-    for p in points:
-        dominated = any(
-            q.j1 <= p.j1 and q.j2 <= p.j2 and (q.j1 < p.j1 or q.j2 < p.j2) for q in points
-        )
-        if not dominated:
-            out.append(p)
-    return out
+    """The non-dominated points (both objectives minimised), in the order given.
+
+    ``q`` dominates ``p`` if it is no worse in both and better in one: by increasing J1, a
+    point is dominated if a point of a lower J1 has a J2 as low, or one of the same J1 a
+    lower J2 (one sort, not a comparison of every pair).
+    """
+    if any(math.isnan(p.j1) or math.isnan(p.j2) for p in points):  # no order: every pair
+        return [
+            p
+            for p in points
+            if not any(
+                q.j1 <= p.j1 and q.j2 <= p.j2 and (q.j1 < p.j1 or q.j2 < p.j2) for q in points
+            )
+        ]
+    order = sorted(range(len(points)), key=lambda i: (points[i].j1, points[i].j2))
+    dominated = [False] * len(points)
+    lowest_before = math.inf  # the lowest J2 of the points of a lower J1
+    for _, same in itertools.groupby(order, key=lambda i: points[i].j1):
+        group = list(same)
+        lowest = points[group[0]].j2  # of this J1 (sorted by J2 within it)
+        for i in group:
+            dominated[i] = lowest_before <= points[i].j2 or lowest < points[i].j2
+        lowest_before = min(lowest_before, lowest)
+    return [p for p, d in zip(points, dominated, strict=True) if not d]
 
 
 def _reason_kind(reason: str) -> str:
@@ -526,10 +541,25 @@ def pareto_front_of(
     space: SearchSpace,
     control_period: float,
     budget: float = 1.0,
+    *,
+    memo: dict[int, Any] | None = None,
 ) -> ParetoFront:
     """:func:`pareto_front` of given COMPLETE ``trials`` of a study (for a reader that keeps
-    them: COMPLETE trials never change, so an HTTP API loads each once)."""
-    points = [p for p in (_point(t, space, control_period) for t in trials) if p is not None]
+    them: COMPLETE trials never change, so an HTTP API loads each once).
+
+    ``memo``: a dict the caller keeps with the study's trials (and drops with them), in
+    which each trial's reading by ``space`` and ``control_period`` is kept by trial id, so
+    that a later call reads only the trials it has not seen (most of a call's time).
+    """
+    if memo is None:
+        points = [p for p in (_point(t, space, control_period) for t in trials) if p is not None]
+    else:
+        points = []
+        for t in trials:
+            if t._trial_id not in memo:
+                memo[t._trial_id] = _point(t, space, control_period)
+            if (p := memo[t._trial_id]) is not None:
+                points.append(p)
     front = sorted(_pareto(points), key=lambda p: (p.j1, p.j2, p.number))
     return ParetoFront(
         study=study_name,

@@ -11,10 +11,11 @@ costs the queries that prove it current and no encoding:
 * a study's **status** is kept with the study's version (trials created, started,
   finished, heartbeats) and its user attrs, for at most :data:`STATUS_MAX_AGE` seconds
   (the workers' "seconds ago" move on); a hit costs two small queries;
-* its **COMPLETE trials** are loaded once each (Optuna never changes a finished trial): a
-  Pareto request loads only the trials completed since the last one, and the front is
-  kept per budget while the number of COMPLETE trials is unchanged (a COMPLETE trial stays
-  so, so a new one is a new number);
+* its **COMPLETE trials** are loaded and read (``pareto_front_of``'s ``memo``) once each
+  (Optuna never changes a finished trial): a Pareto request loads only the trials
+  completed since the last one, and the front is kept per budget while the number of
+  COMPLETE trials is unchanged (a COMPLETE trial stays so, so a new one is a new number);
+  requests that waited for another's new front take it;
 * the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id,
   and a whole page while the study is unchanged and nothing in it runs.
 
@@ -63,6 +64,7 @@ class ReadCache:
         self._locks: dict[int, threading.Lock] = {}
         self._status: dict[int, tuple[Any, float, bytes]] = {}
         self._complete: dict[int, dict[int, FrozenTrial]] = {}
+        self._points: dict[int, dict[int, Any]] = {}  # their readings (pareto_front_of's memo)
         self._fronts: dict[tuple[int, float], tuple[int, bytes]] = {}
         self._pages: dict[tuple[int, Any], tuple[Any, bytes]] = {}
         self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
@@ -77,6 +79,7 @@ class ReadCache:
         with self._guard:
             self._status.pop(study_id, None)
             self._complete.pop(study_id, None)
+            self._points.pop(study_id, None)
             for key in [k for k in self._fronts if k[0] == study_id]:
                 del self._fronts[key]
             for key in [k for k in self._views if k[0] == study_id]:
@@ -137,6 +140,9 @@ class ReadCache:
         spec, period = self.spec(storage, snap, name)
         with self._lock(study_id):
             ids = complete_trial_ids(storage, study_id)
+            hit = self._fronts.get((study_id, budget))
+            if hit is not None and hit[0] == len(ids):  # made while this request waited
+                return hit[1]
             trials = self._complete.setdefault(study_id, {})
             missing = ids - trials.keys()
             if missing:
@@ -144,11 +150,13 @@ class ReadCache:
                     study_id, (TrialState.COMPLETE,), set(missing), _NO_NEWER
                 ):
                     trials[t._trial_id] = t
+            points = self._points.setdefault(study_id, {})
             for gone in trials.keys() - ids:  # not expected: a COMPLETE trial stays so
                 del trials[gone]
+                points.pop(gone, None)
             front = render(
                 pareto_front_of(
-                    name, [trials[i] for i in sorted(ids)], spec.space, period, budget
+                    name, [trials[i] for i in sorted(ids)], spec.space, period, budget, memo=points
                 ).as_dict()
             )
             self._fronts[(study_id, budget)] = (len(ids), front)
