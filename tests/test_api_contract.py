@@ -2,9 +2,11 @@
 
 What a client relies on and can check without reading the code: status codes, error
 bodies that name the field (``detail[i].loc``), the bearer token, 404/409/413, pages of
-trials against what Optuna itself reads from the storage, the OpenAPI document against the
-app's routes, ``/ready`` with the database down (and no password anywhere), and
-``ocptune serve``'s refusal of a non-loopback host without a token.
+trials against what Optuna itself reads from the storage, the links and times a study and
+a trial carry, the figure cache (drawn once per study state, older states removed), a 500
+in words when a table of the storage is gone, the OpenAPI document against the app's
+routes, ``/ready`` with the database down (and no password anywhere), and ``ocptune
+serve``'s start-up line and its refusal of a non-loopback host without a token.
 
 One server per configuration and module (``served``): PostgreSQL in a database of its own
 (``own_database``: the queue workers of other tests must not take these studies; a small
@@ -31,13 +33,16 @@ import threading
 import time
 import uuid
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
 import httpx
 import optuna
 import pytest
+import sqlalchemy
 from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution
 from optuna.trial import TrialState
 
@@ -101,12 +106,14 @@ def _api(storage: str, log: Path, **kwargs: Any) -> Iterator[Api]:
 
 @pytest.fixture(scope="module")
 def postgresql_api(pg_db: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Api]:
-    """PostgreSQL, writes need the token, reads open, a 2 KiB body limit, an artifact dir."""
+    """PostgreSQL, writes need the token, reads open, a 2 KiB body limit, an artifact dir
+    and a figure cache of its own."""
     tmp = tmp_path_factory.mktemp("pg_api")
     env = {
         "OCPTUNE_MAX_BODY_BYTES": str(BODY_LIMIT),
         "OCPTUNE_PROTECT_READS": "false",
         "OCPTUNE_ARTIFACTS": str(tmp / "artifacts"),
+        "OCPTUNE_FIGURE_CACHE": str(tmp / "figures"),
     }
     (tmp / "artifacts").mkdir()
     yield from _api(pg_db, tmp / "serve.log", token=TOKEN, env=env)
@@ -461,6 +468,64 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     assert [t["state"] for t in page["trials"]] == ["waiting"]  # the enqueued grid
 
 
+def test_the_201_body_has_the_study_id_and_links_that_answer(postgresql_api: Api) -> None:
+    api = postgresql_api
+    name = unique("created")
+    r = api.c.post("/studies", json={"name": name, **copy.deepcopy(VALID)})
+    assert r.status_code == 201, r.text
+    body = r.json()
+    storage = make_storage(api.storage)
+    try:
+        assert body["id"] == storage.get_study_id_from_name(name)  # the storage's own id
+    finally:
+        storage.engine.dispose()
+    assert (body["name"], body["state"]) == (name, "waiting")
+    links = body["links"]
+    assert links["self"] == r.headers["location"]
+    for rel in ("self", "trials", "pareto", "report"):  # the reads answer
+        got = api.c.get(links[rel])
+        assert got.status_code == 200, (rel, got.text)
+    status = api.c.get(links["self"]).json()
+    assert status["name"] == name and status["links"] == links
+    for rel in ("pause", "resume", "stop"):  # the writes exist: refused for the token only
+        got = api.anon.post(links[rel])
+        assert got.status_code == 401, (rel, got.text)
+    assert api.c.get(links["self"]).json()["state"] == "waiting"
+
+
+def utc_time(text: str) -> datetime:
+    value = datetime.fromisoformat(text)
+    assert value.utcoffset() == timedelta(0), text  # ISO 8601 in UTC
+    return value
+
+
+def test_a_status_says_when_the_study_was_created_and_last_changed(postgresql_api: Api) -> None:
+    api = postgresql_api
+    slack = timedelta(milliseconds=100)  # the server's clock is this machine's
+    before = datetime.now(UTC)
+    name = create(api, unique("times"))
+    after = datetime.now(UTC)
+    s = api.c.get(f"/studies/{name}").json()
+    created = utc_time(s["created"])
+    assert before - slack <= created <= after + slack
+    assert created <= utc_time(s["updated"]) <= after + slack
+
+    time.sleep(0.3)
+    added = datetime.now(UTC)
+    add_trials(api, name, [synthetic_trial(study_space(), period_of(api, name), 0)])
+    s = api.c.get(f"/studies/{name}").json()
+    assert utc_time(s["created"]) == created
+    assert added - slack <= utc_time(s["updated"]) <= datetime.now(UTC) + slack  # the trial
+
+    time.sleep(0.3)
+    set_baseline(api, name)
+    paused = datetime.now(UTC)
+    assert api.c.post(f"/studies/{name}/pause").status_code == 200
+    s = api.c.get(f"/studies/{name}").json()
+    assert s["state"] == "paused" and utc_time(s["created"]) == created
+    assert paused - slack <= utc_time(s["updated"]) <= datetime.now(UTC) + slack  # the pause
+
+
 # ---- 401 -------------------------------------------------------------------------------------
 
 BAD_AUTH = {
@@ -665,6 +730,24 @@ def test_artifacts_by_scenario(postgresql_api: Api, with_trials: dict[str, Any])
     assert r.status_code == 404 and "none" in detail(r)
 
 
+def test_a_trial_view_links_its_trajectory_files(
+    postgresql_api: Api, with_trials: dict[str, Any]
+) -> None:
+    api, name = postgresql_api, with_trials["name"]
+    view = api.c.get(f"/studies/{name}/trials/0").json()
+    assert set(view["artifacts"]) == {"pendulum1"}
+    r = api.c.get(view["artifacts"]["pendulum1"])
+    assert r.status_code == 200 and r.content == with_trials["stored"].read_bytes()
+    assert api.c.get(view["links"]["self"]).json() == view
+    assert api.c.get(view["links"]["study"]).json()["name"] == name
+    # a page shows the same links; the trial whose file is gone links it (404), a pruned
+    # trial has none
+    page = api.c.get(f"/studies/{name}/trials").json()["trials"]
+    assert page[0]["artifacts"] == view["artifacts"]
+    assert api.c.get(page[1]["artifacts"]["pendulum1"]).status_code == 404
+    assert page[2]["state"] == "pruned" and page[2]["artifacts"] == {}
+
+
 def test_an_unknown_figure_is_404_listing_the_figures(
     postgresql_api: Api, with_trials: dict[str, Any]
 ) -> None:
@@ -686,6 +769,58 @@ def test_an_unknown_figure_is_404_listing_the_figures(
     png = api.c.get(figures["pareto"])
     assert png.status_code == 200 and png.headers["content-type"] == "image/png"
     assert png.content.startswith(b"\x89PNG\r\n\x1a\n")
+
+
+def figure_dirs(api: Api, study: int) -> list[Path]:
+    """The directories of study id ``study`` in the server's OCPTUNE_FIGURE_CACHE (one per
+    study state, ``<id>-<state>``; ``.<id>-...`` while a report is drawn)."""
+    root = api.log.parent / "figures"
+    if not root.is_dir():
+        return []
+    return sorted(p for p in root.iterdir() if p.name.lstrip(".").startswith(f"{study}-"))
+
+
+def test_a_figure_is_drawn_once_per_study_state_and_older_states_are_removed(
+    postgresql_api: Api,
+) -> None:
+    api = postgresql_api
+    name = unique("cache")
+    r = api.c.post("/studies", json={"name": name, **copy.deepcopy(VALID)})
+    assert r.status_code == 201, r.text
+    sid = r.json()["id"]
+    period, sp = period_of(api, name), study_space()
+    add_trials(api, name, [synthetic_trial(sp, period, k) for k in range(2)])
+    url = f"/studies/{name}/report/pareto"
+
+    # four requests at once on a new state: one draws, the others wait for it
+    with ThreadPoolExecutor(4) as pool:
+        first = list(pool.map(lambda _: api.c.get(url), range(4)))
+    assert [r.status_code for r in first] == [200] * 4, [r.text for r in first]
+    assert len({r.content for r in first}) == 1 and first[0].content.startswith(b"\x89PNG")
+    assert sorted(r.headers["x-ocptune-cache"] for r in first) == ["hit", "hit", "hit", "miss"]
+    (drawn,) = figure_dirs(api, sid)  # no half-drawn directory left
+    before = (drawn / "pareto.png").stat()
+
+    again = api.c.get(url)  # the same state: served from the cache, not drawn again
+    assert again.status_code == 200 and again.headers["x-ocptune-cache"] == "hit"
+    assert again.content == first[0].content
+    after = (drawn / "pareto.png").stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
+    listing = api.c.get(f"/studies/{name}/report")
+    assert listing.headers["x-ocptune-cache"] == "hit" and "pareto" in listing.json()["figures"]
+
+    # a new finished trial is a new state: drawn anew, the older state's directory removed
+    add_trials(api, name, [synthetic_trial(sp, period, 2)])
+    redrawn = api.c.get(url)
+    assert redrawn.status_code == 200 and redrawn.headers["x-ocptune-cache"] == "miss"
+    assert redrawn.content != first[0].content
+    (current,) = figure_dirs(api, sid)
+    assert current != drawn and not drawn.exists()
+    assert api.c.get(url).headers["x-ocptune-cache"] == "hit"
+
+    # deleting the study removes its figures
+    assert api.c.delete(f"/studies/{name}").status_code == 200
+    assert figure_dirs(api, sid) == []
 
 
 # ---- 409 -------------------------------------------------------------------------------------
@@ -981,6 +1116,46 @@ def test_every_operation_documents_its_errors_and_schemas(postgresql_api: Api) -
     assert create["properties"]["max_iter"]["default"] == 15
 
 
+# ---- 500 -------------------------------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def table_away(url: str, table: str) -> Iterator[None]:
+    """The storage's ``table`` renamed while the block runs (a schema another program
+    damaged under the server), renamed back afterwards."""
+    engine = sqlalchemy.create_engine(url, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            conn.execute(sqlalchemy.text(f"ALTER TABLE {table} RENAME TO {table}_away"))
+        try:
+            yield
+        finally:
+            with engine.connect() as conn:
+                conn.execute(sqlalchemy.text(f"ALTER TABLE {table}_away RENAME TO {table}"))
+    finally:
+        engine.dispose()
+
+
+def test_an_internal_error_is_a_json_500_without_a_traceback(postgresql_api: Api) -> None:
+    """A table of the storage gone in the middle of the server's life: not a database that
+    is down (503), a query that cannot work (a bug, as far as the server knows): 500, JSON
+    in words, the details in the server's log only."""
+    api = postgresql_api
+    name = create(api, unique("broken"))
+    add_trials(api, name, [synthetic_trial(study_space(), period_of(api, name), 0)])
+    logged = len(api.log.read_text())
+    with table_away(api.storage, "trials"):
+        r = api.c.get(f"/studies/{name}/trials")
+    assert r.status_code == 500, r.text
+    assert r.headers["content-type"] == "application/json"
+    assert r.json() == {"detail": "Internal error; the server's log has the details."}
+    for word in ("Traceback", "trials_away", "sqlalchemy", "psycopg", "SELECT", api.storage):
+        assert word not in r.text, word
+    log = api.log.read_text()[logged:]
+    assert "Traceback" in log and "trials" in log, log[-2000:]
+    assert api.c.get(f"/studies/{name}/trials").status_code == 200  # back once it is
+
+
 # ---- the storage down ------------------------------------------------------------------------
 
 
@@ -1066,6 +1241,7 @@ def test_serve_on_a_remote_host_with_a_token(tmp_path: Path) -> None:
         line = proc.stdout.readline()
         assert f"http://0.0.0.0:{port}/" in line, (line, (tmp_path / "serve.log").read_text())
         assert "t0k" not in line
+        assert "writes need the bearer token" in line and "refused" not in line, line
         deadline = time.monotonic() + 30
         while True:
             try:
@@ -1075,6 +1251,12 @@ def test_serve_on_a_remote_host_with_a_token(tmp_path: Path) -> None:
                 assert time.monotonic() < deadline and proc.poll() is None
                 time.sleep(0.05)
         assert r.status_code == 200
+
+
+def test_serve_without_a_token_says_at_start_that_writes_are_refused(down_api: Down) -> None:
+    first = down_api.out[0]  # the start-up line, before any request
+    assert first.startswith("ocptune API on http://127.0.0.1:"), first
+    assert "writes refused (no OCPTUNE_API_TOKEN)" in first, first
 
 
 def test_serve_help_names_the_token(capsys: pytest.CaptureFixture[str]) -> None:

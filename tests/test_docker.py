@@ -1,23 +1,21 @@
 """``docker/``: what can be checked without a container engine.
 
 The YAML parses; every command that compose and Kubernetes run is an ``ocptune``
-subcommand whose own parser accepts its arguments; ports, environment names, volumes and
-the database credentials agree between ``compose.yaml``, ``k8s/``, ``.env.example``, the
-Dockerfile, the CLI and (once it exists) the API's settings class
+subcommand whose own parser accepts its arguments (the queue worker: ``ocptune worker``
+without ``--study``; the Kubernetes Job's with an ``--idle-exit``, or the Job never
+completes); no command line holds the storage URL (it has the database password, and
+argv is visible to ``ps``: every command reads ``$OCPTUNE_STORAGE``); ports, environment
+names, volumes and the database credentials agree between ``compose.yaml``, ``k8s/``,
+``.env.example``, the Dockerfile, the CLI and the API's settings class
 ``ocptune.service.api.settings``; the Dockerfile copies every package folder that
 ``pyproject.toml`` installs.
-
-Two commands are still being written elsewhere: ``ocptune serve`` (the API) and the queue
-worker (``ocptune worker`` without ``--study``). While ``serve`` is not registered its
-command must be exactly the agreed one (docker/README.md); once it is, its parser must
-accept it. While ``worker`` still requires ``--study`` the worker's other arguments must
-parse; once it does not, the command must parse as it is.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -86,7 +84,8 @@ def _parse(argv: list[str], capsys: pytest.CaptureFixture[str]) -> argparse.Name
 
 
 def _check_command(argv: list[str], capsys: pytest.CaptureFixture[str]) -> None:
-    """``argv`` is a command line ``ocptune`` accepts (see the module docstring)."""
+    """``argv`` is a command line ``ocptune`` accepts (a dashboard on a non-loopback host
+    only with ``--allow-remote``)."""
     commands = _subcommands()
     name = argv[0]
     assert name in commands, f"{name!r} is no ocptune command ({', '.join(commands)})"
@@ -192,7 +191,13 @@ def test_k8s_commands_are_ocptune_commands(
     env = {e["name"] for e in container["env"]}
     used = set(_K8S_VAR.findall(" ".join(container["args"])))
     assert used <= env, f"$(...) of names the container does not have: {used - env}"
-    _check_command(_expand(container["args"], {v: "value" for v in used}, _K8S_VAR), capsys)
+    argv = _expand(container["args"], {v: "value" for v in used}, _K8S_VAR)
+    _check_command(argv, capsys)
+    if kind == "Job":
+        # a Job completes when its pods have ended: a queue worker ends only when idle
+        idle_exit = _parse(argv, capsys).idle_exit
+        assert idle_exit is not None, f"the Job's workers wait for ever: no --idle-exit in {argv}"
+        assert math.isfinite(idle_exit) and idle_exit > 0, argv
 
 
 def test_k8s_env_and_ports_agree_with_compose(
