@@ -91,7 +91,7 @@ PAGE = 100
 #: stores them: the synthetic trials scale these
 _BASE_METRICS: dict[str, Any] = {
     "closed_loop_cost": 0.0034222,
-    "failures": 0,
+    "fallbacks": 0,
     "iteration_limit": 0,
     "not_converged": 0,
     "iterations_mean": 5.395,

@@ -92,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
                 "cpu_q95_ms": 1e3 * s["solve_cpu_time"]["q95_s"],
                 "iterations_mean": s["iterations_mean"],
                 "closed_loop_cost": s["closed_loop_cost"],
-                "failures": s["failures"],
+                "failures": s["fallbacks"],
                 "iteration_limit": s["iteration_limit"],
                 "step_us": 1e6 * s["loop_time_s"] / steps,
                 "step_solver_us": 1e6 * solver_s / steps,

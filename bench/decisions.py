@@ -224,7 +224,7 @@ def _offsets(run: ClosedLoopResult, t_from: float) -> dict[str, float]:
         "position_mm_max": float(np.max(pos)),
         "attitude_deg_median": float(np.median(att)),
         "attitude_deg_max": float(np.max(att)),
-        "failures": run.failures,
+        "failures": run.fallbacks,
     }
 
 
@@ -291,7 +291,7 @@ def _loop_figures(run: ClosedLoopResult) -> dict[str, Any]:
         "solves": s["n_steps"],
         "not_converged": s["not_converged"],
         "iteration_limit": s["iteration_limit"],
-        "failures": s["failures"],
+        "failures": s["fallbacks"],
         "iterations_mean": s["iterations_mean"],
         "median_ms": 1e3 * s["solve_time"]["median_s"],
         "q95_ms": 1e3 * s["solve_time"]["q95_s"],

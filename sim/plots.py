@@ -70,17 +70,26 @@ _BUDGET_COLOUR = "tab:red"
 
 
 def _outcome_text(counts: Mapping[str, int]) -> str:
-    """The classes of :data:`sim.runner.OUTCOMES` in one line, failures split by fallback:
-    ``"converged 1495 · iteration limit 3 · failed 2 (previous plan 1, no plan 1) of 1500"``.
+    """The classes of :data:`sim.runner.OUTCOMES` in one line, each by its word
+    (:data:`sim.runner.OUTCOME_WORDS`): ``"converged 1497 · iteration limit 2 · previous
+    plan 1 · failed 0 of 1500"``.
     """
-    failed = counts["previous_plan"] + counts["failed"]
-    text = (
-        f"converged {counts['converged']} · iteration limit {counts['iteration_limit']} · "
-        f"failed {failed}"
-    )
-    if failed:
-        text += f" (previous plan {counts['previous_plan']}, no plan {counts['failed']})"
+    text = " · ".join(f"{OUTCOME_WORDS[c]} {counts[c]}" for c in OUTCOMES)
     return f"{text} of {sum(counts[c] for c in OUTCOMES)}"
+
+
+#: what a marker of a class other than ``converged`` means, beside its word in a legend
+_OUTCOME_NOTES = {
+    "iteration_limit": "iterate applied",
+    "previous_plan": "solve failed, last plan applied",
+    "failed": "solve failed, no plan to fall back on",
+}
+
+
+def _outcome_label(cls: str, n: int) -> str:
+    """``"previous plan 1 (solve failed, last plan applied)"``: the class's word and count
+    as in the titles, what it means in parentheses."""
+    return f"{OUTCOME_WORDS[cls]} {n} ({_OUTCOME_NOTES[cls]})"
 
 
 def _unit(units: Iterable[str]) -> str:
@@ -529,7 +538,7 @@ def _cost_panel(ax: Axes, r: RunRecord) -> None:
                 color=colour,
                 ms=size,
                 ls="none",
-                label=f"{OUTCOME_WORDS[cls]} ({int(np.sum(hit))})",
+                label=_outcome_label(cls, int(np.sum(hit))),
                 gid=f"outcome {cls}",
             )
     ax.set_title("closed-loop cost Π(t) = Σ stage cost", fontsize="medium")
@@ -699,7 +708,7 @@ def plot_closed_loop(
 
 
 def _solve_time_axis(ax: Axes, result: ClosedLoopResult, dt: float) -> None:
-    """The solve times of every run against time, failed solves marked by class, solves
+    """The solve times of every run against time, the fallbacks marked by class, solves
     over Δt circled; logarithmic when Δt lies more than three times above the slowest
     warm solve (a linear axis would squash them to its floor)."""
     many = len(result.runs) > 1
@@ -720,7 +729,7 @@ def _solve_time_axis(ax: Axes, result: ClosedLoopResult, dt: float) -> None:
         t = np.concatenate([r.t[r.outcomes == cls] for r in result.runs])
         y = np.concatenate([1e3 * r.solve_wall[r.outcomes == cls] for r in result.runs])
         if t.size:
-            label = f"{OUTCOME_WORDS[cls]} ({t.size})"
+            label = _outcome_label(cls, t.size)
             ax.plot(t, np.minimum(y, top), marker, color=colour, ms=size, ls="none", label=label)
     _cold_solves(ax, result, top)
     if dt > 0:
@@ -799,7 +808,8 @@ def _ecdf_panel(ax: Axes, result: ClosedLoopResult, dt: float) -> None:
 
 def _iterations_panels(ax: Axes, ax_hist: Axes, result: ClosedLoopResult) -> None:
     """Iterations per step with ``max_iter`` and the steps that reached it without
-    converging, and their histogram beside."""
+    converging (of any class: :meth:`ClosedLoopResult.at_iteration_cap`, named by class in
+    the legend), and their histogram beside."""
     mi = result.config.max_iter
     t_hit, y_hit = [], []
     for i, r in enumerate(result.runs):
@@ -810,7 +820,10 @@ def _iterations_panels(ax: Axes, ax_hist: Axes, result: ClosedLoopResult) -> Non
     ax.axhline(mi, color="0.3", ls="--", lw=1.0, label=f"max_iter = {mi}")
     t, y = np.concatenate(t_hit), np.concatenate(y_hit)
     if t.size:
-        label = f"limit reached ({t.size})"
+        by_class = ", ".join(
+            f"{OUTCOME_WORDS[c]} {n}" for c, n in result.at_iteration_cap().items() if n
+        )
+        label = f"max_iter reached without converging: {t.size} ({by_class})"
         ax.plot(t, y, "v", color=_LIMIT_COLOUR, ms=4, ls="none", label=label, gid="limit reached")
     ax.legend(
         fontsize="x-small",
@@ -863,7 +876,7 @@ def plot_solve_times(
 
     The solve-time panel shows the wall-clock time of every warm solve, the cold first
     solve of each run as a grey cross (clipped to the top of the axis, with its value
-    written, when it is far above the rest), the failed solves by class (``previous_plan``,
+    written, when it is far above the rest), the fallbacks by class (``previous_plan``,
     ``failed``, as on the closed-loop figure) and the solves over Δt circled (cold ones
     included, as ``result.real_time()["overruns"]`` counts them). Horizontal lines: Δt,
     the budget (solid red, labelled ``"Δt = 11 ms budget"``, ``gid`` ``"budget"``), and the

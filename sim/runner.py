@@ -15,28 +15,30 @@ zero) when there is none yet or when ``(k - j) Δt`` reaches the end of its hori
 
 Measured on ``oos_hybrid`` with the seed's MS* grid (0, 0.6, 2.1, 4.6) s, FATROP, FMU
 plant (``ocptune simulate --scenario oos_hybrid --method ms_euler --borders
-0,0.6,2.1,4.6 --json``): 1 failed solve, Π 2.12e5. Refusing iteration-limit iterates too
-(only converged plans as starts) turned one cap hit at t = 95.4 s into a streak of 78
-failed solves, Π 2.75e5: each solve restarted from an ever older plan. On pendulum3 with
-IPOPT capped at 1 (2) iterations that rule gave 451 (277) failures of 546 instead of
-318 (131).
+0,0.6,2.1,4.6 --json``): 1 fallback (previous plan), Π 2.12e5. Refusing iteration-limit
+iterates too (only converged plans as starts) turned one cap hit at t = 95.4 s into a
+streak of 78 fallbacks, Π 2.75e5: each solve restarted from an ever older plan. On
+pendulum3 with IPOPT capped at 1 (2) iterations that rule gave 451 (277) fallbacks of 546
+instead of 318 (131).
 
-Every solve falls in one of four classes (:data:`OUTCOMES`), named and counted the same in
-the table and JSON of ``ocptune simulate``, the plot titles, the trials' attrs and the
-report:
+Every solve falls in one of four classes (:data:`OUTCOMES`), shown by the same words
+(:data:`OUTCOME_WORDS`) with the same numbers in the table and JSON of ``ocptune
+simulate``, the plot titles, the trials' attrs, the report and ``pareto.csv``:
 
-* ``converged`` — its first input is applied.
-* ``iteration_limit`` — the solver stopped at its iteration cap (15 by default, as in the
-  seed) with a usable iterate: finite and constraint violation ≤ ``USABLE_VIOLATION``. Its
-  first input is applied, as a real-time MPC with an iteration cap does. Not a failure.
-* ``previous_plan`` — a failed solve (anything else); the input of the last converged plan
-  at the current time (that plan shifted by the time since it was computed) is applied
-  while the current time is inside its horizon.
-* ``failed`` — a failed solve with no such plan: the iterate's first input if it is
-  finite, otherwise zero.
+* ``converged`` ("converged") — its first input is applied.
+* ``iteration_limit`` ("iteration limit") — the solver stopped at its iteration cap (15 by
+  default, as in the seed) with a usable iterate: finite and constraint violation ≤
+  ``USABLE_VIOLATION``. Its first input is applied, as a real-time MPC with an iteration
+  cap does. Not a failure.
+* ``previous_plan`` ("previous plan") — a failed solve (anything else); the input of the
+  last converged plan at the current time (that plan shifted by the time since it was
+  computed) is applied while the current time is inside its horizon.
+* ``failed`` ("failed") — a failed solve with no such plan: the iterate's first input if
+  it is finite, otherwise zero.
 
-"Failed solves" (``failures``, what a study's ``max_failure_share`` limits) are
-``previous_plan + failed``; ``not_converged`` is everything but ``converged``.
+Two totals, each with a name of its own: ``fallbacks`` (:data:`FALLBACK_CLASSES`:
+``previous_plan + failed``, the solves whose own input was not applied; what a study's
+``max_failure_share`` limits) and ``not_converged`` (everything but ``converged``).
 
 Inputs sent to the plant are clipped to the problem's bounds; the MPC's unclipped request
 is what ``input_violation_max`` measures.
@@ -60,7 +62,9 @@ from ocptune.sim.errors import InvalidScenarioError, SolverMismatchError
 from ocptune.sim.scenario import ControllerConfig, Scenario
 
 __all__ = [
+    "FALLBACK_CLASSES",
     "OUTCOMES",
+    "OUTCOME_MEANINGS",
     "OUTCOME_WORDS",
     "ClosedLoopResult",
     "EarlyStop",
@@ -78,13 +82,22 @@ USABLE_VIOLATION = (
 )
 #: the classes of a solve (module docstring), in this order wherever they are shown
 OUTCOMES = ("converged", "iteration_limit", "previous_plan", "failed")
-#: each class in words, for tables and legends
+#: the word of each class, wherever a count of it is shown ("previous plan 1, failed 0")
 OUTCOME_WORDS = {
     "converged": "converged",
-    "iteration_limit": "iteration limit, iterate applied",
-    "previous_plan": "failed, previous plan applied",
-    "failed": "failed, no plan to fall back on",
+    "iteration_limit": "iteration limit",
+    "previous_plan": "previous plan",
+    "failed": "failed",
 }
+#: what each class means, for help texts and JSON
+OUTCOME_MEANINGS = {
+    "converged": "the solve converged; its input applied",
+    "iteration_limit": "stopped at max_iter with a usable iterate; its input applied",
+    "previous_plan": "the solve failed; the last converged plan's input applied",
+    "failed": "the solve failed with no plan to fall back on; its iterate's input (or zero)",
+}
+#: the classes counted as ``fallbacks``: solves whose own input was not applied
+FALLBACK_CLASSES = ("previous_plan", "failed")
 #: the fallback note a step records -> its class
 _OUTCOME_OF_NOTE = {
     "": "converged",
@@ -99,15 +112,15 @@ _OUTCOME_OF_NOTE = {
 class StopRule:
     """When a closed loop may end before its duration: its verdict is already decided.
 
-    A study prunes a candidate whose runs fail more than ``max_failures`` solves or whose
+    A study prunes a candidate whose runs have more than ``max_fallbacks`` fallbacks or whose
     plant checks exceed ``check_limit``; once either has happened, simulating on cannot
     change the verdict, so :func:`simulate` ends there. Tried on ``pendulum3`` with the
-    default space, one trial ran 546 steps of which 497 failed before it was pruned.
+    default space, one trial ran 546 steps of which 497 were fallbacks before it was pruned.
 
     Parameters
     ----------
-    max_failures : int, optional
-        Failed solves (``previous_plan + failed``, :data:`OUTCOMES`) tolerated over all
+    max_fallbacks : int, optional
+        Fallbacks (``previous_plan + failed``, :data:`FALLBACK_CLASSES`) tolerated over all
         runs of the :func:`simulate` call; the step that makes one more ends it.
     check_limit : float, optional
         Limit on every plant check of the scenario (``Scenario.plant_checks``, the
@@ -118,14 +131,14 @@ class StopRule:
         loop is unchanged); evaluating them every step would add their cost to the loop.
     """
 
-    max_failures: int | None = None
+    max_fallbacks: int | None = None
     check_limit: float | None = None
     check_every: int = 50
 
     def __post_init__(self) -> None:
-        if self.max_failures is not None and not self.max_failures >= 0:
+        if self.max_fallbacks is not None and not self.max_fallbacks >= 0:
             raise InvalidScenarioError(
-                f"`max_failures >= 0` must hold, but got {self.max_failures=}."
+                f"`max_fallbacks >= 0` must hold, but got {self.max_fallbacks=}."
             )
         if self.check_limit is not None and not self.check_limit >= 0:
             raise InvalidScenarioError(
@@ -141,9 +154,9 @@ class StopRule:
 class EarlyStop:
     """Where and why :func:`simulate` ended before the scenario's duration."""
 
-    #: ``"failures"`` or ``"plant_check"``
+    #: ``"fallbacks"`` or ``"plant_check"``
     reason: str
-    #: what was beyond its limit, in words (e.g. ``"3 failed solves > 2"``)
+    #: what was beyond its limit, in words (e.g. ``"3 fallbacks > 2"``)
     detail: str
     #: index of the run (initial state) it stopped in, and the steps that run made
     run: int
@@ -174,24 +187,24 @@ class EarlyStop:
 class _StopWatch:
     """The running state of a :class:`StopRule` over one :func:`simulate` call."""
 
-    _FAILED = frozenset(n for n, c in _OUTCOME_OF_NOTE.items() if c in ("previous_plan", "failed"))
+    _FALLBACK = frozenset(n for n, c in _OUTCOME_OF_NOTE.items() if c in FALLBACK_CLASSES)
 
     def __init__(self, rule: StopRule, scenario: Scenario, planned_steps: int) -> None:
         self.rule = rule
         self.scenario = scenario
         self.planned_steps = planned_steps
-        self.failures = 0
+        self.fallbacks = 0
         self.run = 0
         self.stopped: EarlyStop | None = None
 
     def after_step(self, k: int, note: str, xs: np.ndarray, applied: np.ndarray, dt: float) -> bool:
         """True if the run must end after step ``k`` (``xs[: k + 2]`` recorded)."""
         rule = self.rule
-        if note in self._FAILED:
-            self.failures += 1
-            if rule.max_failures is not None and self.failures > rule.max_failures:
+        if note in self._FALLBACK:
+            self.fallbacks += 1
+            if rule.max_fallbacks is not None and self.fallbacks > rule.max_fallbacks:
                 return self._stop(
-                    "failures", f"{self.failures} failed solves > {rule.max_failures}", k, dt
+                    "fallbacks", f"{self.fallbacks} fallbacks > {rule.max_fallbacks}", k, dt
                 )
         if (
             rule.check_limit is not None
@@ -331,9 +344,22 @@ class ClosedLoopResult:
                 counts[c] += n
         return counts
 
+    def at_iteration_cap(self) -> dict[str, int]:
+        """Per class, the solves that did not converge within ``max_iter`` iterations (the
+        adapters' own ``iteration_limit`` rule: not converged at ``max_iter``), whatever
+        was applied then: every ``iteration_limit`` solve, and those of the fallback
+        classes that the cap stopped with an unusable iterate. ``converged`` is 0."""
+        cap = self.config.max_iter
+        counts = dict.fromkeys(OUTCOMES, 0)
+        for r in self.runs:
+            hit = ~np.asarray(r.success, bool) & (np.asarray(r.iterations) >= cap)
+            for c in r.outcomes[hit]:
+                counts[str(c)] += 1
+        return counts
+
     @property
     def not_converged(self) -> int:
-        """Solves that did not converge (iteration-limit hits and failed solves)."""
+        """Solves that did not converge: every class but ``converged``."""
         c = self.outcome_counts()
         return c["iteration_limit"] + c["previous_plan"] + c["failed"]
 
@@ -343,10 +369,11 @@ class ClosedLoopResult:
         return self.outcome_counts()["iteration_limit"]
 
     @property
-    def failures(self) -> int:
-        """Failed solves: ``previous_plan + failed`` (a fallback input was applied)."""
+    def fallbacks(self) -> int:
+        """Fallbacks: solves of :data:`FALLBACK_CLASSES` (``previous_plan + failed``), whose
+        own input was not applied."""
         c = self.outcome_counts()
-        return c["previous_plan"] + c["failed"]
+        return sum(c[k] for k in FALLBACK_CLASSES)
 
     def real_time(self) -> dict[str, Any]:
         """The solve times against the control period Δt, the real-time budget.
@@ -423,7 +450,7 @@ class ClosedLoopResult:
             "closed_loop_cost": self.closed_loop_cost,
             "closed_loop_cost_runs": [r.closed_loop_cost for r in self.runs],
             "outcomes": self.outcome_counts(),
-            "failures": self.failures,
+            "fallbacks": self.fallbacks,
             "iteration_limit": self.iteration_limit,
             "not_converged": self.not_converged,
             "real_time": self.real_time(),
@@ -790,7 +817,7 @@ def simulate(
         transcription's own interpolation (:meth:`mpc.Solution.state_at`). Steps beyond
         the run are refused.
     stop : StopRule, optional
-        End the call as soon as its verdict is decided (too many failed solves, a plant
+        End the call as soon as its verdict is decided (too many fallbacks, a plant
         check beyond its limit): the run is cut after that step, later runs are not made,
         and :attr:`ClosedLoopResult.stopped` says where and why. Without it every run
         goes to its end.
@@ -880,12 +907,12 @@ def simulate(
             "%s %s/%s: %s", scenario.name, config.method, config.solver, result.stopped.describe()
         )
     logger.info(
-        "%s %s/%s: Π=%.4g, failures=%d, q95=%.3g ms",
+        "%s %s/%s: Π=%.4g, fallbacks=%d, q95=%.3g ms",
         scenario.name,
         config.method,
         config.solver,
         result.closed_loop_cost,
-        result.failures,
+        result.fallbacks,
         1e3 * (result.solve_time_stats()["q95_s"] or float("nan")),
     )
     return result

@@ -29,7 +29,7 @@ GUARANTEED = (
     "solve_time",
     "closed_loop_cost",
     "max_position_error_m",
-    "failures",
+    "fallbacks",
     "fov_violation_max",
 )
 
@@ -62,7 +62,7 @@ def test_pendulum_json_has_the_guaranteed_keys(capsys) -> None:
     assert report["fov_violation_max"] is None
     # the pendulum scenarios take no plant option: their one plant is the model by RK4
     assert (report["plant"], report["plant_choices"]) == ("rk4", [])
-    assert report["failures"] == 0
+    assert report["fallbacks"] == 0
     assert report["closed_loop_cost"] > 0
     # the whole summary is there too: 3 runs of 0.2 s / 0.011 s = 18 steps each
     assert report["n_runs"] == 3 and report["n_steps"] == 3 * 18

@@ -58,7 +58,7 @@ def test_tracking_baseline_converges_and_holds_2_cm(baseline_tracking) -> None:
     assert np.max(run.signals["position_error_m"][after]) <= 0.02
     assert run.signals["attitude_error_deg"][-1] < 0.5
     s = baseline_tracking.summary()
-    assert s["failures"] == 0
+    assert s["fallbacks"] == 0
     assert s["fov_violation_deg_max"] <= FOV_TOL_DEG
     assert s["input_violation_max"] <= 1e-6
 
@@ -72,7 +72,7 @@ def test_hybrid_baseline_reaches_each_phase(baseline_hybrid) -> None:
     run = baseline_hybrid.runs[0]
     escape = (run.t >= 60.0) & (run.t < 100.0)
     assert np.max(np.linalg.norm(run.x[:-1][escape, 0:3], axis=1)) > 7.0
-    assert s["failures"] == 0
+    assert s["fallbacks"] == 0
     assert s["fov_violation_deg_max"] <= FOV_TOL_DEG
 
 
@@ -102,7 +102,7 @@ def test_lgr_loc_star_2x2_does_the_baselines_job_at_no_higher_cost(which, reques
     scenario = request.getfixturevalue(which)
     base = request.getfixturevalue(f"baseline_{which}")
     star = simulate(scenario, ControllerConfig(method="lgr_loc_star", n_nodes=2, n_intervals=2))
-    assert star.failures == 0
+    assert star.fallbacks == 0
     run, s = star.runs[0], star.summary()
     if which == "tracking":
         assert np.max(run.signals["position_error_m"][run.t >= 30.0]) <= 0.02

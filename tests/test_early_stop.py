@@ -49,14 +49,14 @@ def _assert_prefix(cut, full) -> None:
     assert cut.fallback == full.fallback[:k]
 
 
-def test_too_many_failures_end_the_call_at_the_failure_that_decides(pendulum3, full_run) -> None:
+def test_too_many_fallbacks_end_the_call_at_the_fallback_that_decides(pendulum3, full_run) -> None:
     limit = 10
     outcomes = np.concatenate([r.outcomes for r in full_run.runs])
     decisive = int(np.flatnonzero(np.isin(outcomes, FAILED))[limit])  # the 11th failure
-    res = simulate(pendulum3, FAILING, stop=StopRule(max_failures=limit))
+    res = simulate(pendulum3, FAILING, stop=StopRule(max_fallbacks=limit))
     stop = res.stopped
-    assert stop is not None and stop.reason == "failures"
-    assert res.failures == limit + 1
+    assert stop is not None and stop.reason == "fallbacks"
+    assert res.fallbacks == limit + 1
     steps = [r.t.size for r in full_run.runs]
     run = int(np.searchsorted(np.cumsum(steps), decisive, side="right"))
     assert (stop.run, stop.step) == (run, decisive - sum(steps[:run]) + 1)
@@ -70,7 +70,7 @@ def test_too_many_failures_end_the_call_at_the_failure_that_decides(pendulum3, f
 
 
 def test_a_rule_that_never_triggers_changes_nothing(pendulum3, full_run) -> None:
-    res = simulate(pendulum3, FAILING, stop=StopRule(max_failures=10_000, check_limit=1e9))
+    res = simulate(pendulum3, FAILING, stop=StopRule(max_fallbacks=10_000, check_limit=1e9))
     assert res.stopped is None
     assert res.closed_loop_cost == full_run.closed_loop_cost
     for cut, full in zip(res.runs, full_run.runs, strict=True):
@@ -101,7 +101,7 @@ def test_a_plant_check_beyond_its_limit_ends_the_run_at_the_next_evaluation() ->
 
 
 @pytest.mark.parametrize(
-    "kwargs", [{"max_failures": -1}, {"check_limit": -0.1}, {"check_every": 0}]
+    "kwargs", [{"max_fallbacks": -1}, {"check_limit": -0.1}, {"check_every": 0}]
 )
 def test_invalid_rules_are_refused_with_the_field(kwargs) -> None:
     with pytest.raises(InvalidScenarioError, match=next(iter(kwargs))):
@@ -131,9 +131,11 @@ def test_the_tuner_prunes_the_same_candidate_with_and_without_the_stop() -> None
         reasons[stop_early] = str(info.value)
         steps[stop_early] = info.value.attrs["pendulum3"]["n_steps"]
     allowed = max(1, int(0.02 * planned_steps(get_scenario("pendulum3"))))
-    assert reasons[False].startswith("pendulum3: ") and "solves failed (> 2%)" in reasons[False]
+    assert reasons[False].startswith("pendulum3: fallbacks ")
+    assert "of 546 solves (previous plan + failed, > 2%)" in reasons[False]
     assert (
-        f"pendulum3: {allowed + 1} of 546 solves failed (> 2%); stopped early at" in (reasons[True])
+        f"pendulum3: fallbacks {allowed + 1} of 546 solves (previous plan + failed, > 2%); "
+        "stopped early at" in reasons[True]
     )
     assert "stopped early" not in reasons[False]
     assert steps[True] < steps[False] == 546

@@ -22,14 +22,14 @@ def capped() -> runner.ClosedLoopResult:
     return runner.simulate(scenario, config, sim_time=1.0, predictions=(0, 40))
 
 
-def test_the_classes_partition_the_steps_and_failures_are_the_fallbacks(capped) -> None:
+def test_the_classes_partition_the_steps_and_fallbacks_are_previous_plan_and_failed(capped) -> None:
     s = capped.summary()
     counts = s["outcomes"]
     assert list(counts) == list(runner.OUTCOMES)
     assert sum(counts.values()) == s["n_steps"]
     assert counts["converged"] == int(sum(np.sum(r.success) for r in capped.runs))
     assert counts["iteration_limit"] > 0 and counts["previous_plan"] + counts["failed"] > 0
-    assert s["failures"] == counts["previous_plan"] + counts["failed"]
+    assert s["fallbacks"] == counts["previous_plan"] + counts["failed"]
     assert s["not_converged"] == s["n_steps"] - counts["converged"]
 
 

@@ -60,10 +60,9 @@ def _gids(ax, prefix: str) -> list:
 
 
 def _expected_counts(counts: dict[str, int]) -> str:
-    failed = counts["previous_plan"] + counts["failed"]
     return (
         f"converged {counts['converged']} · iteration limit {counts['iteration_limit']} · "
-        f"failed {failed} (previous plan {counts['previous_plan']}, no plan {counts['failed']})"
+        f"previous plan {counts['previous_plan']} · failed {counts['failed']}"
         f" of {sum(counts.values())}"
     )
 
@@ -97,7 +96,7 @@ def test_a_run_of_several_says_whose_counts_and_pi_and_gives_the_mean() -> None:
     title = plot_closed_loop(result, None, 1, scenario=scenario).get_suptitle()
     r = result.runs[1]
     assert "run 1 of 3" in title
-    assert f"solves of run 1: {_expected_counts(r.outcome_counts()).split(' (')[0]}" in title
+    assert f"solves of run 1: {_expected_counts(r.outcome_counts())}" in title
     assert f"Π = {r.closed_loop_cost:.4g} (run 1)" in title
     mean = result.summary()["closed_loop_cost"]  # the table's number
     assert f"mean over the 3 runs {mean:.4g}" in title

@@ -70,7 +70,7 @@ def metrics(j1: float, number: int, period: float) -> dict[str, Any]:
     return {
         "closed_loop_cost": 1.0,
         "outcomes": dict(OUTCOME_COUNTS),
-        "failures": OUTCOME_COUNTS["previous_plan"] + OUTCOME_COUNTS["failed"],
+        "fallbacks": OUTCOME_COUNTS["previous_plan"] + OUTCOME_COUNTS["failed"],
         "n_steps": sum(OUTCOME_COUNTS.values()),
         "solve_cpu_time_q95_s": q95,
         "solve_time_q95_s": q95,
@@ -393,8 +393,9 @@ def test_the_printed_report_states_the_rule_the_reason_and_the_outcomes(built, p
     assert summary["recommended"]["reason"] in text
     for word in ("J1", "J1_study", "J2"):
         assert any(line.startswith(f"{word} ") for line in out.splitlines()), word
-    # under each Pareto trial: its solves per class, with the classes' own names
-    counts = ", ".join(f"{OUTCOME_COUNTS[c]} {c}" for c in OUTCOMES)
+    # under each Pareto trial: its solves per class, in the words `simulate` shows them by
+    words = ("converged", "iteration limit", "previous plan", "failed")
+    counts = ", ".join(f"{w} {OUTCOME_COUNTS[c]}" for c, w in zip(OUTCOMES, words, strict=True))
     rows = [line for line in out.splitlines() if line.strip().startswith(SCENARIO)]
     assert len(rows) == len(study.best_trials)
     assert all(f"solves {counts}" in row for row in rows)

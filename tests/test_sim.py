@@ -124,7 +124,7 @@ def test_pendulum_baselines_stabilise_every_sampled_state() -> None:
         scenario = get_scenario(name, n_runs=2, seed=3)
         result = simulate(scenario)
         summary = result.summary()
-        assert summary["failures"] == 0, name
+        assert summary["fallbacks"] == 0, name
         assert summary["final_angle_error_rad"] < 1e-3, name
         assert summary["n_runs"] == 2
         # cold first solves are reported apart from the warm quantiles
@@ -191,7 +191,7 @@ def test_non_converged_solves_are_classified_by_their_raw_status_and_iterate() -
     assert list(run.status) == [r.status for r in solver.results]  # the raw statuses
     # by hand from the script: 4 not converged, one of them a usable iteration-limit stop
     s = result.summary()
-    assert (s["not_converged"], s["iteration_limit"], s["failures"]) == (4, 1, 3)
+    assert (s["not_converged"], s["iteration_limit"], s["fallbacks"]) == (4, 1, 3)
     plan, cap = "previous_plan", "iteration_limit"
     assert run.fallback == ("", "", cap, plan, "", plan, plan, "")
     # a usable iterate is applied; a failure applies the last converged plan at the current

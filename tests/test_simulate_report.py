@@ -10,6 +10,7 @@ run to run.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import re
@@ -53,8 +54,8 @@ def json_of(monkeypatch, capsys, result) -> dict:
 
 
 SOLVES = re.compile(
-    r"(\d+): converged (\d+), iteration limit (\d+) \(iterate applied\), failed (\d+) "
-    r"\(previous plan applied (\d+), no plan to fall back on (\d+)\)"
+    r"(\d+): converged (\d+), iteration limit (\d+), previous plan (\d+), failed (\d+); "
+    r"fallbacks (\d+) \(previous plan \+ failed\)"
 )
 
 
@@ -66,15 +67,15 @@ def test_table_json_and_result_count_the_same_solves(monkeypatch, capsys, capped
 
     m = SOLVES.fullmatch(table_of(monkeypatch, capsys, capped)["solves"])
     assert m, "the solves line is not in the four classes"
-    total, converged, limit, failed, previous, none = map(int, m.groups())
-    assert total == n == converged + limit + failed
-    assert failed == previous + none
-    assert (converged, limit, previous, none) == tuple(counts[c] for c in runner.OUTCOMES)
+    total, converged, limit, previous, failed, fallbacks = map(int, m.groups())
+    assert total == n == converged + limit + previous + failed
+    assert fallbacks == previous + failed
+    assert (converged, limit, previous, failed) == tuple(counts[c] for c in runner.OUTCOMES)
 
     report = json_of(monkeypatch, capsys, capped)
     assert report["outcomes"] == counts
     assert sum(report["outcomes"].values()) == report["n_steps"] == n
-    assert report["failures"] == failed
+    assert report["fallbacks"] == fallbacks
     assert report["outcome_words"] == runner.OUTCOME_WORDS
 
 
@@ -142,6 +143,108 @@ def test_iterations_are_on_the_scale_of_max_iter(monkeypatch, capsys, capped) ->
     line = table_of(monkeypatch, capsys, capped)["iterations"]
     at_cap = sum(int(np.sum(~r.success & (r.iterations >= 2))) for r in capped.runs)
     assert at_cap >= capped.outcome_counts()["iteration_limit"] > 0
-    assert re.search(rf"max 2 \(limit 2 reached {at_cap}×", line), line
+    assert re.search(rf"max 2 \(max_iter 2 reached without converging by {at_cap} solves", line)
     report = json_of(monkeypatch, capsys, capped)
     assert report["iterations_max"] == 2 and report["iterations_at_limit"] == at_cap
+    assert sum(report["iterations_at_limit_by_class"].values()) == at_cap
+
+
+# ------------------------------------------------------------------------------------------
+# one name, one number: the classes' words in every output of the same run
+# ------------------------------------------------------------------------------------------
+
+#: the words each class is shown by (written here, not read from the code under test)
+WORDS = {
+    "converged": "converged",
+    "iteration_limit": "iteration limit",
+    "previous_plan": "previous plan",
+    "failed": "failed",
+}
+
+
+def numbers_by_word(text: str) -> dict[str, int]:
+    """Class -> the number written after its word in ``text``; each word at most once."""
+    out = {}
+    for cls, word in WORDS.items():
+        found = re.findall(rf"(?<![\w-]){word} (\d+)\b", text)
+        assert len(found) <= 1, f"{word!r} twice in {text!r}"
+        if found:
+            out[cls] = int(found[0])
+    return out
+
+
+def fallbacks_in(text: str) -> int | None:
+    m = re.search(r"\bfallbacks (\d+)\b", text)
+    return None if m is None else int(m.group(1))
+
+
+def test_every_output_shows_the_same_number_under_each_class_word(
+    monkeypatch, capsys, capped, tmp_path
+) -> None:
+    from ocptune.sim.plots import plot_closed_loop, plot_solve_times
+    from ocptune.tuner import SearchSpace, StudySpec, configuration_params, create_study
+    from ocptune.tuner.objective import baseline_figures
+
+    counts = capped.outcome_counts()
+    assert all(counts[c] > 0 for c in runner.OUTCOMES), counts  # the premise
+    fallbacks = counts["previous_plan"] + counts["failed"]
+
+    # the table and the JSON of `ocptune simulate`
+    line = table_of(monkeypatch, capsys, capped)["solves"]
+    assert numbers_by_word(line) == counts, line
+    assert fallbacks_in(line) == fallbacks, line
+    report = json_of(monkeypatch, capsys, capped)
+    assert report["outcomes"] == counts
+    assert report["fallbacks"] == fallbacks
+    assert "failures" not in report  # no second name beside `failed` and `fallbacks`
+
+    # the figures' titles: the closed loop's counts run 0, the solve times' every run
+    fig = plot_closed_loop(capped, None)
+    assert numbers_by_word(fig.get_suptitle()) == capped.runs[0].outcome_counts()
+    fig = plot_solve_times(capped, None)
+    assert numbers_by_word(fig.get_suptitle()) == counts
+    # the iterations panel counts the solves at max_iter that did not converge, of any
+    # class: it names them by class, and the iteration-limit ones are all of that class
+    labels = [t.get_text() for t in fig.axes[2].get_legend().get_texts()]
+    (at_cap,) = [t for t in labels if "max_iter" in t and "=" not in t]
+    hits = numbers_by_word(at_cap)
+    assert hits["iteration_limit"] == counts["iteration_limit"], at_cap
+    assert all(hits[c] <= counts[c] for c in hits) and "converged" not in hits
+
+    # a trial's attrs (the objective stores baseline_figures' keys per scenario)
+    attrs = baseline_figures(capped)
+    assert attrs["outcomes"] == counts and attrs["fallbacks"] == fallbacks
+    assert "failures" not in attrs
+
+    # the report's text and pareto.csv of a study holding that trial
+    space = SearchSpace(
+        nodes=(1, 2), intervals=(1, 3), length_bounds=(0.1, 1.0), horizon_bounds=(0.3, 2.0)
+    )
+    spec = StudySpec(scenarios=("pendulum3",), sim_time=1.0, space=space, max_iter=2)
+    url = f"sqlite:///{tmp_path / 'classes.db'}"
+    study = create_study("classes", url, spec, measure_baseline=False)
+    study.set_user_attr("baseline", {"pendulum3": attrs})
+    period = study.user_attrs["control_period"]
+    study.enqueue_trial(configuration_params(space, period, {"n_nodes": 1, "borders": [0, 0.5]}))
+    trial = study.ask()
+    candidate = space.suggest(trial, period)
+    for key, value in {
+        "borders": list(candidate.borders),
+        "horizon": candidate.horizon,
+        "solver": "fatrop",
+        "timed_as": "ms_euler",
+        "pendulum3": attrs,
+        "pendulum3_q95_ratio": 1.0,
+        "pendulum3_cost_ratio": 1.0,
+    }.items():
+        trial.set_user_attr(key, value)
+    study.tell(trial, [1.0, 1.0])
+    code = main(["report", "--study", "classes", "--storage", url, "--out", str(tmp_path / "r")])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    rows = [line for line in out.splitlines() if line.strip().startswith("pendulum3 ")]
+    assert len(rows) == 1, out
+    assert numbers_by_word(rows[0]) == counts, rows[0]
+    with (tmp_path / "r" / "pareto.csv").open() as fh:
+        (csv_row,) = list(csv.DictReader(fh))
+    assert {c: int(csv_row[f"pendulum3_{c}"]) for c in runner.OUTCOMES} == counts

@@ -88,7 +88,7 @@ def test_ms_star_and_lgr_loc_star_with_one_node_give_the_same_closed_loop(ms3) -
         # 1.4e-5 (hybrid offset) relative
         assert ms["cost"] == pytest.approx(star["cost"], rel=1e-4), name
         assert ms3["equivalence"]["cost_rel_diff"][name] < 1e-4, name
-        assert ms["failures"] == star["failures"] == 0
+        assert ms["fallbacks"] == star["fallbacks"] == 0
         # the interval ends LGR-LOC* adds for FATROP's stage structure: N_int · n_x
         nx = get_scenario(name, plant="rk4").model.nx
         assert star["n_x"] - ms["n_x"] == ms3["n_intervals"] * nx
@@ -122,7 +122,7 @@ class FakeRun:
             "solve_cpu_time": {"q95_s": q95_ms / 1e3},
             "closed_loop_cost": cost,
             "outcomes": dict.fromkeys(OUTCOMES, 0),
-            "failures": 0,
+            "fallbacks": 0,
             "not_converged": 0,
             "n_x": n_x,
             "n_g": 0,
@@ -169,7 +169,7 @@ def test_rows_count_solves_in_the_four_classes(ms3) -> None:
         for name, m in row["scenarios"].items():
             assert list(m["outcomes"]) == list(OUTCOMES), (row["label"], name)
             outcomes = m["outcomes"]
-            assert m["failures"] == outcomes["previous_plan"] + outcomes["failed"]
+            assert m["fallbacks"] == outcomes["previous_plan"] + outcomes["failed"]
             assert m["not_converged"] == sum(v for k, v in outcomes.items() if k != "converged")
 
 

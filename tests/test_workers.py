@@ -280,7 +280,7 @@ def test_a_space_whose_mpc_fails_yields_pruned_trials(
     )
     trials = trials_of(study_name, pg_url)
     pruned = [t for t in trials if t.state == TrialState.PRUNED]
-    assert pruned and all("solves failed" in t.user_attrs["prune_reason"] for t in pruned)
+    assert pruned and all("fallbacks" in t.user_attrs["prune_reason"] for t in pruned)
     assert report.pruned == len(pruned) and sum(t.state in DONE for t in trials) == 3
 
 

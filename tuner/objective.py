@@ -13,7 +13,8 @@ NLP structure — and measures its local baseline once.
 
 What becomes of a candidate whose closed loops go wrong (seed 5.2: "a simulation can also be
 pruned ... if the optimizer does not find a solution"): only *numerical infeasibility* of the
-candidate — too many failed solves, plant checks beyond their limit, non-finite metrics, or a
+candidate — too many fallbacks (solves of the classes ``previous_plan`` and ``failed``,
+:data:`sim.runner.FALLBACK_CLASSES`), plant checks beyond their limit, non-finite metrics, or a
 grid its method cannot represent (:class:`mpc.InvalidDiscretizationError`) — raises
 :class:`~tuner.errors.InfeasibleCandidate` (the trial is PRUNED with the reason, which tells
 the sampler "this region is bad"). Anything else — a FATROP structure mismatch, an FMU that
@@ -53,7 +54,7 @@ logger = logging.getLogger(__name__)
 METRIC_KEYS = (
     "closed_loop_cost",
     "outcomes",
-    "failures",
+    "fallbacks",
     "iteration_limit",
     "not_converged",
     "iterations_mean",
@@ -175,10 +176,10 @@ class Evaluator:
             self._solvers[key] = solver
         return solver
 
-    def allowed_failures(self, name: str) -> int:
-        """Failed solves a candidate may have on scenario ``name``: ``max_failure_share``
-        of its steps, and at least one (short quick-check runs are not pruned for a single
-        failure)."""
+    def allowed_fallbacks(self, name: str) -> int:
+        """Fallbacks (``previous_plan + failed``) a candidate may have on scenario ``name``:
+        ``max_failure_share`` of its steps, and at least one (short quick-check runs are
+        not pruned for a single one)."""
         steps = planned_steps(self.scenarios[name], self.spec.sim_time)
         return max(1, int(self.spec.max_failure_share * steps))
 
@@ -187,7 +188,7 @@ class Evaluator:
         solver = self._solver(name, scenario, config)
         stop = (
             StopRule(
-                max_failures=self.allowed_failures(name),
+                max_fallbacks=self.allowed_fallbacks(name),
                 check_limit=self.spec.max_check_violation,
             )
             if self.spec.stop_early
@@ -235,10 +236,10 @@ class Evaluator:
             attrs["compiled"] = bool(attrs.get("compiled", True) and m["compiled"])
             planned = planned_steps(self.scenarios[name], spec.sim_time)
             stopped = "" if res.stopped is None else f"; {res.stopped.describe()}"
-            if (m["failures"] or 0) > self.allowed_failures(name):
+            if (m["fallbacks"] or 0) > self.allowed_fallbacks(name):
                 raise InfeasibleCandidate(
-                    f"{name}: {m['failures']} of {planned} solves failed "
-                    f"(> {spec.max_failure_share:.0%}){stopped}",
+                    f"{name}: fallbacks {m['fallbacks']} of {planned} solves (previous plan "
+                    f"+ failed, > {spec.max_failure_share:.0%}){stopped}",
                     attrs,
                 )
             checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]

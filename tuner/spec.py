@@ -51,8 +51,9 @@ class StudySpec:
     seed : int
         TPE sampler seed.
     max_failure_share : float
-        A candidate with more failed solves than this share of its steps (and more than
-        one) is infeasible.
+        A candidate with more fallbacks (solves of the classes ``previous_plan`` and
+        ``failed``, :data:`sim.runner.FALLBACK_CLASSES`) than this share of its steps (and
+        more than one) is infeasible.
     max_check_violation : float
         A candidate whose plant checks (e.g. field of view [deg]) exceed this is infeasible.
     n1_as_shooting : bool
@@ -62,7 +63,7 @@ class StudySpec:
         in bench/); a user deploys the plain form, so that is what J1 should time. False
         reproduces the seed literally. Trials record the form in ``timed_as``.
     stop_early : bool
-        End a candidate's closed loop as soon as it is infeasible — one failed solve more
+        End a candidate's closed loop as soon as it is infeasible — one fallback more
         than ``max_failure_share`` allows, or a plant check beyond ``max_check_violation``
         (:class:`sim.runner.StopRule`) — instead of simulating to the end and pruning then
         (default). The verdict and every completed trial are the same either way; the

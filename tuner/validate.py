@@ -74,7 +74,7 @@ def validate_trial(
         ``n_nodes``, ``borders``, ``solver``, ``clock`` and per scenario ``q95_ms`` (95 %
         quantile of the solve time [ms]), ``cost`` (Π), their ratios to the baseline and
         changes (ratio − 1), ``outcomes`` (solves per class of
-        :data:`sim.runner.OUTCOMES`), ``failures``, ``not_converged``, ``n_x``, ``n_g``) and
+        :data:`sim.runner.OUTCOMES`), ``fallbacks``, ``not_converged``, ``n_x``, ``n_g``) and
         ``equivalence`` (for N_l = 1: per scenario the relative difference of Π between
         MS* and LGR-LOC*, and the variables MS* saves; None otherwise).
 
@@ -116,7 +116,7 @@ def validate_trial(
                 "q95_ms": math.nan if q95 is None else 1e3 * q95,
                 "cost": s["closed_loop_cost"],
                 "outcomes": s["outcomes"],
-                "failures": s["failures"],
+                "fallbacks": s["fallbacks"],
                 "not_converged": s["not_converged"],
                 "n_x": s["n_x"],
                 "n_g": s["n_g"],

@@ -34,7 +34,14 @@ from ocptune.service.cli._common import (
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
-from ocptune.sim.runner import OUTCOME_WORDS, OUTCOMES, ClosedLoopResult, simulate
+from ocptune.sim.runner import (
+    FALLBACK_CLASSES,
+    OUTCOME_MEANINGS,
+    OUTCOME_WORDS,
+    OUTCOMES,
+    ClosedLoopResult,
+    simulate,
+)
 from ocptune.sim.scenario import ControllerConfig, Scenario
 from ocptune.sim.scenarios import (
     PLANT_WORDS,
@@ -62,9 +69,11 @@ densely); the table says which and why.
 Metrics (the table, or --json): solve time median/95 % quantile/max of the warm solves and
 the cold first one [ms]; real time: q95 against the control period Δt (q95/Δt) and the
 overruns (solves longer than Δt, the cold first ones included), flagged NOT REAL-TIME when
-q95/Δt >= 1 or a solve overran; iterations on the scale of K; the solves in four classes:
-converged, iteration limit (its iterate applied), failed (the previous plan applied, or no
-plan to fall back on) - "failures" in --json are the failed ones; closed-loop cost Π (seed
+q95/Δt >= 1 or a solve overran; iterations on the scale of K; the solves in four classes,
+named so in the table, --json, the figures and a study's report: "converged", "iteration
+limit" (stopped at K iterations, its iterate applied), "previous plan" (the solve failed,
+the last converged plan applied) and "failed" (the solve failed with no plan to fall back
+on), and "fallbacks" = previous plan + failed; closed-loop cost Π (seed
 eq. 3.10; with several runs the mean, and each run's); the scenario's error signals (max_*
 over the run, final_* at its end), plant checks (e.g. fov_violation_deg_max: how far the
 target left the camera pyramid [deg]), loop time and the share of it spent outside the
@@ -587,13 +596,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _iterations_at_limit(result: ClosedLoopResult) -> int:
-    """Solves stopped by the iteration cap (whatever was applied then): not converged at
-    ``max_iter`` iterations — the adapters' own ``iteration_limit`` rule."""
-    cap = result.config.max_iter
-    return int(sum(np.sum(~r.success & (r.iterations >= cap)) for r in result.runs))
-
-
 def _real_time(result: ClosedLoopResult) -> dict[str, Any]:
     """``result.real_time()`` with the 95 % quantile itself, the overruns that were a cold
     first solve, the longest solve in CPU time, and whether the budget was kept (q95 < Δt
@@ -637,13 +639,15 @@ def _simulate_report(
         "nlp_variables": result.n_x,
         "nlp_constraints": result.n_g,
         "solve_time": summary["solve_time"],
-        "iterations_at_limit": _iterations_at_limit(result),
+        "iterations_at_limit": sum(result.at_iteration_cap().values()),
+        "iterations_at_limit_by_class": result.at_iteration_cap(),
         "closed_loop_cost": summary["closed_loop_cost"],
         "closed_loop_cost_is": "the mean over runs" if n_runs > 1 else "the run's",
         "outcomes": result.outcome_counts(),
         "outcome_words": dict(OUTCOME_WORDS),
+        "outcome_meanings": dict(OUTCOME_MEANINGS),
         "max_position_error_m": summary.get("max_position_error_m"),
-        "failures": summary["failures"],
+        "fallbacks": summary["fallbacks"],
         "real_time": _real_time(result),
         "fov_violation_max": summary.get("fov_violation_deg_max"),
         "signals": list(result.runs[0].signals),
@@ -668,23 +672,13 @@ def _ms(seconds: float | None) -> str:
 
 
 def _outcomes_line(counts: dict[str, int]) -> str:
-    """``273: converged 95, iteration limit 174 (iterate applied), failed 4 (previous plan
-    applied 1, no plan to fall back on 3)``: the classes of :data:`OUTCOMES` in the words
-    of :data:`OUTCOME_WORDS`, those sharing a first word ("failed") summed under it."""
-    groups: dict[str, list[tuple[str, int]]] = {}
-    for cls in OUTCOMES:
-        head, _, detail = OUTCOME_WORDS[cls].partition(", ")
-        groups.setdefault(head, []).append((detail, counts[cls]))
-    parts = []
-    for head, members in groups.items():
-        total = sum(n for _, n in members)
-        if len(members) == 1 or total == 0:
-            detail = members[0][0] if len(members) == 1 else ""
-            parts.append(f"{head} {total}" + (f" ({detail})" if detail else ""))
-        else:
-            inner = ", ".join(f"{detail} {n}" for detail, n in members)
-            parts.append(f"{head} {total} ({inner})")
-    return f"{sum(counts.values())}: " + ", ".join(parts)
+    """``273: converged 95, iteration limit 174, previous plan 1, failed 3; fallbacks 4
+    (previous plan + failed)``: every class of :data:`OUTCOMES` by its word
+    (:data:`OUTCOME_WORDS`), then the total of :data:`FALLBACK_CLASSES`."""
+    parts = ", ".join(f"{OUTCOME_WORDS[c]} {counts[c]}" for c in OUTCOMES)
+    fallbacks = sum(counts[c] for c in FALLBACK_CLASSES)
+    words = " + ".join(OUTCOME_WORDS[c] for c in FALLBACK_CLASSES)
+    return f"{sum(counts.values())}: {parts}; fallbacks {fallbacks} ({words})"
 
 
 def _real_time_line(rt: dict[str, Any], n_solves: int) -> str:
@@ -714,12 +708,15 @@ def _cost_line(report: dict[str, Any]) -> str:
 
 
 def _iterations_line(report: dict[str, Any]) -> str:
+    """``mean 3.8, max 15 (max_iter 15 reached without converging by 3 solves: iteration
+    limit 2, previous plan 1)``: the solves the cap stopped, of any class."""
     cap, at = report["max_iter"], report["iterations_at_limit"]
     text = f"mean {report['iterations_mean']:.1f}, max {report['iterations_max']} "
     if not at:
-        return text + f"(limit {cap}, never reached)"
-    applied = report["outcomes"]["iteration_limit"]
-    return text + f"(limit {cap} reached {at}×, {applied} of them with the iterate applied)"
+        return text + f"(max_iter {cap}, never reached without converging)"
+    by_class = report["iterations_at_limit_by_class"]
+    classes = ", ".join(f"{OUTCOME_WORDS[c]} {n}" for c, n in by_class.items() if n)
+    return text + f"(max_iter {cap} reached without converging by {at} solves: {classes})"
 
 
 def _plant_line(report: dict[str, Any]) -> str:

@@ -267,8 +267,8 @@ def _sentence_case(text: str) -> str:
 
 def _print_pareto_table(summary: dict[str, Any]) -> None:
     """The Pareto trials; under each, per scenario its solve times against Δt and its
-    solves per class (the names of :data:`sim.runner.OUTCOMES`)."""
-    from ocptune.sim.runner import OUTCOMES
+    solves per class (the words of :data:`sim.runner.OUTCOME_WORDS`, as ``simulate``)."""
+    from ocptune.sim.runner import OUTCOME_WORDS, OUTCOMES
     from ocptune.tuner.report import cli_borders
 
     scenarios = summary["scenarios"]
@@ -298,7 +298,11 @@ def _print_pareto_table(summary: dict[str, Any]) -> None:
                 parts.append(", ".join(times))
             if row[f"{s}_overruns"] is not None:
                 parts.append(f"{row[f'{s}_overruns']} overruns")
-            solves = [f"{row[f'{s}_{c}']} {c}" for c in OUTCOMES if row[f"{s}_{c}"] is not None]
+            solves = [
+                f"{OUTCOME_WORDS[c]} {row[f'{s}_{c}']}"
+                for c in OUTCOMES
+                if row[f"{s}_{c}"] is not None
+            ]
             if solves:
                 parts.append("solves " + ", ".join(solves))
             detail = "; ".join(parts)
@@ -508,7 +512,7 @@ def _add_tune(commands: Any) -> None:
         action="store_false",
         default=None,
         help="simulate an infeasible candidate to the end before pruning it [off: a closed "
-        "loop ends at the failed solve or plant check that decides its verdict; the "
+        "loop ends at the fallback or plant check that decides its verdict; the "
         "verdict is the same]",
     )
     add_jit(group, default=None)
