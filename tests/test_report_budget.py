@@ -159,11 +159,6 @@ def group(t: FrozenTrial) -> tuple[int, int]:
     return (t.params["n_nodes"], t.params["n_intervals"])
 
 
-def ms_per_j1(study: optuna.Study) -> float:
-    baseline = study.user_attrs["baseline"]
-    return 1e3 * float(np.mean([b["solve_cpu_time_q95_s"] for b in baseline.values()]))
-
-
 def period_line(ax: Any) -> Any:
     (line,) = [line for line in ax.lines if line.get_gid() == PERIOD_GID]
     return line
@@ -273,32 +268,54 @@ def test_the_summary_gives_milliseconds_and_the_control_period(built, report) ->
     period_ms = 1e3 * study.user_attrs["control_period"]
     assert rt["control_period_ms"] == pytest.approx(period_ms) == pytest.approx(11.0)
     assert rt["baseline_q95_ms"] == {SCENARIO: pytest.approx(1e3 * BASELINE_Q95)}
-    assert rt["ms_per_J1"] == pytest.approx(ms_per_j1(study))
-    assert rt["budget_ms"] == pytest.approx(ms_per_j1(study))  # budget 1
-    assert rt["control_period_as_J1"] == pytest.approx(period_ms / ms_per_j1(study))
+    # no J1 -> ms factor: J1 is relative to each trial's own worker's baseline
+    assert not {"ms_per_J1", "budget_ms", "control_period_as_J1"} & set(rt)
     assert "J1 = 1" in rt["explanation"] and "Δt = 11 ms" in rt["explanation"]
+    assert "its own measured q95" in rt["explanation"]
     assert {"J1", "J1_study", "J2"} <= set(summary["objectives"])
     assert "worker that ran the trial" in summary["objectives"]["J1"]
     assert "study's stored baseline" in summary["objectives"]["J1_study"]
 
 
-def test_j1_axes_carry_milliseconds_and_the_control_period(built, figures) -> None:
+def own_ms(t: FrozenTrial) -> float:
+    return 1e3 * t.user_attrs[SCENARIO]["solve_cpu_time_q95_s"]
+
+
+def test_j1_axes_give_each_trials_own_milliseconds_and_the_control_period(built, figures) -> None:
     study, _ = built
-    k = ms_per_j1(study)
-    at = 1e3 * study.user_attrs["control_period"] / k  # Δt on the J1 scale: 2.2
+    period_ms = 1e3 * study.user_attrs["control_period"]
+    done = study.get_trials(states=(TrialState.COMPLETE,))
+    assert max(own_ms(t) for t in done) < period_ms  # no trial is ringed
     pareto = figures["pareto.png"]
     panels = [ax for ax in pareto.axes if "J_1" in ax.get_xlabel()]
     assert len(panels) == 2
+    labels = {}
     for ax in panels:
-        assert period_line(ax).get_xdata() == pytest.approx([at, at])
-        assert ax.get_xlim()[0] <= at <= ax.get_xlim()[1]
-        (ms_axis,) = ax.child_axes
-        assert "[ms]" in ms_axis.get_xlabel()
-        # the secondary axis maps J1 to J1 × the baseline's q95 [ms]
-        assert ms_axis._functions[0](np.array([1.0, 2.0])) == pytest.approx([k, 2 * k])
-    solve = next(ax for ax in figures["horizon.png"].axes if "J_1" in ax.get_ylabel())
-    assert period_line(solve).get_ydata() == pytest.approx([at, at])
-    assert "[ms]" in solve.child_axes[0].get_ylabel()
+        assert not ax.child_axes  # no axis that maps J1 to ms by one factor
+        assert [ln for ln in ax.collections if ln.get_gid() == PERIOD_GID] == []
+        assert ax.get_title().endswith("\nevery trial's own q95 < Δt = 11 ms")
+        for text in [t.get_text() for t in ax.texts]:
+            m = re.fullmatch(r"(\d+): ([\d.]+) ms", text)
+            if m:
+                labels[int(m.group(1))] = float(m.group(2))
+    assert set(labels) == {t.number for t in study.best_trials}
+    for number, ms in labels.items():
+        assert ms == pytest.approx(own_ms(study.trials[number]), rel=5e-3)
+    # horizon.png: the own q95 [ms] over T, Δt at its value
+    q95 = next(ax for ax in figures["horizon.png"].axes if "own q95" in ax.get_ylabel())
+    assert period_line(q95).get_ydata() == pytest.approx([period_ms, period_ms])
+    drawn = sorted(y for c in q95.collections for y in np.asarray(c.get_offsets())[:, 1])
+    assert drawn == pytest.approx(sorted(own_ms(t) for t in done))
+
+
+def test_a_trial_whose_own_q95_reaches_dt_is_ringed(tmp_path) -> None:
+    slow = [(1, [0, 0.3, 0.8], 0.6, 0.9), (2, [0, 0.5], 2.4, 0.7)]  # 2.4 × 5 ms > 11 ms
+    study, _ = hand_study(tmp_path, slow, name="slow")
+    fig = report_figures(study)["pareto.png"]
+    for ax in [ax for ax in fig.axes if "J_1" in ax.get_xlabel()]:
+        (rings,) = [c for c in ax.collections if c.get_gid() == PERIOD_GID]
+        assert np.asarray(rings.get_offsets()).tolist() == [[2.4, 0.7]]
+        assert ax.get_title().endswith("\nringed: own q95 ≥ Δt = 11 ms (1 trials)")
 
 
 def test_the_real_time_figure_draws_dt_at_the_control_period(built, figures) -> None:

@@ -8,10 +8,11 @@
   trials that do not worsen tracking (``<filter scenario>_cost_ratio <= 1``, by
   convention the spec's first, nominal scenario), the right panel shows every completed
   trial;
-* ``horizon.png`` — step 3 (fig. 5.3): J2 (Π ratio) and J1 (q95 ratio) over the horizon T;
+* ``horizon.png`` — step 3 (fig. 5.3): J2 (Π ratio), J1 (q95 ratio) and the trials' own
+  q95 [ms] against Δt over the horizon T;
 * ``real_time.png`` — per scenario each trial's own 95 % quantile and longest solve [ms]
-  (log scale) over its cost ratio there, against the control period Δt and the baseline's
-  q95; trials with a solve longer than Δt ringed;
+  (log scale) over its cost ratio there, against the control period Δt and the stored
+  baseline's q95; trials with a solve longer than Δt ringed;
 * ``horizon_l{N_l}_int{N_int}.png`` and ``lengths_l{N_l}_int{N_int}_J2.png`` / ``_J1.png``
   — steps 4-6 (figs. 5.4-5.8) for every (N_l, N_int) with at least ``min_group_trials``
   completed trials (none for the others, the seed's best group included: a note names
@@ -28,9 +29,13 @@
 * ``*.html`` — Optuna's plotly figures (of the same copy), only if plotly is importable;
 * ``summary.json`` — what :func:`write_report` returns.
 
-Every axis of J1 carries milliseconds beside the ratio (J1 × the q95 of the study's
-baseline, :class:`RealTime`) and the control period Δt: a line where it lies on the axis
-or near it, else a note where it is. Every objective axis says "lower is better".
+Milliseconds are always a trial's own measured q95 (per scenario, in its attrs), never J1
+× a baseline: J1 is relative to the baseline of the worker that ran the trial, which is
+not the study's stored one (two measurements differ by run-to-run noise even on one
+machine). So the Pareto front's labels give each trial's own q95, the J1 panels ring the
+trials whose own q95 reached the control period Δt, and ``horizon.png`` and the group
+horizon figures have a panel of the own q95 [ms] with Δt drawn at its value. Every
+objective axis says "lower is better".
 
 The configuration the report recommends is ``recommended`` (:func:`recommend`, the rule
 ``ocptune report`` and an HTTP API's ``/pareto`` share, in words
@@ -61,7 +66,7 @@ import re
 import shlex
 import warnings
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Collection, Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -142,6 +147,25 @@ class _Point:
 
     def value(self, objective: str) -> float:
         return self.j1 if objective == "J1" else self.j2
+
+    @property
+    def q95_ms(self) -> dict[str, float]:
+        """Per scenario the trial's own 95 % quantile of the solve time on the clock of J1
+        (its ``clock`` attr) [ms], as its worker measured it; scenarios without one left
+        out."""
+        key = q95_key(str(self.attrs.get("clock", "cpu")))
+        out = {}
+        for name, m in self.attrs.items():
+            value = m.get(key) if isinstance(m, dict) else None
+            if value is not None and _positive(value):
+                out[name] = 1e3 * float(value)
+        return out
+
+    @property
+    def mean_q95_ms(self) -> float | None:
+        """The mean of :attr:`q95_ms` over the scenarios (None without any)."""
+        q = self.q95_ms
+        return float(np.mean(list(q.values()))) if q else None
 
 
 # ------------------------------------------------------------------------------------------
@@ -264,12 +288,14 @@ def _best_group(front: Sequence[_Point]) -> Group | None:
 
 @dataclass(frozen=True, kw_only=True)
 class RealTime:
-    """What a solve-time ratio is in milliseconds, and the control period a solve must fit.
+    """The control period a solve must fit, and the study's stored baseline.
 
     ``period`` is the control period Δt [s] (None: not stored on the study), ``clock`` the
     study's clock of J1 (``"cpu"`` or ``"wall"``), ``baseline_q95`` the 95 % quantile of
     the solve time of the study's stored baseline on that clock [s], per scenario (empty
-    if the study has no baseline yet).
+    if the study has no baseline yet). J1 is not relative to that baseline but to the one
+    the trial's worker measured, so a trial's milliseconds are its own q95
+    (:attr:`_Point.q95_ms`), never J1 × ``baseline_q95``.
     """
 
     period: float | None
@@ -298,56 +324,33 @@ class RealTime:
         return q95_key(self.clock)
 
     @property
-    def ms_per_j1(self) -> float | None:
-        """[ms] what J1 = 1 is: the baseline's q95, the mean over the scenarios. A trial of
-        J1 = x solves in about x times this (exactly so on each scenario whose ratio is x)."""
-        if not self.baseline_q95:
-            return None
-        return 1e3 * float(np.mean(list(self.baseline_q95.values())))
-
-    @property
     def period_ms(self) -> float | None:
         return None if self.period is None else 1e3 * self.period
 
-    @property
-    def period_as_j1(self) -> float | None:
-        """Δt on the J1 scale (:attr:`ms_per_j1`): where a q95 of one control period lies."""
-        if self.period_ms is None or self.ms_per_j1 is None:
-            return None
-        return self.period_ms / self.ms_per_j1
-
     def explanation(self) -> str:
-        """J1 in milliseconds and Δt, in words."""
+        """J1, the milliseconds and Δt, in words."""
         clock = "CPU" if self.clock == "cpu" else "wall-clock"
-        parts = []
-        if self.ms_per_j1 is not None:
+        parts = [
+            f"J1 = 1 is the 95 % quantile of the solve time ({clock} clock) of the baseline "
+            "measured by the worker that ran the trial; the milliseconds given for a trial "
+            "are its own measured q95"
+        ]
+        if self.baseline_q95:
             each = ", ".join(f"{s} {1e3 * v:.3g} ms" for s, v in self.baseline_q95.items())
-            mean = "" if len(self.baseline_q95) == 1 else f"the mean of {each}"
-            parts.append(
-                f"J1 = 1 is the 95 % quantile of the baseline's solve time ({clock} clock), "
-                f"{self.ms_per_j1:.3g} ms{f' ({mean})' if mean else ''} on the study's "
-                f"baseline; a trial of J1 = x solves in about x × {self.ms_per_j1:.3g} ms"
-            )
-        else:
-            parts.append("the study has no baseline yet: no milliseconds beside J1")
+            parts.append(f"the study's stored baseline has q95 {each}")
         if self.period_ms is not None:
-            at = "" if self.period_as_j1 is None else f" (J1 ≈ {self.period_as_j1:.3g})"
             parts.append(
-                f"the control period Δt = {self.period_ms:.3g} ms{at} is the time a solve "
-                "has in real time"
+                f"the control period Δt = {self.period_ms:.3g} ms is the time a solve has in "
+                "real time"
             )
         return "; ".join(parts)
 
     def as_dict(self, budget: float) -> dict[str, Any]:
-        ms = self.ms_per_j1
         return {
             "clock": self.clock,
             "control_period_ms": self.period_ms,
             "baseline_q95_ms": {s: 1e3 * v for s, v in self.baseline_q95.items()},
-            "ms_per_J1": ms,
             "budget_J1": budget,
-            "budget_ms": None if ms is None else budget * ms,
-            "control_period_as_J1": self.period_as_j1,
             "explanation": self.explanation(),
         }
 
@@ -450,7 +453,9 @@ class ParetoTrial:
     """A COMPLETE trial on the Pareto front: its grid ([s]; ``borders`` shape (N_int + 1,),
     ``lengths`` (N_int,)), objectives ``J1`` (solve-time ratio to the worker's own
     baseline), ``J2`` (closed-loop-cost ratio), ``J1_study`` (solve-time ratio to the
-    study's baseline) and the configuration in words (:func:`describe_configuration`)."""
+    study's baseline), ``q95_ms`` (per scenario its own measured 95 % solve-time quantile
+    on the study's clock [ms]) and the configuration in words
+    (:func:`describe_configuration`)."""
 
     number: int
     n_nodes: int
@@ -462,6 +467,7 @@ class ParetoTrial:
     J2: float
     J1_study: float | None
     description: str
+    q95_ms: dict[str, float]
 
     def as_dict(self) -> dict[str, Any]:
         d = asdict(self)
@@ -658,6 +664,7 @@ def _pareto_trial(p: _Point) -> ParetoTrial:
         J2=p.j2,
         J1_study=p.attrs.get("J1_study"),
         description=describe_configuration(p.n_nodes, p.borders),
+        q95_ms=p.q95_ms,
     )
 
 
@@ -749,8 +756,6 @@ def _analyse(
     if missing:
         notes.append(f"trials {missing} have no {ratio_key!r}; the filter removes them")
     timing = RealTime.of(study, spec)
-    if timing.ms_per_j1 is None:
-        notes.append("the study has no baseline yet: no milliseconds beside J1")
     notes.extend(_command_notes(spec))
     return _Analysis(
         study=study.study_name,
@@ -778,10 +783,11 @@ OBJECTIVES_IN_WORDS = {
         "the baseline, lower is better"
     ),
     "J1_study": (
-        "the same ratio to the study's stored baseline (measured once, when the study was "
-        "created or by its first worker): equal to J1 for trials that ran on the machine "
-        "of that baseline; the milliseconds beside J1 in the figures are J1 × that "
-        "baseline's q95"
+        "the same trial's q95 over that of the study's stored baseline (measured once, when "
+        "the study was created or by its first worker) instead of its worker's: two "
+        "baseline measurements differ by run-to-run noise even on one machine (and by the "
+        "machines' speed across machines), so J1_study differs from J1; the milliseconds "
+        "the report gives for a trial are its own measured q95, not a ratio times a baseline"
     ),
     "J2": (
         "closed-loop cost: the mean over the study's scenarios of Π over the baseline's Π "
@@ -906,8 +912,8 @@ def write_report(
         JSON-ready: ``study``, ``counts`` (trials by state), ``prune_reasons`` (histogram
         of reasons with numbers replaced by ``#``), ``pruned`` and ``failed`` (number and
         reason), ``objectives`` (J1, J1_study and J2 in words), ``real_time``
-        (:meth:`RealTime.as_dict`: Δt, the baseline's q95 [ms], what J1 = 1 and the
-        budget are in ms), ``pareto_trials`` (the rows of ``study.best_trials``, with per
+        (:meth:`RealTime.as_dict`: Δt, the stored baseline's q95 [ms], the budget on J1,
+        what J1 = 1 is), ``pareto_trials`` (the rows of ``study.best_trials``, with per
         scenario the solve times [ms], overruns of Δt, solves per class of
         :data:`sim.runner.OUTCOMES` and the ``ocptune simulate`` command that reruns it),
         ``filter`` (its scenario, the trials kept and removed, the filtered Pareto front),
@@ -950,7 +956,7 @@ def _draw(a: _Analysis, importances: dict[str, Any] | None = None) -> dict[str, 
     t = a.timing
     figures = {
         "pareto.png": _plot_pareto(a, colours),
-        "horizon.png": _plot_horizon(a.points, a.kept_numbers, colours, a.scenario, t),
+        "horizon.png": _plot_horizon(a, colours),
     }
     real_time = _plot_real_time(a, colours)
     if real_time is not None:
@@ -958,7 +964,9 @@ def _draw(a: _Analysis, importances: dict[str, Any] | None = None) -> dict[str, 
     for g in a.figure_groups:
         members = a.members(g)
         tag = f"l{g[0]}_int{g[1]}"
-        figures[f"horizon_{tag}.png"] = _plot_group_horizon(members, g, colours[g], t)
+        figures[f"horizon_{tag}.png"] = _plot_group_horizon(
+            members, g, colours, t, len(a.spec.scenarios)
+        )
         for objective in reversed(OBJECTIVES):
             figures[f"lengths_{tag}_{objective}.png"] = _plot_lengths(members, g, objective, t)
     skipped = [g for g in a.groups if g not in a.figure_groups]
@@ -1270,61 +1278,81 @@ def _baseline_lines(ax: Axes, *, x: bool = True, y: bool = True) -> None:
         ax.axhline(1.0, zorder=0, **_BASELINE_STYLE)
 
 
-def _ms_axis(ax: Axes, t: RealTime, axis: str) -> None:
-    """Milliseconds beside the J1 axis ``axis`` (``"x"`` or ``"y"``) of ``ax`` (J1 × the
-    baseline's q95, on the opposite side) and Δt: a line where it lies on the axis or not
-    far beyond it, else a note at the axis' end saying where it is."""
-    k = t.ms_per_j1
-    if k is None:
+def _period_rings(
+    ax: Axes, shown: Sequence[_Point], t: RealTime, xy: Callable[[_Point], tuple[float, float]]
+) -> None:
+    """On a panel with J1 on an axis (a trial at ``xy(p)``): ring the trials whose own q95
+    (any scenario) reached the control period Δt, and say so on a line added to the
+    panel's title (call it after ``set_title``). Δt has no place on the J1 axis: a trial's
+    J1 is relative to its own worker's baseline."""
+    if t.period_ms is None:
         return
-    functions = _ms_functions(k)
-    label = f"≈ q95 [ms] = $J_1$ × {k:.3g} ms (the baseline's q95)"
-    if axis == "x":
-        ax.secondary_xaxis("top", functions=functions).set_xlabel(label, fontsize="small")
-    else:
-        ax.secondary_yaxis("right", functions=functions).set_ylabel(label, fontsize="small")
-    at, period_ms = t.period_as_j1, t.period_ms
-    if at is None or period_ms is None:
-        return
-    lo, hi = ax.get_xlim() if axis == "x" else ax.get_ylim()
-    text = f"Δt = {period_ms:.3g} ms"
-    if at <= hi + _PERIOD_REACH * (hi - lo):
-        if axis == "x":
-            line = ax.axvline(at, zorder=1, **_PERIOD_STYLE)
-            ax.annotate(
-                text, (at, 0.98), xycoords=("data", "axes fraction"), xytext=(-3, 0),
-                textcoords="offset points", ha="right", va="top", rotation=90,
-                color=_PERIOD_STYLE["color"], fontsize="small",
-            )  # fmt: skip
-        else:
-            line = ax.axhline(at, zorder=1, **_PERIOD_STYLE)
-            ax.annotate(
-                text, (0.01, at), xycoords=("axes fraction", "data"), xytext=(0, 3),
-                textcoords="offset points", ha="left", va="bottom",
-                color=_PERIOD_STYLE["color"], fontsize="small",
-            )  # fmt: skip
-        line.set_gid(PERIOD_GID)
-    else:
-        where = (0.99, 0.02) if axis == "x" else (0.99, 0.98)
-        ax.text(
-            *where,
-            f"{text} at $J_1$ ≈ {at:.3g}, off the axis " + ("→" if axis == "x" else "↑"),
-            transform=ax.transAxes, ha="right", va="bottom" if axis == "x" else "top",
-            color=_PERIOD_STYLE["color"], fontsize="small", zorder=7,
-            bbox={"facecolor": "white", "edgecolor": "none", "alpha": 0.8, "pad": 1.5},
+    period = t.period_ms
+    over = [p for p in shown if any(v >= period for v in p.q95_ms.values())]
+    if over:
+        xs, ys = zip(*(xy(p) for p in over), strict=True)
+        ax.scatter(
+            xs, ys, s=150, facecolors="none", edgecolors=_PERIOD_STYLE["color"],
+            linewidths=1.2, zorder=5, label="_over_period", gid=PERIOD_GID,
         )  # fmt: skip
+        text = f"ringed: own q95 ≥ Δt = {period:.3g} ms ({len(over)} trials)"
+    else:
+        text = f"every trial's own q95 < Δt = {period:.3g} ms"
+    title = ax.get_title()
+    ax.set_title(f"{title}\n{text}" if title else text, fontsize="medium")
 
 
-def _ms_functions(k: float) -> tuple[Callable[[Any], Any], Callable[[Any], Any]]:
-    """J1 -> ms and back, for a secondary axis: ``k`` ms per J1."""
-
-    def to_ms(j1: Any) -> Any:
-        return np.asarray(j1) * k
-
-    def to_j1(ms: Any) -> Any:
-        return np.asarray(ms) / k
-
-    return to_ms, to_j1
+def _q95_panel(
+    ax: Axes,
+    points: Sequence[_Point],
+    colours: dict[Group, Any],
+    t: RealTime,
+    scenarios: int,
+    hollow: Collection[int] = (),
+) -> None:
+    """Each trial's own q95 [ms] (the mean over the scenarios) over the horizon T, against
+    Δt (at its value, ``gid`` :data:`PERIOD_GID`) and the stored baseline's q95; the
+    trials numbered in ``hollow`` drawn hollow (as the panels beside)."""
+    q95 = {p.number: p.mean_q95_ms for p in points}
+    shown = [p for p in points if q95[p.number] is not None]
+    for g in sorted({p.group for p in shown}):
+        for empty in (False, True):
+            members = [p for p in shown if p.group == g and (p.number in hollow) == empty]
+            if not members:
+                continue
+            ax.scatter(
+                [p.horizon for p in members],
+                [float(q95[p.number] or 0.0) for p in members],
+                s=26,
+                facecolors="none" if empty else colours[g],
+                edgecolors=[colours[g]] if empty else "none",
+                marker=_MARKERS.get(g[0], "o"),
+                alpha=0.8,
+                linewidths=1.0 if empty else 0,
+                label="_q95",
+            )
+    ax.set_yscale("log")
+    _plain_log_ticks(ax)
+    if t.period_ms is not None:
+        ax.axhline(t.period_ms, zorder=1, **_PERIOD_STYLE).set_gid(PERIOD_GID)
+        ax.annotate(
+            f"Δt = {t.period_ms:.3g} ms", (0.01, t.period_ms), xycoords=("axes fraction", "data"),
+            xytext=(0, 3), textcoords="offset points", color=_PERIOD_STYLE["color"],
+            fontsize="small",
+        )  # fmt: skip
+    if t.baseline_q95:
+        base = 1e3 * float(np.mean(list(t.baseline_q95.values())))
+        ax.axhline(base, zorder=1, **_BASELINE_STYLE)
+        ax.annotate(
+            f"stored baseline q95 {base:.3g} ms", (0.01, base),
+            xycoords=("axes fraction", "data"), xytext=(0, 3), textcoords="offset points",
+            color="0.35", fontsize="small",
+        )  # fmt: skip
+    clock = "CPU" if t.clock == "cpu" else "wall-clock"
+    mean = ", mean over the scenarios" if scenarios > 1 else ""
+    ax.set_ylabel(f"the trial's own q95 ({clock}{mean}) [ms], lower is better")
+    ax.set_xlabel("horizon T [s]")
+    ax.grid(True, which="both", linewidth=0.3, alpha=0.5)
 
 
 def _budget_line(ax: Axes, budget: float) -> None:
@@ -1392,8 +1420,8 @@ def _plot_pareto(a: _Analysis, colours: dict[Group, Any]) -> Figure:
         ax.set_xlabel(_OBJECTIVE_LABELS["J1"])
         ax.grid(True, linewidth=0.3, alpha=0.5)
     axes[0].set_ylabel(_OBJECTIVE_LABELS["J2"])
-    for ax in axes:  # after both panels are drawn: they share the x axis
-        _ms_axis(ax, a.timing, "x")
+    for ax, (_, shown, _, _) in zip(axes, panels, strict=True):
+        _period_rings(ax, shown, a.timing, lambda p: (p.j1, p.j2))
     extras = [
         (_marker_handle(color="k", markerfacecolor="w", markeredgewidth=1.2), "Pareto front"),
         (_marker_handle(color="0.82"), "other completed"),
@@ -1408,8 +1436,9 @@ def _plot_pareto(a: _Analysis, colours: dict[Group, Any]) -> Figure:
     if a.budget != 1.0:
         extras.append((_line_handle(**_BUDGET_STYLE), f"budget $J_1$ = {a.budget:g}"))
     _legend(fig, axes[1], extras)
+    own = "its own q95" + (", mean over the scenarios" if len(a.spec.scenarios) > 1 else "")
     fig.suptitle(
-        "Pareto front (black edges, numbers = trials), lower is better on both axes; "
+        f"Pareto front (black edges; labels: trial: {own}), lower is better on both axes; "
         "dashed: the baseline"
     )
     return fig
@@ -1442,8 +1471,9 @@ def _draw_front(ax: Axes, pareto: Sequence[_Point], colours: dict[Group, Any]) -
     for k, p in enumerate(ordered):
         # alternate sides: neighbours on a front are often closer than a label
         right = k % 2 == 0
+        ms = p.mean_q95_ms
         ax.annotate(
-            str(p.number),
+            str(p.number) if ms is None else f"{p.number}: {ms:.3g} ms",
             (p.j1, p.j2),
             textcoords="offset points",
             xytext=(6, 3) if right else (-6, -3),
@@ -1483,15 +1513,10 @@ def _line_handle(**style: Any) -> Any:
     return Line2D([], [], **style)
 
 
-def _plot_horizon(
-    points: Sequence[_Point],
-    kept_numbers: set[int],
-    colours: dict[Group, Any],
-    scenario: str,
-    t: RealTime,
-) -> Figure:
-    fig, axes = _new_figure(12.5, 4.8, ncols=2, sharex=True)
-    for ax, objective in zip(axes, reversed(OBJECTIVES), strict=True):
+def _plot_horizon(a: _Analysis, colours: dict[Group, Any]) -> Figure:
+    points, kept_numbers, scenario, t = a.points, a.kept_numbers, a.scenario, a.timing
+    fig, axes = _new_figure(17.0, 4.8, ncols=3, sharex=True)
+    for ax, objective in zip(axes, reversed(OBJECTIVES), strict=False):
         for g in sorted({p.group for p in points}):
             members = [p for p in points if p.group == g]
             full = [p for p in members if p.number in kept_numbers]
@@ -1522,9 +1547,12 @@ def _plot_horizon(
         ax.set_xlabel("horizon T [s]")
         ax.set_ylabel(_OBJECTIVE_LABELS[objective])
         ax.grid(True, linewidth=0.3, alpha=0.5)
-    _ms_axis(axes[1], t, "y")
+    worse = {p.number for p in points if p.number not in kept_numbers}
+    _q95_panel(axes[2], points, colours, t, len(a.spec.scenarios), worse)
     axes[0].set_title("closed-loop cost over the horizon (lower is better)", fontsize="medium")
-    axes[1].set_title("solve time over the horizon (lower is better)", fontsize="medium")
+    axes[1].set_title("solve-time ratio over the horizon (lower is better)", fontsize="medium")
+    axes[2].set_title("the trials' own solve times [ms] against Δt", fontsize="medium")
+    _period_rings(axes[1], points, t, lambda p: (p.horizon, p.j1))
     _legend(
         fig,
         axes[0],
@@ -1564,10 +1592,8 @@ def _plot_real_time(a: _Analysis, colours: dict[Group, Any]) -> Figure | None:
             "overran Δt (a solve > Δt)",
         ),
         (_line_handle(**_PERIOD_STYLE), "Δt, the control period"),
-        (_line_handle(**_BASELINE_STYLE), "the baseline's q95"),
+        (_line_handle(**_BASELINE_STYLE), "the stored baseline's q95"),
     ]
-    if a.budget != 1.0:
-        extras.append((_line_handle(**_BUDGET_STYLE), f"budget: {a.budget:g} × baseline q95"))
     _legend(fig, flat[0], extras)
     fig.suptitle(
         "real time: the solve times of each completed trial (on its worker) against Δt",
@@ -1645,12 +1671,10 @@ def _real_time_panel(
     if base is not None:
         ax.axhline(1e3 * base, zorder=1, **_BASELINE_STYLE)
         ax.annotate(
-            f"baseline q95 {1e3 * base:.3g} ms", (0.01, 1e3 * base),
+            f"stored baseline q95 {1e3 * base:.3g} ms", (0.01, 1e3 * base),
             xycoords=("axes fraction", "data"), xytext=(0, 3), textcoords="offset points",
             color="0.35", fontsize="small",
         )  # fmt: skip
-        if a.budget != 1.0:
-            ax.axhline(a.budget * 1e3 * base, zorder=1, **_BUDGET_STYLE)
     ax.axvline(1.0, zorder=0, **_BASELINE_STYLE)
     ax.grid(True, which="both", linewidth=0.3, alpha=0.5)
     overruns = sum(rows[p.number][f"{s}_overruns"] or 0 for p in shown)
@@ -1669,9 +1693,12 @@ def _plain_log_ticks(ax: Axes) -> None:
     ax.yaxis.set_minor_formatter(NullFormatter())
 
 
-def _plot_group_horizon(members: Sequence[_Point], g: Group, colour: Any, t: RealTime) -> Figure:
-    fig, axes = _new_figure(10.5, 4.2, ncols=2, sharex=True)
-    for ax, objective in zip(axes, reversed(OBJECTIVES), strict=True):
+def _plot_group_horizon(
+    members: Sequence[_Point], g: Group, colours: dict[Group, Any], t: RealTime, scenarios: int
+) -> Figure:
+    colour = colours[g]
+    fig, axes = _new_figure(15.0, 4.2, ncols=3, sharex=True)
+    for ax, objective in zip(axes, reversed(OBJECTIVES), strict=False):
         ax.scatter(
             [p.horizon for p in members],
             [p.value(objective) for p in members],
@@ -1684,7 +1711,8 @@ def _plot_group_horizon(members: Sequence[_Point], g: Group, colour: Any, t: Rea
         ax.set_xlabel("horizon T [s]")
         ax.set_ylabel(_OBJECTIVE_LABELS[objective])
         ax.grid(True, linewidth=0.3, alpha=0.5)
-    _ms_axis(axes[1], t, "y")
+    _period_rings(axes[1], members, t, lambda p: (p.horizon, p.j1))
+    _q95_panel(axes[2], members, colours, t, scenarios)
     fig.suptitle(
         f"{_GROUP_TEX} = {_group_label(g)}: objectives over the horizon ({len(members)} trials)"
     )
@@ -1708,10 +1736,6 @@ def _colorbar(fig: Figure, mappable: Any, ax: Any, objective: str, t: RealTime) 
     cb = fig.colorbar(mappable, ax=ax, label=_OBJECTIVE_LABELS[objective])
     cb.formatter = ScalarFormatter(useOffset=False)
     cb.update_ticks()
-    if objective == "J1" and t.ms_per_j1 is not None:
-        k = t.ms_per_j1
-        sec = cb.ax.secondary_yaxis("left", functions=_ms_functions(k))
-        sec.set_ylabel(f"≈ q95 [ms] (× {k:.3g} ms)", fontsize="small")
 
 
 def _plot_lengths(members: Sequence[_Point], g: Group, objective: str, t: RealTime) -> Figure:
@@ -1730,7 +1754,7 @@ def _plot_lengths(members: Sequence[_Point], g: Group, objective: str, t: RealTi
         ax.set_ylabel(label)
         ax.grid(True, linewidth=0.3, alpha=0.5)
         if objective == "J1":
-            _ms_axis(ax, t, "y")
+            _period_rings(ax, members, t, lambda p: (p.lengths[0], p.j1))
     elif g[1] == 2:
         fig, ax = _new_figure(7.0, 5.0)
         order = np.argsort(-values)  # the best drawn last, on top

@@ -250,6 +250,11 @@ class ParetoTrialOut(BaseModel):
     J2: float
     J1_study: float | None
     description: str
+    q95_ms: dict[str, float] = Field(
+        default_factory=dict,
+        description="per scenario the trial's own 95 % solve-time quantile [ms] (J1 is "
+        "relative to its worker's baseline: not J1 × a baseline)",
+    )
 
 
 class RecommendationOut(BaseModel):

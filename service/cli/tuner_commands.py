@@ -221,11 +221,13 @@ def _print_report(summary: dict[str, Any], out: Path) -> None:
     rec = summary["recommended"]
     if rec is not None:
         t = rec["trial"]
-        ms = "" if rt["ms_per_J1"] is None else f" ≈ {t['J1'] * rt['ms_per_J1']:.3g} ms"
+        # its own measured q95, not J1 × a baseline: J1 is relative to its worker's baseline
+        own = ", ".join(f"{v:.3g} ms on {s}" for s, v in t["q95_ms"].items())
+        ms = f": q95 {own}" if own else ""
         lines.append(
             (
                 "recommended",
-                f"trial {t['number']}: {t['description']} (J1 {t['J1']:.3g}{ms}, J2 {t['J2']:.3g})",
+                f"trial {t['number']}: {t['description']} (J1 {t['J1']:.3g}{ms}; J2 {t['J2']:.3g})",
             )
         )
         lines.append(("why", rec["reason"]))
