@@ -15,6 +15,7 @@ Nothing here knows about simulation, Optuna, HTTP or SQL.
 from ocptune.mpc._jit import BuildInfo, find_compiler
 from ocptune.mpc.errors import (
     CompilationError,
+    DenseFatropWarning,
     GridStructureError,
     InvalidDiscretizationError,
     InvalidInputError,
@@ -45,6 +46,7 @@ __all__ = [
     "TRANSCRIPTIONS",
     "BuildInfo",
     "CompilationError",
+    "DenseFatropWarning",
     "Discretization",
     "GridStructureError",
     "InvalidDiscretizationError",

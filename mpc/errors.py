@@ -4,6 +4,7 @@ from __future__ import annotations
 
 __all__ = [
     "CompilationError",
+    "DenseFatropWarning",
     "GridStructureError",
     "InvalidDiscretizationError",
     "InvalidInputError",
@@ -60,6 +61,10 @@ class StructureMismatchError(MpcError, RuntimeError):
 
 class SolveFailedError(MpcError, RuntimeError):
     """Raised by :meth:`~mpc.SolveResult.raise_for_status` for an unsuccessful solve."""
+
+
+class DenseFatropWarning(UserWarning):
+    """FATROP was chosen for an NLP without stage structure: it solves it densely."""
 
 
 class CompilationError(MpcError, RuntimeError):

@@ -37,6 +37,7 @@ import scipy.sparse
 from ocptune.mpc._jit import BuildInfo, compiled_library, find_compiler, generate_code
 from ocptune.mpc.errors import (
     CompilationError,
+    DenseFatropWarning,
     InvalidProblemError,
     StructureMismatchError,
     UnknownSolverError,
@@ -226,7 +227,7 @@ def _warn_unstructured(nlp: Nlp) -> None:
         f"FATROP on {nlp.method}: the NLP declares no stage structure, so FATROP solves it "
         f"as one dense stage of {nlp.n_x} variables; IPOPT is usually faster for methods "
         "without stage structure (it is their default solver).",
-        UserWarning,
+        DenseFatropWarning,
         stacklevel=3,
     )
 

@@ -12,6 +12,7 @@ import io
 import json
 import math
 import re
+import subprocess
 import zipfile
 from pathlib import Path
 
@@ -20,6 +21,7 @@ import pytest
 
 from ocptune.service.cli import _scenario_with_plant, main
 from ocptune.sim.scenarios import SCENARIOS
+from tests._procs import OCPTUNE
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GUARANTEED = (
@@ -382,16 +384,25 @@ def test_without_solver_the_method_chooses_and_the_choice_is_said(
     assert report["solver_choice"]["given"] is False and why in report["solver_choice"]["reason"]
 
 
-def test_fatrop_given_for_a_method_without_stage_structure_warns(capsys) -> None:
+def _subprocess(*argv: str) -> subprocess.CompletedProcess[str]:
+    """``ocptune ARGV`` as a real process: Python's own warnings reach its stderr (pytest
+    captures them only in its own process)."""
+    return subprocess.run(
+        [*OCPTUNE, *argv], capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def test_fatrop_given_for_a_method_without_stage_structure_warns() -> None:
     argv = ["--scenario", "pendulum1", "--sim-time", "0.022", "--solver", "fatrop", "--json"]
-    code, out, err = run(capsys, "simulate", *argv, "--method", "trapezoidal")
-    assert code == 0
-    assert json.loads(out)["solver"] == "fatrop"
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("warning: trapezoidal has no stage structure")
+    done = _subprocess("simulate", *argv, "--method", "trapezoidal")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["solver"] == "fatrop"
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1, done.stderr  # the CLI's line, no Python warning after it
+    assert lines[0].startswith("warning: trapezoidal has no stage structure")
     assert "densely" in lines[0] and "IPOPT is usually faster" in lines[0]
-    code, out, err = run(capsys, "simulate", *argv, "--method", "ms_euler")
-    assert (code, err) == (0, "")
+    done = _subprocess("simulate", *argv, "--method", "ms_euler")
+    assert (done.returncode, done.stderr) == (0, "")
 
 
 # ---- predictions, file names --------------------------------------------------------------

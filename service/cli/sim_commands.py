@@ -9,13 +9,21 @@ import re
 import shutil
 import sys
 import textwrap
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ocptune.mpc import SOLVERS, TRANSCRIPTIONS, check_solver, default_solver, get_method
+from ocptune.mpc import (
+    SOLVERS,
+    TRANSCRIPTIONS,
+    DenseFatropWarning,
+    check_solver,
+    default_solver,
+    get_method,
+)
 from ocptune.service.cli._common import (
     _PLANTS,
     EXIT_OK,
@@ -566,9 +574,15 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     _prepare_outputs(args)
     progress = sys.stderr.isatty() and not args.no_progress and not args.json
     try:
-        result = simulate(
-            scenario, config, sim_time=args.sim_time, progress=progress, predictions=predictions
-        )
+        # Python's warnings as one line each, not two with a source line (as `solve`);
+        # FATROP on an unstructured NLP was said above, in the CLI's words
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("ignore", DenseFatropWarning)
+            result = simulate(
+                scenario, config, sim_time=args.sim_time, progress=progress, predictions=predictions
+            )
+        for message in dict.fromkeys(str(w.message) for w in caught):
+            print(f"warning: {message}", file=sys.stderr)
     except (ImportError, FmuBuildError) as exc:
         logger.debug("plant unavailable", exc_info=True)
         hint = " Use `--plant rk4` to run without the FMU." if plant == "fmu" else ""
