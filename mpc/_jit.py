@@ -41,7 +41,14 @@ import casadi as ca
 
 from ocptune.mpc.errors import CompilationError
 
-__all__ = ["JIT_FLAGS", "BuildInfo", "Compiler", "compiled_library", "find_compiler"]
+__all__ = [
+    "JIT_FLAGS",
+    "UNCOMPILED_REASONS",
+    "BuildInfo",
+    "Compiler",
+    "compiled_library",
+    "find_compiler",
+]
 
 logger = logging.getLogger("ocptune.mpc.solvers")
 #: first-use compiles, ``extra={"jit_event": "start" | "done", ...}``: the CLI's progress
@@ -130,6 +137,17 @@ def _probe_compiler(cc: str | None) -> tuple[Compiler | None, str]:
     return Compiler(command=command, version=proc.stdout), ""
 
 
+#: the values of :attr:`BuildInfo.reason` for an NLP that runs uncompiled
+UNCOMPILED_REASONS = (
+    "jit_off",
+    "env_off",
+    "no_compiler",
+    "too_large",
+    "condensed",
+    "compile_failed",
+)
+
+
 @dataclasses.dataclass(frozen=True, kw_only=True)
 class BuildInfo:
     """How a :class:`~mpc.Solver`'s NLP functions run, and what making them cost.
@@ -152,7 +170,13 @@ class BuildInfo:
     library : str or None
         Path of the loaded library.
     note : str
-        Why the NLP runs uncompiled (empty when compiled or ``jit=False``).
+        Why the NLP runs uncompiled, in words (empty when compiled or ``jit=False``).
+    reason : str
+        Why the NLP runs uncompiled, one of :data:`UNCOMPILED_REASONS` (empty when
+        compiled): ``"jit_off"`` (``jit=False``), ``"env_off"`` (``$OCPTUNE_JIT`` turned
+        ``"auto"`` off), ``"no_compiler"``, ``"too_large"`` (generated code over
+        ``AUTO_MAX_CODE_BYTES``), ``"condensed"`` (no C code for the rootfinder) or
+        ``"compile_failed"`` (the compiler or the cache failed).
     """
 
     jit: bool | str
@@ -162,6 +186,7 @@ class BuildInfo:
     compiler: str | None = None
     library: str | None = None
     note: str = ""
+    reason: str = ""
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

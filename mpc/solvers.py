@@ -272,15 +272,19 @@ def _jit_source(
     without a word (``jit=True`` still compiles).
     """
     if opts.jit is False:
-        return nlp_fun, BuildInfo(jit=False, compiled=False)
+        return nlp_fun, BuildInfo(jit=False, compiled=False, reason="jit_off")
     label = f"{nlp.method}/{name}"
     off = os.environ.get(JIT_ENV, "").strip().lower()
     if opts.jit == "auto" and off in _OFF:
-        return nlp_fun, BuildInfo(jit="auto", compiled=False, note=f"{JIT_ENV}={off}")
+        return nlp_fun, BuildInfo(
+            jit="auto", compiled=False, note=f"{JIT_ENV}={off}", reason="env_off"
+        )
     start = time.perf_counter()
     compiler, reason = find_compiler()
+    why = "compile_failed"  # BuildInfo.reason if a CompilationError ends the build
     try:
         if nlp.discretization.stage_form == "condensed":
+            why = "condensed"
             # CasADi generates no C code for the Newton rootfinder (nor its csparse
             # solve): gcc would stop at their `#error` lines after seconds of work
             raise CompilationError(
@@ -288,12 +292,14 @@ def _jit_source(
                 "generate C code for; pass jit=False or 'auto' (which runs it uncompiled)"
             )
         if compiler is None:
+            why = "no_compiler"
             raise CompilationError(
                 f"no C compiler to compile the NLP of {label}: {reason}. Install gcc, set CC "
                 "to a C compiler, or pass jit=False (or 'auto', which runs uncompiled)"
             )
         code = generate_code(ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options))
         if opts.jit == "auto" and len(code) > AUTO_MAX_CODE_BYTES:
+            why = "too_large"
             raise CompilationError(
                 f"the NLP of {label} is {len(code) / 1e6:.0f} MB of C, more than jit='auto' "
                 f"compiles ({AUTO_MAX_CODE_BYTES / 1e6:.0f} MB: gcc would take minutes); "
@@ -303,7 +309,7 @@ def _jit_source(
     except CompilationError as exc:
         if opts.jit is True:
             raise
-        note = str(exc) if compiler is not None else f"no C compiler: {reason}"
+        note = f"no C compiler: {reason}" if why == "no_compiler" else str(exc)
         if note not in _REPORTED:
             _REPORTED.add(note)
             logger.warning("jit='auto': %s; NLPs run uncompiled (slower solves)", note)
@@ -312,6 +318,7 @@ def _jit_source(
             compiled=False,
             compiler=None if compiler is None else compiler.identity,
             note=note,
+            reason=why,
         )
     return str(path), BuildInfo(
         jit=opts.jit,

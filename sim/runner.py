@@ -299,6 +299,10 @@ class ClosedLoopResult:
     build_time: float
     #: the timed solves ran compiled NLP functions (``Solver.build_info.compiled``)
     compiled: bool = False
+    #: why not, when not: ``BuildInfo.reason`` (:data:`mpc._jit.UNCOMPILED_REASONS`) and
+    #: ``BuildInfo.note`` (in words)
+    uncompiled_reason: str = ""
+    uncompiled_note: str = ""
     #: seconds of ``build_time`` spent getting the compiled NLP (``BuildInfo.compile_time``:
     #: a compile on its first use on this machine, milliseconds from the cache); 0 when a
     #: prebuilt solver was passed
@@ -466,6 +470,8 @@ class ClosedLoopResult:
             "build_time_s": self.build_time,
             "stopped_early": None if self.stopped is None else self.stopped.as_dict(),
             "compiled": self.compiled,
+            "uncompiled_reason": self.uncompiled_reason,
+            "uncompiled_note": self.uncompiled_note,
             "compile_time_s": self.compile_time,
             **self.extra,
         }
@@ -893,6 +899,8 @@ def simulate(
         n_g=solver.nlp.n_g,
         build_time=build_time,
         compiled=solver.build_info.compiled,
+        uncompiled_reason=solver.build_info.reason,
+        uncompiled_note=solver.build_info.note,
         compile_time=compile_time,
         checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
         control_period=scenario.control_period,

@@ -11,6 +11,7 @@ import contextlib
 import io
 import json
 import math
+import os
 import re
 import subprocess
 import zipfile
@@ -490,3 +491,48 @@ def test_two_grids_into_one_out_keep_both_sets_of_figures(two_grids) -> None:
     first, second = (set(r["plots"]) for r in reports)
     assert first and second and not first & second
     assert all(Path(p).is_file() for p in first | second)
+
+
+# ---- why the NLP ran uncompiled ---------------------------------------------------------
+
+
+def _solver_row(stdout: str) -> str:
+    (row,) = [line for line in stdout.splitlines() if re.match(r"solver {2,}\S", line)]
+    return row
+
+
+@pytest.mark.parametrize(
+    ("env", "flags", "said"),
+    [
+        ({"OCPTUNE_JIT": "off"}, (), "(OCPTUNE_JIT=off in the environment turns --jit auto off)"),
+        ({}, ("--jit", "off"), "(--jit off)"),
+        ({"CC": "nowhere-cc"}, (), "(no C compiler: CC='nowhere-cc' is not an executable"),
+    ],
+    ids=["env_off", "jit_off", "no_compiler"],
+)
+def test_the_table_says_why_the_nlp_ran_uncompiled(env, flags, said) -> None:
+    """Each reason made for real: the environment of a real `ocptune simulate` process."""
+    environ = {k: v for k, v in os.environ.items() if k not in ("OCPTUNE_JIT", "CC")}
+    done = subprocess.run(
+        [*OCPTUNE, "simulate", "--scenario", "pendulum1", "--sim-time", "0.022", *flags],
+        capture_output=True, text=True, timeout=120, check=False, env={**environ, **env},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    row = _solver_row(done.stdout)
+    assert f"uncompiled NLP functions {said}" in row, row
+    if "CC" not in env:
+        assert "no C compiler" not in row
+
+
+def test_the_table_says_the_code_was_too_large_to_compile(capsys, monkeypatch) -> None:
+    from ocptune.mpc import find_compiler
+
+    if find_compiler()[0] is None:
+        pytest.skip("no C compiler here: the size limit is checked on generated code only")
+    monkeypatch.delenv("OCPTUNE_JIT", raising=False)
+    monkeypatch.setattr("ocptune.mpc.solvers.AUTO_MAX_CODE_BYTES", 1000)  # pendulum1: ~100 kB
+    code, out, err = run(capsys, "simulate", "--scenario", "pendulum1", "--sim-time", "0.022")
+    assert code == 0, err
+    row = _solver_row(out)
+    assert "uncompiled NLP functions (its generated C code is over what --jit auto" in row, row
+    assert "no C compiler" not in row

@@ -671,14 +671,28 @@ def _simulate_report(
     }
 
 
+#: why the NLP ran uncompiled (``BuildInfo.reason``), in the CLI's words
+_UNCOMPILED_WORDS = {
+    "jit_off": "--jit off",
+    "env_off": "OCPTUNE_JIT={value} in the environment turns --jit auto off",
+    "no_compiler": "{note}",
+    "too_large": "its generated C code is over what --jit auto compiles; --jit on compiles it",
+    "condensed": "condensed stages: CasADi generates no C code for their rootfinder",
+    "compile_failed": "compiling failed: {note}",
+}
+
+
 def _compiled_words(report: dict[str, Any]) -> str:
-    """How the timed NLP functions ran (a compile is part of the solver build, not of a
-    solve time)."""
+    """How the timed NLP functions ran, and if uncompiled why (``BuildInfo.reason``; a
+    compile is part of the solver build, not of a solve time)."""
     if report["compiled"]:
         return "compiled NLP functions"
-    return "uncompiled NLP functions" + (
-        " (--jit off)" if report["jit"] is False else " (no C compiler)"
-    )
+    note = str(report.get("uncompiled_note") or "")
+    words = _UNCOMPILED_WORDS.get(str(report.get("uncompiled_reason") or ""))
+    if words is None:  # a prebuilt solver of unknown origin
+        return "uncompiled NLP functions" + (f" ({note})" if note else "")
+    value = note.partition("=")[2] or "off"
+    return f"uncompiled NLP functions ({words.format(note=note, value=value)})"
 
 
 def _ms(seconds: float | None) -> str:
