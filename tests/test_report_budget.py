@@ -520,3 +520,35 @@ def test_cli_borders_give_back_the_very_floats() -> None:
         assert list(_parse_borders(cli_borders(borders))) == borders
     assert cli_borders([0, 0.6, 2.1, 4.6]) == "0,0.6,2.1,4.6"  # round numbers stay short
     assert cli_borders([0, 1 / 3], exact=False) == "0,0.333333"
+
+
+# ------------------------------------------------------------------------------------------
+# the pruned summary: numbers counted together, scenario names intact
+# ------------------------------------------------------------------------------------------
+
+
+def test_prune_reasons_are_grouped_with_scenario_names_kept(tmp_path) -> None:
+    study, url = hand_study(tmp_path, TRIALS[:1], name="pruned")
+    reasons = [
+        "pendulum1: fallbacks 3 of 30 solves (previous plan + failed, > 2%)",
+        "pendulum1: fallbacks 12 of 30 solves (previous plan + failed, > 2%)",
+        "pendulum3: fallbacks 40 of 546 solves (previous plan + failed, > 2%); stopped early "
+        "at t = 0.451 s (run 0, step 41; 546 steps planned): 12 fallbacks > 10",
+    ]
+    for reason in reasons:
+        trial = study.ask()
+        trial.set_user_attr("prune_reason", reason)
+        study.tell(trial, state=TrialState.PRUNED)
+    out = tmp_path / "report"
+    summary = write_report(study, out)
+    kind = "pendulum1: fallbacks # of # solves (previous plan + failed, > #%)"
+    stopped = (
+        "pendulum3: fallbacks # of # solves (previous plan + failed, > #%); stopped early at "
+        "t = # s (run #, step #; # steps planned): # fallbacks > #"
+    )
+    assert summary["prune_reasons"] == {kind: 2, stopped: 1}
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["report", "--study", "pruned", "--storage", url, "--out", str(out)]) == 0
+    printed = " ".join(text.getvalue().split())
+    assert f"pruned 2 × {kind}" in printed and f"pruned 1 × {stopped}" in printed

@@ -207,9 +207,14 @@ def _pareto(points: Sequence[_Point]) -> list[_Point]:
     return out
 
 
+#: a number standing on its own: not the digits of a name (``pendulum1``, ``N_l2``)
+_NUMBER = re.compile(r"(?<![A-Za-z0-9_.])[-+]?\d+(\.\d+)?(e[-+]?\d+)?")
+
+
 def _reason_kind(reason: str) -> str:
-    """A prune reason with its numbers replaced by ``#``, so equal causes count together."""
-    return re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", reason)
+    """A prune reason with its numbers replaced by ``#``, so equal causes count together;
+    digits inside names (``pendulum1: ...``) are kept."""
+    return _NUMBER.sub("#", reason)
 
 
 def _reason(trial: FrozenTrial) -> str:
