@@ -951,7 +951,8 @@ def write_plots(
     """Write the closed-loop and solve-time PNGs of ``result`` into ``out_dir``.
 
     Files, named by ``stem = result.stem(tag)`` (``<scenario>_<method>_<tag>``, the tag by
-    default a short hash of the configuration, so two grids never overwrite each other):
+    default a short hash of the configuration and the scenario's options, so two grids or
+    plants never overwrite each other):
     ``<stem>_closed_loop.png`` (``result.runs[0]``), ``<stem>_solve_times.png`` (all runs)
     and, with several runs, ``<stem>_closed_loop_run<i>.png`` for ``result.runs[i]``,
     ``1 <= i < MAX_RUN_PLOTS`` (0-based like the keys written by ``result.save``).

@@ -318,15 +318,24 @@ class ClosedLoopResult:
     input_units: tuple[str, ...] = ()
     #: set when a :class:`StopRule` ended the call early (the runs are cut there)
     stopped: EarlyStop | None = None
+    #: the scenario's options other than its defaults (``Scenario.options``, e.g.
+    #: ``{"plant": "rk4"}``)
+    scenario_options: dict[str, Any] = field(default_factory=dict)
 
     def stem(self, tag: str | None = None) -> str:
         """A file-name stem that tells runs apart: ``<scenario>_<method>_<tag>``, the tag by
         default a short hash of the controller configuration (method, nodes, borders,
-        solver and its options), so two grids never overwrite each other's files."""
+        solver and its options) and of the scenario's options other than its defaults
+        (:attr:`scenario_options`: ``--plant rk4`` and the FMU plant are two runs), so two
+        grids or plants never overwrite each other's files. Without such options the hash
+        is of the configuration alone, as before the options were part of it."""
         if tag is None:
             import hashlib
 
-            text = json.dumps(self.config.as_dict(), sort_keys=True, default=str)
+            named: dict[str, Any] = self.config.as_dict()
+            if self.scenario_options:
+                named = {"config": named, "scenario_options": self.scenario_options}
+            text = json.dumps(named, sort_keys=True, default=str)
             tag = hashlib.sha256(text.encode()).hexdigest()[:8]
         return f"{self.scenario}_{self.config.method}_{tag}"
 
@@ -442,6 +451,7 @@ class ClosedLoopResult:
         iters = self._cat("iterations", skip_first=False)
         return {
             "scenario": self.scenario,
+            "scenario_options": dict(self.scenario_options),
             **self.config.as_dict(),
             "n_runs": len(self.runs),
             "n_steps": int(sum(r.t.size for r in self.runs)),
@@ -909,6 +919,7 @@ def simulate(
         input_names=tuple(scenario.model.input_names),
         input_units=tuple(scenario.model.input_units),
         stopped=None if watch is None else watch.stopped,
+        scenario_options=dict(scenario.options),
     )
     if result.stopped is not None:
         logger.info(

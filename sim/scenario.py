@@ -79,6 +79,10 @@ class Scenario:
     phases : sequence of (str, float)
         Named phases by their start time [s] (``oos_hybrid``: approach, escape, return),
         marked on plots.
+    options : mapping
+        The options :func:`sim.scenarios.get_scenario` built it with that differ from the
+        factory's defaults (e.g. ``{"plant": "rk4"}``; empty for the defaults): part of
+        the names of a run's files (:meth:`sim.runner.ClosedLoopResult.stem`).
     """
 
     name: str
@@ -100,6 +104,7 @@ class Scenario:
     input_labels: Sequence[str] = ()
     quantities: Mapping[str, Quantity] = field(default_factory=dict)
     phases: Sequence[tuple[str, float]] = ()
+    options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.control_period > 0 or not self.duration >= self.control_period:

@@ -536,3 +536,25 @@ def test_the_table_says_the_code_was_too_large_to_compile(capsys, monkeypatch) -
     row = _solver_row(out)
     assert "uncompiled NLP functions (its generated C code is over what --jit auto" in row, row
     assert "no C compiler" not in row
+
+
+# ---- output names: the scenario's options are part of them --------------------------------
+
+
+def test_runs_with_different_plants_into_one_directory_keep_both(capsys, tmp_path: Path) -> None:
+    base = ["simulate", "--scenario", "oos_tracking", "--sim-time", "0.3", "--json"]
+    stems = {}
+    for plant in ("rk4", "fmu", None):
+        flags = [] if plant is None else ["--plant", plant]
+        code, out, err = run(capsys, *base, *flags, "--out", str(tmp_path))
+        assert code == 0, err
+        report = json.loads(out)
+        assert report["plant"] == (plant or "fmu")
+        stems[plant] = report["stem"]
+    assert stems["rk4"] != stems["fmu"]
+    assert stems[None] == stems["fmu"]  # the default plant named or not: one run, one name
+    written = sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".json")
+    assert written == sorted({f"{stems['rk4']}.json", f"{stems['fmu']}.json"})
+    for plant in ("rk4", "fmu"):
+        saved = json.loads((tmp_path / f"{stems[plant]}.json").read_text())
+        assert saved["scenario_options"] == ({"plant": "rk4"} if plant == "rk4" else {})

@@ -88,8 +88,9 @@ target left the camera pyramid [deg]), loop time and the share of it spent outsi
 solver.
 
 Files: --out DIR writes the figures and the trajectories (.npz) and metrics (.json) into
-DIR, named <scenario>_<method>_<tag>, the tag a hash of the controller configuration unless
---tag gives one, so runs of two grids into one DIR keep both.
+DIR, named <scenario>_<method>_<tag>, the tag a hash of the controller configuration and
+of the scenario's options other than its defaults (--plant rk4) unless --tag gives one, so
+runs of two grids or two plants into one DIR keep both.
 
 exit status:
   0  the closed loop ran; solves that did not converge are counted in "solves"
@@ -251,7 +252,8 @@ def _add_simulate(commands: Any) -> None:
         "--tag",
         metavar="TEXT",
         help="the <tag> of the file names (default: a short hash of the controller "
-        "configuration, so two grids never overwrite each other's files)",
+        "configuration and the scenario's options, so two grids or plants never overwrite "
+        "each other's files)",
     )
     simulate_.add_argument(
         "--plot",

@@ -8,6 +8,7 @@ what type — and never as a Python ``TypeError`` from inside the factory.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import logging
@@ -270,8 +271,12 @@ def get_scenario(name: str, /, **options: Any) -> Scenario:
     if not options:
         return factory()  # an error now is a bug of the factory: let it show
     given = ", ".join(f"{k}={v!r}" for k, v in options.items())
+    defaults = scenario_options(name) or {}
+    # the options that make it another scenario than the default one (Scenario.options)
+    other = {k: v for k, v in options.items() if k not in defaults or defaults[k] != v}
     try:
-        return factory(**options)
+        scenario = factory(**options)
+        return dataclasses.replace(scenario, options=other) if other else scenario
     except InvalidScenarioError as exc:
         text = str(exc).rstrip().rstrip(".")
         if name in text:  # "Scenario 'pendulum1' has no initial state"
