@@ -390,3 +390,26 @@ def test_reset_recovers_after_a_failed_step(fmu_path: pathlib.Path) -> None:
             plant.step(np.zeros(5), 0.1)
         with pytest.raises(InvalidPlantError, match="non-zero"):
             plant.reset(np.zeros(13))
+
+
+def _fmi_unit(unit: str | None) -> str:
+    """A model's display unit in FMI's spelling: ``N·m`` is ``N.m``, ``-`` no unit."""
+    return "" if unit in (None, "", "-") else unit.replace("·", ".")
+
+
+def test_the_models_units_are_the_fmus(fmu_path: pathlib.Path) -> None:
+    """Axis labels read the model's units: they must be those the FMU declares for the
+    variables the plant connects to each state and input (modelDescription.xml)."""
+    from ocptune.sim.scenarios import get_scenario
+
+    md = fmpy.read_model_description(str(fmu_path))
+    declared = {v.name: v.unit or "" for v in md.modelVariables}
+    applied = tuple(name.replace("_cmd_", "_act_") for name in INPUTS)
+    for name in ("oos_tracking", "oos_hybrid"):
+        model = get_scenario(name, plant="rk4").model
+        assert len(model.state_units) == len(STATE) and len(model.input_units) == len(INPUTS)
+        for names, units in ((STATE, model.state_units), (INPUTS, model.input_units)):
+            assert [declared[n] for n in names] == [_fmi_unit(u) for u in units], name
+        assert [declared[n] for n in applied] == [_fmi_unit(u) for u in model.input_units]
+    # the spelling is not vacuous: the FMU declares units, and N.m among them
+    assert declared["p_x"] == "m" and declared["tau_cmd_x"] == "N.m" and declared["q_w"] == ""

@@ -241,3 +241,42 @@ def test_plot_into_given_axes_and_import_stays_light() -> None:
     assert plot_jacobian_pattern(build("pendulum1", "ms_euler"), ax=ax) is fig
     code = "import sys, ocptune.mpc, ocptune.mpc.sparsity; sys.exit('matplotlib' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+@pytest.mark.parametrize(
+    ("model", "method", "grid"),
+    [("pendulum1", "ms_euler", {}), ("spacecraft", "ms_rk4", {})],
+)
+def test_the_matrix_shades_state_and_input_columns(tmp_path, model, method, grid) -> None:
+    """Every column is shaded in the colour of its kind, read from the saved figure's Axes
+    patches; the kinds from the declared stage dimensions (nx states, then nu inputs: so
+    shooting methods, whose FATROP stages hold the inputs and nothing else as nu)."""
+    nlp = build(model, method, **grid)
+    s = nlp.structure
+    assert s is not None
+    # the terminal stage has no input: a variable there is the terminal region's slack
+    # (spacecraft's region is softened, test_slack_column_of_a_softened_terminal_region)
+    kinds = [("state", "input")] * (s.N) + [("state", "slack")]
+    expected = np.concatenate(
+        [[a] * nx + [b] * nu for (a, b), nx, nu in zip(kinds, s.nx, s.nu, strict=True)]
+    )
+    assert expected.size == nlp.n_x and {"state", "input"} <= set(expected)
+    path = tmp_path / "jac.png"
+    fig = plot_jacobian_pattern(nlp, path, label=model)
+    assert path.read_bytes().startswith(b"\x89PNG")
+    ax = fig.axes[0]
+    colour_of = {
+        h.get_label().split(":")[0]: to_hex(h.get_facecolor())
+        for h in ax.get_legend().legend_handles
+    }
+    assert colour_of["state"] != colour_of["input"]
+    shaded = np.full(nlp.n_x, "", dtype=object)
+    for patch in ax.patches:
+        box = patch.get_path().transformed(patch.get_patch_transform()).get_extents()
+        assert patch.get_alpha() is not None and 0 < patch.get_alpha() < 1  # behind the dots
+        kind = next(k for k, c in colour_of.items() if c == to_hex(patch.get_facecolor()))
+        columns = np.arange(nlp.n_x)
+        inside = (columns > box.x0) & (columns < box.x1)
+        assert not any(shaded[inside]), "a column shaded twice"
+        shaded[inside] = kind
+    assert shaded.tolist() == expected.tolist()
