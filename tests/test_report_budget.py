@@ -294,11 +294,11 @@ def test_j1_axes_give_each_trials_own_milliseconds_and_the_control_period(built,
         assert not ax.child_axes  # no axis that maps J1 to ms by one factor
         assert [ln for ln in ax.collections if ln.get_gid() == PERIOD_GID] == []
         assert ax.get_title().endswith("\nevery trial's own q95 < Δt = 11 ms")
-        for text in [t.get_text() for t in ax.texts]:
-            m = re.fullmatch(r"(\d+): ([\d.]+) ms", text)
-            if m:
-                labels[int(m.group(1))] = float(m.group(2))
-    assert set(labels) == {t.number for t in study.best_trials}
+    for text in [t.get_text() for t in pareto.legends[0].get_texts()]:
+        m = re.fullmatch(r"(\d+): ([\d.]+) ms", text)
+        if m:
+            labels[int(m.group(1))] = float(m.group(2))
+    assert {t.number for t in study.best_trials} <= set(labels)
     for number, ms in labels.items():
         assert ms == pytest.approx(own_ms(study.trials[number]), rel=5e-3)
     # horizon.png: the own q95 [ms] over T, Δt at its value

@@ -92,17 +92,16 @@ def test_the_recommended_trials_milliseconds_are_its_own_q95(reported) -> None:
     assert local != stored
 
 
-def test_the_pareto_figure_labels_each_front_trial_with_its_own_q95(reported) -> None:
+def test_the_pareto_figure_lists_each_front_trial_with_its_own_q95(reported) -> None:
     study = reported["study"]
     fig = report_figures(study)["pareto.png"]
     front = {t.number for t in study.best_trials}
     labelled = {}
-    for ax in fig.axes:
-        for text in ax.texts:
-            m = re.fullmatch(r"(\d+): ([\d.]+) ms", text.get_text())
-            if m:
-                labelled[int(m.group(1))] = float(m.group(2))
-    assert set(labelled) == front
+    for text in fig.legends[0].get_texts():
+        m = re.fullmatch(r"(\d+): ([\d.]+) ms", text.get_text())
+        if m:
+            labelled[int(m.group(1))] = float(m.group(2))
+    assert front <= set(labelled)  # and the filtered panel's front, if other trials
     for number, ms in labelled.items():
         assert ms == pytest.approx(own_q95_ms(study.trials[number]), rel=5e-3)
     # no axis maps J1 to milliseconds by one factor: the trials' baselines differ

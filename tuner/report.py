@@ -1355,7 +1355,7 @@ def _q95_panel(
         )  # fmt: skip
     clock = "CPU" if t.clock == "cpu" else "wall-clock"
     mean = ", mean over the scenarios" if scenarios > 1 else ""
-    ax.set_ylabel(f"the trial's own q95 ({clock}{mean}) [ms], lower is better")
+    ax.set_ylabel(f"the trial's own q95 [ms]\n({clock}{mean}), lower is better")
     ax.set_xlabel("horizon T [s]")
     ax.grid(True, which="both", linewidth=0.3, alpha=0.5)
 
@@ -1440,13 +1440,31 @@ def _plot_pareto(a: _Analysis, colours: dict[Group, Any]) -> Figure:
         )
     if a.budget != 1.0:
         extras.append((_line_handle(**_BUDGET_STYLE), f"budget $J_1$ = {a.budget:g}"))
+    # each Pareto trial's own q95 (a front's points are often too close for long labels)
+    front = sorted({p.number: p for p in (*a.front, *a.front_kept)}.values(), key=_by_j1)
+    timed = [p for p in front if p.mean_q95_ms is not None]
+    if timed:
+        mean = ", mean over\nthe scenarios" if len(a.spec.scenarios) > 1 else ""
+        extras.append((_line_handle(linestyle="none"), f"Pareto trials' own q95{mean}:"))
+        for p in timed[:_MAX_LISTED]:
+            extras.append((_line_handle(linestyle="none"), f"{p.number}: {p.mean_q95_ms:.3g} ms"))
+        if len(timed) > _MAX_LISTED:
+            more = len(timed) - _MAX_LISTED
+            extras.append((_line_handle(linestyle="none"), f"(+{more} more: pareto.csv)"))
     _legend(fig, axes[1], extras)
-    own = "its own q95" + (", mean over the scenarios" if len(a.spec.scenarios) > 1 else "")
     fig.suptitle(
-        f"Pareto front (black edges; labels: trial: {own}), lower is better on both axes; "
+        "Pareto front (black edges, numbers = trials), lower is better on both axes; "
         "dashed: the baseline"
     )
     return fig
+
+
+#: Pareto trials whose own q95 the Pareto figure's legend lists
+_MAX_LISTED = 12
+
+
+def _by_j1(p: _Point) -> tuple[float, float, int]:
+    return (p.j1, p.j2, p.number)
 
 
 def _draw_front(ax: Axes, pareto: Sequence[_Point], colours: dict[Group, Any]) -> None:
@@ -1476,9 +1494,8 @@ def _draw_front(ax: Axes, pareto: Sequence[_Point], colours: dict[Group, Any]) -
     for k, p in enumerate(ordered):
         # alternate sides: neighbours on a front are often closer than a label
         right = k % 2 == 0
-        ms = p.mean_q95_ms
         ax.annotate(
-            str(p.number) if ms is None else f"{p.number}: {ms:.3g} ms",
+            str(p.number),
             (p.j1, p.j2),
             textcoords="offset points",
             xytext=(6, 3) if right else (-6, -3),
