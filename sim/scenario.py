@@ -84,6 +84,10 @@ class Scenario:
         max), "horizon_bounds": (min, max)}`` [s] (either may be left out); None: the tuner
         derives them from ``control_period`` and ``baseline_horizon``
         (:func:`ocptune.tuner.space.default_bounds`).
+    options : mapping
+        The options :func:`sim.scenarios.get_scenario` built it with that differ from the
+        factory's defaults (e.g. ``{"plant": "rk4"}``; empty for the defaults): part of
+        the names of a run's files (:meth:`sim.runner.ClosedLoopResult.stem`).
     """
 
     name: str
@@ -106,6 +110,7 @@ class Scenario:
     quantities: Mapping[str, Quantity] = field(default_factory=dict)
     phases: Sequence[tuple[str, float]] = ()
     search_bounds: Mapping[str, tuple[float, float]] | None = None
+    options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not self.control_period > 0 or not self.duration >= self.control_period:

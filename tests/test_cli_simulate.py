@@ -11,7 +11,9 @@ import contextlib
 import io
 import json
 import math
+import os
 import re
+import subprocess
 import zipfile
 from pathlib import Path
 
@@ -20,6 +22,7 @@ import pytest
 
 from ocptune.service.cli import _scenario_with_plant, main
 from ocptune.sim.scenarios import SCENARIOS
+from tests._procs import OCPTUNE
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 GUARANTEED = (
@@ -29,7 +32,7 @@ GUARANTEED = (
     "solve_time",
     "closed_loop_cost",
     "max_position_error_m",
-    "failures",
+    "fallbacks",
     "fov_violation_max",
 )
 
@@ -62,7 +65,7 @@ def test_pendulum_json_has_the_guaranteed_keys(capsys) -> None:
     assert report["fov_violation_max"] is None
     # the pendulum scenarios take no plant option: their one plant is the model by RK4
     assert (report["plant"], report["plant_choices"]) == ("rk4", [])
-    assert report["failures"] == 0
+    assert report["fallbacks"] == 0
     assert report["closed_loop_cost"] > 0
     # the whole summary is there too: 3 runs of 0.2 s / 0.011 s = 18 steps each
     assert report["n_runs"] == 3 and report["n_steps"] == 3 * 18
@@ -382,16 +385,25 @@ def test_without_solver_the_method_chooses_and_the_choice_is_said(
     assert report["solver_choice"]["given"] is False and why in report["solver_choice"]["reason"]
 
 
-def test_fatrop_given_for_a_method_without_stage_structure_warns(capsys) -> None:
+def _subprocess(*argv: str) -> subprocess.CompletedProcess[str]:
+    """``ocptune ARGV`` as a real process: Python's own warnings reach its stderr (pytest
+    captures them only in its own process)."""
+    return subprocess.run(
+        [*OCPTUNE, *argv], capture_output=True, text=True, timeout=120, check=False
+    )
+
+
+def test_fatrop_given_for_a_method_without_stage_structure_warns() -> None:
     argv = ["--scenario", "pendulum1", "--sim-time", "0.022", "--solver", "fatrop", "--json"]
-    code, out, err = run(capsys, "simulate", *argv, "--method", "trapezoidal")
-    assert code == 0
-    assert json.loads(out)["solver"] == "fatrop"
-    lines = err.splitlines()
-    assert len(lines) == 1 and lines[0].startswith("warning: trapezoidal has no stage structure")
+    done = _subprocess("simulate", *argv, "--method", "trapezoidal")
+    assert done.returncode == 0, done.stderr
+    assert json.loads(done.stdout)["solver"] == "fatrop"
+    lines = done.stderr.splitlines()
+    assert len(lines) == 1, done.stderr  # the CLI's line, no Python warning after it
+    assert lines[0].startswith("warning: trapezoidal has no stage structure")
     assert "densely" in lines[0] and "IPOPT is usually faster" in lines[0]
-    code, out, err = run(capsys, "simulate", *argv, "--method", "ms_euler")
-    assert (code, err) == (0, "")
+    done = _subprocess("simulate", *argv, "--method", "ms_euler")
+    assert (done.returncode, done.stderr) == (0, "")
 
 
 # ---- predictions, file names --------------------------------------------------------------
@@ -479,3 +491,70 @@ def test_two_grids_into_one_out_keep_both_sets_of_figures(two_grids) -> None:
     first, second = (set(r["plots"]) for r in reports)
     assert first and second and not first & second
     assert all(Path(p).is_file() for p in first | second)
+
+
+# ---- why the NLP ran uncompiled ---------------------------------------------------------
+
+
+def _solver_row(stdout: str) -> str:
+    (row,) = [line for line in stdout.splitlines() if re.match(r"solver {2,}\S", line)]
+    return row
+
+
+@pytest.mark.parametrize(
+    ("env", "flags", "said"),
+    [
+        ({"OCPTUNE_JIT": "off"}, (), "(OCPTUNE_JIT=off in the environment turns --jit auto off)"),
+        ({}, ("--jit", "off"), "(--jit off)"),
+        ({"CC": "nowhere-cc"}, (), "(no C compiler: CC='nowhere-cc' is not an executable"),
+    ],
+    ids=["env_off", "jit_off", "no_compiler"],
+)
+def test_the_table_says_why_the_nlp_ran_uncompiled(env, flags, said) -> None:
+    """Each reason made for real: the environment of a real `ocptune simulate` process."""
+    environ = {k: v for k, v in os.environ.items() if k not in ("OCPTUNE_JIT", "CC")}
+    done = subprocess.run(
+        [*OCPTUNE, "simulate", "--scenario", "pendulum1", "--sim-time", "0.022", *flags],
+        capture_output=True, text=True, timeout=120, check=False, env={**environ, **env},
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    row = _solver_row(done.stdout)
+    assert f"uncompiled NLP functions {said}" in row, row
+    if "CC" not in env:
+        assert "no C compiler" not in row
+
+
+def test_the_table_says_the_code_was_too_large_to_compile(capsys, monkeypatch) -> None:
+    from ocptune.mpc import find_compiler
+
+    if find_compiler()[0] is None:
+        pytest.skip("no C compiler here: the size limit is checked on generated code only")
+    monkeypatch.delenv("OCPTUNE_JIT", raising=False)
+    monkeypatch.setattr("ocptune.mpc.solvers.AUTO_MAX_CODE_BYTES", 1000)  # pendulum1: ~100 kB
+    code, out, err = run(capsys, "simulate", "--scenario", "pendulum1", "--sim-time", "0.022")
+    assert code == 0, err
+    row = _solver_row(out)
+    assert "uncompiled NLP functions (its generated C code is over what --jit auto" in row, row
+    assert "no C compiler" not in row
+
+
+# ---- output names: the scenario's options are part of them --------------------------------
+
+
+def test_runs_with_different_plants_into_one_directory_keep_both(capsys, tmp_path: Path) -> None:
+    base = ["simulate", "--scenario", "oos_tracking", "--sim-time", "0.3", "--json"]
+    stems = {}
+    for plant in ("rk4", "fmu", None):
+        flags = [] if plant is None else ["--plant", plant]
+        code, out, err = run(capsys, *base, *flags, "--out", str(tmp_path))
+        assert code == 0, err
+        report = json.loads(out)
+        assert report["plant"] == (plant or "fmu")
+        stems[plant] = report["stem"]
+    assert stems["rk4"] != stems["fmu"]
+    assert stems[None] == stems["fmu"]  # the default plant named or not: one run, one name
+    written = sorted(p.name for p in tmp_path.iterdir() if p.suffix == ".json")
+    assert written == sorted({f"{stems['rk4']}.json", f"{stems['fmu']}.json"})
+    for plant in ("rk4", "fmu"):
+        saved = json.loads((tmp_path / f"{stems[plant]}.json").read_text())
+        assert saved["scenario_options"] == ({"plant": "rk4"} if plant == "rk4" else {})

@@ -70,7 +70,7 @@ def metrics(j1: float, number: int, period: float) -> dict[str, Any]:
     return {
         "closed_loop_cost": 1.0,
         "outcomes": dict(OUTCOME_COUNTS),
-        "failures": OUTCOME_COUNTS["previous_plan"] + OUTCOME_COUNTS["failed"],
+        "fallbacks": OUTCOME_COUNTS["previous_plan"] + OUTCOME_COUNTS["failed"],
         "n_steps": sum(OUTCOME_COUNTS.values()),
         "solve_cpu_time_q95_s": q95,
         "solve_time_q95_s": q95,
@@ -157,11 +157,6 @@ def figures(built: tuple[optuna.Study, str]) -> dict[str, Any]:
 
 def group(t: FrozenTrial) -> tuple[int, int]:
     return (t.params["n_nodes"], t.params["n_intervals"])
-
-
-def ms_per_j1(study: optuna.Study) -> float:
-    baseline = study.user_attrs["baseline"]
-    return 1e3 * float(np.mean([b["solve_cpu_time_q95_s"] for b in baseline.values()]))
 
 
 def period_line(ax: Any) -> Any:
@@ -273,32 +268,54 @@ def test_the_summary_gives_milliseconds_and_the_control_period(built, report) ->
     period_ms = 1e3 * study.user_attrs["control_period"]
     assert rt["control_period_ms"] == pytest.approx(period_ms) == pytest.approx(11.0)
     assert rt["baseline_q95_ms"] == {SCENARIO: pytest.approx(1e3 * BASELINE_Q95)}
-    assert rt["ms_per_J1"] == pytest.approx(ms_per_j1(study))
-    assert rt["budget_ms"] == pytest.approx(ms_per_j1(study))  # budget 1
-    assert rt["control_period_as_J1"] == pytest.approx(period_ms / ms_per_j1(study))
+    # no J1 -> ms factor: J1 is relative to each trial's own worker's baseline
+    assert not {"ms_per_J1", "budget_ms", "control_period_as_J1"} & set(rt)
     assert "J1 = 1" in rt["explanation"] and "Δt = 11 ms" in rt["explanation"]
+    assert "its own measured q95" in rt["explanation"]
     assert {"J1", "J1_study", "J2"} <= set(summary["objectives"])
     assert "worker that ran the trial" in summary["objectives"]["J1"]
     assert "study's stored baseline" in summary["objectives"]["J1_study"]
 
 
-def test_j1_axes_carry_milliseconds_and_the_control_period(built, figures) -> None:
+def own_ms(t: FrozenTrial) -> float:
+    return 1e3 * t.user_attrs[SCENARIO]["solve_cpu_time_q95_s"]
+
+
+def test_j1_axes_give_each_trials_own_milliseconds_and_the_control_period(built, figures) -> None:
     study, _ = built
-    k = ms_per_j1(study)
-    at = 1e3 * study.user_attrs["control_period"] / k  # Δt on the J1 scale: 2.2
+    period_ms = 1e3 * study.user_attrs["control_period"]
+    done = study.get_trials(states=(TrialState.COMPLETE,))
+    assert max(own_ms(t) for t in done) < period_ms  # no trial is ringed
     pareto = figures["pareto.png"]
     panels = [ax for ax in pareto.axes if "J_1" in ax.get_xlabel()]
     assert len(panels) == 2
+    labels = {}
     for ax in panels:
-        assert period_line(ax).get_xdata() == pytest.approx([at, at])
-        assert ax.get_xlim()[0] <= at <= ax.get_xlim()[1]
-        (ms_axis,) = ax.child_axes
-        assert "[ms]" in ms_axis.get_xlabel()
-        # the secondary axis maps J1 to J1 × the baseline's q95 [ms]
-        assert ms_axis._functions[0](np.array([1.0, 2.0])) == pytest.approx([k, 2 * k])
-    solve = next(ax for ax in figures["horizon.png"].axes if "J_1" in ax.get_ylabel())
-    assert period_line(solve).get_ydata() == pytest.approx([at, at])
-    assert "[ms]" in solve.child_axes[0].get_ylabel()
+        assert not ax.child_axes  # no axis that maps J1 to ms by one factor
+        assert [ln for ln in ax.collections if ln.get_gid() == PERIOD_GID] == []
+        assert ax.get_title().endswith("\nevery trial's own q95 < Δt = 11 ms")
+    for text in [t.get_text() for t in pareto.legends[0].get_texts()]:
+        m = re.fullmatch(r"(\d+): ([\d.]+) ms", text)
+        if m:
+            labels[int(m.group(1))] = float(m.group(2))
+    assert {t.number for t in study.best_trials} <= set(labels)
+    for number, ms in labels.items():
+        assert ms == pytest.approx(own_ms(study.trials[number]), rel=5e-3)
+    # horizon.png: the own q95 [ms] over T, Δt at its value
+    q95 = next(ax for ax in figures["horizon.png"].axes if "own q95" in ax.get_ylabel())
+    assert period_line(q95).get_ydata() == pytest.approx([period_ms, period_ms])
+    drawn = sorted(y for c in q95.collections for y in np.asarray(c.get_offsets())[:, 1])
+    assert drawn == pytest.approx(sorted(own_ms(t) for t in done))
+
+
+def test_a_trial_whose_own_q95_reaches_dt_is_ringed(tmp_path) -> None:
+    slow = [(1, [0, 0.3, 0.8], 0.6, 0.9), (2, [0, 0.5], 2.4, 0.7)]  # 2.4 × 5 ms > 11 ms
+    study, _ = hand_study(tmp_path, slow, name="slow")
+    fig = report_figures(study)["pareto.png"]
+    for ax in [ax for ax in fig.axes if "J_1" in ax.get_xlabel()]:
+        (rings,) = [c for c in ax.collections if c.get_gid() == PERIOD_GID]
+        assert np.asarray(rings.get_offsets()).tolist() == [[2.4, 0.7]]
+        assert ax.get_title().endswith("\nringed: own q95 ≥ Δt = 11 ms (1 trials)")
 
 
 def test_the_real_time_figure_draws_dt_at_the_control_period(built, figures) -> None:
@@ -393,8 +410,9 @@ def test_the_printed_report_states_the_rule_the_reason_and_the_outcomes(built, p
     assert summary["recommended"]["reason"] in text
     for word in ("J1", "J1_study", "J2"):
         assert any(line.startswith(f"{word} ") for line in out.splitlines()), word
-    # under each Pareto trial: its solves per class, with the classes' own names
-    counts = ", ".join(f"{OUTCOME_COUNTS[c]} {c}" for c in OUTCOMES)
+    # under each Pareto trial: its solves per class, in the words `simulate` shows them by
+    words = ("converged", "iteration limit", "previous plan", "failed")
+    counts = ", ".join(f"{w} {OUTCOME_COUNTS[c]}" for c, w in zip(OUTCOMES, words, strict=True))
     rows = [line for line in out.splitlines() if line.strip().startswith(SCENARIO)]
     assert len(rows) == len(study.best_trials)
     assert all(f"solves {counts}" in row for row in rows)
@@ -502,3 +520,35 @@ def test_cli_borders_give_back_the_very_floats() -> None:
         assert list(_parse_borders(cli_borders(borders))) == borders
     assert cli_borders([0, 0.6, 2.1, 4.6]) == "0,0.6,2.1,4.6"  # round numbers stay short
     assert cli_borders([0, 1 / 3], exact=False) == "0,0.333333"
+
+
+# ------------------------------------------------------------------------------------------
+# the pruned summary: numbers counted together, scenario names intact
+# ------------------------------------------------------------------------------------------
+
+
+def test_prune_reasons_are_grouped_with_scenario_names_kept(tmp_path) -> None:
+    study, url = hand_study(tmp_path, TRIALS[:1], name="pruned")
+    reasons = [
+        "pendulum1: fallbacks 3 of 30 solves (previous plan + failed, > 2%)",
+        "pendulum1: fallbacks 12 of 30 solves (previous plan + failed, > 2%)",
+        "pendulum3: fallbacks 40 of 546 solves (previous plan + failed, > 2%); stopped early "
+        "at t = 0.451 s (run 0, step 41; 546 steps planned): 12 fallbacks > 10",
+    ]
+    for reason in reasons:
+        trial = study.ask()
+        trial.set_user_attr("prune_reason", reason)
+        study.tell(trial, state=TrialState.PRUNED)
+    out = tmp_path / "report"
+    summary = write_report(study, out)
+    kind = "pendulum1: fallbacks # of # solves (previous plan + failed, > #%)"
+    stopped = (
+        "pendulum3: fallbacks # of # solves (previous plan + failed, > #%); stopped early at "
+        "t = # s (run #, step #; # steps planned): # fallbacks > #"
+    )
+    assert summary["prune_reasons"] == {kind: 2, stopped: 1}
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["report", "--study", "pruned", "--storage", url, "--out", str(out)]) == 0
+    printed = " ".join(text.getvalue().split())
+    assert f"pruned 2 × {kind}" in printed and f"pruned 1 × {stopped}" in printed

@@ -34,7 +34,7 @@ def test_the_oos_servicer_gets_the_seeds_bounds() -> None:
 def test_a_pendulum_gets_bounds_around_its_own_horizons(name: str) -> None:
     sc = get_scenario(name)
     space = derive_space([name])
-    lmin, lmax = space.length_bounds
+    lmin = space.length_bounds[0]
     tmin, tmax = space.horizon_bounds
     assert lmin == pytest.approx(sc.control_period)  # the first interval is at least Δt
     for horizon in (0.1, 0.3, 0.5):  # the seed's configurations 0110, 0330, 0550

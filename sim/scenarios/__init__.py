@@ -24,6 +24,7 @@ broken one raises an error naming it (see :mod:`ocptune.mpc._entry_points`).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import inspect
 import logging
@@ -441,8 +442,12 @@ def get_scenario(name: str, /, **options: Any) -> Scenario:
     if not options:
         return factory()  # an error now is a bug of the factory: let it show
     given = ", ".join(f"{k}={v!r}" for k, v in options.items())
+    defaults = scenario_options(name) or {}
+    # the options that make it another scenario than the default one (Scenario.options)
+    other = {k: v for k, v in options.items() if k not in defaults or defaults[k] != v}
     try:
-        return factory(**options)
+        scenario = factory(**options)
+        return dataclasses.replace(scenario, options=other) if other else scenario
     except PackageError:
         raise
     except InvalidScenarioError as exc:
