@@ -53,6 +53,7 @@ def one_error_line(proc: subprocess.CompletedProcess) -> str:
 _INVARIANTS = {
     ("sim/fmu/variables.py", "RuntimeError"),
     ("mpc/nlp.py", "RuntimeError"),
+    ("mpc/_entry_points.py", "KeyError"),  # Registry.__getitem__: the Mapping protocol's
 }
 _BUILTINS = {"ValueError", "TypeError", "KeyError", "RuntimeError", "Exception", "OSError"}
 

@@ -100,7 +100,7 @@ def test_closed_loop_on_the_fmu_stabilises_and_matches_the_model_plant(
     assert pkg.spec.plant.fmi_version.startswith(version[0])
     on_fmu = simulate(pkg.scenario())
     on_rk4 = simulate(pkg.scenario(plant="rk4"))
-    assert on_fmu.failures == 0 and on_rk4.failures == 0
+    assert on_fmu.fallbacks == 0 and on_rk4.fallbacks == 0
     ref = pkg.spec.scenario.reference_values[0]
     for run in on_fmu.runs:
         assert abs(run.x[0, 1]) >= 0.15
@@ -119,7 +119,7 @@ def test_closed_loop_on_the_fmu_stabilises_and_matches_the_model_plant(
         assert np.abs(a.x - b.x).max() <= n_steps * delta
     # a plant that differs (a 20 % heavier pole) still stabilises, and visibly differs
     heavy = simulate(pkg.scenario(plant_parameters={"m_pole": 0.12}))
-    assert heavy.failures == 0
+    assert heavy.fallbacks == 0
     assert np.abs(heavy.runs[0].x[-1] - ref).max() < 0.05
     assert np.abs(heavy.runs[0].x - on_fmu.runs[0].x).max() > 1e3 * n_steps * delta
 
@@ -172,7 +172,7 @@ def test_path_constraint_bounds_the_cart_speed(pkg_dir: Path) -> None:
     pkg = load_package(pkg_dir)
     assert pkg.problem.path_constraints[0].size == 2  # v - 0.6 <= 0 and -0.6 - v <= 0
     bound = simulate(pkg.scenario(plant="rk4"))
-    assert bound.failures == 0
+    assert bound.fallbacks == 0
     for r in bound.runs:
         assert np.abs(r.x[:, 2]).max() < 0.6 + 0.01
         violation = r.checks["path_violation"]
@@ -243,7 +243,7 @@ def test_a_model_plant_package_has_no_plant_option(pkg_dir: Path) -> None:
     assert scenario_options(str(pkg_dir)) == {"duration": None}
     info = plant_info(str(pkg_dir))
     assert (info.default, info.choices) == ("rk4", ())
-    assert simulate(get_scenario(str(pkg_dir)), sim_time=0.2).failures == 0
+    assert simulate(get_scenario(str(pkg_dir)), sim_time=0.2).fallbacks == 0
 
 
 def test_the_plant_is_lazy_and_its_errors_name_the_field(pkg_dir: Path) -> None:

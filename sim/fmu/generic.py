@@ -113,7 +113,7 @@ class FmuInfo:
             return [v.name for v in vs if v.causality == "parameter" and v.settable]
         if kind == "start":
             return [v.name for v in vs if v.settable]
-        raise ValueError(f"unknown mapping kind {kind!r}")
+        raise InvalidPlantError(f"unknown mapping kind {kind!r}")
 
     def check(self, kind: str, name: str) -> FmuVariable:
         """The variable ``name`` if it can serve as ``kind``; ``ValueError`` saying why not,
@@ -129,9 +129,11 @@ class FmuInfo:
             "start": "variables with a settable start value",
         }[kind]
         if var is None:
-            raise ValueError(f"the FMU has no variable {name!r} (its {words}: {listed})")
+            raise InvalidPlantError(f"the FMU has no variable {name!r} (its {words}: {listed})")
         if not var.scalar:
-            raise ValueError(f"the FMU variable {name!r} is an array; map scalar variables only")
+            raise InvalidPlantError(
+                f"the FMU variable {name!r} is an array; map scalar variables only"
+            )
         ok = {
             "inputs": var.causality == "input" and var.is_real,
             "outputs": var.causality in READABLE and var.is_real,
@@ -140,7 +142,7 @@ class FmuInfo:
             "start": var.settable,
         }[kind]
         if not ok:
-            raise ValueError(
+            raise InvalidPlantError(
                 f"the FMU variable {name!r} ({var.type}, causality {var.causality}, "
                 f"variability {var.variability}) cannot serve here (its {words}: {listed})"
             )
@@ -209,25 +211,33 @@ def coerce_value(var: FmuVariable, value: Any) -> float | int | bool | str:
     string); ``ValueError`` in words otherwise."""
     if var.type in _FLOAT_TYPES:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            raise ValueError(f"{var.name!r} is a {var.type} and takes a number, not {value!r}")
+            raise InvalidPlantError(
+                f"{var.name!r} is a {var.type} and takes a number, not {value!r}"
+            )
         if not math.isfinite(value):
-            raise ValueError(f"{var.name!r} must be finite, but got {value!r}")
+            raise InvalidPlantError(f"{var.name!r} must be finite, but got {value!r}")
         return float(value)
     if var.type in _INT_TYPES:
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ValueError(f"{var.name!r} is an {var.type} and takes an integer, not {value!r}")
+            raise InvalidPlantError(
+                f"{var.name!r} is an {var.type} and takes an integer, not {value!r}"
+            )
         return value
     if var.type == "Boolean":
         if value not in (0, 1):  # True, False, 0, 1
-            raise ValueError(f"{var.name!r} is a Boolean and takes true/false, not {value!r}")
+            raise InvalidPlantError(
+                f"{var.name!r} is a Boolean and takes true/false, not {value!r}"
+            )
         return bool(value)
     if var.type == "String":
         if not isinstance(value, str):
-            raise ValueError(f"{var.name!r} is a String and takes text, not {value!r}")
+            raise InvalidPlantError(f"{var.name!r} is a String and takes text, not {value!r}")
         return value
-    raise ValueError(f"{var.name!r} is of type {var.type}, which cannot be set from a package")
+    raise InvalidPlantError(
+        f"{var.name!r} is of type {var.type}, which cannot be set from a package"
+    )
 
 
 # fmpy's typed setters by FMI version and variable type
@@ -483,7 +493,7 @@ class FmuMappedPlant:
         for name, value in values.items():
             var = self.info.check(kind, name)
             if var.type not in _SETTERS[self.info.major]:
-                raise ValueError(f"{name!r} is of type {var.type}, which cannot be set")
+                raise InvalidPlantError(f"{name!r} is of type {var.type}, which cannot be set")
             out.append((var, coerce_value(var, value)))
         return out
 

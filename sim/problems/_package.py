@@ -121,18 +121,18 @@ def _wrap(
     """``fn`` as a function of column vectors of ``sizes`` with the given names; raises
     ``ValueError`` saying what does not fit."""
     if fn.n_in() != len(sizes) or fn.n_out() != 1:
-        raise ValueError(
+        raise InvalidScenarioError(
             f"{what} must map ({', '.join(in_names)}) to one output, but it has "
             f"{fn.n_in()} inputs and {fn.n_out()} outputs"
         )
     for i, n in enumerate(sizes):
         if fn.numel_in(i) != n:
-            raise ValueError(
+            raise InvalidScenarioError(
                 f"{what}: input {i + 1} ({in_names[i]}) must have {n} elements, but has shape "
                 f"{fn.size_in(i)}"
             )
     if n_out >= 0 and fn.numel_out(0) != n_out:
-        raise ValueError(
+        raise InvalidScenarioError(
             f"{what}: the output must have {n_out} elements, but has shape {fn.size_out(0)}"
         )
     for sym in (ca.SX, ca.MX):
