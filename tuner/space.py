@@ -51,10 +51,12 @@ __all__ = [
     "LENGTH_MAX_PER_BASELINE",
     "MAX_INTERVALS",
     "Candidate",
+    "ScenarioTiming",
     "SearchSpace",
     "bounds_for",
     "default_bounds",
     "derive_space",
+    "scenario_timing",
 ]
 
 #: Upper bound of N_int: the seed samples 1..5; a study of 100 intervals per candidate is
@@ -466,7 +468,8 @@ def default_bounds(
 
 
 def bounds_for(scenarios: Sequence[Any]) -> dict[str, tuple[float, float]]:
-    """The bounds of a study of ``scenarios`` (:class:`ocptune.sim.scenario.Scenario`):
+    """The bounds of a study of ``scenarios`` (:class:`ocptune.sim.scenario.Scenario` or
+    :class:`ScenarioTiming`):
     each scenario's own ``search_bounds`` where it states them, else :func:`default_bounds`;
     over several scenarios the smallest interval that holds every scenario's."""
     if not scenarios:
@@ -482,20 +485,58 @@ def bounds_for(scenarios: Sequence[Any]) -> dict[str, tuple[float, float]]:
     return out
 
 
+@dataclass(frozen=True, kw_only=True)
+class ScenarioTiming:
+    """What a study's space and budget need of a scenario: its control period [s], its
+    baseline horizon T_b [s] and its own search bounds (or None)."""
+
+    control_period: float
+    baseline_horizon: float
+    search_bounds: Mapping[str, Sequence[float]] | None = None
+
+
+def scenario_timing(name: str, options: Mapping[str, Any] | None = None) -> ScenarioTiming:
+    """The timing of scenario ``name`` with ``options``.
+
+    A stored problem package (``package:<sha256>``, in this machine's cache) is read
+    statically: its toml's ``[scenario] control_period``, ``baseline_intervals`` and
+    ``[search]`` (:func:`tuner.packages.static_spec`), its options checked the same way —
+    its model, its Python and its FMU are not loaded (so the API process may call this).
+    Any other name is built (its model and OCP; nothing is simulated).
+    """
+    from ocptune.tuner.packages import check_options_static, is_package_ref, static_spec
+
+    options = dict(options or {})
+    if is_package_ref(name):
+        check_options_static(name, options)
+        s = static_spec(name)
+        return ScenarioTiming(
+            control_period=s.scenario.control_period,
+            baseline_horizon=s.scenario.control_period * s.scenario.baseline_intervals,
+            search_bounds=None if s.search is None else {k: tuple(v) for k, v in s.search.items()},
+        )
+    from ocptune.sim.scenarios import get_scenario
+
+    sc = get_scenario(name, **options)
+    return ScenarioTiming(
+        control_period=sc.control_period,
+        baseline_horizon=sc.baseline_horizon,
+        search_bounds=sc.search_bounds,
+    )
+
+
 def derive_space(
     scenarios: Sequence[str],
     scenario_options: Mapping[str, Mapping[str, Any]] | None = None,
     given: Mapping[str, Any] | None = None,
 ) -> SearchSpace:
     """A new study's space: the fields ``given``, the bounds not given from the scenarios
-    (:func:`bounds_for`; building a scenario builds its model and OCP, it simulates
-    nothing)."""
-    from ocptune.sim.scenarios import get_scenario
-
+    (:func:`bounds_for` of each :func:`scenario_timing`: building a registered scenario
+    builds its model and OCP, it simulates nothing; a problem package is read statically)."""
     fields = dict(given or {})
     if "length_bounds" not in fields or "horizon_bounds" not in fields:
         options = scenario_options or {}
-        built = [get_scenario(name, **dict(options.get(name, {}))) for name in scenarios]
-        for key, value in bounds_for(built).items():
+        timings = [scenario_timing(name, options.get(name)) for name in scenarios]
+        for key, value in bounds_for(timings).items():
             fields.setdefault(key, value)
     return SearchSpace(**fields)

@@ -13,11 +13,37 @@ from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.scenario import ControllerConfig
 from ocptune.sim.scenarios import SCENARIOS, check_options, scenario_options
 from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.packages import check_options_static, is_package_ref, option_names, static_spec
 from ocptune.tuner.space import SearchSpace
 
 __all__ = ["StudySpec"]
 
 CLOCKS = ("cpu", "wall")
+
+
+def _installed(name: str) -> bool:
+    from ocptune.sim.problems import installed
+
+    return installed(name.split(":", 1)[1]) is not None
+
+
+def _option_names(name: str) -> Any:
+    """The options scenario ``name`` takes; of a problem package read statically (its
+    model is not loaded), none if it is not in this machine's cache."""
+    if is_package_ref(name):
+        return option_names(static_spec(name)) if _installed(name) else ()
+    return scenario_options(name) or {}
+
+
+def _check_options(name: str, options: Mapping[str, Any]) -> None:
+    """:func:`sim.scenarios.check_options`; a problem package's statically (no model, no
+    user Python, no native code: safe in the API process) where this machine's cache
+    holds it, else when a worker that fetched it builds the scenario."""
+    if is_package_ref(name):
+        if _installed(name):
+            check_options_static(name, options)
+        return
+    check_options(name, options)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -27,7 +53,9 @@ class StudySpec:
     Parameters
     ----------
     scenarios : tuple of str
-        Scenarios each candidate is simulated on (J1, J2 are means over them, seed eq. 5.1).
+        Scenarios each candidate is simulated on (J1, J2 are means over them, seed eq. 5.1):
+        registered names or stored problem packages, ``package:<sha256>``
+        (:mod:`tuner.packages`), whose options are checked statically.
     scenario_options : dict
         Options per scenario, ``{scenario: {option: value}}``, e.g.
         ``{"oos_tracking": {"plant": "rk4"}}``; a scenario not named takes its defaults.
@@ -95,11 +123,11 @@ class StudySpec:
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
-        unknown = [s for s in scenarios if s not in SCENARIOS]
+        unknown = [s for s in scenarios if s not in SCENARIOS and not is_package_ref(s)]
         if not scenarios or unknown:
             raise InvalidStudySpecError(
-                f"`scenarios` must be non-empty names from {sorted(SCENARIOS)}, but got "
-                f"{list(scenarios)}."
+                f"`scenarios` must be non-empty names from {sorted(SCENARIOS)} or problem "
+                f"packages (package:<sha256>), but got {list(scenarios)}."
             )
         object.__setattr__(self, "scenarios", scenarios)
         get_method(self.method)
@@ -153,9 +181,7 @@ class StudySpec:
         for name, options in given.items():
             if name not in self.scenarios:
                 hint = ""
-                if name not in SCENARIOS and any(
-                    name in (scenario_options(s) or {}) for s in self.scenarios
-                ):
+                if name not in SCENARIOS and any(name in _option_names(s) for s in self.scenarios):
                     hint = (
                         f" {name!r} is an option, and options are given per scenario: "
                         f"{{{self.scenarios[0]!r}: {{{name!r}: ...}}}}."
@@ -170,7 +196,7 @@ class StudySpec:
                     f"{options!r}."
                 )
             try:
-                check_options(name, options)
+                _check_options(name, options)
             except InvalidScenarioError as exc:
                 raise InvalidStudySpecError(f"`scenario_options[{name!r}]`: {exc}") from None
             try:

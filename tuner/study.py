@@ -39,7 +39,7 @@ import optuna
 from ocptune.storage import make_storage
 from ocptune.tuner.errors import InvalidStudySpecError, UnknownStudyError
 from ocptune.tuner.objective import Evaluator
-from ocptune.tuner.space import SearchSpace
+from ocptune.tuner.space import SearchSpace, scenario_timing
 from ocptune.tuner.spec import StudySpec
 
 __all__ = [
@@ -110,7 +110,9 @@ def create_study(
         API, which never simulates): store the study without a baseline, marked
         ``ocptune_baseline_by = BASELINE_BY_WORKER``; its state reads ``waiting`` until the
         first worker that takes it measures the baseline (:func:`tuner.worker.run_worker`).
-        Nothing is simulated then; the scenarios are built to read their control period.
+        Nothing is simulated then; the scenarios' control periods are read
+        (:func:`tuner.space.scenario_timing`: a problem package's from its toml, without
+        loading its model, its Python or its FMU).
     enqueue : sequence of mappings
         Configurations evaluated first, in this order, each
         ``{"n_nodes": 1, "borders": [0, 0.6, 2.1, 4.6]}`` (borders [s], from 0) or
@@ -125,8 +127,13 @@ def create_study(
         space or ``sim_time`` does not fit it; a configuration of ``enqueue`` is outside
         the space (the message names it) or there are more than ``spec.n_trials``.
     """
-    evaluator = evaluator or Evaluator(spec)
-    periods = {s.control_period for s in evaluator.scenarios.values()}
+    if evaluator is None and not measure_baseline:
+        # nothing is simulated here: the control periods are all it needs of the scenarios
+        # (a problem package's read statically: its model, Python and FMU are not loaded)
+        periods = {scenario_timing(n, o).control_period for n, o in spec.options_of.items()}
+    else:
+        evaluator = evaluator or Evaluator(spec)
+        periods = {s.control_period for s in evaluator.scenarios.values()}
     if len(periods) != 1:
         raise InvalidStudySpecError(
             f"All scenarios of a study must share one control period, but got {sorted(periods)}."
@@ -176,6 +183,7 @@ def create_study(
         study.set_user_attr(STATE_CHANGED_ATTR, created)
         study.set_user_attr(PERIOD_ATTR, period)
         if measure_baseline:
+            assert evaluator is not None
             study.set_user_attr(SPEC_ATTR, spec.as_dict())
             logger.info("study %s: measuring the baseline on %s", name, ", ".join(spec.scenarios))
             baseline = _jsonable(evaluator.run_baseline())
@@ -197,7 +205,7 @@ def create_study(
         except Exception:
             logger.warning("study %s: could not delete the half-made study", name, exc_info=True)
         raise
-    if baseline is not None:
+    if baseline is not None and evaluator is not None:
         evaluator.set_local_baseline(baseline)  # measured on this machine: no second run
     return study
 

@@ -97,6 +97,7 @@ from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.lifecycle import queue_studies
 from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.packages import fetch_all
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
@@ -630,6 +631,8 @@ class _Worker:
         self.retry = retry
         self.signals = stop
         self.spec: StudySpec = study_spec(study)
+        # the study's problem packages into this machine's cache (from the artifact store)
+        fetch_all(artifacts, self.spec.scenarios)
         self.study_id = storage.get_study_id_from_name(study.study_name)
         attrs = study.user_attrs
         awaited = attrs.get(BASELINE_BY_ATTR) == BASELINE_BY_WORKER
