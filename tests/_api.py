@@ -36,11 +36,15 @@ def served(
     env: dict[str, str] | None = None,
     args: tuple[str, ...] = (),
     timeout: float = 60.0,
+    pids: list[int] | None = None,
 ) -> Iterator[str]:
-    """The base URL (``http://127.0.0.1:PORT``) of ``ocptune serve`` on ``storage``."""
+    """The base URL (``http://127.0.0.1:PORT``) of ``ocptune serve`` on ``storage``; the
+    server's process id is appended to ``pids`` (for a look at its ``/proc`` entry)."""
     environment = {"OCPTUNE_API_TOKEN": token or "", **(env or {})}
     argv = ["--log-level", "INFO", "serve", "--port", "0", "--storage", storage, *args]
     with started(argv, log=log, env=environment) as proc:
+        if pids is not None:
+            pids.append(proc.pid)
         assert proc.stdout is not None
         line = proc.stdout.readline()
         match = _ADDRESS.search(line)

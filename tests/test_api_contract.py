@@ -929,14 +929,16 @@ def expected_errors(method: str, path: str, operation: dict[str, Any]) -> set[st
     if path == "/health":
         return set()
     codes = {"503"}  # everything but /health reads the storage
-    if path.startswith("/studies"):
+    if path.startswith(("/studies", "/problems")):
         codes.add("401")  # writes always, reads with protect_reads
-    if "{name}" in path:
+    if "{name}" in path or "{id}" in path:
         codes.add("404")
     if (method, path) in WRITE_OPS:
         codes.add("409")
     if "requestBody" in operation:
         codes.add("413")
+    if "application/zip" in operation.get("requestBody", {}).get("content", {}):
+        codes.add("415")
     if operation.get("parameters") or "requestBody" in operation:
         codes.add("422")
     return codes
@@ -947,6 +949,7 @@ def test_the_openapi_document_describes_every_route(postgresql_api: Api) -> None
     documented = {(m.upper(), p) for p, ops in doc["paths"].items() for m in ops}
     assert documented == app_routes()
     assert {("POST", "/studies"), ("GET", "/ready")} <= documented
+    assert {("POST", "/problems"), ("GET", "/problems"), ("GET", "/problems/{id}")} <= documented
 
 
 def test_every_operation_documents_its_errors_and_schemas(postgresql_api: Api) -> None:
@@ -969,10 +972,14 @@ def test_every_operation_documents_its_errors_and_schemas(postgresql_api: Api) -
                 if code.startswith(("4", "5")):
                     ref = content["application/json"]["schema"]["$ref"]
                     assert "detail" in resolve(ref)["properties"], (where, code)
-                elif path.startswith("/studies") and "application/json" in content:
+                elif path.startswith(("/studies", "/problems")) and "application/json" in content:
                     resolve(content["application/json"]["schema"]["$ref"])
             if "requestBody" in op:
-                ref = op["requestBody"]["content"]["application/json"]["schema"]["$ref"]
+                body = op["requestBody"]["content"]
+                if "application/zip" in body:  # a problem package: the zip's bytes
+                    assert body["application/zip"]["schema"]["format"] == "binary", where
+                    continue
+                ref = body["application/json"]["schema"]["$ref"]
                 assert resolve(ref)["additionalProperties"] is False, where
     # the spec's fields, with the spec's defaults (those of `ocptune tune`)
     create = schemas["StudyCreate"]

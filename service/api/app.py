@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Mapping
 from contextlib import asynccontextmanager
 from importlib.metadata import PackageNotFoundError, version
 from typing import Any
@@ -14,7 +14,7 @@ from fastapi.concurrency import run_in_threadpool
 from ocptune.service.api.cache import ReadCache
 from ocptune.service.api.deps import open_storage
 from ocptune.service.api.errors import install_handlers, logger
-from ocptune.service.api.routers import figures, health, pareto, studies, trials
+from ocptune.service.api.routers import figures, health, pareto, problems, studies, trials
 from ocptune.service.api.settings import Settings, get_settings
 from ocptune.storage import StorageError
 
@@ -24,6 +24,11 @@ _DESCRIPTION = """\
 Submit ocptune studies, read their trials and Pareto front, pause, resume, stop and delete
 them. Workers (`ocptune worker --storage URL`) run the studies; this process never
 simulates: a new study reads `waiting` until the first worker measured its baseline.
+
+A user's own MPC problem is uploaded as a problem package (`POST /problems`, a zip with
+`ocptune.toml`) and named by a study as `package:<sha256>`. An uploaded FMU is native code:
+this process only reads its modelDescription.xml and never loads it, nor runs the
+package's Python; workers do, when they simulate.
 
 Writes need `Authorization: Bearer <token>` (the server's `OCPTUNE_API_TOKEN`); reads are
 open unless the server sets `OCPTUNE_PROTECT_READS`. Errors are JSON `{"detail": ...}`
@@ -40,19 +45,26 @@ def _version() -> str:
 
 class BodyLimit:
     """Refuse a request body larger than ``limit`` bytes with 413, by its Content-Length
-    or, for a chunked body, once that much has arrived (pure ASGI: nothing is buffered)."""
+    or, for a chunked body, once that much has arrived (pure ASGI: nothing is buffered).
 
-    def __init__(self, app: Any, limit: int) -> None:
+    ``routes`` maps ``(method, path)`` to a limit of its own (``POST /problems``: a
+    package's zip, larger than any JSON body)."""
+
+    def __init__(
+        self, app: Any, limit: int, routes: Mapping[tuple[str, str], int] | None = None
+    ) -> None:
         self.app = app
         self.limit = limit
+        self.routes = dict(routes or {})
 
     async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self.routes.get((scope.get("method", ""), scope.get("path", "")), self.limit)
         length = dict(scope.get("headers") or ()).get(b"content-length")
-        if length is not None and (not length.isdigit() or int(length) > self.limit):
-            await self._refuse(send)
+        if length is not None and (not length.isdigit() or int(length) > limit):
+            await self._refuse(send, limit)
             return
         seen = 0
         refused = False
@@ -62,7 +74,7 @@ class BodyLimit:
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.limit:
+                if seen > limit:
                     refused = True
                     raise _TooLarge
             return message
@@ -81,11 +93,11 @@ class BodyLimit:
         except _TooLarge:
             pass
         if refused and not started:
-            await self._refuse(send)
+            await self._refuse(send, limit)
 
-    async def _refuse(self, send: Any) -> None:
+    async def _refuse(self, send: Any, limit: int) -> None:
         body = json.dumps(
-            {"detail": f"The request body exceeds this server's limit of {self.limit} bytes."}
+            {"detail": f"The request body exceeds this server's limit of {limit} bytes."}
         ).encode()
         await send(
             {
@@ -129,9 +141,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.storage = None
+    app.state.artifacts = None  # opened on first use (deps.open_artifacts)
+    app.state.artifacts_dir = None
     app.state.cache = ReadCache()
     install_handlers(app)
-    for module in (health, studies, trials, pareto, figures):
+    for module in (health, studies, trials, pareto, figures, problems):
         app.include_router(module.router)
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(
+        BodyLimit,
+        limit=settings.max_body_bytes,
+        routes={("POST", "/problems"): settings.max_package_bytes},
+    )
     return app

@@ -13,18 +13,29 @@ from __future__ import annotations
 
 import hmac
 import threading
+from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage
 
 from ocptune.service.api.cache import ReadCache
 from ocptune.service.api.errors import ApiError
 from ocptune.service.api.settings import Settings
-from ocptune.storage import make_storage
+from ocptune.storage import artifact_store, default_artifact_dir, make_storage
 
-__all__ = ["CacheDep", "ReadAccess", "SettingsDep", "StorageDep", "WriteAccess"]
+__all__ = [
+    "ArtifactsDep",
+    "CacheDep",
+    "ReadAccess",
+    "SettingsDep",
+    "StorageDep",
+    "WriteAccess",
+    "artifact_dir",
+    "open_artifacts",
+]
 
 _OPEN_LOCK = threading.Lock()
 
@@ -54,6 +65,38 @@ def open_storage(state: Any) -> RDBStorage:
 
 
 StorageDep = Annotated[RDBStorage, Depends(get_storage)]
+
+
+def artifact_dir(settings: Settings, storage: RDBStorage) -> Path:
+    """The workers' artifact directory: ``OCPTUNE_ARTIFACTS``, else the storage's default
+    (:func:`storage.default_artifact_dir`)."""
+    if settings.artifacts is not None:
+        return Path(settings.artifacts)
+    return default_artifact_dir(storage.url)
+
+
+def open_artifacts(state: Any) -> FileSystemArtifactStore:
+    """The artifact store of an app's ``state`` (the workers': trajectory files, problem
+    packages), opened once (and proven to take a file: :func:`storage.artifact_store`);
+    its directory is ``state.artifacts_dir``."""
+    store = getattr(state, "artifacts", None)
+    if store is None:
+        storage = open_storage(state)
+        with _OPEN_LOCK:
+            store = getattr(state, "artifacts", None)
+            if store is None:
+                directory = artifact_dir(state.settings, storage)
+                store = artifact_store(directory)
+                state.artifacts_dir = directory
+                state.artifacts = store
+    return store
+
+
+def get_artifacts(request: Request) -> FileSystemArtifactStore:
+    return open_artifacts(request.app.state)
+
+
+ArtifactsDep = Annotated[FileSystemArtifactStore, Depends(get_artifacts)]
 
 
 def get_cache(request: Request) -> ReadCache:

@@ -7,10 +7,13 @@ Every error response is ``{"detail": "..."}`` (422 responses: FastAPI's list of
 the error                                              status
 =====================================================  ======
 the spec's own checks, a bad query parameter           422
+an invalid problem package (naming file and field)     422
 no token, a wrong token                                401
 unknown study, trial, scenario of a trial, figure      404
+unknown problem package                                404
 duplicate name, transition not allowed, study busy     409
 request body too large                                 413
+a package body that is not application/zip             415
 storage down or unusable, lock not had in time         503
 anything else (a bug: logged with its traceback)       500
 =====================================================  ======
@@ -63,9 +66,10 @@ class ErrorResponse(BaseModel):
 def responses(*codes: int) -> dict[int | str, dict[str, Any]]:
     words = {
         401: "No token, or a wrong one (writes; reads with `protect_reads`).",
-        404: "Unknown study, trial, scenario or figure.",
+        404: "Unknown study, trial, scenario, figure or problem package.",
         409: "Conflict with the study's state or name.",
         413: "Request body too large.",
+        415: "The body is not of the media type the operation takes.",
         503: "The study storage is down or unusable, or its lock was not had in time.",
     }
     return {c: {"model": ErrorResponse, "description": words[c]} for c in codes}

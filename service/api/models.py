@@ -24,7 +24,11 @@ __all__ = [
     "Configuration",
     "DeletedOut",
     "Links",
+    "PackageErrorResponse",
     "ParetoOut",
+    "ProblemList",
+    "ProblemOut",
+    "ProblemRef",
     "SpaceIn",
     "StudyCreate",
     "StudyCreated",
@@ -122,7 +126,11 @@ class StudyCreate(_In):
     )
 
     name: str = Field(pattern=NAME_PATTERN, description="new in the storage; 409 if taken")
-    scenarios: list[str] = Field(default=list(_SPEC.scenarios))
+    scenarios: list[str] = Field(
+        default=list(_SPEC.scenarios),
+        description="registered scenarios (e.g. pendulum1) or uploaded problem packages by "
+        "the id `POST /problems` answered (package:<sha256>)",
+    )
     scenario_options: dict[str, dict[str, Any]] = Field(
         default_factory=dict, description='per scenario, e.g. {"oos_tracking": {"plant": "rk4"}}'
     )
@@ -189,6 +197,13 @@ class StudyCreated(BaseModel):
     links: dict[str, str]
 
 
+class ProblemRef(BaseModel):
+    """A problem package a study names: its own name and where to read it."""
+
+    name: str | None = Field(description="the package's name (null: not in the artifact store)")
+    links: dict[str, str]
+
+
 class Worker(BaseModel):
     name: str = Field(description="host:pid")
     last_seen: str
@@ -213,6 +228,9 @@ class StudyOut(BaseModel):
     created: str | None
     updated: str | None
     workers: list[Worker]
+    problems: dict[str, ProblemRef] = Field(
+        default_factory=dict, description="each problem package of `spec.scenarios`, by its id"
+    )
     links: dict[str, str]
 
 
@@ -243,6 +261,9 @@ class TrialOut(BaseModel):
     metrics: dict[str, dict[str, Any]] = Field(description="per scenario")
     attrs: dict[str, Any] = Field(description="the other user attrs (ratios, J1_study, ...)")
     artifacts: dict[str, str] = Field(description="scenario -> trajectory file (.npz) link")
+    problems: dict[str, ProblemRef] = Field(
+        default_factory=dict, description="each problem package of the study, by its id"
+    )
     links: dict[str, str]
 
 
@@ -297,3 +318,81 @@ class DeletedOut(BaseModel):
 class FigureList(BaseModel):
     study: str
     figures: dict[str, str] = Field(description="figure name -> PNG link")
+
+
+# ---- problem packages ---------------------------------------------------------------------
+
+
+class VariableOut(BaseModel):
+    name: str
+    unit: str
+
+
+class PlantOut(BaseModel):
+    """A package's plant: its FMU (file, model name, FMI version, variable mapping) or the
+    prediction model integrated by RK4 (``kind = "model"``)."""
+
+    kind: Literal["fmu", "model"]
+    fmu: str | None = Field(description="the FMU file in the package")
+    model_name: str | None = Field(description="the FMU's modelName (its modelDescription.xml)")
+    fmi_version: str | None
+    inputs: dict[str, str] = Field(description="model input -> FMU input variable")
+    outputs: dict[str, str] = Field(description="model state -> FMU output read as measured")
+    initial_state: dict[str, str] = Field(description="model state -> FMU variable set to x0")
+    parameters: dict[str, Any]
+    start: dict[str, Any]
+    substeps: int = Field(description="doStep calls (RK4 steps) per control period")
+    choices: list[str] = Field(description="values of the scenario option `plant`")
+
+
+class ProblemOut(BaseModel):
+    """An uploaded problem package, as its static check read it (toml and the FMU's
+    modelDescription.xml: nothing of it was run)."""
+
+    id: str = Field(description="package:<sha256>: the name a study's `scenarios` give it")
+    name: str
+    description: str
+    checksum: str = Field(description="sha256 of the package's canonical archive")
+    size_bytes: int = Field(description="of the stored canonical archive")
+    uploaded: str | None
+    states: list[VariableOut]
+    inputs: list[VariableOut]
+    control_period: float = Field(description="Δt [s]")
+    duration: float = Field(description="[s] of each run")
+    baseline_intervals: int
+    baseline_horizon: float = Field(description="T_b [s]: baseline_intervals Δt")
+    n_runs: int = Field(description="initial states, one closed-loop run each")
+    reference: str = Field(description='"constant" or the reference table\'s file')
+    plant: PlantOut
+    search: dict[str, list[float]] | None = Field(description="the package's own space bounds")
+    options: dict[str, Any] = Field(
+        description="the scenario options a study may give it (`scenario_options`), defaults"
+    )
+    files: list[str]
+    links: dict[str, str]
+
+
+class ProblemList(BaseModel):
+    total: int
+    offset: int
+    limit: int
+    problems: list[ProblemOut]
+    links: dict[str, str | None]
+
+
+class PackageErrorContext(BaseModel):
+    file: str = Field(description="the package's file, e.g. ocptune.toml")
+    field: str = Field(description='the field in it, e.g. "[plant.outputs] theta"')
+
+
+class PackageErrorItem(BaseModel):
+    loc: list[str | int]
+    msg: str
+    type: str
+    ctx: PackageErrorContext | None = None
+
+
+class PackageErrorResponse(BaseModel):
+    """422 of ``POST /problems``: what is wrong with the package, naming file and field."""
+
+    detail: list[PackageErrorItem]

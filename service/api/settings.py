@@ -17,6 +17,9 @@ __all__ = ["Settings", "get_settings"]
 
 #: 1 MiB: a study spec with a few hundred enqueued configurations is ~50 kB
 DEFAULT_MAX_BODY_BYTES = 1 << 20
+#: 64 MiB: a problem package's zip (``POST /problems``), FMU binaries included; the most
+#: a package archive may hold (:data:`ocptune.sim.problems.MAX_ARCHIVE_BYTES`)
+DEFAULT_MAX_PACKAGE_BYTES = 64 << 20
 
 
 class Settings(BaseSettings):
@@ -32,11 +35,15 @@ class Settings(BaseSettings):
         refused (401) and ``ocptune serve`` binds to the loopback interface only.
     artifacts : Path or None
         The workers' artifact directory (``OCPTUNE_ARTIFACTS``; default: the storage's,
-        :func:`storage.default_artifact_dir`).
+        :func:`storage.default_artifact_dir`): their trajectory files, and the problem
+        packages ``POST /problems`` stores for them.
     protect_reads : bool
         Reads need the token too (``OCPTUNE_PROTECT_READS``; default False: open reads).
     max_body_bytes : int
         Larger request bodies are refused with 413 (``OCPTUNE_MAX_BODY_BYTES``).
+    max_package_bytes : int
+        The limit of a problem package's zip, ``POST /problems`` (``OCPTUNE_MAX_PACKAGE_BYTES``;
+        413 over it). A package may not be larger than 64 MiB whatever this says.
     figure_cache : Path or None
         Where report figures are cached per study state (``OCPTUNE_FIGURE_CACHE``; default
         a temporary directory of the process).
@@ -49,6 +56,7 @@ class Settings(BaseSettings):
     artifacts: Path | None = None
     protect_reads: bool = False
     max_body_bytes: int = Field(default=DEFAULT_MAX_BODY_BYTES, ge=1024)
+    max_package_bytes: int = Field(default=DEFAULT_MAX_PACKAGE_BYTES, ge=1024)
     figure_cache: Path | None = None
 
 

@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import numpy as np
 import sqlalchemy as sa
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, Query, Request, Response
 from fastapi.responses import FileResponse
 from optuna.storages import RDBStorage
 from optuna.storages._rdb import models
@@ -25,6 +25,7 @@ from ocptune.service.api.deps import CacheDep, ReadAccess, SettingsDep, StorageD
 from ocptune.service.api.errors import ApiError, responses
 from ocptune.service.api.models import TRIAL_STATES, TrialOut, TrialPage
 from ocptune.service.api.routers._common import finite, iso, study_id, study_path
+from ocptune.service.api.routers.problems import problem_refs
 from ocptune.storage import default_artifact_dir
 from ocptune.tuner.report import describe_configuration
 from ocptune.tuner.spec import StudySpec
@@ -46,8 +47,15 @@ def _context(storage: RDBStorage, name: str) -> tuple[int, StudySpec, float]:
     return sid, spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0)
 
 
-def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dict[str, Any]:
-    """A trial as the API shows it (:class:`models.TrialOut`)."""
+def trial_view(
+    name: str,
+    t: FrozenTrial,
+    spec: StudySpec,
+    period: float,
+    problems: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """A trial as the API shows it (:class:`models.TrialOut`); ``problems`` the study's
+    problem packages (:func:`.problems.problem_refs`)."""
     attrs = dict(t.user_attrs)
     # an enqueued (WAITING) trial has its parameters in Optuna's `fixed_params` until a
     # worker takes it
@@ -103,6 +111,7 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
             if k not in _LIFTED and not (k in spec.scenarios and isinstance(v, dict))
         },
         "artifacts": {s: f"{base}/artifacts/{s}" for s in artifacts},
+        "problems": problems or {},
         "links": {"self": base, "study": study_path(name)},
     }
     return finite(view)
@@ -117,6 +126,7 @@ def trial_view(name: str, t: FrozenTrial, spec: StudySpec, period: float) -> dic
 )
 def get_trials(
     name: str,
+    request: Request,
     storage: StorageDep,
     cache: CacheDep,
     state: Annotated[
@@ -130,6 +140,7 @@ def get_trials(
     snap = cache.snapshot(storage, name)
     sid = snap.study_id
     spec, period = cache.spec(storage, snap, name)
+    problems = problem_refs(request.app.state, spec.scenarios)
 
     def make() -> bytes:
         t = models.TrialModel.__table__.c
@@ -154,7 +165,7 @@ def get_trials(
 
         def render(tr: FrozenTrial) -> bytes:
             return (
-                TrialOut.model_validate(trial_view(name, tr, spec, period))
+                TrialOut.model_validate(trial_view(name, tr, spec, period, problems))
                 .model_dump_json()
                 .encode()
             )
@@ -197,12 +208,13 @@ def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial
     dependencies=[ReadAccess],
     responses=responses(401, 404, 503),
 )
-def get_trial(name: str, number: int, storage: StorageDep) -> TrialOut:
+def get_trial(name: str, number: int, request: Request, storage: StorageDep) -> TrialOut:
     """Parameters, borders, objective values, per-scenario metrics, the prune or fail
-    reason and links to the trajectory files."""
+    reason, links to the trajectory files and the names of the study's problem packages."""
     sid, spec, period = _context(storage, name)
+    problems = problem_refs(request.app.state, spec.scenarios)
     return TrialOut.model_validate(
-        trial_view(name, _trial(storage, sid, name, number), spec, period)
+        trial_view(name, _trial(storage, sid, name, number), spec, period, problems)
     )
 
 
