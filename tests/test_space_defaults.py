@@ -89,3 +89,13 @@ def test_the_api_derives_the_bounds_it_is_not_given() -> None:
     assert space.length_bounds == (0.02, 0.3)
     assert space.horizon_bounds == derive_space(["pendulum1"]).horizon_bounds
     assert StudyCreate.model_validate({"name": "s"}).to_spec().space == SearchSpace()
+
+
+def test_a_bound_derived_beside_a_given_one_fits_it() -> None:
+    # pendulum3's own lengths end at 0.495 s: a horizon of 3-6 s needs longer ones
+    space = derive_space(["pendulum3"], given={"horizon_bounds": (3.0, 6.0)})
+    assert space.length_bounds == (0.011, 6.0)
+    space.check(0.011)  # one interval of 3-6 s is a feasible grid
+    space = derive_space(["pendulum3"], given={"length_bounds": (1.0, 2.0)})
+    assert space.horizon_bounds[1] >= 1.0
+    space.check(0.011)

@@ -532,11 +532,30 @@ def derive_space(
 ) -> SearchSpace:
     """A new study's space: the fields ``given``, the bounds not given from the scenarios
     (:func:`bounds_for` of each :func:`scenario_timing`: building a registered scenario
-    builds its model and OCP, it simulates nothing; a problem package is read statically)."""
+    builds its model and OCP, it simulates nothing; a problem package is read statically).
+
+    A bound derived beside one given that no grid of one interval could meet is widened
+    to fit it: ``--horizon-bounds 3,6`` on pendulum3 (derived lengths up to 0.495 s) gets
+    lengths up to 6 s; lengths given outside the derived horizons get horizons from
+    ``N_min`` shortest to ``N_max`` longest intervals.
+    """
     fields = dict(given or {})
-    if "length_bounds" not in fields or "horizon_bounds" not in fields:
+    missing = {"length_bounds", "horizon_bounds"} - set(fields)
+    if missing:
         options = scenario_options or {}
         timings = [scenario_timing(name, options.get(name)) for name in scenarios]
-        for key, value in bounds_for(timings).items():
-            fields.setdefault(key, value)
+        derived = bounds_for(timings)
+        if missing == {"length_bounds"}:
+            lo, hi = derived["length_bounds"]
+            tmin, tmax = (float(v) for v in fields["horizon_bounds"])
+            if tmin > hi:  # no interval could reach the horizons given
+                derived["length_bounds"] = (lo, tmax)
+        elif missing == {"horizon_bounds"}:
+            lo, hi = derived["horizon_bounds"]
+            lmin, lmax = (float(v) for v in fields["length_bounds"])
+            k_lo, k_hi = (int(v) for v in fields.get("intervals", SearchSpace().intervals))
+            if lmin > hi or lmax < lo:  # no horizon of these lengths in the bounds
+                derived["horizon_bounds"] = (min(lo, k_lo * lmin), max(hi, k_hi * lmax))
+        for key in missing:
+            fields[key] = derived[key]
     return SearchSpace(**fields)
