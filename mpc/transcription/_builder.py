@@ -20,8 +20,10 @@ and calls :meth:`Builder.finish`, which adds the path constraints and assembles 
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, NamedTuple
 
@@ -39,10 +41,32 @@ __all__ = [
     "ControlNode",
     "StatePoint",
     "Variable",
+    "dynamics_as_calls",
     "held",
     "lagrange",
     "piecewise_linear",
 ]
+
+#: whether ``Builder.f`` inlines the dynamics (see :func:`dynamics_as_calls`)
+_INLINE: contextvars.ContextVar[bool] = contextvars.ContextVar("ocptune_inline", default=True)
+
+
+@contextlib.contextmanager
+def dynamics_as_calls() -> Iterator[None]:
+    """Transcriptions built inside this block evaluate the dynamics as calls of one CasADi
+    function (``never_inline``) instead of inlining its expression at every node.
+
+    The NLP is the same (same variables, rows and values); its expression graph holds one
+    call per node, so generated code holds the dynamics and their derivatives once instead
+    of once per node: pendulum3's MS-RK4 NLP on 29 steps is 116 MB of C inlined and a few
+    hundred kB so (``mpc.solvers``, ``jit="auto"``, uses it where the inlined code is too
+    large to compile). Uncompiled, calls are slower than inlined expressions.
+    """
+    token = _INLINE.set(False)
+    try:
+        yield
+    finally:
+        _INLINE.reset(token)
 
 
 @dataclass(frozen=True)
@@ -145,6 +169,13 @@ class Builder:
         self.disc = disc
         self.structured = structured
         self.control_hold = control_hold
+        self._f_call: ca.Function | None = None
+        if not _INLINE.get():
+            d = problem.dynamics
+            xs, us = ca.SX.sym("x", d.size1_in(0)), ca.SX.sym("u", d.size1_in(1))
+            self._f_call = ca.Function(
+                "ocptune_dynamics", [xs, us], [d(xs, us)], {"never_inline": True}
+            )
         self.nx, self.nu = problem.nx, problem.nu
         self.x0 = ca.SX.sym("x0", problem.nx)
         self.h = ca.SX.sym("h", disc.n_intervals)
@@ -268,7 +299,9 @@ class Builder:
         return ca.bilin(ca.DM(p.Q), e, e) + ca.bilin(ca.DM(p.R), u, u)
 
     def f(self, x: ca.SX, u: ca.SX) -> ca.SX:
-        return self.problem.dynamics(x, u)
+        if self._f_call is None:
+            return self.problem.dynamics(x, u)
+        return self._f_call(x, u)
 
     # -- constraints, cost, segments ----------------------------------------------------------
     def row(self, expr: ca.SX, lb: Any, ub: Any, *, stage: int, kind: RowKind) -> None:
