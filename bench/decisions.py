@@ -549,6 +549,68 @@ def cmd_jit(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     return figs, lines
 
 
+def cmd_calls(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
+    import tempfile
+
+    from ocptune.mpc import Discretization
+    from ocptune.mpc.transcription._builder import dynamics_as_calls
+
+    T, n = 0.3, 29  # the survey's configuration 0330
+    dt = T / n
+    sc = dataclasses.replace(get_scenario("pendulum3"), control_period=dt)
+    sc = dataclasses.replace(sc, initial_states=sc.initial_states[:1])
+    base = realtime_options()
+    figs: dict[str, Any] = {"horizon_s": T, "steps": n, "solves": args.solves, "methods": {}}
+    lines = [
+        f"calls: pendulum3, T = {T} s in {n} steps (survey 0330), FATROP, real-time settings, "
+        f"{args.solves - 1} warm-started solves of one closed loop interleaved; ratio = "
+        "median bare solver call / inlined uncompiled (what jit='auto' ran before)"
+    ]
+    for method in ("ms_euler", "ms_rk4"):
+        disc = Discretization.uniform(method, horizon=T, n_intervals=n, control_period=dt)
+        nlp = transcribe(sc.problem, disc)
+        with dynamics_as_calls():
+            calls_nlp = transcribe(sc.problem, disc)
+        config = ControllerConfig(method=method, borders=disc.borders, jit=False)
+        run = simulate(sc, config, sim_time=(args.solves + 1) * dt)
+        steps = scenario_steps(sc, run)[: args.solves]
+        with tempfile.TemporaryDirectory() as cache:
+            t0 = time.perf_counter()
+            auto = make_solver(
+                nlp, "fatrop", dataclasses.replace(base, jit="auto", cache_dir=cache)
+            )
+            build_s = time.perf_counter() - t0
+            solvers = [
+                make_solver(nlp, "fatrop", dataclasses.replace(base, jit=False)),
+                make_solver(calls_nlp, "fatrop", dataclasses.replace(base, jit=False)),
+                auto,
+            ]
+            runs = interleaved(solvers, steps, f"calls {method}")
+        med = [float(np.median(r["solver"])) for r in runs]
+        info = auto.build_info
+        row = {
+            "inlined_bytes": info.inlined_bytes,
+            "auto_compiled": info.compiled,
+            "auto_dynamics_calls": info.dynamics_calls,
+            "auto_build_s": build_s,
+            "inlined_uncompiled_median_ms": 1e3 * med[0],
+            "calls_uncompiled_median_ms": 1e3 * med[1],
+            "calls_compiled_median_ms": 1e3 * med[2],
+            "calls_uncompiled_ratio": _ratio(med[1], med[0]),
+            "calls_compiled_ratio": _ratio(med[2], med[0]),
+            "same_iterations": runs[2]["iterations"] == runs[0]["iterations"],
+        }
+        figs["methods"][method] = row
+        lines.append(
+            f"  {method}: inlined {info.inlined_bytes / 1e6:.0f} MB of C, uncompiled median "
+            f"{row['inlined_uncompiled_median_ms']:.1f} ms; as calls uncompiled "
+            f"{row['calls_uncompiled_ratio']:.2f}x, compiled by jit='auto' "
+            f"{row['calls_compiled_ratio']:.2f}x (build {build_s:.0f} s, same iterations: "
+            f"{row['same_iterations']})"
+        )
+    return figs, lines
+
+
 # ------------------------------------------------------------------------------------------
 # CLI
 # ------------------------------------------------------------------------------------------
@@ -560,6 +622,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], tuple[dict[str, Any], list[st
     "buffer": cmd_buffer,
     "n1": cmd_n1,
     "jit": cmd_jit,
+    "calls": cmd_calls,
 }
 
 
@@ -613,6 +676,8 @@ def _parser() -> argparse.ArgumentParser:
     sim_time(p)
     p = add("jit", "compiler flags of compiled NLPs: compile time and solve time")
     p.add_argument("--solves", type=int, default=300, help="recorded steps (default 300)")
+    p = add("calls", "pendulum3's large NLPs: dynamics inlined uncompiled against calls compiled")
+    p.add_argument("--solves", type=int, default=60, help="recorded steps (default 60)")
     add("all", "every subcommand with its defaults")
     return ap
 

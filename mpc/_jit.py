@@ -171,6 +171,10 @@ class BuildInfo:
         Path of the loaded library.
     note : str
         Why the NLP runs uncompiled, in words (empty when compiled or ``jit=False``).
+    dynamics_calls : bool
+        The compiled NLP evaluates the dynamics as one function called at each node
+        (:func:`mpc.transcription.dynamics_as_calls`) because its inlined code was over
+        ``AUTO_MAX_CODE_BYTES``; ``inlined_bytes`` is the size of that code.
     reason : str
         Why the NLP runs uncompiled, one of :data:`UNCOMPILED_REASONS` (empty when
         compiled): ``"jit_off"`` (``jit=False``), ``"env_off"`` (``$OCPTUNE_JIT`` turned
@@ -187,6 +191,8 @@ class BuildInfo:
     library: str | None = None
     note: str = ""
     reason: str = ""
+    dynamics_calls: bool = False
+    inlined_bytes: int = 0
 
     def as_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

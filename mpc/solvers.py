@@ -298,12 +298,29 @@ def _jit_source(
                 "to a C compiler, or pass jit=False (or 'auto', which runs uncompiled)"
             )
         code = generate_code(ca.nlpsol("ocptune_nlp", plugin, nlp_fun, options))
+        inlined = 0
         if opts.jit == "auto" and len(code) > AUTO_MAX_CODE_BYTES:
-            why = "too_large"
-            raise CompilationError(
-                f"the NLP of {label} is {len(code) / 1e6:.0f} MB of C, more than jit='auto' "
-                f"compiles ({AUTO_MAX_CODE_BYTES / 1e6:.0f} MB: gcc would take minutes); "
-                "pass jit=True to compile it anyway"
+            inlined = len(code)
+            calls = _calls_code(nlp, plugin, options)
+            if calls is None or len(calls) > AUTO_MAX_CODE_BYTES:
+                why = "too_large"
+                also = (
+                    ""
+                    if calls is None
+                    else f", {len(calls) / 1e6:.0f} MB with the dynamics as calls"
+                )
+                raise CompilationError(
+                    f"the NLP of {label} is {inlined / 1e6:.0f} MB of C{also}, more than "
+                    f"jit='auto' compiles ({AUTO_MAX_CODE_BYTES / 1e6:.0f} MB: gcc would "
+                    "take minutes); pass jit=True to compile it anyway"
+                )
+            code = calls
+            logger.info(
+                "jit='auto': the NLP of %s is %.0f MB of C inlined; compiling it with the "
+                "dynamics as one function called at each node (%.1f MB)",
+                label,
+                inlined / 1e6,
+                len(code) / 1e6,
             )
         path, hit = compiled_library(code, compiler, cache_dir=opts.cache_dir, label=label)
     except CompilationError as exc:
@@ -327,7 +344,40 @@ def _jit_source(
         compile_time=time.perf_counter() - start,
         compiler=compiler.identity,
         library=str(path),
+        dynamics_calls=inlined > 0,
+        inlined_bytes=inlined,
     )
+
+
+def _calls_code(nlp: Nlp, plugin: str, options: dict[str, Any]) -> bytes | None:
+    """The C code of ``nlp`` transcribed again with the dynamics as calls
+    (:func:`mpc.transcription.dynamics_as_calls`), or None where that transcription is
+    not the same NLP (one built by other means than :func:`mpc.transcribe`).
+
+    Why (``python bench/decisions.py calls``, figures in ``bench/README.md``, "Design
+    decisions"): pendulum3's NLPs on 29 steps are 13 MB (MS) and 116 MB (MS-RK4) of C
+    inlined, so ``jit="auto"`` ran them uncompiled; as calls they compile in seconds and
+    solve faster than uncompiled inlined.
+    """
+    from ocptune.mpc.transcription import transcribe
+    from ocptune.mpc.transcription._builder import dynamics_as_calls
+
+    try:
+        with dynamics_as_calls():
+            calls = transcribe(nlp.problem, nlp.discretization)
+    except Exception:  # an NLP not from transcribe: keep the inlined one
+        logger.debug("no calls form of the NLP of %s", nlp.method, exc_info=True)
+        return None
+    same = (calls.n_x, calls.n_g, calls.n_p, calls.structure) == (
+        nlp.n_x,
+        nlp.n_g,
+        nlp.n_p,
+        nlp.structure,
+    ) and np.array_equal(calls.lbg, nlp.lbg)
+    if not same:
+        return None
+    fun = {"x": calls.x, "p": calls.p, "f": calls.f, "g": calls.g}
+    return generate_code(ca.nlpsol("ocptune_nlp", plugin, fun, options))
 
 
 class _CallBuffers:

@@ -267,6 +267,28 @@ def test_auto_does_not_compile_code_beyond_its_size_limit(
     assert make_solver(nlp, "fatrop", SolverOptions(jit=True, **TIGHT)).build_info.compiled
 
 
+def test_auto_compiles_a_large_model_with_its_dynamics_as_calls(
+    cache: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """pendulum3's MS on 9 steps is 3.5 MB of C inlined and 0.5 MB with the dynamics as
+    calls: under a 1 MB limit "auto" compiles the calls form, which solves as the inlined
+    NLP does uncompiled (pendulum1's calls form is larger than its inlined one, 89 kB
+    against 67 kB: there the limit leaves the NLP uncompiled, as the test above shows)."""
+    setup = get_model("pendulum3")
+    disc = Discretization.uniform("ms_euler", horizon=0.1, n_intervals=9, control_period=0.1 / 9)
+    nlp = transcribe(setup.problem, disc)
+    monkeypatch.setattr("ocptune.mpc.solvers.AUTO_MAX_CODE_BYTES", 1_000_000)
+    auto = make_solver(nlp, "fatrop", SolverOptions(**TIGHT))
+    info = auto.build_info
+    assert info.compiled and info.dynamics_calls and info.inlined_bytes > 1_000_000
+    plain = make_solver(nlp, "fatrop", SolverOptions(**TIGHT, jit=False))
+    a, b = plain.solve(setup.x0, setup.reference), auto.solve(setup.x0, setup.reference)
+    assert a.success and b.success and b.iterations == a.iterations
+    assert b.objective == pytest.approx(a.objective, rel=1e-9)
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-8)
+    assert b.structured and a.structured
+
+
 def test_condensed_stages_are_not_compiled_and_jit_true_says_why(
     cache: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
