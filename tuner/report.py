@@ -184,8 +184,13 @@ def _pareto(points: Sequence[_Point]) -> list[_Point]:
 
 
 def _reason_kind(reason: str) -> str:
-    """A prune reason with its numbers replaced by ``#``, so equal causes count together."""
-    return re.sub(r"[-+]?\d+(\.\d+)?(e[-+]?\d+)?", "#", reason)
+    """A prune reason with its numbers replaced by ``#``, so equal causes count together
+    (a problem package's name ``package:<sha256>`` is kept whole)."""
+    return re.sub(
+        r"(package:[0-9a-f]{64})|[-+]?\d+(\.\d+)?(e[-+]?\d+)?",
+        lambda m: m.group(1) or "#",
+        reason,
+    )
 
 
 def _reason(trial: FrozenTrial) -> str:

@@ -40,6 +40,7 @@ from ocptune.storage import (
 )
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.lifecycle import study_state
+from ocptune.tuner.packages import fetch_all
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
     BASELINE_ATTR,
@@ -92,7 +93,10 @@ def tune(
         For a new study, what it optimises (the baseline is measured here, once). An
         existing study is resumed if ``spec`` is None or equal to its stored spec; another
         spec is refused (:class:`~tuner.errors.InvalidStudySpecError`) — a study's trials
-        are only comparable under one spec.
+        are only comparable under one spec. Problem packages it names
+        (``package:<sha256>``) must be in ``artifact_dir``'s store
+        (:func:`tuner.packages.publish`; ``ocptune tune --scenarios PATH`` publishes them);
+        they are fetched into this machine's cache first.
     workers : int
         Worker processes (``spawn``ed, each :func:`tuner.worker.run_worker`).
     artifact_dir : path or None
@@ -131,9 +135,11 @@ def tune(
     options = {k: v for k, v in dict(storage_options or {}).items() if k != "create_tables"}
     check_artifact_dir(artifact_dir, url=url)  # a bad directory fails before anything is made
     storage = make_storage(url, create_tables=True, force=force, **options)
+    store = artifact_store(artifact_dir, url=url)
+    if spec is not None:  # a new study's baseline is measured here: its packages first
+        fetch_all(store, spec.scenarios)
     study, created = _create_or_resume(study_name, storage, url, spec)
     spec = study_spec(study)
-    artifact_store(artifact_dir, url=url)
     run_kwargs: dict[str, Any] = {
         "artifact_dir": artifact_dir,
         "storage_options": options,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -11,13 +13,113 @@ from typing import Any
 from ocptune.mpc import check_solver, get_method
 from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.scenario import ControllerConfig
-from ocptune.sim.scenarios import SCENARIOS, check_options, scenario_options
+from ocptune.sim.scenarios import SCENARIOS, check_options, is_package_name, scenario_options
 from ocptune.tuner.errors import InvalidStudySpecError
+from ocptune.tuner.packages import PACKAGE_PREFIX
 from ocptune.tuner.space import SearchSpace
 
-__all__ = ["StudySpec"]
+__all__ = ["StudySpec", "shorten_packages"]
 
 CLOCKS = ("cpu", "wall")
+_HEX = frozenset("0123456789abcdef")
+
+
+_PACKAGE_NAME = re.compile(r"package:([0-9a-f]{12})[0-9a-f]{52}")
+
+
+def shorten_packages(text: str) -> str:
+    """``text`` with every ``package:<sha256>`` shortened to ``package:<first 12 hex>``, for
+    tables and messages (JSON keeps the full names)."""
+    return _PACKAGE_NAME.sub(r"package:\1", text)
+
+
+def _check_scenario_name(name: Any) -> None:
+    """A study's scenario: a registered name (also an ``ocptune.scenarios`` entry point)
+    or ``package:<sha256>``; never a path, which means nothing on another machine."""
+    if not isinstance(name, str) or not name:
+        raise InvalidStudySpecError(
+            f"`scenarios` must be scenario names (strings), but got {name!r}."
+        )
+    if name.startswith(PACKAGE_PREFIX):
+        sha = name[len(PACKAGE_PREFIX) :]
+        if len(sha) != 64 or not set(sha) <= _HEX:
+            raise InvalidStudySpecError(
+                f"`scenarios` names {name!r}, which is not a problem package name: "
+                "package:<sha256> takes the package's checksum, 64 lower-case hex digits."
+            )
+        return
+    if name in SCENARIOS:
+        return
+    if is_package_name(name):
+        raise InvalidStudySpecError(
+            f"`scenarios` names the problem package path {name!r}, but a study stores no "
+            "path of one machine (its workers run elsewhere): publish the package into the "
+            "study's storage first and name it package:<sha256>. `ocptune tune --scenarios "
+            "PATH` does so, and so does POST /problems."
+        )
+    raise InvalidStudySpecError(
+        f"`scenarios` names {name!r}, which is not a scenario: valid are {sorted(SCENARIOS)}, "
+        "or a problem package (package:<sha256>)."
+    )
+
+
+def _option_names(name: str) -> set[str]:
+    """The option names of scenario ``name`` (a package's without loading it)."""
+    if name.startswith(PACKAGE_PREFIX):
+        return set(_PACKAGE_OPTIONS)
+    return set(scenario_options(name) or {})
+
+
+#: the options of a package's scenario (:meth:`ProblemPackage.scenario`)
+_PACKAGE_OPTIONS = ("plant", "duration", "plant_parameters")
+
+
+def _check_package_options(name: str, options: Mapping[str, Any]) -> None:
+    """The options of a package's scenario, checked without loading the package.
+
+    The scenario of a package takes ``plant`` (``"fmu"`` or ``"rk4"``), ``duration`` and
+    ``plant_parameters`` (:meth:`ocptune.sim.problems.ProblemPackage.scenario`), a package
+    with ``[plant] kind = "model"`` only ``duration``. Where the package is in this
+    machine's cache its kind is read from its ``ocptune.toml`` (the static check: no code
+    of the package runs, so this is safe in an API process); elsewhere — a worker that has
+    not fetched it yet — every option a package may take passes, and the worker checks
+    them again when it builds the scenario.
+    """
+    from ocptune.sim.problems import PLANT_CHOICES, installed, validate_static
+
+    allowed: tuple[str, ...] = _PACKAGE_OPTIONS
+    root = installed(name[len(PACKAGE_PREFIX) :])
+    if root is not None and validate_static(root).plant.kind != "fmu":
+        allowed = ("duration",)  # its plant is the model's RK4: no choice, no FMU
+    unknown = sorted(set(options) - set(allowed))
+    if unknown:
+        raise InvalidScenarioError(
+            f"Scenario {name!r} takes no option {', '.join(map(repr, unknown))}; its options: "
+            f"{', '.join(sorted(allowed))}."
+        )
+    plant = options.get("plant", PLANT_CHOICES[0])
+    if plant not in PLANT_CHOICES:
+        raise InvalidScenarioError(
+            f"option `plant` must be one of {', '.join(map(repr, PLANT_CHOICES))}, but got "
+            f"{plant!r}."
+        )
+    duration = options.get("duration")
+    if duration is not None and not (
+        isinstance(duration, int | float)
+        and not isinstance(duration, bool)
+        and math.isfinite(duration)
+        and duration > 0
+    ):
+        raise InvalidScenarioError(
+            f"option `duration` must be a positive number of seconds, but got {duration!r}."
+        )
+    params = options.get("plant_parameters")
+    if params is not None and not (
+        isinstance(params, Mapping) and all(isinstance(k, str) for k in params)
+    ):
+        raise InvalidScenarioError(
+            f"option `plant_parameters` must map FMU parameter names to values, but got {params!r}."
+        )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -27,7 +129,12 @@ class StudySpec:
     Parameters
     ----------
     scenarios : tuple of str
-        Scenarios each candidate is simulated on (J1, J2 are means over them, seed eq. 5.1).
+        Scenarios each candidate is simulated on (J1, J2 are means over them, seed eq. 5.1):
+        registered names (:data:`sim.scenarios.SCENARIOS`, with the ``ocptune.scenarios``
+        entry points) and problem packages by checksum, ``package:<sha256>`` (stored in
+        the study's artifact store by :func:`tuner.packages.publish`; each process fetches
+        them before it builds the scenarios). A package's path is refused: it means nothing
+        on another machine.
     scenario_options : dict
         Options per scenario, ``{scenario: {option: value}}``, e.g.
         ``{"oos_tracking": {"plant": "rk4"}}``; a scenario not named takes its defaults.
@@ -95,12 +202,13 @@ class StudySpec:
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
-        unknown = [s for s in scenarios if s not in SCENARIOS]
-        if not scenarios or unknown:
+        if not scenarios:
             raise InvalidStudySpecError(
-                f"`scenarios` must be non-empty names from {sorted(SCENARIOS)}, but got "
-                f"{list(scenarios)}."
+                f"`scenarios` must be non-empty names from {sorted(SCENARIOS)} or problem "
+                "packages (package:<sha256>), but got []."
             )
+        for name in scenarios:
+            _check_scenario_name(name)
         object.__setattr__(self, "scenarios", scenarios)
         get_method(self.method)
         check_solver(self.solver)
@@ -153,9 +261,7 @@ class StudySpec:
         for name, options in given.items():
             if name not in self.scenarios:
                 hint = ""
-                if name not in SCENARIOS and any(
-                    name in (scenario_options(s) or {}) for s in self.scenarios
-                ):
+                if name not in SCENARIOS and any(name in _option_names(s) for s in self.scenarios):
                     hint = (
                         f" {name!r} is an option, and options are given per scenario: "
                         f"{{{self.scenarios[0]!r}: {{{name!r}: ...}}}}."
@@ -170,7 +276,10 @@ class StudySpec:
                     f"{options!r}."
                 )
             try:
-                check_options(name, options)
+                if name.startswith(PACKAGE_PREFIX):
+                    _check_package_options(name, options)
+                else:
+                    check_options(name, options)
             except InvalidScenarioError as exc:
                 raise InvalidStudySpecError(f"`scenario_options[{name!r}]`: {exc}") from None
             try:

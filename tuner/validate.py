@@ -6,8 +6,9 @@ structure, and the study measures its solve time with them (a worst case, seed 5
 :func:`validate_trial` re-runs the trial as the plain method — for N_l = 1 ``ms_euler`` on
 the same non-uniform borders (MS*), for N_l >= 2 LGR-LOC* itself — together with the
 trial's own LGR-LOC* configuration and the baseline (``spec.baseline_config()``), on
-validation scenarios that need not be the study's (by default ``oos_tracking`` and
-``oos_hybrid_offset``, the hybrid manoeuvre from an offset start, seed 5.4.2).
+validation scenarios that need not be the study's (by default, for a study of the OOS
+servicer, ``oos_tracking`` and ``oos_hybrid_offset``, the hybrid manoeuvre from an offset
+start, seed 5.4.2; for any other study its own scenarios).
 
 For N_l = 1, MS* and LGR-LOC* solve the same NLP, so their closed-loop costs Π agree within
 the solver tolerance; the relative difference is returned as a check of that equivalence.
@@ -29,12 +30,15 @@ from ocptune.sim.scenario import ControllerConfig
 from ocptune.sim.scenarios import get_scenario
 from ocptune.tuner.errors import AnalysisError
 from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.spec import shorten_packages
 from ocptune.tuner.study import PERIOD_ATTR, study_spec
 
 __all__ = ["format_table", "validate_trial"]
 
 #: row labels, in table order
 BASELINE, PLAIN, STAR = "baseline MS", "MS*", "LGR-LOC*"
+#: the seed's validation scenarios (5.4.2), the default for a study of the OOS servicer
+SEED_SCENARIOS = ("oos_tracking", "oos_hybrid_offset")
 #: validation scenarios that take another scenario's options when they have none
 _OPTIONS_FROM = {"oos_hybrid_offset": "oos_hybrid"}
 
@@ -43,7 +47,7 @@ def validate_trial(
     study: optuna.Study,
     trial_number: int,
     *,
-    scenarios: Sequence[str] = ("oos_tracking", "oos_hybrid_offset"),
+    scenarios: Sequence[str] | None = None,
     sim_time: float | None = None,
     scenario_options: Mapping[str, Mapping[str, Any]] | None = None,
 ) -> dict[str, Any]:
@@ -55,8 +59,11 @@ def validate_trial(
         An ocptune study.
     trial_number : int
         A COMPLETE trial of ``study``.
-    scenarios : sequence of str
-        Registered scenarios to validate on (they need the study's control period).
+    scenarios : sequence of str, optional
+        Scenarios to validate on (they need the study's control period). Default: for a
+        study of the OOS servicer ``oos_tracking`` and ``oos_hybrid_offset`` (seed 5.4.2),
+        for any other the study's own scenarios (a problem package's among them must be in
+        this machine's cache: ``ocptune validate`` fetches them).
     sim_time : float, optional
         Simulated seconds per run; default the study's ``sim_time`` (None there: each
         scenario's full duration).
@@ -97,7 +104,7 @@ def validate_trial(
         configs.append((PLAIN, dataclasses.replace(star, method="ms_euler", n_nodes=None)))
     configs.append((STAR, star))
 
-    scenarios = tuple(scenarios)
+    scenarios = _default_scenarios(spec.scenarios) if scenarios is None else tuple(scenarios)
     if not scenarios:
         raise AnalysisError("`scenarios` must name at least one registered scenario.")
     options = _options(spec.scenario_options, scenarios, scenario_options)
@@ -174,6 +181,13 @@ def validate_trial(
     }
 
 
+def _default_scenarios(study_scenarios: Sequence[str]) -> tuple[str, ...]:
+    """The seed's validation scenarios for an OOS study, else the study's own."""
+    if all(name.startswith("oos_") for name in study_scenarios):
+        return SEED_SCENARIOS
+    return tuple(study_scenarios)
+
+
 def _complete_trial(study: optuna.Study, number: int) -> optuna.trial.FrozenTrial:
     trials = study.get_trials(deepcopy=False)
     by_number = {t.number: t for t in trials}
@@ -227,6 +241,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     if not rows:
         return ""
     scenarios = list(rows[0]["scenarios"])
+    heads = {s: shorten_packages(s) for s in scenarios}
     clock = rows[0].get("clock")
     q_head = f"q95 {clock} [ms]" if clock else "q95 [ms]"
     body: list[tuple[str, list[tuple[str, str]]]] = []
@@ -247,7 +262,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
     for j, name in enumerate(scenarios):
         wq = max(len(q_head), *(len(c[j][0]) for _, c in body))
         wp = max(len("Π"), *(len(c[j][1]) for _, c in body))
-        widths.append((wq, max(wp, len(name) - wq - 2)))
+        widths.append((wq, max(wp, len(heads[name]) - wq - 2)))
     sep = "    "
 
     def line(label: str, pairs: Sequence[tuple[str, str]]) -> str:
@@ -260,7 +275,7 @@ def format_table(rows: Sequence[Mapping[str, Any]]) -> str:
         " " * w0
         + sep
         + sep.join(
-            name.ljust(wq + 2 + wp) for name, (wq, wp) in zip(scenarios, widths, strict=True)
+            heads[name].ljust(wq + 2 + wp) for name, (wq, wp) in zip(scenarios, widths, strict=True)
         )
     )
     lines = [head.rstrip(), line("", [(q_head, "Π")] * len(scenarios))]

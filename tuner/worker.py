@@ -83,6 +83,7 @@ from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
 from optuna.trial import TrialState
 
+from ocptune.sim.errors import PackageError, UnknownScenarioError
 from ocptune.storage import (
     DEFAULT_RETRY_WINDOW,
     LockTimeoutError,
@@ -97,6 +98,7 @@ from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.lifecycle import queue_studies
 from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.packages import fetch_all
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
@@ -267,6 +269,16 @@ def run_worker(
         is recorded FAIL ``"interrupted"`` and re-enqueued first.
     StorageUnavailableError
         The storage stayed out of reach for ``storage_retry`` seconds.
+    UnknownScenarioError
+        With a study name: a problem package the study names is neither in this machine's
+        cache nor in the artifact store (``artifact_dir`` is not the study's). A queue
+        worker leaves such a study to other workers (``gave_up``, the reason in its
+        ``served`` report) and serves the others.
+
+    Before it builds a study's scenarios the worker fetches the problem packages the study
+    names (``package:<sha256>``) from the artifact store into this machine's package cache
+    (:func:`tuner.packages.fetch_all`; ``$OCPTUNE_CACHE``), so nothing depends on the
+    submitter's paths or working directory.
 
     A failing trial never stops the worker (it is recorded FAIL with ``fail_reason`` and the
     next one is claimed).
@@ -360,6 +372,10 @@ def _serve_study(serve: _Serve, study_name: str, stop_after: int | None) -> Work
     """Evaluate trials of one study (with its own evaluation process) until it stops."""
     with budget_lock(serve.url, study_name):  # the creator holds it until the baseline
         study = load_study(study_name, serve.storage, worker_seed=serve.worker_seed)
+    # the study's problem packages into this machine's cache, before any process of this
+    # worker builds its scenarios (the evaluation process reads them from the same cache:
+    # it inherits $OCPTUNE_CACHE)
+    fetch_all(serve.artifacts, study_spec(study).scenarios)
     worker = _Worker(
         study,
         serve.storage,
@@ -398,6 +414,23 @@ def _serve_queue(serve: _Serve, stop_after: int | None, idle_exit: float | None)
                 )
             except (InvalidStudySpecError, KeyError) as exc:  # deleted since it was listed
                 logger.warning("queue: study %s not served: %s", name, exc)
+                continue
+            except (UnknownScenarioError, PackageError) as exc:  # its package: not fetched
+                reason = f"its problem package cannot be fetched: {exc}"
+                logger.error("queue: study %s is left to other workers: %s", name, reason)
+                left[name] = reason
+                served.append(
+                    WorkerReport(
+                        study=name,
+                        evaluated=0,
+                        completed=0,
+                        pruned=0,
+                        failed=0,
+                        seconds=0.0,
+                        stop_reason=reason,
+                        gave_up=True,
+                    )
+                )
                 continue
             evaluated += report.evaluated
             if report.evaluated or report.baseline_measured or report.gave_up:
@@ -1127,7 +1160,7 @@ class _Worker:
 
 def _error_key(reason: str) -> str:
     """A fail reason without its numbers: the same fault on other candidates matches."""
-    return re.sub(r"[-+]?\d[\d.eE+-]*", "#", reason)
+    return re.sub(r"(package:[0-9a-f]{64})|[-+]?\d[\d.eE+-]*", lambda m: m.group(1) or "#", reason)
 
 
 def _fmt_params(params: Mapping[str, Any]) -> str:

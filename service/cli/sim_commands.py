@@ -33,13 +33,16 @@ from ocptune.service.cli._common import (
     jit_option,
     logger,
 )
-from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
+from ocptune.sim.errors import FmuBuildError, InvalidScenarioError, UnknownScenarioError
 from ocptune.sim.runner import OUTCOME_WORDS, OUTCOMES, ClosedLoopResult, simulate
 from ocptune.sim.scenario import ControllerConfig, Scenario
 from ocptune.sim.scenarios import (
     PLANT_WORDS,
     SCENARIOS,
+    PlantInfo,
     get_scenario,
+    is_package_name,
+    package_of,
     plant_info,
     scenario_options,
 )
@@ -88,6 +91,7 @@ examples:
   ocptune simulate --scenario oos_hybrid --method ms_euler --borders 0,0.6,2.1,4.6 \\
       --out runs/ --predictions 500,600
   ocptune simulate --scenario pendulum3 --method trapezoidal --out runs/ --tag trap
+  ocptune simulate --scenario examples/cartpole/ --sim-time 1 --out runs/
 
 scenarios: {", ".join(SCENARIOS)}
 methods:   {", ".join(TRANSCRIPTIONS)}
@@ -120,7 +124,11 @@ def _add_scenarios(commands: Any) -> None:
         description=_fill(
             "List every registered closed-loop scenario with its number of runs (initial "
             "states), control period Δt, baseline horizon, simulated duration, plant and "
-            "description."
+            "description: the builtin ones, then those installed Python packages declare as "
+            "`ocptune.scenarios` entry points (one that fails to load is listed as BROKEN "
+            "with its error, naming the entry point). A problem package (a directory with "
+            "ocptune.toml) is not registered: give its path wherever a scenario is asked "
+            "for, and check it with `ocptune scenario check PATH`."
         ),
         epilog=_SCENARIOS_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -130,7 +138,7 @@ def _add_scenarios(commands: Any) -> None:
         action="store_true",
         help="print a JSON list of objects (name, description, n_runs, duration_s, "
         "control_period_s, baseline_horizon_s, baseline_intervals, plant, plant_choices, nx, "
-        "nu, signals) instead of a table",
+        "nu, signals; a broken entry point: name and broken, the error) instead of a table",
     )
     scenarios.set_defaults(handler=_cmd_scenarios)
 
@@ -153,7 +161,8 @@ def _add_simulate(commands: Any) -> None:
         "--scenario",
         required=True,
         metavar="NAME",
-        help="registered scenario (see `ocptune scenarios`)",
+        help="registered scenario (see `ocptune scenarios`), or a problem package: its "
+        "directory (with ocptune.toml) or .zip, or package:<sha256> from this machine's cache",
     )
     simulate_.add_argument(
         "--method",
@@ -281,9 +290,19 @@ def _add_plant(commands: Any) -> None:
 
 def _cmd_scenarios(args: argparse.Namespace) -> int:
     entries: list[dict[str, Any]] = []
-    plants = {name: plant_info(name) for name in SCENARIOS}
-    for name, plant in plants.items():
-        sc = get_scenario(name)  # the plant factory is lazy: no FMU is built or started
+    plants: dict[str, PlantInfo] = {}
+    broken: dict[str, str] = {}  # entry points that fail to load or to build
+    for name in SCENARIOS:
+        try:
+            plant = plants[name] = plant_info(name)
+            sc = get_scenario(name)  # the plant factory is lazy: no FMU is built or started
+        except (InvalidScenarioError, UnknownScenarioError) as exc:
+            if not SCENARIOS.is_entry_point(name):
+                raise  # a builtin or registered scenario that fails is a bug: let it show
+            logger.debug("scenario %r is broken", name, exc_info=True)
+            broken[name] = str(exc)
+            entries.append({"name": name, "broken": str(exc)})
+            continue
         entries.append(
             {
                 "name": name,
@@ -305,7 +324,9 @@ def _cmd_scenarios(args: argparse.Namespace) -> int:
         return EXIT_OK
     header = ("SCENARIO", "RUNS", "Δt", "HORIZON", "DURATION", "PLANT", "DESCRIPTION")
     rows = [
-        (
+        (e["name"], "-", "-", "-", "-", "-", f"BROKEN: {e['broken']}")
+        if "broken" in e
+        else (
             e["name"],
             str(e["n_runs"]),
             f"{1e3 * e['control_period_s']:.4g} ms",
@@ -566,7 +587,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         return _env_error(
             f"the plant of scenario {scenario.name!r} cannot be started: {_sentence(exc)}{hint}"
         )
-    report = _simulate_report(result, scenario, plant, disc.borders)
+    report = _simulate_report(result, scenario, plant, disc.borders, name=args.scenario)
     report["solver_choice"] = solver_choice
     report["predictions"] = [
         {"step": k, "t_s": round(k * scenario.control_period, 9)} for k in predictions
@@ -615,11 +636,32 @@ def _real_time(result: ClosedLoopResult) -> dict[str, Any]:
     return rt
 
 
+def plant_words(name: str) -> dict[str, str]:
+    """What each plant name of scenario ``name`` means, for tables: for a problem package
+    ``fmu`` is its own FMU, else :data:`sim.scenarios.PLANT_WORDS` (the servicer's)."""
+    if not is_package_name(name):
+        return dict(PLANT_WORDS)
+    pkg = package_of(name)
+    p = pkg.spec.plant
+    substeps = p.substeps if p.kind == "model" else 10
+    words = {"rk4": f"the prediction model integrated by RK4, {substeps} steps per control period"}
+    if p.kind == "fmu":
+        words["fmu"] = f"the package's FMU {p.fmu} (FMI {p.fmi_version} Co-Simulation)"
+    return words
+
+
 def _simulate_report(
-    result: ClosedLoopResult, scenario: Scenario, plant: str | None, borders: Sequence[float]
+    result: ClosedLoopResult,
+    scenario: Scenario,
+    plant: str | None,
+    borders: Sequence[float],
+    *,
+    name: str | None = None,
 ) -> dict[str, Any]:
     summary = result.summary()
-    info = plant_info(scenario.name) if scenario.name in SCENARIOS else None
+    name = scenario.name if name is None else name  # as given: a package's path or name
+    known = name in SCENARIOS or is_package_name(name)
+    info = plant_info(name) if known else None
     n_runs = len(result.runs)
     return {
         **summary,
@@ -628,6 +670,7 @@ def _simulate_report(
         # the plant run against: the option passed, or the scenario's fixed one
         "plant": plant if plant is not None else (info.default if info else None),
         "plant_choices": list(info.choices) if info else [],
+        "plant_words": plant_words(name) if known else dict(PLANT_WORDS),
         "method": result.config.method,
         "solver": result.config.solver,
         "grid_borders": list(borders),
@@ -726,7 +769,8 @@ def _plant_line(report: dict[str, Any]) -> str:
     plant = report["plant"]
     if plant is None:
         return "the scenario's own"
-    text = f"{plant} = {PLANT_WORDS.get(plant, plant)}"
+    words = report.get("plant_words") or PLANT_WORDS
+    text = f"{plant} = {words.get(plant, plant)}"
     others = [c for c in report["plant_choices"] if c != plant]
     if others:
         return text + "; or " + ", ".join(f"`--plant {c}`" for c in others)

@@ -32,10 +32,11 @@ from ocptune.service.cli._common import (
     logger,
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
-from ocptune.sim.scenarios import SCENARIOS, get_scenario
-from ocptune.storage import DEFAULT_URL
+from ocptune.sim.scenarios import SCENARIOS, get_scenario, is_package_name
+from ocptune.storage import DEFAULT_URL, StorageError
+from ocptune.tuner.packages import PACKAGE_PREFIX
 from ocptune.tuner.space import SearchSpace, derive_space
-from ocptune.tuner.spec import CLOCKS, StudySpec
+from ocptune.tuner.spec import CLOCKS, StudySpec, shorten_packages
 
 # ------------------------------------------------------------------------------------------
 # report and validate: analysis of a study (seed table 5.2, table 5.3)
@@ -84,7 +85,8 @@ takes those of oos_hybrid.
 exit status:
   0  the validation ran (solves that fail are counted in the rows)
   2  bad input: unknown study, storage or scenario, a trial number that is not a COMPLETE
-     trial of the study; or the FMU plant cannot be provided
+     trial of the study, a problem package of the study that is not in --artifacts; or
+     the FMU plant cannot be provided
 
 The storage default is tune's: sqlite:///ocptune.db in the working directory.
 
@@ -112,6 +114,7 @@ def _add_report(commands: Any) -> None:
     report.add_argument("--study", required=True, metavar="NAME", help="study name")
     _add_storage(report)
     report.add_argument("--out", required=True, metavar="DIR", help="output directory")
+    _add_artifacts(report)
     report.add_argument(
         "--filter-scenario",
         metavar="NAME",
@@ -148,10 +151,12 @@ def _add_validate(commands: Any) -> None:
     validate.add_argument("--study", required=True, metavar="NAME", help="study name")
     _add_storage(validate)
     validate.add_argument("--trial", required=True, type=int, metavar="N", help="trial number")
+    _add_artifacts(validate)
     validate.add_argument(
         "--scenarios",
         metavar="a,b",
-        help="comma-separated validation scenarios (default: oos_tracking,oos_hybrid_offset)",
+        help="comma-separated validation scenarios (default: oos_tracking,oos_hybrid_offset "
+        "for a study of the OOS servicer, else the study's own scenarios)",
     )
     validate.add_argument(
         "--sim-time",
@@ -177,6 +182,18 @@ def _add_storage(parser: Any) -> None:
     )
 
 
+def _add_artifacts(parser: Any) -> None:
+    """``--artifacts`` of ``report`` and ``validate``: where a study's problem packages are
+    fetched from."""
+    parser.add_argument(
+        "--artifacts",
+        metavar="DIR",
+        help="the study's artifact directory, from which the problem packages it names are "
+        "fetched (default: ocptune-artifacts/ next to a SQLite database, else in the working "
+        "directory; only read for a study of problem packages)",
+    )
+
+
 def _open_study(name: str, storage: str | None) -> Any:
     """Load study ``name`` for analysis from an existing study database (creates nothing).
 
@@ -190,12 +207,38 @@ def _open_study(name: str, storage: str | None) -> Any:
     return load_study(name, make_storage(storage))
 
 
+def _fetch_packages(args: argparse.Namespace, study: Any, *, required: bool) -> None:
+    """Fetch the problem packages study ``study`` names (``package:<sha256>``) from its
+    artifact store (``--artifacts``) into this machine's package cache; nothing to do (and
+    no directory made) for a study without packages. Not ``required`` (``report``, which
+    only names them in its rerun commands): a package that cannot be fetched is a warning.
+    """
+    from ocptune.storage import artifact_store, resolve_url
+    from ocptune.tuner.packages import fetch_all
+    from ocptune.tuner.study import study_spec
+
+    names = [n for n in study_spec(study).scenarios if n.startswith(PACKAGE_PREFIX)]
+    if not names:
+        return
+    try:
+        fetch_all(artifact_store(args.artifacts, url=resolve_url(args.storage)), names)
+    except (InvalidScenarioError, StorageError) as exc:
+        if required:
+            raise
+        print(
+            f"warning: {_sentence(exc)} The report is written; its `ocptune simulate` "
+            "commands need the package in this machine's cache.",
+            file=sys.stderr,
+        )
+
+
 def _cmd_report(args: argparse.Namespace) -> int:
     from ocptune.tuner.report import write_report
 
     if not (math.isfinite(args.budget) and args.budget > 0):
         raise UsageError(f"`--budget > 0` must hold, but got {args.budget}.")
     study = _open_study(args.study, args.storage)
+    _fetch_packages(args, study, required=False)
     out = Path(args.out)
     check_writable_dir("--out", out)
     try:
@@ -248,15 +291,16 @@ def _print_report(summary: dict[str, Any], out: Path) -> None:
     print()
     _print_lines([(k, _sentence_case(v)) for k, v in summary["objectives"].items()])
     for note in summary["notes"]:
-        print(f"note: {note}")
+        print(f"note: {shorten_packages(note)}")
     print(f"wrote {len(summary['files'])} files to {out}: {', '.join(summary['files'])}")
 
 
 def _print_lines(lines: Sequence[tuple[str, str]]) -> None:
-    """``key  value`` lines, values aligned and wrapped under themselves."""
+    """``key  value`` lines, values aligned and wrapped under themselves (problem package
+    names shortened to 12 hex digits)."""
     width = max(len(k) for k, _ in lines)
     for key, value in lines:
-        wrapped = textwrap.wrap(value, max(40, 100 - width - 2)) or [""]
+        wrapped = textwrap.wrap(shorten_packages(value), max(40, 100 - width - 2)) or [""]
         print(f"{key.ljust(width)}  {wrapped[0]}")
         for more in wrapped[1:]:
             print(f"{' ' * width}  {more}")
@@ -278,7 +322,7 @@ def _print_pareto_table(summary: dict[str, Any]) -> None:
     print(
         f"  {'#':>5}  N_l  N_int  {'T [s]':>6}  {'J1':>6}  {'J1_study':>8}  {'J2':>6}  borders [s]"
     )
-    width = max(len(s) for s in scenarios)
+    width = max(len(shorten_packages(s)) for s in scenarios)
     for row in summary["pareto_trials"]:
         j1_study = "-" if row["J1_study"] is None else f"{row['J1_study']:.3f}"
         print(
@@ -303,13 +347,15 @@ def _print_pareto_table(summary: dict[str, Any]) -> None:
             if solves:
                 parts.append("solves " + ", ".join(solves))
             detail = "; ".join(parts)
-            print(f"  {'':>5}  {s.ljust(width)}  {detail or 'no metrics stored'}")
+            label = shorten_packages(s).ljust(width)
+            print(f"  {'':>5}  {label}  {detail or 'no metrics stored'}")
 
 
 def _cmd_validate(args: argparse.Namespace) -> int:
     from ocptune.tuner.validate import format_table, validate_trial
 
     study = _open_study(args.study, args.storage)
+    _fetch_packages(args, study, required=True)
     kwargs: dict[str, Any] = {"sim_time": args.sim_time}
     if args.scenarios is not None:
         kwargs["scenarios"] = tuple(s.strip() for s in args.scenarios.split(",") if s.strip())
@@ -357,6 +403,13 @@ options that differ are named). Workers on other machines join with
 The storage default sqlite:///ocptune.db is a file in the working directory; artifacts
 (each trial's trajectories, .npz) default to ocptune-artifacts/ next to a SQLite file.
 
+A problem package given to --scenarios (a directory with ocptune.toml, or a .zip) is
+checked in full first (nothing is stored for an invalid one: the error names its file and
+field), then stored in the artifact store as package-<sha256> and named package:<sha256> in
+the study's spec: workers fetch it from there into their package cache ($OCPTUNE_CACHE,
+else ~/.cache/ocptune), so they need the same --artifacts directory, not the package's
+path. The same files give the same name: `tune` with the same path resumes the study.
+
 exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
   1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
@@ -373,6 +426,7 @@ examples:
   ocptune tune --study oos --storage sqlite:///studies.db --scenarios oos_tracking,oos_hybrid \\
       --plant rk4 --sim-time 30 --trials 200 --workers 4 --json
   ocptune tune --study oos --storage sqlite:///studies.db      # resume it
+  ocptune tune --study cartpole --scenarios examples/cartpole/ --trials 20
   ocptune tune --study big --storage postgresql://user@db:5432/ocptune \\
       --artifacts /shared/ocptune-artifacts --nodes 1,2 --intervals 1,5 --solvers fatrop,sqp
 
@@ -389,6 +443,11 @@ takes it, and stored for the others. Before each trial the worker reads the stud
 it claims nothing from a paused or stopped study (with --study it then exits). Start as
 many as you like, on as many machines as share the storage (and --artifacts directory).
 
+A study of problem packages (package:<sha256> scenarios) needs nothing of the machine
+that submitted it: the worker fetches each package from the artifact store (--artifacts,
+the study's) into its package cache ($OCPTUNE_CACHE, else ~/.cache/ocptune) before it
+builds the scenarios.
+
 Without --study the worker serves the queue: every study in the storage that is running
 or waiting and below its budget, the oldest first, one at a time; it moves on when a study
 is done, paused or stopped, and waits (1 s, doubling to 30 s) while there is nothing to
@@ -400,7 +459,8 @@ exit status:
   1  the worker stopped early: trials failed repeatedly, or it could not measure a
      waiting study's baseline (the log has the tracebacks)
   2  bad input: unknown study, an unusable storage URL or database (also one that stayed
-     unreachable for --storage-retry seconds)
+     unreachable for --storage-retry seconds), a problem package of the study that is
+     not in --artifacts (without --study such a study is left to other workers)
   130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: the running trial is FAIL
      "interrupted" and enqueued again
 
@@ -485,7 +545,9 @@ def _add_tune(commands: Any) -> None:
     group.add_argument(
         "--scenarios",
         metavar="a,b",
-        help=f"comma-separated scenarios; J1, J2 are means over them [{_csv(spec.scenarios)}]",
+        help="comma-separated scenarios, or problem packages (a directory with ocptune.toml, "
+        "or a .zip of one: stored in the study's artifact store and named package:<sha256>); "
+        f"J1, J2 are means over them [{_csv(spec.scenarios)}]",
     )
     group.add_argument(
         "--sim-time",
@@ -669,7 +731,10 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
             args.scenarios, "--scenarios", str, "oos_tracking,oos_hybrid"
         )
         for name in changes["scenarios"]:
-            get_scenario(name)  # an unknown name fails here, listing the valid ones
+            if not name.startswith(PACKAGE_PREFIX):  # those are fetched from the storage
+                # an unknown name fails here, listing the valid ones; a package path is
+                # checked in full (PackageError) before anything is stored
+                get_scenario(name)
     for flag, key in (("sim_time", "sim_time"), ("clock", "clock"), ("trials", "n_trials")):
         if getattr(args, flag) is not None:
             changes[key] = getattr(args, flag)
@@ -682,11 +747,20 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
     return changes, space
 
 
-def _tune_spec(args: argparse.Namespace, base: StudySpec, *, new: bool = False) -> StudySpec:
+def _tune_spec(
+    args: argparse.Namespace,
+    base: StudySpec,
+    *,
+    new: bool = False,
+    scenarios: Sequence[str] | None = None,
+) -> StudySpec:
     """``base`` (a stored spec, or the defaults of a ``new`` study) changed by the options;
     a new study's space bounds not given are derived from its scenarios
-    (:func:`tuner.space.derive_space`)."""
+    (:func:`tuner.space.derive_space`). ``scenarios``: ``--scenarios`` with each package
+    path replaced by its published name (:func:`_publish_packages`)."""
     changes, space = _spec_changes(args)
+    if scenarios is not None:
+        changes["scenarios"] = tuple(scenarios)
     scenarios = changes.get("scenarios", base.scenarios)
     if args.plant is not None:
         changes["scenario_options"] = _plant_options(scenarios, args.plant)
@@ -700,6 +774,28 @@ def _tune_spec(args: argparse.Namespace, base: StudySpec, *, new: bool = False) 
     elif space:
         changes["space"] = dataclasses.replace(base.space, **space)
     return dataclasses.replace(base, **changes)
+
+
+def _publish_packages(args: argparse.Namespace) -> tuple[str, ...] | None:
+    """``--scenarios`` with every problem package path stored in the study's artifact store
+    and replaced by its name ``package:<sha256>`` (:func:`tuner.packages.publish_names`;
+    ``package:`` names are fetched, proving the store holds them); None without
+    ``--scenarios``. The same files give the same name, so a resumed study's spec is
+    equal. Only called once the packages passed their full check."""
+    if args.scenarios is None:
+        return None
+    names = _parse_csv(args.scenarios, "--scenarios", str, "oos_tracking,oos_hybrid")
+    if not any(is_package_name(n) for n in names):
+        return names
+    from ocptune.storage import artifact_store, resolve_url
+    from ocptune.tuner.packages import publish_names
+
+    store = artifact_store(args.artifacts, url=resolve_url(args.storage))
+    published = publish_names(store, names)
+    for path, name in zip(names, published, strict=True):
+        if path != name:
+            logger.info("problem package %s stored as %s", path, name)
+    return published
 
 
 def _space_fields(space: SearchSpace) -> dict[str, Any]:
@@ -739,10 +835,13 @@ def _cmd_tune(args: argparse.Namespace) -> int:
         # options change the stored spec of an existing study: equal means resume, and
         # tune() names the fields that differ
         stored = existing_spec(args.study, args.storage)
+        # package paths become package:<sha256> names, stored with the study's artifacts
+        # (the spec of a study never holds a path of this machine)
+        scenarios = _publish_packages(args)
         spec = (
-            _tune_spec(args, stored)
+            _tune_spec(args, stored, scenarios=scenarios)
             if stored is not None
-            else _tune_spec(args, StudySpec(), new=True)
+            else _tune_spec(args, StudySpec(), new=True, scenarios=scenarios)
         )
         summary = tune(
             args.study,

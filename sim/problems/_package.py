@@ -479,6 +479,8 @@ class ProblemPackage:
             state_labels=model.state_names,
             input_labels=model.input_names,
             quantities=quantities,
+            # [search]: the package's own search-space bounds (tuner.space.derive_space)
+            search_bounds={k: (v[0], v[1]) for k, v in (self.space_hint or {}).items()} or None,
         )
 
     def check_plant(self, plant: str | None = None) -> np.ndarray:
