@@ -1,7 +1,8 @@
 """The ``ocptune`` command line: inspect the registries, run one-off solves and closed loops.
 
 Commands: ``methods`` and ``scenarios`` list the registries, ``solve`` solves a model's OCP
-once, ``simulate`` runs a scenario in closed loop, ``plant export`` writes the servicer FMU,
+once, ``simulate`` runs a scenario in closed loop, ``scenario check`` checks a problem
+package (a user's own MPC problem), ``plant export`` writes the servicer FMU,
 ``tune`` creates or resumes a study and runs it with local workers, ``worker`` joins one,
 ``dashboard`` serves optuna-dashboard on a study storage, ``serve`` the HTTP API.
 
@@ -28,6 +29,7 @@ from ocptune.service.cli import (
     api_commands,
     dashboard_commands,
     mpc_commands,
+    scenario_commands,
     sim_commands,
     survey_commands,
     tuner_commands,
@@ -67,6 +69,7 @@ examples:
   ocptune solve --model pendulum1 --method lgr_loc_star --nodes 2 --intervals 3
   ocptune scenarios
   ocptune simulate --scenario oos_tracking --plant rk4 --sim-time 20
+  ocptune scenario check examples/cartpole/
   ocptune plant export servicer.fmu
   ocptune survey --scenario pendulum3 --workers 2 --out survey/
   ocptune tune --study quick --scenarios pendulum1 --sim-time 0.2 --trials 20 --workers 2
@@ -99,6 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
     # in this order in `ocptune --help`
     mpc_commands.register(commands)  # methods, solve
     sim_commands.register(commands)  # scenarios, simulate, plant
+    scenario_commands.register(commands)  # scenario check
     survey_commands.register(commands)  # survey
     tuner_commands.register(commands)  # report, validate, tune, worker
     dashboard_commands.register(commands)  # dashboard
