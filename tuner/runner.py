@@ -116,7 +116,8 @@ def tune(
     Returns
     -------
     dict
-        JSON-able: :func:`summarize_study` plus ``created``, ``elapsed_s`` (wall time of
+        JSON-able: :func:`summarize_study` plus ``created``, ``scenarios`` and ``space``
+        (the study's, :meth:`SearchSpace.as_dict`), ``elapsed_s`` (wall time of
         this call [s]), ``workers`` (one :class:`~tuner.worker.WorkerReport` dict each, and
         in-process runs), ``evaluated`` (trials evaluated by this call) and
         ``trials_per_minute`` (evaluated / worker phase).
@@ -173,6 +174,8 @@ def tune(
     summary.update(
         storage=redact(url),
         created=created,
+        scenarios=list(spec.scenarios),
+        space=spec.space.as_dict(),
         elapsed_s=time.perf_counter() - t_start,
         evaluated=evaluated,
         trials_per_minute=60.0 * evaluated / worker_seconds if evaluated else 0.0,

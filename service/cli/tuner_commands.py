@@ -787,8 +787,16 @@ def _publish_packages(args: argparse.Namespace) -> tuple[str, ...] | None:
     names = _parse_csv(args.scenarios, "--scenarios", str, "oos_tracking,oos_hybrid")
     if not any(is_package_name(n) for n in names):
         return names
+    from ocptune.sim.scenarios import package_of
     from ocptune.storage import artifact_store, resolve_url
     from ocptune.tuner.packages import publish_names
+
+    for name in names:
+        if is_package_name(name) and not name.startswith(PACKAGE_PREFIX):
+            # the last check before anything is stored: the plant is built once (an FMU
+            # that does not instantiate is a PackageError naming [plant] fmu)
+            pkg = package_of(name)
+            pkg.check_plant(args.plant if args.plant in pkg.plant_choices else None)
 
     store = artifact_store(args.artifacts, url=resolve_url(args.storage))
     published = publish_names(store, names)
@@ -958,6 +966,36 @@ def _print_study(lines: list[tuple[str, str]], summary: dict[str, Any]) -> None:
             print(f"  {t['number']:>5}  {j1:>7.4f}  {j2:>7.4f}  {params}")
 
 
+def _scenario_label(name: str) -> str:
+    """A scenario as a table shows it: a problem package by its own name and short
+    checksum, ``cartpole (package:504d8bf8cc14)`` (read from this machine's cache)."""
+    if not name.startswith(PACKAGE_PREFIX):
+        return name
+    from ocptune.sim.problems import installed, validate_static
+
+    root = installed(name[len(PACKAGE_PREFIX) :])
+    short = shorten_packages(name)
+    if root is None:
+        return short
+    try:
+        return f"{validate_static(root).name} ({short})"
+    except InvalidScenarioError:
+        return short
+
+
+def _space_line(space: dict[str, Any]) -> str:
+    """The search space in one line: ``N_l 1,2; N_int 1..5; lengths 0.05..1 s; ...``."""
+    lo, hi = space["intervals"]
+    text = (
+        f"N_l {_csv(space['nodes'])}; N_int {lo}..{hi}; interval lengths "
+        f"{space['length_bounds'][0]:g}..{space['length_bounds'][1]:g} s; horizon "
+        f"{space['horizon_bounds'][0]:g}..{space['horizon_bounds'][1]:g} s"
+    )
+    if space.get("solvers"):
+        text += f"; solvers {_csv(space['solvers'])}"
+    return text
+
+
 def _print_tune(summary: dict[str, Any]) -> None:
     lines = [
         (
@@ -965,6 +1003,8 @@ def _print_tune(summary: dict[str, Any]) -> None:
             f"{summary['study']} ({'created' if summary['created'] else 'resumed'}) in "
             f"{summary['storage']}",
         ),
+        ("scenarios", ", ".join(_scenario_label(n) for n in summary["scenarios"])),
+        ("space", _space_line(summary["space"])),
         *_study_lines(summary),
         (
             "this run",
