@@ -1,11 +1,13 @@
 """The cart-pole of the problem-package tests: FMUs from third-party exporters, its package.
 
-``build_cartpole_fmus`` exports ``tests/data/cartpole/CartPole2.py`` with ``pythonfmu``
-(FMI 2.0 Co-Simulation) and ``CartPole3.py`` with ``pythonfmu3`` (FMI 3.0), each in a
-subprocess, as a user would on the command line; the conftest's session fixture
-``cartpole_fmus`` calls it once per test session. ``cartpole_package`` copies the test
-package (``tests/data/cartpole/package``: ``ocptune.toml`` and the CasADi model factory)
-with one of the FMUs into a directory.
+The cart-pole is README's worked example, ``examples/cartpole/`` (one copy for both, so the
+example cannot drift from what the tests check). ``build_cartpole_fmus`` exports its
+``CartPole2.py`` with ``pythonfmu`` (FMI 2.0 Co-Simulation) and ``CartPole3.py`` with
+``pythonfmu3`` (FMI 3.0), each in a subprocess, as a user would on the command line; the
+conftest's session fixture ``cartpole_fmus`` calls it once per test session.
+``cartpole_package`` copies the package's own files (``ocptune.toml`` and the CasADi model
+factory, not the slave classes or the README) with one of the FMUs as ``cartpole.fmu``
+into a directory.
 
 ``cartpole_rhs`` is the third copy of the physics, in NumPy, for the tests' own
 integrations (scipy): the FMUs' slave classes and the package's CasADi model are the other
@@ -22,9 +24,12 @@ from pathlib import Path
 
 import numpy as np
 
-DATA = Path(__file__).resolve().parent / "data" / "cartpole"
-PACKAGE = DATA / "package"
-#: the slave classes' defaults (tests/data/cartpole/CartPole*.py)
+ROOT = Path(__file__).resolve().parents[1]
+#: the example package and the FMUs' slave classes
+DATA = PACKAGE = ROOT / "examples" / "cartpole"
+#: the package's own files (the rest of the folder is for building the FMU)
+PACKAGE_FILES = ("ocptune.toml", "cartpole_model.py")
+#: the slave classes' defaults (examples/cartpole/CartPole*.py)
 M_CART, M_POLE, LENGTH, GRAVITY = 1.0, 0.1, 0.5, 9.81
 FMU_STATES = ("x", "phi", "x_dot", "phi_dot")
 FMU_INITIAL = ("x0", "phi0", "v0", "w0")
@@ -56,8 +61,10 @@ def build_cartpole_fmus(dest: Path) -> dict[str, Path]:
 
 
 def cartpole_package(dest: Path, fmu: Path) -> Path:
-    """The test package with ``fmu`` as its ``cartpole.fmu``, copied to ``dest``."""
-    shutil.copytree(PACKAGE, dest, ignore=shutil.ignore_patterns("__pycache__"))
+    """The example package's files with ``fmu`` as its ``cartpole.fmu``, copied to ``dest``."""
+    dest.mkdir(parents=True)
+    for name in PACKAGE_FILES:
+        shutil.copy(PACKAGE / name, dest / name)
     shutil.copy(fmu, dest / "cartpole.fmu")
     return dest
 

@@ -1,7 +1,7 @@
-"""The cart-pole's prediction model for the test package (``[model] factory``).
+"""The cart-pole's prediction model (``[model] factory = "cartpole_model:make"``).
 
-The same equations as the FMUs' slave classes (../CartPole2.py, ../CartPole3.py), written
-in CasADi: x = (x [m], theta [rad] from upright, v [m/s], omega [rad/s]), u = (F [N]).
+The same equations as the FMUs' slave classes (CartPole2.py, CartPole3.py), written in
+CasADi: x = (x [m], theta [rad] from upright, v [m/s], omega [rad/s]), u = (F [N]).
 """
 
 import casadi as ca
