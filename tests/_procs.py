@@ -60,16 +60,21 @@ def kill_group(pgid: int) -> None:
 
 @contextlib.contextmanager
 def started(
-    args: Sequence[str], *, log: Path, env: dict[str, str] | None = None
+    args: Sequence[str],
+    *,
+    log: Path,
+    env: dict[str, str] | None = None,
+    cwd: Path | None = None,
 ) -> Iterator[subprocess.Popen[str]]:
-    """``ocptune *args`` in a new session, stdout piped, stderr to ``log``; killed on exit."""
+    """``ocptune *args`` in a new session (in ``cwd``, default the repository), stdout
+    piped, stderr to ``log``; killed on exit."""
     with open(log, "w") as err:
         proc = subprocess.Popen(
             [*OCPTUNE, *args],
             stdout=subprocess.PIPE,
             stderr=err,
             text=True,
-            cwd=ROOT,
+            cwd=ROOT if cwd is None else cwd,
             env={**os.environ, **(env or {})},
             start_new_session=True,
         )
