@@ -118,7 +118,11 @@ def register(commands: Any) -> None:
         epilog=_CHECK_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    check.add_argument("package", metavar="PACKAGE", help="package directory or .zip")
+    check.add_argument(
+        "package",
+        metavar="PACKAGE",
+        help="package directory or .zip, or package:<sha256> from this machine's cache",
+    )
     check.add_argument(
         "--sim-time",
         type=float,
@@ -167,7 +171,7 @@ def _cmd_check(args: argparse.Namespace) -> int:
 
     if args.sim_time is not None and not (math.isfinite(args.sim_time) and args.sim_time > 0):
         raise UsageError(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
-    path = Path(args.package)
+    path = _package_path(args.package)
     validate_static(path)  # PackageError (exit 2): file and field
     pkg = load_package(path)
     plant = args.plant or pkg.default_plant
@@ -228,6 +232,22 @@ def _cmd_check(args: argparse.Namespace) -> int:
     if write_error is not None:
         return _error(write_error)
     return EXIT_OK if usable else EXIT_UNUSABLE
+
+
+def _package_path(text: str) -> Path:
+    """The directory or .zip of ``PACKAGE``; ``package:<sha256>`` is looked up in this
+    machine's package cache (where a worker fetched it)."""
+    from ocptune.sim.problems import cache_dir, installed
+
+    if not text.startswith("package:"):
+        return Path(text)
+    root = installed(text.split(":", 1)[1].strip())
+    if root is None:
+        raise UsageError(
+            f"problem package {text.split(':', 1)[1][:12]} is not in this machine's cache "
+            f"({cache_dir()}): give the package's directory or .zip instead."
+        )
+    return root
 
 
 def _write_files(result: Any, scenario: Any, out: Path) -> list[str]:
