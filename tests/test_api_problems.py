@@ -341,7 +341,7 @@ def test_an_upload_without_the_token_is_401_and_stores_nothing(
     server: Server, packages: dict[str, Path], tmp_path: Path
 ) -> None:
     root = shutil.copytree(packages["2.0"], tmp_path / "pkg")
-    _edit_toml("(test package)", "(never uploaded)")(root)
+    _edit_toml("bring the cart back", "bring the cart (never uploaded) back")(root)
     data = archive(root)
     sha = hashlib.sha256(data).hexdigest()
     before = (stored_files(server), cached(server))

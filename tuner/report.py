@@ -228,8 +228,13 @@ _NUMBER = re.compile(r"(?<![A-Za-z0-9_.])[-+]?\d+(\.\d+)?(e[-+]?\d+)?")
 
 def _reason_kind(reason: str) -> str:
     """A prune reason with its numbers replaced by ``#``, so equal causes count together;
-    digits inside names (``pendulum1: ...``) are kept."""
-    return _NUMBER.sub("#", reason)
+    digits inside names (``pendulum1: ...``, a problem package's ``package:<sha256>``) are
+    kept."""
+    return re.sub(
+        r"(package:[0-9a-f]{64})|" + _NUMBER.pattern,
+        lambda m: m.group(1) or "#",
+        reason,
+    )
 
 
 def _reason(trial: FrozenTrial) -> str:
