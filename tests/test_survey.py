@@ -445,3 +445,16 @@ def test_remark_3_3_10_checks_median_q95_and_worst_case_of_sqp_on_the_simpler_mo
     assert f.detail.startswith("[pendulum1] 0110, 3 of 3 checks hold")
     records = three("pendulum1", 20, bad) + three("pendulum3", 60, good)
     assert _finding(records, "3.3.10", ("pendulum3", "pendulum1")).verdict == "not reproduced"
+    # one model alone: which is the simpler one cannot be said
+    alone = _finding(three("pendulum3", 60, good), "3.3.10", ("pendulum3",))
+    assert alone.verdict == "cannot be decided"
+
+
+def test_summary_says_where_the_time_went(survey: dict[str, Any]) -> None:
+    text = (survey["out"] / "summary.md").read_text()
+    m = re.search(r"Tasks' wall time: (\d+) s in all \((\d+) tasks\)", text)
+    assert m, text
+    records = _records(survey["out"])
+    assert int(m.group(2)) == len(records) == N_TASKS
+    assert abs(int(m.group(1)) - sum(r["wall_time_s"] for r in records)) <= 1
+    assert "- by configuration: 0110 " in text and "- by solver: " in text

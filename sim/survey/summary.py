@@ -73,8 +73,8 @@ COLUMNS: dict[str, str] = {
     "cost_rel_ms_median": "median over runs of (Π^m - Π^MS)/Π^MS, same solver [-]",
     "solves_converged": "solves that converged",
     "solves_iteration_limit": "solves stopped at the iteration cap, iterate applied",
-    "solves_previous_plan": "failed solves, the previous plan's input applied",
-    "solves_failed": "failed solves with no previous plan to apply",
+    "solves_previous_plan": "solves of class 'previous plan': failed, last plan's input applied",
+    "solves_failed": "solves of class 'failed': failed with no plan to fall back on",
     "task_wall_s": "wall time of the task (build and all runs) [s]",
     "error": "why the task failed (empty: it ran)",
 }
@@ -455,7 +455,11 @@ def _remark_3310(rows: Sequence[Mapping[str, Any]], scenarios: Sequence[str]) ->
         "solve time, q95 comparable to or below FATROP's and IPOPT's for every method but "
         "LGL-LOC, and a worst case between FATROP's and IPOPT's."
     )
-    simple = _by_size(rows, scenarios)[0] if len(scenarios) >= 2 else scenarios[0]
+    if len(scenarios) < 2:
+        return _undecided(
+            "3.3.10", claim, "one scenario only: which model is the simpler one needs two."
+        )
+    simple = _by_size(rows, scenarios)[0]
     t = _Table(rows, simple)
     short = [c for c in t.configs if t.n_ms[c] <= 10]
     if not short:
@@ -728,6 +732,33 @@ def findings(
     return out
 
 
+def _cost_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """``## Cost``: the tasks' wall time [s] in all and by configuration, method and solver
+    (what a survey spends where; with ``--workers K`` the survey takes about the total / K
+    plus the alignments)."""
+    times = [(r, float(r["task_wall_s"])) for r in rows if not math.isnan(float(r["task_wall_s"]))]
+    if not times:
+        return []
+    total = sum(t for _r, t in times)
+    lines = ["## Cost", "", f"Tasks' wall time: {total:.0f} s in all ({len(times)} tasks).", ""]
+    for key, label in (("config", "configuration"), ("method", "method"), ("solver", "solver")):
+        sums: dict[str, float] = {}
+        for r, t in times:
+            sums[str(r[key])] = sums.get(str(r[key]), 0.0) + t
+        parts = [
+            f"{k} {v:.0f} s ({v / total:.0%})"
+            for k, v in sorted(sums.items(), key=lambda kv: -kv[1])
+        ]
+        lines.append(f"- by {label}: " + ", ".join(parts))
+    longest = sorted(times, key=lambda rt: -rt[1])[:5]
+    lines.append(
+        "- longest: "
+        + ", ".join(f"{r['config']} {r['method']} + {r['solver']} {t:.0f} s" for r, t in longest)
+    )
+    lines.append("")
+    return lines
+
+
 def write_summary(
     path: Path,
     rows: Sequence[Mapping[str, Any]],
@@ -755,6 +786,7 @@ def write_summary(
     lines += ["## Columns of results.csv", "", "| column | what it counts |", "|---|---|"]
     lines += [f"| `{name}` | {what} |" for name, what in COLUMNS.items()]
     lines.append("")
+    lines += _cost_lines(rows)
     failed = [r for r in rows if r["error"]]
     lines += ["## Failed tasks", ""]
     if failed:
