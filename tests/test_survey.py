@@ -454,7 +454,8 @@ def test_summary_says_where_the_time_went(survey: dict[str, Any]) -> None:
     text = (survey["out"] / "summary.md").read_text()
     m = re.search(r"Tasks' wall time: (\d+) s in all \((\d+) tasks\)", text)
     assert m, text
-    records = _records(survey["out"])
-    assert int(m.group(2)) == len(records) == N_TASKS
+    # every task in DIR (a test above adds a pendulum3 one)
+    records = [json.loads(p.read_text()) for p in sorted(survey["out"].glob("*/tasks/*.json"))]
+    assert int(m.group(2)) == len(records) >= N_TASKS
     assert abs(int(m.group(1)) - sum(r["wall_time_s"] for r in records)) <= 1
     assert "- by configuration: 0110 " in text and "- by solver: " in text
