@@ -14,7 +14,9 @@ option, a database that is not a study database) also from ``ValueError``.
 * :class:`StorageRetry` — storage calls retried with back-off across an outage;
   :func:`fail_orphaned_trials` — trials whose worker lost them before their first heartbeat.
 * :func:`heartbeat_ages`, :func:`trial_counts`, :func:`trial_rows`, :func:`study_snapshot`,
-  :func:`complete_trial_ids` — what a status page polls, one query each.
+  :func:`complete_trial_ids`, :func:`trial_summary` — what a status page polls, one query
+  each (the summary: a few aggregates in one connection); :func:`load_trials` — trials by
+  id as Optuna reads them, without its ORM.
 """
 
 from ocptune.storage._artifacts import (
@@ -27,11 +29,15 @@ from ocptune.storage._lock import budget_lock, lock_key
 from ocptune.storage._orphans import ORPHAN_REASON, fail_orphaned_trials
 from ocptune.storage._queries import (
     StudySnapshot,
+    TrialSummary,
+    WorkerTrials,
     complete_trial_ids,
     heartbeat_ages,
+    load_trials,
     study_snapshot,
     trial_counts,
     trial_rows,
+    trial_summary,
 )
 from ocptune.storage._rdb import has_schema, make_storage
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
@@ -59,6 +65,8 @@ __all__ = [
     "StorageRetry",
     "StorageUnavailableError",
     "StudySnapshot",
+    "TrialSummary",
+    "WorkerTrials",
     "artifact_store",
     "budget_lock",
     "check_artifact_dir",
@@ -68,6 +76,7 @@ __all__ = [
     "has_schema",
     "heartbeat_ages",
     "is_transient",
+    "load_trials",
     "lock_key",
     "make_storage",
     "parse_url",
@@ -76,4 +85,5 @@ __all__ = [
     "study_snapshot",
     "trial_counts",
     "trial_rows",
+    "trial_summary",
 ]

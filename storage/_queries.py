@@ -1,27 +1,36 @@
-"""Read-only queries the Optuna storage API has no call for: heartbeat ages, trial counts.
+"""Read-only queries the Optuna storage API has no call for: heartbeat ages, trial counts,
+a study's version and what a status page shows of its trials.
 
-Both read Optuna's own schema (tables ``trials`` and ``trial_heartbeats``, states stored by
-name) in one statement each, so a status page or a queue worker that polls many studies
-does not load every trial of every study.
+They read Optuna's own schema (tables ``trials``, ``trial_user_attributes`` and
+``trial_heartbeats``, states stored by name) in one statement each (or a few, in one
+connection), so a status page or a queue worker that polls many studies does not load
+every trial of every study.
 """
 
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from collections.abc import Iterable
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
 import sqlalchemy
 from optuna.storages import RDBStorage
+from optuna.storages._rdb import models
+from optuna.trial import FrozenTrial
 
 __all__ = [
     "StudySnapshot",
+    "TrialSummary",
+    "WorkerTrials",
     "complete_trial_ids",
     "heartbeat_ages",
+    "load_trials",
     "study_snapshot",
     "trial_counts",
     "trial_rows",
+    "trial_summary",
 ]
 
 _HEARTBEATS = sqlalchemy.text(
@@ -62,7 +71,8 @@ _COMPLETE_IDS = sqlalchemy.text(
 
 # the study's id by name and its version: a value that changes whenever a trial of it is
 # created, starts, finishes or records a heartbeat (trial count, newest id, latest start
-# and completion, RUNNING, WAITING and COMPLETE counts, latest heartbeat), and the
+# and completion, RUNNING, WAITING and COMPLETE counts, latest heartbeat) and how its
+# trials are numbered (distinct numbers, the smallest and the largest); and the
 # fingerprint of its attrs (their number, the last lifecycle transition)
 _SNAPSHOT = sqlalchemy.text(
     "SELECT s.study_id, COUNT(t.trial_id), MAX(t.trial_id), MAX(t.datetime_start), "
@@ -72,6 +82,7 @@ _SNAPSHOT = sqlalchemy.text(
     "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
     "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
     "ON u.trial_id = h.trial_id WHERE u.study_id = s.study_id), "
+    "COUNT(DISTINCT t.number), MIN(t.number), MAX(t.number), "
     "(SELECT COUNT(*) FROM study_user_attributes a WHERE a.study_id = s.study_id), "
     "(SELECT MAX(a.value_json) FROM study_user_attributes a WHERE a.study_id = s.study_id "
     "AND a.key = :changed) "
@@ -85,17 +96,26 @@ _CHANGED_ATTR = "ocptune_state_changed"
 @dataclass(frozen=True)
 class StudySnapshot:
     """What proves a kept answer about a study current, read in one statement (and the
-    COMPLETE trials' ids in a second, if asked): ``study_id``; ``version`` that of
-    the trial count, newest id, latest start and completion, RUNNING, WAITING and COMPLETE
-    counts and latest heartbeat; a cache of what is derived from the trials is valid while
-    it is unchanged; ``attrs`` a fingerprint of the study's user attrs — their number
-    and the time of the last lifecycle transition (``ocptune_state_changed``, set with
-    every state change; a baseline adds attrs) — not the attrs themselves."""
+    COMPLETE trials' ids in a second, if asked): ``study_id``; ``version`` that of the
+    trial count, newest id, latest start and completion, RUNNING, WAITING and COMPLETE
+    counts, latest heartbeat, and the distinct, smallest and largest trial numbers; a
+    cache of what is derived from the trials is valid while it is unchanged; ``attrs`` a
+    fingerprint of the study's user attrs — their number and the time of the last
+    lifecycle transition (``ocptune_state_changed``, set with every state change; a
+    baseline adds attrs) — not the attrs themselves; ``numbered`` whether the trials are
+    numbered 0 … n − 1, each number once (Optuna numbers them so, under a lock of the
+    study's row): then the trial at position ``i`` by number is the one numbered ``i``."""
 
     study_id: int
     attrs: tuple[Any, ...]
     version: tuple[Any, ...]
     complete: frozenset[int] | None
+    numbered: bool = False
+
+    @property
+    def n_trials(self) -> int:
+        """How many trials the study has."""
+        return int(self.version[0] or 0)
 
 
 def study_snapshot(
@@ -114,7 +134,11 @@ def study_snapshot(
             else None
         )
     values = tuple(str(v) if isinstance(v, datetime) else v for v in row[1:])
-    return StudySnapshot(int(row[0]), values[-2:], values[:-2], ids)
+    version, attrs = values[:11], values[11:]
+    n, (distinct, least, largest) = int(version[0] or 0), version[8:11]
+    # n distinct integers from 0 to n - 1: each of 0 … n - 1 once
+    numbered = int(distinct or 0) == n and (n == 0 or (least == 0 and largest == n - 1))
+    return StudySnapshot(int(row[0]), attrs, version, ids, numbered)
 
 
 def complete_trial_ids(storage: RDBStorage, study_id: int) -> frozenset[int]:
@@ -136,23 +160,210 @@ def trial_rows(
     """
     with storage.engine.connect() as conn:
         rows = conn.execute(_ROWS, {"study_id": study_id}).all()
-    out = []
-    for trial_id, number, state, start, complete, worker in rows:
-        try:
-            name = json.loads(worker) if worker is not None else None
-        except ValueError:
-            name = None
-        out.append(
-            (
-                int(trial_id),
-                int(number),
-                str(state),
-                _utc(start),
-                _utc(complete),
-                name if isinstance(name, str) else None,
+    return [
+        (int(trial_id), int(number), str(state), _utc(start), _utc(complete), _worker_name(w))
+        for trial_id, number, state, start, complete, w in rows
+    ]
+
+
+_BY_STATE = sqlalchemy.text(
+    "SELECT state, COUNT(*), MIN(datetime_start), MAX(datetime_start), MAX(datetime_complete) "
+    "FROM trials WHERE study_id = :study_id GROUP BY state"
+).columns(
+    sqlalchemy.column("state", sqlalchemy.String),
+    sqlalchemy.column("n", sqlalchemy.Integer),
+    sqlalchemy.column("first_start", sqlalchemy.DateTime),
+    sqlalchemy.column("last_start", sqlalchemy.DateTime),
+    sqlalchemy.column("last_complete", sqlalchemy.DateTime),
+)
+# per `worker` attr (NULL: trials without one): trials, latest heartbeat (one row per trial)
+_BY_WORKER = sqlalchemy.text(
+    "SELECT a.value_json, COUNT(t.trial_id), MAX(h.heartbeat) FROM trials t "
+    "LEFT JOIN trial_user_attributes a ON a.trial_id = t.trial_id AND a.key = 'worker' "
+    "LEFT JOIN trial_heartbeats h ON h.trial_id = t.trial_id "
+    "WHERE t.study_id = :study_id GROUP BY a.value_json"
+).columns(
+    sqlalchemy.column("worker", sqlalchemy.String),
+    sqlalchemy.column("n", sqlalchemy.Integer),
+    sqlalchemy.column("heartbeat", sqlalchemy.DateTime),
+)
+_RUNNING_BY_WORKER = sqlalchemy.text(
+    "SELECT t.number, a.value_json FROM trials t JOIN trial_user_attributes a "
+    "ON a.trial_id = t.trial_id AND a.key = 'worker' "
+    "WHERE t.study_id = :study_id AND t.state = 'RUNNING'"
+).columns(
+    sqlalchemy.column("number", sqlalchemy.Integer),
+    sqlalchemy.column("worker", sqlalchemy.String),
+)
+
+
+@dataclass(frozen=True)
+class WorkerTrials:
+    """A worker's trials in a study (:class:`TrialSummary`): how many it took, the age of
+    its latest heartbeat on any of them [s] (None: none recorded) and the numbers of those
+    RUNNING, ascending."""
+
+    trials: int
+    heartbeat_age: float | None
+    running: tuple[int, ...]
+
+
+@dataclass(frozen=True)
+class TrialSummary:
+    """What a status page shows of a study's trials (:func:`trial_summary`).
+
+    ``counts`` trials by state name (``"COMPLETE"``, ``"RUNNING"``, ...; states without
+    trials left out); ``first_start``, ``last_start``, ``last_complete`` the earliest and
+    latest start and the latest completion (aware UTC datetimes, as :func:`trial_rows`,
+    None without any); ``heartbeat_age`` the age of the study's latest heartbeat [s] on
+    the database's clock (None: none recorded); ``workers`` by ``worker`` attr
+    (``host:pid``).
+    """
+
+    counts: dict[str, int]
+    first_start: datetime | None
+    last_start: datetime | None
+    last_complete: datetime | None
+    heartbeat_age: float | None
+    workers: dict[str, WorkerTrials]
+
+
+def trial_summary(storage: RDBStorage, study_id: int) -> TrialSummary:
+    """The :class:`TrialSummary` of a study: the database aggregates its trials (by state,
+    by worker) and returns the RUNNING ones only, so its cost in this process does not grow
+    with the study (a status page built from :func:`trial_rows` and
+    :func:`heartbeat_ages` spent 20-25 ms of Python on 1,000 trials,
+    ``bench/bench_api.py``). Ages are taken as :func:`heartbeat_ages` takes them."""
+    params = {"study_id": study_id}
+    with storage.engine.connect() as conn:
+        now = _naive(conn.execute(sqlalchemy.select(sqlalchemy.func.now())).scalar_one())
+        by_state = conn.execute(_BY_STATE, params).all()
+        by_worker = conn.execute(_BY_WORKER, params).all()
+        running = conn.execute(_RUNNING_BY_WORKER, params).all()
+    counts = {str(state): int(n) for state, n, *_ in by_state}
+    firsts = [_utc(r[2]) for r in by_state]
+    lasts = [_utc(r[3]) for r in by_state]
+    completes = [_utc(r[4]) for r in by_state]
+    taken: dict[str, int] = {}
+    beats: dict[str, datetime] = {}
+    latest: datetime | None = None
+    for raw, n, beat in by_worker:
+        beat = None if beat is None else _naive(beat)
+        if beat is not None and (latest is None or beat > latest):
+            latest = beat
+        name = _worker_name(raw)
+        if name is None:
+            continue
+        taken[name] = taken.get(name, 0) + int(n)
+        if beat is not None and (name not in beats or beat > beats[name]):
+            beats[name] = beat
+    numbers: dict[str, list[int]] = {}
+    for number, raw in running:
+        name = _worker_name(raw)
+        if name is not None:
+            numbers.setdefault(name, []).append(int(number))
+    return TrialSummary(
+        counts=counts,
+        first_start=min((v for v in firsts if v is not None), default=None),
+        last_start=max((v for v in lasts if v is not None), default=None),
+        last_complete=max((v for v in completes if v is not None), default=None),
+        heartbeat_age=None if latest is None else (now - latest).total_seconds(),
+        workers={
+            name: WorkerTrials(
+                trials=n,
+                heartbeat_age=(now - beats[name]).total_seconds() if name in beats else None,
+                running=tuple(sorted(numbers.get(name, ()))),
             )
-        )
-    return out
+            for name, n in taken.items()
+        },
+    )
+
+
+def _worker_name(raw: str | None) -> str | None:
+    """A ``worker`` attr's stored JSON as the name it holds (None: none, or not a string)."""
+    if raw is None:
+        return None
+    try:
+        name = json.loads(raw)
+    except ValueError:
+        return None
+    return name if isinstance(name, str) else None
+
+
+#: ids per IN (...) of `load_trials` (SQLite takes at most 32,766 parameters)
+_CHUNK = 500
+
+
+@dataclass
+class _Loaded:
+    """A trial's rows, shaped as the ``TrialModel`` that Optuna builds a ``FrozenTrial``
+    from (``RDBStorage._build_frozen_trial_from_trial_model``)."""
+
+    trial_id: int
+    number: int
+    state: Any
+    datetime_start: datetime | None
+    datetime_complete: datetime | None
+    params: list[Any] = field(default_factory=list)
+    values: list[Any] = field(default_factory=list)
+    user_attributes: list[Any] = field(default_factory=list)
+    system_attributes: list[Any] = field(default_factory=list)
+    intermediate_values: list[Any] = field(default_factory=list)
+
+
+def load_trials(storage: RDBStorage, study_id: int, trial_ids: Iterable[int]) -> list[FrozenTrial]:
+    """The study's trials of ``trial_ids`` (those that exist), by trial id, as Optuna reads
+    them (``RDBStorage._get_trials``, whose own conversion builds them), in five statements
+    on one connection without the ORM: a page's running trials in a third of the time of
+    Optuna's session with its eager loads (``bench/bench_api.py``)."""
+    ids = sorted(set(trial_ids))
+    out: dict[int, _Loaded] = {}
+    t = models.TrialModel.__table__
+    related = (
+        (models.TrialParamModel.__table__, "params"),
+        (models.TrialValueModel.__table__, "values"),
+        (models.TrialIntermediateValueModel.__table__, "intermediate_values"),
+    )
+    user, system = (
+        models.TrialUserAttributeModel.__table__,
+        models.TrialSystemAttributeModel.__table__,
+    )
+    with storage.engine.connect() as conn:
+        for k in range(0, len(ids), _CHUNK):
+            chunk = ids[k : k + _CHUNK]
+            rows = conn.execute(
+                sqlalchemy.select(
+                    t.c.trial_id, t.c.number, t.c.state, t.c.datetime_start, t.c.datetime_complete
+                ).where(t.c.study_id == study_id, t.c.trial_id.in_(chunk))
+            )
+            for row in rows:
+                out[row.trial_id] = _Loaded(*row)
+            found = [i for i in chunk if i in out]
+            if not found:
+                continue
+            for table, attr in related:
+                for row in conn.execute(
+                    sqlalchemy.select(table).where(table.c.trial_id.in_(found))
+                ):
+                    getattr(out[row.trial_id], attr).append(row)
+            attrs = sqlalchemy.union_all(  # both kinds of attrs in one statement
+                *(
+                    sqlalchemy.select(
+                        a.c.trial_id,
+                        a.c.key,
+                        a.c.value_json,
+                        sqlalchemy.literal(kind).label("kind"),
+                    ).where(a.c.trial_id.in_(found))
+                    for a, kind in ((user, "user_attributes"), (system, "system_attributes"))
+                )
+            )
+            for row in conn.execute(attrs):
+                getattr(out[row.trial_id], row.kind).append(row)
+    return [
+        storage._build_frozen_trial_from_trial_model(out[i])  # type: ignore[arg-type]
+        for i in ids
+        if i in out
+    ]
 
 
 def heartbeat_ages(storage: RDBStorage, study_id: int) -> dict[int, float]:

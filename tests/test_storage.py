@@ -14,13 +14,16 @@ import sys
 import threading
 import time
 import uuid
+from datetime import UTC
 from pathlib import Path
 
 import optuna
 import pytest
+import sqlalchemy
 import sqlalchemy.exc
 from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage, RetryHeartbeatStaleTrialCallback
+from optuna.trial import TrialState
 
 from ocptune.storage import (
     DEFAULT_URL,
@@ -354,3 +357,107 @@ def test_a_sqlite_reader_does_not_block_a_writer(tmp_path: Path) -> None:
         reader.execute("ROLLBACK")
         reader.close()
     assert storage.get_study_name_from_id(study_id) == "t"
+
+
+# ---- the status page's queries ---------------------------------------------------------------
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def filled(request: pytest.FixtureRequest, sqlite_url: str) -> tuple[RDBStorage, optuna.Study]:
+    """A study of trials of every state and kind of content, on either backend: COMPLETE
+    ones with infinite and finite values, intermediate values and system attrs, PRUNED and
+    FAIL ones, an enqueued WAITING one (its parameters in a system attr), RUNNING ones with
+    categorical and float parameters; ``worker`` attrs of three workers, one trial with a
+    ``worker`` that is not a name, one without; heartbeats of known ages (a finished
+    trial's too: it keeps its last one; and of a trial without a worker)."""
+    url = sqlite_url if request.param == "sqlite" else request.getfixturevalue("pg_url")
+    storage = make_storage(url, create_tables=True)
+    study = optuna.create_study(
+        study_name=f"test-summary-{uuid.uuid4().hex[:8]}",
+        storage=storage,
+        directions=["minimize", "minimize"],
+    )
+    request.addfinalizer(lambda: optuna.delete_study(study_name=study.study_name, storage=storage))
+    dists = {
+        "n": optuna.distributions.CategoricalDistribution([1, 2, "three"]),
+        "x": optuna.distributions.FloatDistribution(0.0, 1.0),
+    }
+    for k, (state, values, worker) in enumerate(
+        [
+            (TrialState.COMPLETE, [0.5, float("inf")], "host-a:1"),
+            (TrialState.COMPLETE, [1.5, -2.0], "host-a:1"),
+            (TrialState.PRUNED, None, "host-b:2"),
+            (TrialState.FAIL, None, "host-b:2"),
+            (TrialState.FAIL, None, 42),  # not a worker's name
+            (TrialState.COMPLETE, [0.1, 0.2], None),
+        ]
+    ):
+        study.add_trial(
+            optuna.create_trial(
+                state=state,
+                values=values,
+                params={"n": [1, 2, "three"][k % 3], "x": k / 10},
+                distributions=dists,
+                user_attrs={} if worker is None else {"worker": worker, "k": k},
+                system_attrs={"sys": [k]},
+                intermediate_values={0: 1.0, 3: float("-inf")} if k == 1 else {},
+            )
+        )
+    for worker in ("host-a:1", "host-c:3", None):  # RUNNING: numbers 6, 7, 8
+        trial = study.ask(dists)
+        if worker is not None:
+            trial.set_user_attr("worker", worker)
+    study.enqueue_trial({"n": 2, "x": 0.5})  # WAITING: number 9
+    back = (
+        "datetime(heartbeat, '-' || :s || ' seconds')"
+        if request.param == "sqlite"
+        else "heartbeat - make_interval(secs => :s)"
+    )
+    for number, age_s in {0: 500, 2: 10, 6: 5, 7: 30, 8: 0}.items():
+        trial_id = storage.get_trial_id_from_study_id_trial_number(study._study_id, number)
+        storage.record_heartbeat(trial_id)
+        with storage.engine.begin() as conn:
+            conn.execute(
+                sqlalchemy.text(
+                    f"UPDATE trial_heartbeats SET heartbeat = {back} WHERE trial_id = :t"
+                ),
+                {"s": age_s, "t": trial_id},
+            )
+    return storage, study
+
+
+def test_load_trials_reads_what_optuna_reads(filled: tuple[RDBStorage, optuna.Study]) -> None:
+    from ocptune.storage import load_trials
+
+    storage, study = filled
+    want = storage.get_all_trials(study._study_id, deepcopy=False)
+    assert {t.state for t in want} == set(TrialState) - {TrialState.WAITING} | {TrialState.WAITING}
+    ids = [t._trial_id for t in want]
+    got = load_trials(storage, study._study_id, [*reversed(ids), 10**8])  # one unknown
+    assert [t._trial_id for t in got] == sorted(ids)
+    assert [vars(t) for t in got] == [vars(t) for t in sorted(want, key=lambda t: t._trial_id)]
+    assert load_trials(storage, study._study_id + 1, ids) == []  # another study's ids
+    assert load_trials(storage, study._study_id, []) == []
+
+
+def test_trial_summary_counts_and_ages_what_the_trials_hold(
+    filled: tuple[RDBStorage, optuna.Study],
+) -> None:
+    from ocptune.storage import trial_summary
+
+    storage, study = filled
+    trials = storage.get_all_trials(study._study_id, deepcopy=False)
+    s = trial_summary(storage, study._study_id)
+    assert s.counts == {"COMPLETE": 3, "PRUNED": 1, "FAIL": 2, "WAITING": 1, "RUNNING": 3}
+    starts = [t.datetime_start for t in trials if t.datetime_start is not None]
+    completes = [t.datetime_complete for t in trials if t.datetime_complete is not None]
+    assert s.first_start == min(starts).replace(tzinfo=UTC)
+    assert s.last_start == max(starts).replace(tzinfo=UTC)
+    assert s.last_complete == max(completes).replace(tzinfo=UTC)
+    assert set(s.workers) == {"host-a:1", "host-b:2", "host-c:3"}
+    a, b, c = (s.workers[w] for w in ("host-a:1", "host-b:2", "host-c:3"))
+    # the database's clock has whole seconds on SQLite: ages within 2 s of those set
+    assert (a.trials, a.running) == (3, (6,)) and a.heartbeat_age == pytest.approx(5, abs=2)
+    assert (b.trials, b.running) == (2, ()) and b.heartbeat_age == pytest.approx(10, abs=2)
+    assert (c.trials, c.running) == (1, (7,)) and c.heartbeat_age == pytest.approx(30, abs=2)
+    assert s.heartbeat_age == pytest.approx(0, abs=2)  # of trial 8, which has no worker
