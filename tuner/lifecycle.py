@@ -42,7 +42,7 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
@@ -52,12 +52,12 @@ from optuna.storages import RDBStorage
 from optuna.trial import FrozenTrial, TrialState
 
 from ocptune.storage import (
+    TrialSummary,
     budget_lock,
     default_artifact_dir,
-    heartbeat_ages,
     make_storage,
     trial_counts,
-    trial_rows,
+    trial_summary,
 )
 from ocptune.tuner.errors import (
     InvalidStudySpecError,
@@ -223,12 +223,21 @@ def study_state(attrs: Mapping[str, Any], done: int, budget: int) -> str:
 
 
 def study_status(
-    storage: str | RDBStorage | None, name: str, *, recent_s: float | None = None
+    storage: str | RDBStorage | None,
+    name: str,
+    *,
+    recent_s: float | None = None,
+    study_id: int | None = None,
+    attrs: Mapping[str, Any] | None = None,
 ) -> StudyStatus:
     """The :class:`StudyStatus` of study ``name``.
 
     ``recent_s`` [s]: how old a worker's latest heartbeat may be for it to count as seen
     (default: two grace periods of the storage, see :func:`storage.make_storage`).
+    ``study_id`` and ``attrs``: the study's id and user attrs, for a caller that has read
+    them (the API's cache, which proves them current with the study's snapshot); both or
+    neither. The trials are read in any case, as aggregates (:func:`storage.trial_summary`:
+    the cost does not grow with the study).
 
     Raises
     ------
@@ -238,11 +247,11 @@ def study_status(
         The study was not created by ocptune, or its spec is malformed.
     """
     rdb = _storage(storage)
-    study_id = _study_id(rdb, name)
-    attrs = rdb.get_study_user_attrs(study_id)
-    spec_from_attrs(name, attrs)
-    trials = _rows(rdb, study_id)
-    return _status(name, attrs, trials, heartbeat_ages(rdb, study_id), _recent(rdb, recent_s))
+    if study_id is None or attrs is None:
+        study_id = _study_id(rdb, name)
+        attrs = rdb.get_study_user_attrs(study_id)
+    spec_from_attrs(name, attrs)  # before the trials: not a study of ocptune's
+    return _status(name, attrs, trial_summary(rdb, study_id), _recent(rdb, recent_s))
 
 
 def list_studies(
@@ -261,15 +270,11 @@ def list_studies(
             continue
         try:
             spec_from_attrs(frozen.study_name, frozen.user_attrs)
-            study_id = frozen._study_id
-            trials = _rows(rdb, study_id)
-            ages = heartbeat_ages(rdb, study_id)
+            trials = trial_summary(rdb, frozen._study_id)
         except InvalidStudySpecError as exc:
             logger.warning("study %s left out: %s", frozen.study_name, exc)
             continue
-        except KeyError:  # deleted meanwhile
-            continue
-        out.append(_status(frozen.study_name, frozen.user_attrs, trials, ages, recent))
+        out.append(_status(frozen.study_name, frozen.user_attrs, trials, recent))
     return out
 
 
@@ -477,47 +482,26 @@ def _transition(
     return study_status(rdb, name)
 
 
-@dataclass(frozen=True)
-class _Row:
-    """What a status needs of a trial (``storage.trial_rows``): the attributes of a
-    ``FrozenTrial`` that :func:`_status` reads, without its params and attrs."""
-
-    _trial_id: int
-    number: int
-    state: TrialState
-    datetime_start: datetime | None
-    datetime_complete: datetime | None
-    worker: str | None
-
-
-def _rows(rdb: RDBStorage, study_id: int) -> list[_Row]:
-    return [
-        _Row(tid, number, TrialState[state], start, complete, worker)
-        for tid, number, state, start, complete, worker in trial_rows(rdb, study_id)
-    ]
-
-
 def _status(
     name: str,
     attrs: Mapping[str, Any],
-    trials: Sequence[_Row],
-    ages: Mapping[int, float],
+    trials: TrialSummary,
     recent_s: float,
 ) -> StudyStatus:
     spec = spec_from_attrs(name, attrs)
     counts = dict.fromkeys(COUNT_KEYS, 0)
-    for t in trials:
-        key = "failed" if t.state == TrialState.FAIL else t.state.name.lower()
-        counts[key] = counts.get(key, 0) + 1
+    for state, n in trials.counts.items():
+        key = "failed" if state == TrialState.FAIL.name else state.lower()
+        counts[key] = counts.get(key, 0) + n
     done = counts["complete"] + counts["pruned"]
     state = study_state(attrs, done, spec.n_trials)
     now = datetime.now(UTC)
-    starts = [s for s in (_local(t.datetime_start) for t in trials) if s is not None]
     # a study from before the creation time was stored: its first trial's start
-    created = _parse(attrs.get(CREATED_ATTR)) or min(starts, default=None)
-    times = [created, _parse(attrs.get(STATE_CHANGED_ATTR)), *starts]
-    times += [_local(t.datetime_complete) for t in trials]
-    times += [now - timedelta(seconds=age) for age in ages.values()]
+    created = _parse(attrs.get(CREATED_ATTR)) or _local(trials.first_start)
+    times = [created, _parse(attrs.get(STATE_CHANGED_ATTR))]
+    times += [_local(trials.last_start), _local(trials.last_complete)]
+    if trials.heartbeat_age is not None:
+        times.append(now - timedelta(seconds=trials.heartbeat_age))
     known = [t for t in times if t is not None]
     period = attrs.get(PERIOD_ATTR)
     return StudyStatus(
@@ -533,36 +517,21 @@ def _status(
         spec=spec.as_dict(),
         created=_iso(created),
         updated=_iso(max(known, default=None)),
-        workers=_workers(trials, ages, recent_s, now),
+        workers=_workers(trials, recent_s, now),
     )
 
 
-def _workers(
-    trials: Iterable[_Row], ages: Mapping[int, float], recent_s: float, now: datetime
-) -> tuple[WorkerSeen, ...]:
-    latest: dict[str, float] = {}
-    running: dict[str, list[int]] = {}
-    taken: dict[str, int] = {}
-    for t in trials:
-        worker = t.worker
-        if not isinstance(worker, str):
-            continue
-        taken[worker] = taken.get(worker, 0) + 1
-        if t.state == TrialState.RUNNING:
-            running.setdefault(worker, []).append(t.number)
-        age = ages.get(t._trial_id)
-        if age is not None:
-            latest[worker] = min(age, latest.get(worker, age))
+def _workers(trials: TrialSummary, recent_s: float, now: datetime) -> tuple[WorkerSeen, ...]:
     seen = [
         WorkerSeen(
             name=worker,
-            last_seen=_iso(now - timedelta(seconds=age)) or "",
-            seconds_ago=max(0.0, age),
-            running=tuple(sorted(running.get(worker, ()))),
-            trials=taken[worker],
+            last_seen=_iso(now - timedelta(seconds=w.heartbeat_age)) or "",
+            seconds_ago=max(0.0, w.heartbeat_age),
+            running=w.running,
+            trials=w.trials,
         )
-        for worker, age in latest.items()
-        if age <= recent_s
+        for worker, w in trials.workers.items()
+        if w.heartbeat_age is not None and w.heartbeat_age <= recent_s
     ]
     return tuple(sorted(seen, key=lambda w: (w.seconds_ago, w.name)))
 
