@@ -7,6 +7,10 @@ with the database down), with
 Optuna schema in an empty database (and refuses a database that holds another
 application's tables, :func:`storage.make_storage`). A failed open is not cached: the next
 request tries again.
+
+The dependencies are ``async``: FastAPI runs a plain ``def`` dependency in its thread pool,
+a hand-over to another thread and back per dependency and request (five for a read);
+none of them waits on anything but the one-time open, which runs in the pool.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import Depends, Request, Security
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from optuna.artifacts import FileSystemArtifactStore
 from optuna.storages import RDBStorage
@@ -40,16 +45,20 @@ __all__ = [
 _OPEN_LOCK = threading.Lock()
 
 
-def get_app_settings(request: Request) -> Settings:
+async def get_app_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 
 
-def get_storage(request: Request) -> RDBStorage:
-    """The app's ``RDBStorage``, opened on first use (see the module docstring)."""
-    return open_storage(request.app.state)
+async def get_storage(request: Request) -> RDBStorage:
+    """The app's ``RDBStorage``, opened on first use (see the module docstring) in a
+    worker thread (opening connects to the database)."""
+    storage = getattr(request.app.state, "storage", None)
+    if storage is not None:
+        return storage
+    return await run_in_threadpool(open_storage, request.app.state)
 
 
 def open_storage(state: Any) -> RDBStorage:
@@ -92,14 +101,17 @@ def open_artifacts(state: Any) -> FileSystemArtifactStore:
     return store
 
 
-def get_artifacts(request: Request) -> FileSystemArtifactStore:
-    return open_artifacts(request.app.state)
+async def get_artifacts(request: Request) -> FileSystemArtifactStore:
+    store = getattr(request.app.state, "artifacts", None)
+    if store is not None:
+        return store
+    return await run_in_threadpool(open_artifacts, request.app.state)
 
 
 ArtifactsDep = Annotated[FileSystemArtifactStore, Depends(get_artifacts)]
 
 
-def get_cache(request: Request) -> ReadCache:
+async def get_cache(request: Request) -> ReadCache:
     return request.app.state.cache
 
 
@@ -144,12 +156,12 @@ _SCHEME = HTTPBearer(auto_error=False, description="the server's OCPTUNE_API_TOK
 _Declared = Annotated[HTTPAuthorizationCredentials | None, Security(_SCHEME)]
 
 
-def require_write(request: Request, settings: SettingsDep, _: _Declared) -> None:
+async def require_write(request: Request, settings: SettingsDep, _: _Declared) -> None:
     """Writes (create, pause, resume, stop, delete) need the bearer token."""
     _check_token(settings, request, "Writes")
 
 
-def require_read(request: Request, settings: SettingsDep, _: _Declared) -> None:
+async def require_read(request: Request, settings: SettingsDep, _: _Declared) -> None:
     """Reads need the token only with ``protect_reads``."""
     if settings.protect_reads:
         _check_token(settings, request, "Reads on this server")

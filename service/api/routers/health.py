@@ -15,7 +15,7 @@ router = APIRouter(tags=["health"])
 
 
 @router.get("/health", summary="The process is up")
-def health() -> dict[str, str]:
+async def health() -> dict[str, str]:
     """Answers as long as the process serves requests; touches no storage."""
     return {"status": "ok"}
 
@@ -25,7 +25,7 @@ async def ready(request: Request) -> dict[str, Any]:
     """200 once the study storage answers and holds the schema (created on first use in an
     empty database); 503 saying why not (database down, a database of another
     application, an unusable URL)."""
-    storage = await run_in_threadpool(get_storage, request)
+    storage = await get_storage(request)
     await run_in_threadpool(storage.get_current_version)  # one round trip to the database
     # the backend only: /ready is open (for probes) even where reads need the token
     return {"status": "ready", "backend": storage.engine.dialect.name}
