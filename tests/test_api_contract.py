@@ -1035,6 +1035,69 @@ def test_a_page_of_one_state_and_other_offsets(api: Api, paged: tuple[str, int])
     assert running["total"] == 0 and running["trials"] == []
 
 
+def test_pages_follow_the_trials_as_they_are_claimed_and_finished(api: Api) -> None:
+    """Pages read again and again (the server keeps what it can) always say what Optuna
+    reads: a trial claimed after the pages were kept shows as running with its worker,
+    then complete with its values, in every page it falls in; trials renumbered behind
+    the server's back (numbers no longer 0 … n − 1, which a page of finished trials
+    relies on) are read anew."""
+    name = create(api, unique("follow"), n_trials=100)
+    period, sp = period_of(api, name), study_space()
+    add_trials(api, name, [synthetic_trial(sp, period, k) for k in range(25)])
+
+    def page(offset: int, limit: int = 10) -> dict[str, Any]:
+        r = api.c.get(f"/studies/{name}/trials", params={"offset": offset, "limit": limit})
+        assert r.status_code == 200, r.text
+        return r.json()
+
+    def as_stored() -> list[tuple[int, str, Any, Any]]:
+        return [
+            (t.number, t.state.name.lower(), t.values, t.user_attrs.get("worker"))
+            for t in stored_trials(api, name)
+        ]
+
+    def as_served(pages: list[dict[str, Any]]) -> list[tuple[int, str, Any, Any]]:
+        return [
+            (
+                t["number"],
+                t["state"],
+                None if t["values"] is None else [t["values"]["J1"], t["values"]["J2"]],
+                t["worker"],
+            )
+            for p in pages
+            for t in p["trials"]
+        ]
+
+    for _ in range(2):  # the second time from what the server kept
+        pages = [page(o) for o in (0, 10, 20)]
+        assert as_served(pages) == as_stored() and all(p["total"] == 25 for p in pages)
+    storage = make_storage(api.storage)
+    try:
+        study = optuna.load_study(study_name=name, storage=storage)
+        trial = study.ask()  # number 25, RUNNING
+        trial.set_user_attr("worker", "host-x:1")
+        for offsets in ((20,), (0, 10, 20), (15,)):
+            pages = [page(o) for o in offsets]
+            assert all(p["total"] == 26 for p in pages)
+            assert as_served([page(20)])[-1] == (25, "running", None, "host-x:1")
+        assert as_served([page(0, 30)]) == as_stored()
+        study.tell(trial, [0.7, 1.1])
+        assert as_served([page(20)])[-1] == (25, "complete", [0.7, 1.1], "host-x:1")
+        assert as_served([page(0, 30)]) == as_stored()
+        with storage.engine.begin() as conn:  # numbers 0 … 25 become 0 … 24, 40
+            conn.execute(
+                sqlalchemy.text(
+                    "UPDATE trials SET number = 40 WHERE number = 20 AND study_id = :s"
+                ),
+                {"s": study._study_id},
+            )
+        again = [page(o) for o in (0, 10, 20)]
+        assert [t["number"] for t in again[2]["trials"]] == [21, 22, 23, 24, 25, 40]
+        assert as_served(again) == as_stored()
+    finally:
+        storage.engine.dispose()
+
+
 @pytest.mark.parametrize(
     ("query", "loc"),
     [

@@ -2,7 +2,7 @@
 
 Reads of a 1,000-trial study through Optuna's ORM took 0.7-1.3 s (every trial with its
 params and attrs, ``bench/bench_api.py``), so the reads are built from one-statement
-queries (:func:`storage.trial_rows`, :func:`storage.study_snapshot`) and from trials that
+queries (:func:`storage.trial_summary`, :func:`storage.study_snapshot`) and from trials that
 cannot change any more:
 
 What is kept is the answer's JSON (validated once against its response model), so a hit
@@ -10,14 +10,19 @@ costs the queries that prove it current and no encoding:
 
 * a study's **status** is kept with the study's version (trials created, started,
   finished, heartbeats) and its user attrs, for at most :data:`STATUS_MAX_AGE` seconds
-  (the workers' "seconds ago" move on); a hit costs two small queries;
+  (the workers' "seconds ago" move on); a hit costs one statement, a new status a few
+  aggregates over the trials (:func:`storage.trial_summary`), with the study's attrs
+  kept per fingerprint;
 * its **COMPLETE trials** are loaded and read (``pareto_front_of``'s ``memo``) once each
   (Optuna never changes a finished trial): a Pareto request loads only the trials
   completed since the last one, and the front is kept per budget while the number of
   COMPLETE trials is unchanged (a COMPLETE trial stays so, so a new one is a new number);
   requests that waited for another's new front take it;
-* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial id,
-  and a whole page while the study is unchanged and nothing in it runs.
+* the **views of finished trials** (COMPLETE, PRUNED, FAIL) in pages are kept by trial
+  number, and a whole page while the study is unchanged and nothing in it runs; a page of
+  ``offset``/``limit`` (no ``state``) whose trials are all finished and kept is built from
+  their views without a statement (:meth:`ReadCache.numbered`): the study's snapshot
+  proves the trials numbered 0 … n − 1, so the page's trials are known by number.
 
 One process's memory, per app; nothing here outlives the process or is shared between
 API processes (each keeps its own, all read the same storage).
@@ -34,7 +39,7 @@ from typing import Any
 from optuna.storages import RDBStorage
 from optuna.trial import FrozenTrial, TrialState
 
-from ocptune.storage import StudySnapshot, complete_trial_ids, study_snapshot
+from ocptune.storage import StudySnapshot, complete_trial_ids, load_trials, study_snapshot
 from ocptune.tuner.errors import UnknownStudyError
 from ocptune.tuner.lifecycle import study_status
 from ocptune.tuner.report import pareto_front_of
@@ -49,8 +54,6 @@ STATUS_MAX_AGE = 1.0
 MAX_VIEWS = 200_000
 #: whole pages kept, over all studies (all dropped when full)
 MAX_PAGES = 10_000
-#: the largest trial id (an INTEGER column): `_get_trials` then reads exactly the ids given
-_NO_NEWER = 2**31 - 1
 _FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
 #: indices of the RUNNING, WAITING and COMPLETE counts in `StudySnapshot.version`
 _N_RUNNING, _N_WAITING, _N_COMPLETE = 4, 5, 6
@@ -67,8 +70,10 @@ class ReadCache:
         self._points: dict[int, dict[int, Any]] = {}  # their readings (pareto_front_of's memo)
         self._fronts: dict[tuple[int, float], tuple[int, bytes]] = {}
         self._pages: dict[tuple[int, Any], tuple[Any, bytes]] = {}
-        self._views: OrderedDict[tuple[int, int], bytes] = OrderedDict()
-        self._specs: dict[int, tuple[Any, tuple[StudySpec, float]]] = {}
+        # by (study id, trial number): (trial id, the view's JSON)
+        self._views: OrderedDict[tuple[int, int], tuple[int, bytes]] = OrderedDict()
+        # by study id: (attrs fingerprint, (spec, control period), attrs)
+        self._specs: dict[int, tuple[Any, tuple[StudySpec, float], dict[str, Any]]] = {}
 
     def _lock(self, study_id: int) -> threading.Lock:
         with self._guard:
@@ -97,13 +102,26 @@ class ReadCache:
     def spec(self, storage: RDBStorage, snap: StudySnapshot, name: str) -> tuple[StudySpec, float]:
         """The study's spec and control period [s] (kept per attrs fingerprint: building a
         spec checks every field)."""
+        return self._study(storage, snap, name)[1]
+
+    def attrs(self, storage: RDBStorage, snap: StudySnapshot, name: str) -> dict[str, Any]:
+        """The study's user attrs (kept per attrs fingerprint); not to be changed."""
+        return self._study(storage, snap, name)[2]
+
+    def _study(
+        self, storage: RDBStorage, snap: StudySnapshot, name: str
+    ) -> tuple[Any, tuple[StudySpec, float], dict[str, Any]]:
         hit = self._specs.get(snap.study_id)
         if hit is not None and hit[0] == snap.attrs:
-            return hit[1]
+            return hit
         attrs = storage.get_study_user_attrs(snap.study_id)
-        out = (spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0))
-        self._specs[snap.study_id] = (snap.attrs, out)
-        return out
+        made = (
+            snap.attrs,
+            (spec_from_attrs(name, attrs), float(attrs.get(PERIOD_ATTR) or 0.0)),
+            attrs,
+        )
+        self._specs[snap.study_id] = made
+        return made
 
     def status(
         self, storage: RDBStorage, name: str, render: Callable[[dict[str, Any]], bytes]
@@ -119,7 +137,8 @@ class ReadCache:
             hit = self._status.get(snap.study_id)  # another request may have made it
             if hit is not None and hit[0] == key and time.monotonic() - hit[1] < STATUS_MAX_AGE:
                 return hit[2]
-            out = render(study_status(storage, name).as_dict())
+            attrs = self.attrs(storage, snap, name)
+            out = render(study_status(storage, name, study_id=snap.study_id, attrs=attrs).as_dict())
             self._status[snap.study_id] = (key, time.monotonic(), out)
             return out
 
@@ -146,10 +165,9 @@ class ReadCache:
             trials = self._complete.setdefault(study_id, {})
             missing = ids - trials.keys()
             if missing:
-                for t in storage._get_trials(
-                    study_id, (TrialState.COMPLETE,), set(missing), _NO_NEWER
-                ):
-                    trials[t._trial_id] = t
+                for t in load_trials(storage, study_id, missing):
+                    if t.state == TrialState.COMPLETE:  # as the ids were read
+                        trials[t._trial_id] = t
             points = self._points.setdefault(study_id, {})
             for gone in trials.keys() - ids:  # not expected: a COMPLETE trial stays so
                 del trials[gone]
@@ -184,21 +202,46 @@ class ReadCache:
         self,
         storage: RDBStorage,
         study_id: int,
-        trial_ids: Iterable[int],
+        trials: Iterable[tuple[int, int]],
         view: Callable[[FrozenTrial], bytes],
     ) -> list[bytes]:
-        """The views (``view(trial)``, JSON) of the trials ``trial_ids``, in that order;
-        those of finished trials kept, the others loaded (in one query) and made anew."""
-        ids = list(trial_ids)
-        kept = {i: self._views.get((study_id, i)) for i in ids}
-        missing = {i for i, v in kept.items() if v is None}
+        """The views (``view(trial)``, JSON) of the trials ``(trial id, number)``, in that
+        order; those of finished trials kept, the others loaded
+        (:func:`storage.load_trials`) and made anew."""
+        given = list(trials)
+        kept: dict[int, bytes] = {}
+        for trial_id, number in given:
+            hit = self._views.get((study_id, number))
+            if hit is not None and hit[0] == trial_id:
+                kept[trial_id] = hit[1]
+        missing = {trial_id for trial_id, _ in given} - kept.keys()
         if missing:
-            for t in storage._get_trials(study_id, None, missing, _NO_NEWER):
+            for t in load_trials(storage, study_id, missing):
                 made = view(t)
                 kept[t._trial_id] = made
                 if t.state in _FINISHED:
                     with self._guard:
-                        self._views[(study_id, t._trial_id)] = made
+                        self._views[(study_id, t.number)] = (t._trial_id, made)
                         while len(self._views) > MAX_VIEWS:
                             self._views.popitem(last=False)
-        return [v for i in ids if (v := kept.get(i)) is not None]
+        return [v for trial_id, _ in given if (v := kept.get(trial_id)) is not None]
+
+    def numbered(self, snap: StudySnapshot, numbers: range) -> list[bytes] | None:
+        """The kept views of the trials numbered ``numbers``, or None unless every one is
+        kept: the trials of a page, without a statement, when they are all finished.
+
+        Exact: a kept view is a finished trial's (Optuna never changes one), and while the
+        snapshot says the trials are numbered 0 … n − 1 each once (:attr:`StudySnapshot.
+        numbered`), the trial numbered ``i`` is the ``i``-th by number and is the one kept
+        (trials are not deleted one by one). A trial that is running or waiting has no kept
+        view, so a page with one is made anew (its worker, its metrics as they change).
+        """
+        if not snap.numbered:
+            return None
+        out = []
+        for number in numbers:
+            hit = self._views.get((snap.study_id, number))
+            if hit is None:
+                return None
+            out.append(hit[1])
+        return out

@@ -3,7 +3,8 @@
 A page is read as one query for its trial ids and one (with Optuna's eager loads) for
 those of its trials whose views are not kept (:mod:`..cache`: finished trials never
 change): never the whole study (``RDBStorage.get_all_trials`` reads every trial with its
-params and attrs, 1,000 trials for a page of 100).
+params and attrs, 1,000 trials for a page of 100). A page (without ``state``) whose
+trials are all finished and kept needs neither query: the study's snapshot numbers them.
 """
 
 from __future__ import annotations
@@ -139,6 +140,13 @@ def get_trials(
     one `state`; `links.next` is the next page (null on the last)."""
     snap = cache.snapshot(storage, name)
     sid = snap.study_id
+    if state is None:
+        # all finished and kept: the page from the snapshot alone (ReadCache.numbered)
+        total = snap.n_trials
+        kept = cache.numbered(snap, range(offset, min(offset + limit, total)))
+        if kept is not None:
+            body = _page(name, state, offset, limit, total, kept)
+            return Response(body, media_type="application/json")
     spec, period = cache.spec(storage, snap, name)
     problems = problem_refs(request.app.state, spec.scenarios)
 
@@ -151,17 +159,13 @@ def get_trials(
             total = conn.execute(
                 sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
             ).scalar()
-            ids = (
-                conn.execute(
-                    sa.select(t.trial_id)
-                    .where(*where)
-                    .order_by(t.number)
-                    .offset(offset)
-                    .limit(limit)
-                )
-                .scalars()
-                .all()
-            )
+            trials = conn.execute(
+                sa.select(t.trial_id, t.number)
+                .where(*where)
+                .order_by(t.number)
+                .offset(offset)
+                .limit(limit)
+            ).all()
 
         def render(tr: FrozenTrial) -> bytes:
             return (
@@ -170,28 +174,33 @@ def get_trials(
                 .encode()
             )
 
-        views = cache.views(storage, sid, ids, render)
-        base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
-        nxt = offset + limit
-        total = int(total or 0)
-        envelope = {
-            "study": name,
-            "state": state,
-            "total": total,
-            "offset": offset,
-            "limit": limit,
-            "links": {
-                "self": f"{base}offset={offset}&limit={limit}",
-                "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
-            },
-        }
-        # the envelope as TrialPage says it, the trials' JSON as kept (each validated as TrialOut)
-        head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
-        body = head + b',"trials":[' + b",".join(views) + b"]}"
-        return body
+        views = cache.views(storage, sid, [(i, n) for i, n in trials], render)
+        return _page(name, state, offset, limit, int(total or 0), views)
 
     body = cache.page(snap, (state, offset, limit), make)
     return Response(body, media_type="application/json")
+
+
+def _page(
+    name: str, state: str | None, offset: int, limit: int, total: int, views: list[bytes]
+) -> bytes:
+    """A :class:`TrialPage`'s JSON: its envelope, the trials' JSON as kept (each validated
+    as :class:`TrialOut`)."""
+    base = f"{study_path(name)}/trials?" + (f"state={state}&" if state else "")
+    nxt = offset + limit
+    envelope = {
+        "study": name,
+        "state": state,
+        "total": total,
+        "offset": offset,
+        "limit": limit,
+        "links": {
+            "self": f"{base}offset={offset}&limit={limit}",
+            "next": f"{base}offset={nxt}&limit={limit}" if nxt < total else None,
+        },
+    }
+    head = json.dumps(envelope, separators=(",", ":"))[:-1].encode()
+    return head + b',"trials":[' + b",".join(views) + b"]}"
 
 
 def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial:
