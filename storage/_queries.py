@@ -72,9 +72,10 @@ _COMPLETE_IDS = sqlalchemy.text(
 # the study's id by name and its version: a value that changes whenever a trial of it is
 # created, starts, finishes or records a heartbeat (trial count, newest id, latest start
 # and completion, RUNNING, WAITING and COMPLETE counts, latest heartbeat) and how its
-# trials are numbered (distinct numbers, the smallest and the largest); and the
-# fingerprint of its attrs (their number, the last lifecycle transition)
-_SNAPSHOT = sqlalchemy.text(
+# trials are numbered (distinct numbers, the smallest and the largest: only if asked,
+# about a fifth of the statement's time) and the fingerprint of its attrs (their number, the
+# last lifecycle transition)
+_SNAPSHOT_SQL = (
     "SELECT s.study_id, COUNT(t.trial_id), MAX(t.trial_id), MAX(t.datetime_start), "
     "MAX(t.datetime_complete), "
     "SUM(CASE WHEN t.state = 'RUNNING' THEN 1 ELSE 0 END), "
@@ -82,13 +83,19 @@ _SNAPSHOT = sqlalchemy.text(
     "SUM(CASE WHEN t.state = 'COMPLETE' THEN 1 ELSE 0 END), "
     "(SELECT MAX(h.heartbeat) FROM trial_heartbeats h JOIN trials u "
     "ON u.trial_id = h.trial_id WHERE u.study_id = s.study_id), "
-    "COUNT(DISTINCT t.number), MIN(t.number), MAX(t.number), "
+    "{numbers}, "
     "(SELECT COUNT(*) FROM study_user_attributes a WHERE a.study_id = s.study_id), "
     "(SELECT MAX(a.value_json) FROM study_user_attributes a WHERE a.study_id = s.study_id "
     "AND a.key = :changed) "
     "FROM studies s LEFT JOIN trials t ON t.study_id = s.study_id "
     "WHERE s.study_name = :name GROUP BY s.study_id"
 )
+_SNAPSHOT = {
+    True: sqlalchemy.text(
+        _SNAPSHOT_SQL.format(numbers="COUNT(DISTINCT t.number), MIN(t.number), MAX(t.number)")
+    ),
+    False: sqlalchemy.text(_SNAPSHOT_SQL.format(numbers="NULL, NULL, NULL")),
+}
 #: the study attr every lifecycle transition sets (tuner.study.STATE_CHANGED_ATTR)
 _CHANGED_ATTR = "ocptune_state_changed"
 
@@ -103,8 +110,9 @@ class StudySnapshot:
     fingerprint of the study's user attrs — their number and the time of the last
     lifecycle transition (``ocptune_state_changed``, set with every state change; a
     baseline adds attrs) — not the attrs themselves; ``numbered`` whether the trials are
-    numbered 0 … n − 1, each number once (Optuna numbers them so, under a lock of the
-    study's row): then the trial at position ``i`` by number is the one numbered ``i``."""
+    numbered 0 … n − 1, each number once (read only if asked; Optuna numbers them so,
+    under a lock of the study's row): then the trial at position ``i`` by number is the
+    one numbered ``i``."""
 
     study_id: int
     attrs: tuple[Any, ...]
@@ -119,17 +127,18 @@ class StudySnapshot:
 
 
 def study_snapshot(
-    storage: RDBStorage, name: str, *, complete: bool = False
+    storage: RDBStorage, name: str, *, complete: bool = False, numbers: bool = False
 ) -> StudySnapshot | None:
     """The :class:`StudySnapshot` of study ``name`` (None: no such study): a status page's
     hit then costs one statement instead of Optuna's session per call (3-7 ms each on a
-    loaded machine, ``bench/bench_api.py``)."""
+    loaded machine, ``bench/bench_api.py``). ``complete``: with the COMPLETE trials' ids;
+    ``numbers``: with how the trials are numbered (``numbered``; else False)."""
     with storage.engine.connect() as conn:
-        row = conn.execute(_SNAPSHOT, {"name": name, "changed": _CHANGED_ATTR}).first()
+        row = conn.execute(_SNAPSHOT[numbers], {"name": name, "changed": _CHANGED_ATTR}).first()
         if row is None:
             return None
         ids = (
-            frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, {"study_id": row[0]}))
+            frozenset(conn.execute(_COMPLETE_IDS, {"study_id": row[0]}).scalars().all())
             if complete
             else None
         )
@@ -137,14 +146,14 @@ def study_snapshot(
     version, attrs = values[:11], values[11:]
     n, (distinct, least, largest) = int(version[0] or 0), version[8:11]
     # n distinct integers from 0 to n - 1: each of 0 … n - 1 once
-    numbered = int(distinct or 0) == n and (n == 0 or (least == 0 and largest == n - 1))
+    numbered = numbers and int(distinct or 0) == n and (n == 0 or (least, largest) == (0, n - 1))
     return StudySnapshot(int(row[0]), attrs, version, ids, numbered)
 
 
 def complete_trial_ids(storage: RDBStorage, study_id: int) -> frozenset[int]:
     """The ids of the study's COMPLETE trials (which Optuna never changes again)."""
     with storage.engine.connect() as conn:
-        return frozenset(int(i) for (i,) in conn.execute(_COMPLETE_IDS, {"study_id": study_id}))
+        return frozenset(conn.execute(_COMPLETE_IDS, {"study_id": study_id}).scalars().all())
 
 
 def trial_rows(

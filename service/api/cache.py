@@ -92,9 +92,11 @@ class ReadCache:
             for key in [k for k in self._pages if k[0] == study_id]:
                 del self._pages[key]
 
-    def snapshot(self, storage: RDBStorage, name: str, *, complete: bool = False) -> StudySnapshot:
+    def snapshot(
+        self, storage: RDBStorage, name: str, *, complete: bool = False, numbers: bool = False
+    ) -> StudySnapshot:
         """:func:`storage.study_snapshot`; :class:`UnknownStudyError` (404) if none."""
-        snap = study_snapshot(storage, name, complete=complete)
+        snap = study_snapshot(storage, name, complete=complete, numbers=numbers)
         if snap is None:
             raise UnknownStudyError(f"No study named {name!r} in this storage.")
         return snap

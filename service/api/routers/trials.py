@@ -138,7 +138,7 @@ def get_trials(
 ) -> Response:
     """Trials by number, `limit` (at most 500, default 100) from `offset` on, optionally of
     one `state`; `links.next` is the next page (null on the last)."""
-    snap = cache.snapshot(storage, name)
+    snap = cache.snapshot(storage, name, numbers=state is None)
     sid = snap.study_id
     if state is None:
         # all finished and kept: the page from the snapshot alone (ReadCache.numbered)
