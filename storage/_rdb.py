@@ -53,6 +53,7 @@ def make_storage(
     max_retry: int | None = 3,
     create_tables: bool = False,
     force: bool = False,
+    pool_size: int | None = None,
 ) -> RDBStorage:
     """An Optuna ``RDBStorage`` configured for ocptune's workers.
 
@@ -81,6 +82,12 @@ def make_storage(
     force : bool
         With ``create_tables``: create the schema also in a database that holds other
         tables (by default refused: it is likely another application's database).
+    pool_size : int or None
+        Connections the storage keeps open once opened, and as many more it opens while
+        that many are in use (None: SQLAlchemy's 5 and 10). A server answering many
+        requests at once (``ocptune serve``) keeps as many as it answers: beyond the pool,
+        SQLAlchemy opens a connection per request and closes it after (a PostgreSQL
+        backend started per request, ``bench/bench_api.py``).
 
     Raises
     ------
@@ -101,6 +108,12 @@ def make_storage(
             raise InvalidStorageOptionError(
                 f"`{name} >= 1` must hold (an int), but got {name}={value!r}."
             )
+    if pool_size is not None and (
+        isinstance(pool_size, bool) or not isinstance(pool_size, int) or pool_size < 1
+    ):
+        raise InvalidStorageOptionError(
+            f"`pool_size >= 1` must hold (an int, or None), but got {pool_size=}."
+        )
     if grace_period <= heartbeat_interval:
         raise InvalidStorageOptionError(
             "`grace_period > heartbeat_interval` must hold (else live trials are taken for "
@@ -122,6 +135,8 @@ def make_storage(
         _check_sqlite_file(parsed, shown, create=create_tables)
     else:
         engine_kwargs = {"pool_pre_ping": True}
+    if pool_size is not None:
+        engine_kwargs.update(pool_size=pool_size, max_overflow=pool_size)
 
     def build(create: bool) -> RDBStorage:
         with warnings.catch_warnings():

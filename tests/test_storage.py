@@ -158,12 +158,51 @@ def test_unreachable_database_is_an_environment_error(url: str) -> None:
         ({"heartbeat_interval": 0}, "heartbeat_interval >= 1"),
         ({"heartbeat_interval": 5, "grace_period": 5}, "grace_period > heartbeat_interval"),
         ({"max_retry": -1}, "max_retry >= 0"),
+        ({"pool_size": 0}, "pool_size >= 1"),
+        ({"pool_size": True}, "pool_size >= 1"),
     ],
 )
 def test_bad_heartbeat_options(sqlite_url: str, options: dict, message: str) -> None:
     with pytest.raises(InvalidStorageOptionError, match=message) as info:
         make_storage(sqlite_url, create_tables=True, **options)
     assert isinstance(info.value, StorageError) and isinstance(info.value, ValueError)
+
+
+def _backends(storage: RDBStorage, n: int) -> set[int]:
+    """The PostgreSQL backends (their pids) of ``n`` connections held at once."""
+    barrier = threading.Barrier(n)
+    pids: list[int] = []
+
+    def hold() -> None:
+        with storage.engine.connect() as conn:
+            pids.append(conn.exec_driver_sql("SELECT pg_backend_pid()").scalar_one())
+            barrier.wait(timeout=30)
+
+    threads = [threading.Thread(target=hold) for _ in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    return set(pids)
+
+
+@pytest.mark.parametrize("pool_size", [None, 12])
+def test_a_pool_of_the_requests_at_once_keeps_their_connections(
+    pg_url: str, pool_size: int | None
+) -> None:
+    """Twelve connections at once, twice: with ``pool_size=12`` the second time reuses the
+    database sessions of the first; with SQLAlchemy's pool of 5 (and 10 more while in
+    use), seven of them were closed and new ones started (a backend per request)."""
+    storage = make_storage(pg_url, pool_size=pool_size)
+    try:
+        first, second = _backends(storage, 12), _backends(storage, 12)
+    finally:
+        storage.engine.dispose()
+    assert len(first) == len(second) == 12
+    if pool_size is None:
+        assert len(second - first) == 7
+    else:
+        assert second == first
 
 
 # ---- PostgreSQL drivers --------------------------------------------------------------------

@@ -43,6 +43,11 @@ __all__ = [
 ]
 
 _OPEN_LOCK = threading.Lock()
+#: database connections kept open (and as many more while in use): about the requests
+#: answered at once (the thread pool runs 40 at most); with SQLAlchemy's 5, the requests
+#: beyond them opened and closed a connection each (8 clients on PostgreSQL: 168 opened
+#: for 2,400 requests, profiled with ``bench/bench_api.py``'s studies)
+POOL_SIZE = 20
 
 
 async def get_app_settings(request: Request) -> Settings:
@@ -68,7 +73,9 @@ def open_storage(state: Any) -> RDBStorage:
         with _OPEN_LOCK:
             storage = getattr(state, "storage", None)
             if storage is None:
-                storage = make_storage(state.settings.storage, create_tables=True)
+                storage = make_storage(
+                    state.settings.storage, create_tables=True, pool_size=POOL_SIZE
+                )
                 state.storage = storage
     return storage
 
