@@ -52,10 +52,11 @@ Per backend:
 5. **The study being written** (with writers only): the same three endpoints (rows
    ``written: ...``) on the study the writers write into, whose status, trials and front
    change while it is read: a status is made anew on each change of the study's version
-   (a trial claimed, finished, a heartbeat), the front on each new COMPLETE trial, and a
-   page of a study with running trials on every request (its finished trials' views are
-   kept). Its pages: ``offset`` 0, 100, ..., of the synthetic trials and
-   ``?state=running`` (the trials the writers hold). The first answers are checked
+   (a trial claimed, finished, a heartbeat), the front on each new COMPLETE trial; a page
+   whose trials are all finished is built from their kept views, and a page with a
+   running trial (``?state=running``) is read anew on every request. Its pages: ``offset``
+   0, 100, ..., of the synthetic trials and ``?state=running`` (the trials the writers
+   hold). The first answers are checked
    against at least ``--trials`` COMPLETE trials, ``running``, and a non-empty front.
 
 Printed per backend: requests, errors, requests per second (counted requests over the
