@@ -20,6 +20,19 @@ grid its method cannot represent (:class:`mpc.InvalidDiscretizationError`) — r
 the sampler "this region is bad"). Anything else — a FATROP structure mismatch, an FMU that
 does not load, a bug — propagates, and the worker records the trial FAIL with the error: a
 fault of the software or the machine says nothing about the candidate.
+
+**Constraints** (``Evaluator(spec, constraints=True)``; a study's switch is
+:func:`uses_constraints`): a candidate with too many fallbacks or plant checks beyond their
+limit is not pruned but evaluated on every scenario and returned with its objectives and the
+constraint values :data:`CONSTRAINT_NAMES` in the trial attr ``constraint`` (each <= 0
+feasible, > 0 by how much it is infeasible, :meth:`Evaluator.constraint_values`) and the
+reason in ``infeasible_reason``; the sampler stores them as Optuna's constraints
+(:func:`tuner.study.trial_constraints`), so TPE, NSGA-II and the GP sampler learn where the
+border is, and ``study.best_trials`` leaves such a trial out. Numerical failures that give no
+metrics — a grid the method cannot represent, non-finite metrics — stay PRUNED with their
+reason. A run that its stop rule ended early (``spec.stop_early``) keeps the objectives of
+the steps it ran: its J2 is the cost of a shorter run, lower than the whole run's would be,
+which is why an infeasible trial never enters the Pareto front or a report's figures.
 """
 
 from __future__ import annotations
@@ -46,7 +59,15 @@ from ocptune.tuner.errors import InfeasibleCandidate
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
 
-__all__ = ["Evaluation", "Evaluator", "baseline_figures"]
+__all__ = [
+    "CONSTRAINT_ATTR",
+    "CONSTRAINT_NAMES",
+    "INFEASIBLE_REASON_ATTR",
+    "Evaluation",
+    "Evaluator",
+    "baseline_figures",
+    "uses_constraints",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -67,6 +88,21 @@ METRIC_KEYS = (
     "real_time",
     "compiled",
 )
+
+
+#: trial user attr: the constraint values, in the order of :data:`CONSTRAINT_NAMES`
+CONSTRAINT_ATTR = "constraint"
+#: what each constraint value is (<= 0: feasible), see :meth:`Evaluator.constraint_values`
+CONSTRAINT_NAMES = ("fallback_share", "check_violation")
+#: trial user attr of a COMPLETE trial whose constraints are violated: why, in words
+INFEASIBLE_REASON_ATTR = "infeasible_reason"
+
+
+def uses_constraints(spec: StudySpec) -> bool:
+    """Whether the candidates of ``spec``'s study report constraints instead of being
+    pruned when infeasible: the spec's ``constraints`` (a spec without the field: False,
+    the behaviour of every study created before it existed)."""
+    return bool(getattr(spec, "constraints", False))
 
 
 def _metrics(summary: dict[str, Any]) -> dict[str, Any]:
@@ -100,8 +136,10 @@ class Evaluation:
 class Evaluator:
     """Evaluates candidates of one study in one worker process."""
 
-    def __init__(self, spec: StudySpec) -> None:
+    def __init__(self, spec: StudySpec, *, constraints: bool | None = None) -> None:
         self.spec = spec
+        #: report constraint values instead of pruning (None: the spec's, :func:`uses_constraints`)
+        self.constraints = uses_constraints(spec) if constraints is None else bool(constraints)
         self.scenarios: dict[str, Scenario] = {
             name: get_scenario(name, **options) for name, options in spec.options_of.items()
         }
@@ -183,6 +221,38 @@ class Evaluator:
         steps = planned_steps(self.scenarios[name], self.spec.sim_time)
         return max(1, int(self.spec.max_failure_share * steps))
 
+    def constraint_values(self, name: str, metrics: dict[str, Any]) -> tuple[float, float]:
+        """The constraints of one closed loop on scenario ``name`` (its ``_metrics``), each
+        <= 0 exactly when the candidate is feasible there (:meth:`evaluate`'s rule).
+
+        ``fallback_share``: the share of fallbacks beyond the allowed one
+        (:meth:`allowed_fallbacks` of the planned steps). Within the allowance it is
+        ``(fallbacks - allowed) / planned`` (<= 0); beyond it, ``fallbacks / simulated -
+        allowed / planned`` — a run stopped early at its ``allowed + 1``-th fallback after
+        k steps counts at its rate over those k steps, so a candidate that fails at once is
+        worse than one that fails near the end. For a run to its end both read
+        ``(fallbacks - allowed) / planned``, about ``share - max_failure_share``.
+
+        ``check_violation``: the largest plant check of the scenario (``<check>_max``, e.g.
+        the field-of-view violation [deg]) less ``spec.max_check_violation``, in the
+        check's unit; a scenario without plant checks reads ``-max_check_violation``.
+        """
+        planned = planned_steps(self.scenarios[name], self.spec.sim_time)
+        allowed = self.allowed_fallbacks(name)
+        fallbacks = int(metrics.get("fallbacks") or 0)
+        simulated = max(1, int(metrics.get("n_steps") or 0))
+        if fallbacks <= allowed:
+            share = (fallbacks - allowed) / planned
+        else:
+            share = fallbacks / simulated - allowed / planned
+        checks = [
+            float(metrics[f"{c}_max"])
+            for c in self.scenarios[name].plant_checks
+            if metrics.get(f"{c}_max") is not None
+        ]
+        violation = max(checks, default=0.0) - self.spec.max_check_violation
+        return float(share), float(violation)
+
     def _simulate(self, name: str, config: ControllerConfig) -> ClosedLoopResult:
         scenario = self.scenarios[name]
         solver = self._solver(name, scenario, config)
@@ -208,7 +278,10 @@ class Evaluator:
         """Simulate ``candidate`` on every scenario.
 
         Raises :class:`~tuner.errors.InfeasibleCandidate` if the candidate is numerically
-        infeasible (see the module docstring); any other error propagates.
+        infeasible (see the module docstring) — with :attr:`constraints` only if it gives no
+        metrics, otherwise it is returned with ``attrs["constraint"]`` (the maximum of
+        :meth:`constraint_values` over the scenarios) and, if one is > 0,
+        ``attrs["infeasible_reason"]``. Any other error propagates.
         """
         spec = self.spec
         config = self.config(candidate)
@@ -223,6 +296,8 @@ class Evaluator:
         }
         results: dict[str, ClosedLoopResult] = {}
         j1, j1_study, j2 = [], [], []
+        constraints: list[tuple[float, float]] = []
+        infeasible: list[str] = []
         for name in spec.scenarios:
             try:
                 res = self._simulate(name, config)
@@ -236,24 +311,28 @@ class Evaluator:
             attrs["compiled"] = bool(attrs.get("compiled", True) and m["compiled"])
             planned = planned_steps(self.scenarios[name], spec.sim_time)
             stopped = "" if res.stopped is None else f"; {res.stopped.describe()}"
+            reasons = []
             if (m["fallbacks"] or 0) > self.allowed_fallbacks(name):
-                raise InfeasibleCandidate(
+                reasons.append(
                     f"{name}: fallbacks {m['fallbacks']} of {planned} solves (previous plan "
-                    f"+ failed, > {spec.max_failure_share:.0%}){stopped}",
-                    attrs,
+                    f"+ failed, > {spec.max_failure_share:.0%}){stopped}"
                 )
             checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]
             bad_checks = {
                 k: m[k] for k in checks if m.get(k) is not None and m[k] > spec.max_check_violation
             }
             if bad_checks:
-                raise InfeasibleCandidate(
-                    f"{name}: plant checks beyond {spec.max_check_violation}: "
-                    f"{bad_checks}{stopped}",
-                    attrs,
+                reasons.append(
+                    f"{name}: plant checks beyond {spec.max_check_violation}: {bad_checks}{stopped}"
                 )
-            if res.stopped is not None:  # a stop rule is a verdict: it cannot end a feasible run
+            if reasons and not self.constraints:
+                raise InfeasibleCandidate(reasons[0], attrs)
+            if res.stopped is not None and not reasons:  # a stop rule is a verdict
                 raise AssertionError(f"{name}: {res.stopped.describe()}, but the run is feasible")
+            if self.constraints:
+                constraints.append(self.constraint_values(name, m))
+                m[CONSTRAINT_ATTR] = list(constraints[-1])  # this scenario's
+                infeasible.extend(reasons)
             cost = m["closed_loop_cost"]
             q95 = m[clock_key]
             if not (
@@ -269,6 +348,10 @@ class Evaluator:
         attrs["J1_local"] = float(np.mean(j1))
         attrs["local_baseline_q95_s"] = {n: local[n][clock_key] for n in spec.scenarios}
         attrs["local_baseline_compiled"] = all(local[n].get("compiled") for n in spec.scenarios)
+        if self.constraints:
+            attrs[CONSTRAINT_ATTR] = [float(max(c)) for c in zip(*constraints, strict=True)]
+            if infeasible:
+                attrs[INFEASIBLE_REASON_ATTR] = "; ".join(infeasible)
         return Evaluation(
             values=(float(np.mean(j1)), float(np.mean(j2))), attrs=attrs, results=results
         )

@@ -51,6 +51,13 @@ Only COMPLETE trials enter plots and tables; pruned and failed trials are counte
 their reasons, in the summary. Objectives are ratios to the baseline (seed eq. 5.1), so 1
 is the baseline and lower is better for both.
 
+In a study with constraints (:func:`tuner.objective.uses_constraints`) an infeasible
+candidate is a COMPLETE trial with a constraint value > 0 (Optuna's ``trial.constraints``):
+it enters no plot, table, Pareto front or recommendation (as ``study.best_trials`` leaves it
+out; its J2 may be that of a run stopped early) and is counted in the summary's
+``constraints`` with its values and reason; a note says how many. A study created without
+constraints has no such trial and reports as before.
+
 matplotlib (and plotly) are imported inside the functions, so ``import tuner`` stays
 light; figures are drawn on an Agg canvas without touching pyplot's global backend.
 """
@@ -78,6 +85,7 @@ from optuna.trial import FrozenTrial, TrialState
 from ocptune.mpc import TRANSCRIPTIONS
 from ocptune.sim.runner import OUTCOMES
 from ocptune.tuner.errors import AnalysisError
+from ocptune.tuner.objective import CONSTRAINT_NAMES, INFEASIBLE_REASON_ATTR
 from ocptune.tuner.space import SearchSpace
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import BASELINE_ATTR, PERIOD_ATTR, study_spec
@@ -562,6 +570,7 @@ def pareto_front_of(
     which each trial's reading by ``space`` and ``control_period`` is kept by trial id, so
     that a later call reads only the trials it has not seen (most of a call's time).
     """
+    trials = [t for t in trials if _feasible(t)]
     if memo is None:
         points = [p for p in (_point(t, space, control_period) for t in trials) if p is not None]
     else:
@@ -703,13 +712,21 @@ def _pareto_trial(p: _Point) -> ParetoTrial:
     )
 
 
+def _feasible(trial: FrozenTrial) -> bool:
+    """No constraint value of ``trial`` is > 0 (Optuna's rule; a trial without constraint
+    values, as in every study created without constraints, is feasible)."""
+    return all(v <= 0 for v in trial.constraints.values())
+
+
 def _points(study: optuna.Study) -> tuple[list[_Point], list[str]]:
-    """The study's COMPLETE trials as points, and notes on those that are not."""
+    """The study's feasible COMPLETE trials as points, and notes on those that are not."""
     spec = study_spec(study)
     period = float(study.user_attrs.get(PERIOD_ATTR, 0.0))
     points: list[_Point] = []
     notes: list[str] = []
     for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        if not _feasible(t):
+            continue  # counted by _constraints
         p = _point(t, spec.space, period)
         if p is None:
             notes.append(f"trial {t.number} lacks the parameters of the search space; skipped")
@@ -734,7 +751,8 @@ class _Analysis:
     budget: float  # on J1
     timing: RealTime
     trials: list[FrozenTrial]
-    points: list[_Point]  # COMPLETE trials
+    constraints: dict[str, Any] | None  # _constraints
+    points: list[_Point]  # feasible COMPLETE trials
     front: list[_Point]  # Optuna's best trials
     kept: list[_Point]  # the filter's
     front_kept: list[_Point]
@@ -791,6 +809,10 @@ def _analyse(
     if missing:
         notes.append(f"trials {missing} have no {ratio_key!r}; the filter removes them")
     timing = RealTime.of(study, spec)
+    trials = study.get_trials(deepcopy=False)
+    constraints = _constraints(trials)
+    if constraints is not None:
+        notes.append(_constraints_note(constraints))
     notes.extend(_command_notes(spec))
     return _Analysis(
         study=study.study_name,
@@ -799,7 +821,8 @@ def _analyse(
         min_group_trials=min_group_trials,
         budget=budget,
         timing=timing,
-        trials=study.get_trials(deepcopy=False),
+        trials=trials,
+        constraints=constraints,
         points=points,
         front=[by_number[t.number] for t in study.best_trials if t.number in by_number],
         kept=kept,
@@ -807,6 +830,76 @@ def _analyse(
         recommended=_recommend(points, budget),
         notes=notes,
     )
+
+
+def _constraints(trials: Sequence[FrozenTrial]) -> dict[str, Any] | None:
+    """The constraints of a study's trials for the summary; None if no trial has
+    constraint values (a study created without constraints).
+
+    ``names`` (what the values are, :data:`tuner.objective.CONSTRAINT_NAMES` where the
+    trials hold as many), ``rule``, the counts of COMPLETE trials ``feasible`` and
+    ``infeasible`` (and ``without_values``: COMPLETE trials without constraint values),
+    ``infeasible_reasons`` (histogram, numbers as ``#``) and ``infeasible_trials`` (number,
+    values, reason), ``max`` (the largest value of each constraint over the COMPLETE
+    trials).
+    """
+    complete = [t for t in trials if t.state == TrialState.COMPLETE]
+    with_values = [t for t in complete if t.constraints]
+    if not with_values:
+        return None
+    keys = sorted({k for t in with_values for k in t.constraints}, key=_constraint_order)
+    names = (
+        list(CONSTRAINT_NAMES) if keys == [str(i) for i in range(len(CONSTRAINT_NAMES))] else keys
+    )
+    infeasible = [t for t in with_values if not _feasible(t)]
+    reasons = [str(t.user_attrs.get(INFEASIBLE_REASON_ATTR, "")) for t in infeasible]
+    return {
+        "names": names,
+        "rule": "a completed trial is feasible when every constraint value is <= 0",
+        "feasible": len(with_values) - len(infeasible),
+        "infeasible": len(infeasible),
+        "without_values": len(complete) - len(with_values),
+        "max": {
+            n: max(float(t.constraints[k]) for t in with_values if k in t.constraints)
+            for n, k in zip(names, keys, strict=True)
+        },
+        "infeasible_reasons": dict(Counter(_reason_kind(r) for r in reasons).most_common()),
+        "infeasible_trials": [
+            {
+                "number": t.number,
+                "constraints": {
+                    n: float(t.constraints[k])
+                    for n, k in zip(names, keys, strict=True)
+                    if k in t.constraints
+                },
+                "reason": r,
+            }
+            for t, r in zip(infeasible, reasons, strict=True)
+        ],
+    }
+
+
+def _constraint_order(key: str) -> tuple[int, str]:
+    return (int(key), "") if key.isdigit() else (1 << 30, key)
+
+
+def _constraints_note(c: dict[str, Any]) -> str:
+    """The constraints of :func:`_constraints` in one sentence."""
+    names = ", ".join(c["names"])
+    text = (
+        f"constraints ({names}; <= 0 feasible): {c['feasible']} completed trials feasible, "
+        f"{c['infeasible']} infeasible"
+    )
+    if c["infeasible"]:
+        worst = ", ".join(f"{n} {v:.3g}" for n, v in c["max"].items())
+        top = "; ".join(f"{n} × {r}" for r, n in list(c["infeasible_reasons"].items())[:3])
+        text += (
+            " — left out of the Pareto front, the figures and the recommendation (largest "
+            f"values: {worst}): {top}"
+        )
+    if c["without_values"]:
+        text += f"; {c['without_values']} completed trials have no constraint values"
+    return text
 
 
 #: J1, J1_study and J2 in words, for the summary
@@ -847,6 +940,7 @@ def _summary(a: _Analysis) -> dict[str, Any]:
         "prune_reasons": dict(Counter(_reason_kind(_reason(t)) for t in pruned).most_common()),
         "pruned": [{"number": t.number, "reason": _reason(t)} for t in pruned],
         "failed": [{"number": t.number, "reason": _reason(t)} for t in failed],
+        "constraints": a.constraints,
         "objectives": {
             k: v.format(clock="CPU" if a.spec.clock == "cpu" else "wall-clock")
             for k, v in OBJECTIVES_IN_WORDS.items()
@@ -944,18 +1038,20 @@ def write_report(
     Returns
     -------
     dict
-        JSON-ready: ``study``, ``counts`` (trials by state), ``prune_reasons`` (histogram
-        of reasons with numbers replaced by ``#``), ``pruned`` and ``failed`` (number and
-        reason), ``objectives`` (J1, J1_study and J2 in words), ``real_time``
-        (:meth:`RealTime.as_dict`: Δt, the stored baseline's q95 [ms], the budget on J1,
-        what J1 = 1 is), ``pareto_trials`` (the rows of ``study.best_trials``, with per
-        scenario the solve times [ms], overruns of Δt, solves per class of
-        :data:`sim.runner.OUTCOMES` and the ``ocptune simulate`` command that reruns it),
-        ``filter`` (its scenario, the trials kept and removed, the filtered Pareto front),
-        ``recommendation_rule`` (:func:`recommendation_rule`), ``recommended``
-        (:meth:`Recommendation.as_dict`, its ``reason`` says why it won; None without
-        completed trials), ``best_group`` (the seed's pick), ``groups``, ``importances``,
-        ``notes`` and ``files`` (names in ``out_dir``).
+        JSON-ready: ``study``, ``counts`` (trials by state), ``prune_reasons`` (histogram of
+        reasons with numbers replaced by ``#``), ``pruned`` and ``failed`` (number and
+        reason), ``constraints`` (None for a study without constraint values; else the
+        counts of feasible and infeasible completed trials, the infeasible ones with their
+        values and reasons: :func:`_constraints`), ``objectives`` (J1, J1_study and J2 in
+        words), ``real_time`` (:meth:`RealTime.as_dict`: Δt, the stored baseline's q95 [ms],
+        the budget on J1, what J1 = 1 is), ``pareto_trials`` (the rows of
+        ``study.best_trials``, with per scenario the solve times [ms], overruns of Δt,
+        solves per class of :data:`sim.runner.OUTCOMES` and the ``ocptune simulate`` command
+        that reruns it), ``filter`` (its scenario, the trials kept and removed, the filtered
+        Pareto front), ``recommendation_rule`` (:func:`recommendation_rule`),
+        ``recommended`` (:meth:`Recommendation.as_dict`, its ``reason`` says why it won;
+        None without completed trials), ``best_group`` (the seed's pick), ``groups``,
+        ``importances``, ``notes`` and ``files`` (names in ``out_dir``).
 
     Raises
     ------

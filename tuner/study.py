@@ -14,6 +14,12 @@ Layout of what a study stores:
 * trial values: ``(J1, J2)``; trial user attrs: :attr:`tuner.objective.Evaluation.attrs`
   (per-scenario metrics under the scenario's name, ``J1_study``, ``borders``, ...) and, for a
   pruned trial, ``prune_reason``.
+* in a study with constraints (:func:`tuner.objective.uses_constraints`): trial user attr
+  ``constraint`` (:data:`tuner.objective.CONSTRAINT_NAMES`, each <= 0 feasible) and, if it
+  is violated, ``infeasible_reason``; the sampler copies ``constraint`` into Optuna's trial
+  system attr ``constraints`` when the trial is told (:func:`trial_constraints`), which is
+  what TPE, NSGA-II, the GP sampler and ``study.best_trials`` read (``trial.constraints``).
+  A study created without constraints has neither.
 
 The schema and the study are created once, before any worker starts (concurrent first-time
 creation races, optuna#1092); workers only load. A study created to wait for a worker
@@ -38,7 +44,7 @@ import optuna
 
 from ocptune.storage import make_storage
 from ocptune.tuner.errors import InvalidStudySpecError, UnknownStudyError
-from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.objective import CONSTRAINT_ATTR, Evaluator, uses_constraints
 from ocptune.tuner.space import SearchSpace, scenario_timing
 from ocptune.tuner.spec import StudySpec
 
@@ -52,6 +58,7 @@ __all__ = [
     "spec_from_attrs",
     "stored_state",
     "study_spec",
+    "trial_constraints",
     "worker_name",
 ]
 
@@ -70,17 +77,45 @@ BASELINE_BY_WORKER = "the first worker"
 STORED_STATES = ("running", "paused", "stopped")
 
 
-def make_sampler(seed: int) -> optuna.samplers.TPESampler:
+def trial_constraints(trial: optuna.trial.FrozenTrial) -> tuple[float, ...]:
+    """The ``constraints_func`` of a study with constraints: the trial's ``constraint``
+    user attr (:data:`tuner.objective.CONSTRAINT_NAMES`, each <= 0 feasible), which the
+    worker stores before it tells the trial; ``()`` for a trial without one (a PRUNED
+    trial: it gave no metrics), which Optuna reads as "no constraint values".
+
+    Optuna calls it when a COMPLETE or PRUNED trial is told and stores the values as the
+    trial's system attr ``constraints`` (read back as ``trial.constraints``).
+    """
+    values = trial.user_attrs.get(CONSTRAINT_ATTR)
+    if not isinstance(values, list | tuple):
+        return ()
+    return tuple(float(v) for v in values)
+
+
+def make_sampler(seed: int, *, constraints: bool = False) -> optuna.samplers.TPESampler:
     """Multi-objective TPE over a conditional space (seed 5.2).
 
     ``multivariate`` must be set explicitly: for several objectives Optuna 5 defaults it to
     False. ``group`` models each interval count's horizon and shares jointly;
     ``constant_liar`` keeps concurrent workers from sampling the same point.
+    ``constraints``: the study's candidates report constraints
+    (:func:`tuner.objective.uses_constraints`); the sampler stores them on each trial
+    through :func:`trial_constraints` and splits infeasible trials from feasible ones by
+    their violation.
     """
-    with warnings.catch_warnings():  # `group` and `constant_liar` are "experimental"
+    with warnings.catch_warnings():
+        # `group` and `constant_liar` are "experimental"; Optuna 5 deprecates
+        # `constraints_func` (removal planned for Optuna 7) for `Trial.set_constraint` in
+        # the objective, but ocptune's objective runs in the worker's evaluation process
+        # and the trial is told later: the function reads what the worker stored
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        warnings.simplefilter("ignore", FutureWarning)
         return optuna.samplers.TPESampler(
-            multivariate=True, group=True, constant_liar=True, seed=seed
+            multivariate=True,
+            group=True,
+            constant_liar=True,
+            seed=seed,
+            constraints_func=trial_constraints if constraints else None,
         )
 
 
@@ -163,7 +198,7 @@ def create_study(
         study = optuna.create_study(
             study_name=name,
             storage=storage,
-            sampler=make_sampler(spec.seed),
+            sampler=make_sampler(spec.seed, constraints=uses_constraints(spec)),
             directions=["minimize", "minimize"],
             load_if_exists=False,
         )
@@ -364,7 +399,9 @@ def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> op
     study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(0))
     offset = os.getpid() if worker_seed is None else worker_seed
     # modulo: TPE's seed must lie in 0..2**32 - 1 whatever the study seed and the offset
-    study.sampler = make_sampler((spec.seed + 1 + offset) % 2**32)
+    study.sampler = make_sampler(
+        (spec.seed + 1 + offset) % 2**32, constraints=uses_constraints(spec)
+    )
     return study
 
 

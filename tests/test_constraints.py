@@ -1,0 +1,181 @@
+"""Constraints instead of pruning: infeasible candidates COMPLETE with constraint values.
+
+``pendulum3`` shortened to 0.5 s (135 control steps, 2 fallbacks allowed) with two
+candidates known to run without a fallback too many and two known to exceed it (the
+runs are deterministic: the fallbacks do not depend on timing). Each test checks the
+candidates' fate from outside the evaluator: the verdict of the same evaluator without
+constraints, Optuna's own reading of the stored trials (``trial.constraints``,
+``study.best_trials``), and ``ocptune report`` run as a separate process.
+
+A study's switch is ``StudySpec.constraints`` (:func:`tuner.objective.uses_constraints`),
+a field the spec does not have yet: the worker test sets it as a class attribute of
+``StudySpec`` for the test's duration.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+from typing import Any
+
+import optuna
+import pytest
+from optuna.trial import TrialState
+
+from ocptune.storage import make_storage
+from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.report import pareto_front
+from ocptune.tuner.space import Candidate, derive_space
+from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.study import create_study, load_study, make_sampler, trial_constraints
+from ocptune.tuner.worker import run_worker
+
+pytestmark = [
+    pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
+    pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning"),
+    pytest.mark.filterwarnings("ignore::RuntimeWarning"),
+]
+
+FAST = {"heartbeat_interval": 1, "grace_period": 3}
+SCENARIO = "pendulum3"
+#: (lengths [s], N_l, feasible): random draws of the derived space, verdicts measured
+CANDIDATES = (
+    ((0.03, 0.04, 0.06, 0.02), 1, True),
+    ((0.09,), 2, False),  # 3 fallbacks by step 23 of 135
+    ((0.48,), 2, False),  # 3 fallbacks by step 4
+    ((0.05, 0.1), 2, True),
+)
+
+
+def spec(n_trials: int = len(CANDIDATES)) -> StudySpec:
+    return StudySpec(
+        scenarios=(SCENARIO,), space=derive_space((SCENARIO,)), sim_time=0.5, n_trials=n_trials
+    )
+
+
+@pytest.fixture(scope="module")
+def evaluators() -> dict[bool, Evaluator]:
+    out = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for constraints in (False, True):
+            ev = Evaluator(spec(), constraints=constraints)
+            ev.local_baseline()
+            out[constraints] = ev
+    return out
+
+
+def _evaluate(ev: Evaluator, lengths: tuple[float, ...], n_nodes: int) -> Any:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return ev.evaluate(Candidate(n_nodes=n_nodes, lengths=lengths), ev.local_baseline())
+
+
+@pytest.mark.parametrize(("lengths", "n_nodes", "feasible"), CANDIDATES)
+def test_a_constraint_is_violated_exactly_when_the_candidate_is_pruned_without_them(
+    evaluators: dict[bool, Evaluator], lengths: tuple[float, ...], n_nodes: int, feasible: bool
+) -> None:
+    with_constraints = _evaluate(evaluators[True], lengths, n_nodes)
+    share, violation = with_constraints.attrs["constraint"]
+    m = with_constraints.attrs[SCENARIO]
+    allowed = evaluators[True].allowed_fallbacks(SCENARIO)
+    assert (m["fallbacks"] > allowed) == (share > 0)
+    assert violation == pytest.approx(-spec().max_check_violation)  # pendulum3 has no checks
+    if feasible:
+        plain = _evaluate(evaluators[False], lengths, n_nodes)
+        assert share <= 0 and "infeasible_reason" not in with_constraints.attrs
+        assert share == pytest.approx((m["fallbacks"] - allowed) / 135)
+        # Π is deterministic: the same J2 either way
+        assert with_constraints.values[1] == pytest.approx(plain.values[1], rel=1e-9)
+        assert "constraint" not in plain.attrs
+    else:
+        with pytest.raises(InfeasibleCandidate) as pruned:
+            _evaluate(evaluators[False], lengths, n_nodes)
+        assert with_constraints.attrs["infeasible_reason"] == pruned.value.reason
+        # stopped at the fallback over the allowance: its rate over the steps it ran
+        assert m["fallbacks"] == allowed + 1
+        assert share == pytest.approx(m["fallbacks"] / m["n_steps"] - allowed / 135)
+
+
+def _enqueue() -> list[dict[str, Any]]:
+    return [{"n_nodes": n, "lengths": list(lengths)} for lengths, n, _ in CANDIDATES]
+
+
+def _run(tmp_path: Path, name: str) -> tuple[str, list[optuna.trial.FrozenTrial]]:
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        storage = make_storage(url, create_tables=True, **FAST)
+        create_study(name, storage, spec(), enqueue=_enqueue())
+        run_worker(name, url, artifact_dir=tmp_path / "a", storage_options=FAST, trial_timeout=None)
+    trials = load_study(name, make_storage(url), worker_seed=0).get_trials(deepcopy=False)
+    return url, sorted(trials, key=lambda t: t.number)
+
+
+def _cli_report(url: str, name: str, out: Path) -> tuple[str, dict[str, Any]]:
+    cmd = [sys.executable, "-m", "ocptune.service", "report", "--study", name, "--storage", url]
+    text = subprocess.run([*cmd, "--out", str(out)], capture_output=True, text=True, check=True)
+    return text.stdout, json.loads((out / "summary.json").read_text())
+
+
+def test_a_worker_completes_infeasible_candidates_with_their_constraints(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(StudySpec, "constraints", True, raising=False)
+    url, trials = _run(tmp_path, "constrained")
+    assert [t.state for t in trials] == [TrialState.COMPLETE] * len(CANDIDATES)
+    for t, (_, _, feasible) in zip(trials, CANDIDATES, strict=True):
+        # Optuna's reading of what the sampler stored, the same values as the trial's attr
+        assert list(t.constraints.values()) == t.user_attrs["constraint"]
+        assert len(t.constraints) == 2
+        assert all(v <= 0 for v in t.constraints.values()) == feasible
+        assert ("infeasible_reason" in t.user_attrs) == (not feasible)
+    study = optuna.load_study(study_name="constrained", storage=url)
+    best = {t.number for t in study.best_trials}
+    infeasible = {t.number for t, c in zip(trials, CANDIDATES, strict=True) if not c[2]}
+    assert best and not best & infeasible
+    assert {t.number for t in pareto_front(study).trials} <= best
+
+    monkeypatch.undo()  # the report needs nothing but the stored study
+    stdout, summary = _cli_report(url, "constrained", tmp_path / "report")
+    c = summary["constraints"]
+    assert (c["feasible"], c["infeasible"], c["without_values"]) == (2, 2, 0)
+    assert c["names"] == ["fallback_share", "check_violation"]
+    assert [t["number"] for t in c["infeasible_trials"]] == sorted(infeasible)
+    assert {n for t in summary["pareto_trials"] for n in [t["number"]]}.isdisjoint(infeasible)
+    assert "note: constraints (fallback_share, check_violation; <= 0 feasible): 2 completed " in (
+        stdout
+    )
+    assert "2 infeasible — left out of the Pareto front" in stdout
+
+
+def test_a_study_without_constraints_prunes_and_reports_as_before(tmp_path: Path) -> None:
+    url, trials = _run(tmp_path, "plain")
+    assert [t.state == TrialState.COMPLETE for t in trials] == [c[2] for c in CANDIDATES]
+    assert all(t.constraints == {} for t in trials)
+    assert all("constraint" not in t.user_attrs for t in trials)
+    stdout, summary = _cli_report(url, "plain", tmp_path / "report")
+    assert summary["constraints"] is None
+    assert summary["counts"]["PRUNED"] == 2 and summary["counts"]["COMPLETE"] == 2
+    assert "constraints (" not in stdout
+
+
+def test_trial_constraints_reads_the_stored_attr_and_nothing_else() -> None:
+    study = optuna.create_study(directions=["minimize", "minimize"])
+    trial = study.ask()
+    trial.set_user_attr("constraint", [0.25, -0.5])
+    study.tell(trial, [1.0, 1.0])
+    pruned = study.ask()
+    study.tell(pruned, state=TrialState.PRUNED)
+    a, b = study.get_trials(deepcopy=False)
+    assert trial_constraints(a) == (0.25, -0.5)
+    assert trial_constraints(b) == ()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no deprecation warning reaches the user
+        sampler = make_sampler(0, constraints=True)
+    assert sampler._constraints_func is trial_constraints
+    assert make_sampler(0)._constraints_func is None
