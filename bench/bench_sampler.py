@@ -1,0 +1,622 @@
+"""Search efficiency: how close to the final Pareto front each sampler gets in N trials.
+
+Run ``python bench/bench_sampler.py [--trials 100] [--seeds 3] [--samplers a,b]
+[--variants plain,constraints,seeded] [--sim-time 30] [--plant fmu|rk4] [--out DIR]
+[--workers 2] [--json] [--smoke]`` from the repository root.
+
+For each sampler of :data:`SAMPLERS` x variant x seed it runs one study of ``--trials``
+trials on a fixed, cheap but real evaluation — :class:`tuner.objective.Evaluator` on the
+two OOS scenarios (``oos_tracking``, ``oos_hybrid``) shortened to ``--sim-time`` seconds,
+FMU plant, the default search space and spec of ``ocptune tune`` — and records after every
+trial the hypervolume (HV) of the feasible completed trials so far. The samplers:
+
+* ``ocptune``: the study's default, :func:`tuner.study.make_sampler` (multivariate, grouped
+  TPE with constant liar);
+* ``tpe``: ``optuna.samplers.TPESampler()`` with Optuna's defaults (independent TPE) — what
+  a user's own Optuna script would use;
+* ``nsga2``: ``NSGAIISampler()`` (population 50);
+* ``gp``: ``GPSampler()`` (needs torch: the ``bench`` extra);
+* ``random``: ``RandomSampler()``.
+
+Each gets the run's seed. NSGA-II and the GP sampler model only the parameters every trial
+has (Optuna's intersection search space: ``n_nodes``, ``n_intervals``); the conditional
+horizon and shares of each interval count they sample at random (Optuna logs it for the
+GP sampler). That is what a user gets from them on this space.
+
+Variants: ``plain`` — today's study, infeasible candidates PRUNED; ``constraints`` — the
+candidates report constraints instead (``Evaluator(constraints=True)``, every sampler but
+``random`` given :func:`tuner.study.trial_constraints` as its ``constraints_func``);
+``seeded`` — as ``plain`` with :data:`SEED_GRIDS` (the seed's MS* grid and three more
+known-good grids) enqueued first, through :func:`tuner.study.configuration_params` as
+``create_study(enqueue=...)`` does. Enqueued trials take budget like any other.
+
+**Normalisation and reference point.** The objectives are the study's: J1 the mean ratio of
+the 95 % quantile of the CPU solve time to the baseline's, J2 the mean ratio of the
+closed-loop cost Π to the baseline's; the baseline (MS Euler, seed 4.1.2) is (1, 1). So
+both axes are already dimensionless on one scale and no further normalisation is applied.
+HV is measured against the fixed reference point :data:`REFERENCE` = (3, 3): three times
+the baseline's solve time or cost is of no use to a user (the recommendation's default
+budget is J1 <= 1), and a point fixed in advance — not taken from the data — keeps every
+run, sampler and later run comparable. A trial beyond the reference in either objective
+adds nothing (as in Optuna's ``plot_hypervolume_history``); the largest possible HV is 9.
+HV is Optuna's ``optuna._hypervolume.compute_hypervolume`` (what
+``plot_hypervolume_history`` uses); IGD is pymoo's ``pymoo.indicators.igd.IGD``: the mean
+distance from each point of the reference front — here the non-dominated set of the
+feasible trials of every run of this output directory — to the nearest point of a run's
+front (lower is better; 0 = the union front found).
+
+One baseline, measured in this process before the runs (the median of three measurements
+of each scenario) and stored in the output directory, is every run's J1 and J2 reference,
+so runs differ only by their candidates (and the load of the machine while they ran).
+
+Both cores: ``--workers`` processes each run whole studies, one at a time, in process (no
+storage, no worker loop: ask, evaluate, tell), so trials of one study are sequential and
+TPE's constant liar never engages. Each finished run is stored as
+``DIR/runs/<sampler>-<variant>-seed<k>-n<trials>.json``; a run found there is not run
+again, so an interrupted bench resumes where it stopped. The figure of HV over trials (one
+line per sampler, the median over seeds, the band between the quartiles; one panel per
+variant) is ``DIR/hypervolume.png``. ``--smoke``: 2 samplers, 1 seed, 20 trials, 5 s
+scenarios, every variant (a check that everything runs, not a measurement).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import math
+import multiprocessing as mp
+import os
+import subprocess
+import sys
+import time
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+SAMPLERS = ("ocptune", "tpe", "nsga2", "gp", "random")
+VARIANTS = ("plain", "constraints", "seeded")
+#: HV reference point (J1, J2): see the module docstring
+REFERENCE = (3.0, 3.0)
+#: trial counts the tables report (those up to --trials, and --trials itself)
+CHECKPOINTS = (50, 100, 150, 300)
+SCENARIOS = ("oos_tracking", "oos_hybrid")
+#: known-good grids enqueued first by the ``seeded`` variant: the seed's MS* grid (borders
+#: 0, 0.6, 2.1, 4.6 s, N_l = 1, seed 5.4), remark 5.3.8's long third interval, a short first
+#: interval, and MS*'s lengths with N_l = 2 (the seed's best group, N_l = 2, N_int = 3)
+SEED_GRIDS = (
+    {"n_nodes": 1, "borders": [0.0, 0.6, 2.1, 4.6]},
+    {"n_nodes": 1, "lengths": [0.6, 1.5, 4.0]},
+    {"n_nodes": 1, "lengths": [0.2, 2.0]},
+    {"n_nodes": 2, "lengths": [0.6, 1.5, 2.5]},
+)
+SMOKE = {"samplers": "ocptune,random", "seeds": 1, "trials": 20, "sim_time": 5.0}
+
+
+def _log(msg: str) -> None:
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------
+# indicators
+# ------------------------------------------------------------------------------------------
+
+
+def non_dominated(points: np.ndarray) -> np.ndarray:
+    """The non-dominated rows of ``points`` (shape (n, 2), both minimised), unique."""
+    from optuna.study._multi_objective import _is_pareto_front
+
+    if len(points) == 0:
+        return np.zeros((0, 2))
+    unique = np.unique(np.asarray(points, dtype=float), axis=0)
+    return unique[_is_pareto_front(unique, assume_unique_lexsorted=True)]
+
+
+def hypervolume(points: np.ndarray, reference: Sequence[float] = REFERENCE) -> float:
+    """HV of ``points`` (shape (n, 2)) against ``reference``, by Optuna's implementation;
+    points beyond the reference in any objective add nothing."""
+    from optuna._hypervolume import compute_hypervolume
+
+    ref = np.asarray(reference, dtype=float)
+    pts = np.asarray(points, dtype=float).reshape(-1, len(ref))
+    inside = pts[np.all(pts <= ref, axis=1)]
+    return float(compute_hypervolume(inside, ref)) if len(inside) else 0.0
+
+
+def igd(front: np.ndarray, reference_front: np.ndarray) -> float:
+    """pymoo's IGD: the mean over ``reference_front``'s points of the Euclidean distance to
+    the nearest point of ``front``; inf for an empty front."""
+    from pymoo.indicators.igd import IGD
+
+    if len(front) == 0:
+        return math.inf
+    return float(IGD(np.asarray(reference_front, dtype=float))(np.asarray(front, dtype=float)))
+
+
+# ------------------------------------------------------------------------------------------
+# one run
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Task:
+    sampler: str
+    variant: str
+    seed: int
+    trials: int
+
+    @property
+    def key(self) -> str:
+        return f"{self.sampler}-{self.variant}-seed{self.seed}-n{self.trials}"
+
+
+def make_sampler(name: str, seed: int, constraints: bool) -> Any:
+    """The sampler ``name`` of :data:`SAMPLERS` with ``seed``; with ``constraints`` given
+    :func:`tuner.study.trial_constraints` (``random`` takes none)."""
+    import optuna
+
+    from ocptune.tuner.study import make_sampler as ocptune_sampler
+    from ocptune.tuner.study import trial_constraints
+
+    func = trial_constraints if constraints else None
+    with warnings.catch_warnings():  # constraints_func is deprecated in Optuna 5 (ours: why)
+        warnings.simplefilter("ignore", FutureWarning)
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        if name == "ocptune":
+            return ocptune_sampler(seed, constraints=constraints)
+        if name == "tpe":
+            return optuna.samplers.TPESampler(seed=seed, constraints_func=func)
+        if name == "nsga2":
+            return optuna.samplers.NSGAIISampler(seed=seed, constraints_func=func)
+        if name == "gp":
+            return optuna.samplers.GPSampler(seed=seed, constraints_func=func)
+        if name == "random":
+            return optuna.samplers.RandomSampler(seed=seed)
+    raise ValueError(f"unknown sampler {name!r}; choose from {', '.join(SAMPLERS)}")
+
+
+def _spec(config: Mapping[str, Any]) -> Any:
+    from ocptune.tuner.spec import StudySpec
+
+    opts = {"plant": config["plant"]}
+    return StudySpec(
+        scenarios=SCENARIOS,
+        scenario_options={s: opts for s in SCENARIOS},
+        sim_time=config["sim_time"],
+        n_trials=config["trials"],
+    )
+
+
+def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
+    """Run one study in this process and return its record (every trial's outcome)."""
+    import optuna
+    from optuna.trial import TrialState
+
+    from ocptune.tuner.errors import InfeasibleCandidate
+    from ocptune.tuner.objective import CONSTRAINT_ATTR, Evaluator
+    from ocptune.tuner.study import configuration_params
+
+    optuna.logging.set_verbosity(optuna.logging.ERROR)  # GP's fallback note, every trial
+    warnings.simplefilter("ignore")
+    spec = _spec(config)
+    constraints = task.variant == "constraints"
+    evaluator = Evaluator(spec, constraints=constraints)
+    evaluator.set_local_baseline(baseline)  # the bench's one baseline: J1 and J2 alike
+    period = next(iter(evaluator.scenarios.values())).control_period
+    study = optuna.create_study(
+        directions=["minimize", "minimize"],
+        sampler=make_sampler(task.sampler, task.seed, constraints and task.sampler != "random"),
+    )
+    if task.variant == "seeded":
+        for i, grid in enumerate(SEED_GRIDS):
+            study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
+    trials: list[dict[str, Any]] = []
+    t_run = time.perf_counter()
+    for k in range(task.trials):
+        t0 = time.perf_counter()
+        trial = study.ask()
+        candidate = spec.space.suggest(trial, period)
+        t1 = time.perf_counter()
+        row: dict[str, Any] = {
+            "number": trial.number,
+            "n_nodes": candidate.n_nodes,
+            "lengths": [round(v, 6) for v in candidate.lengths],
+        }
+        try:
+            evaluation = evaluator.evaluate(candidate, baseline)
+        except InfeasibleCandidate as exc:
+            t2 = time.perf_counter()
+            study.tell(trial, state=TrialState.PRUNED)
+            row.update(state="pruned", reason=exc.reason)
+        except Exception as exc:  # a fault, not the candidate's: the worker records FAIL
+            t2 = time.perf_counter()
+            study.tell(trial, state=TrialState.FAIL)
+            row.update(state="failed", reason=f"{type(exc).__name__}: {exc}")
+        else:
+            t2 = time.perf_counter()
+            if CONSTRAINT_ATTR in evaluation.attrs:
+                trial.set_user_attr(CONSTRAINT_ATTR, evaluation.attrs[CONSTRAINT_ATTR])
+            study.tell(trial, list(evaluation.values))
+            row.update(state="complete", values=list(evaluation.values))
+            if CONSTRAINT_ATTR in evaluation.attrs:
+                row["constraint"] = evaluation.attrs[CONSTRAINT_ATTR]
+                # what the sampler read back (Optuna's trial.constraints)
+                stored = study.get_trials(deepcopy=False)[trial.number].constraints
+                row["stored_constraints"] = [stored[k] for k in sorted(stored)]
+        row["sample_s"] = t1 - t0
+        row["evaluate_s"] = t2 - t1
+        trials.append(row)
+        if (k + 1) % 25 == 0 or k + 1 == task.trials:
+            done = sum(r["state"] == "complete" for r in trials)
+            _log(
+                f"{task.key}: {k + 1}/{task.trials} trials ({done} complete) in "
+                f"{time.perf_counter() - t_run:.0f} s"
+            )
+    return {
+        "task": task.__dict__,
+        "commit": _commit(),
+        "seconds": time.perf_counter() - t_run,
+        "trials": trials,
+    }
+
+
+def _worker(args: tuple[Task, dict[str, Any], dict[str, Any], str]) -> str:
+    task, config, baseline, out = args
+    path = Path(out) / "runs" / f"{task.key}.json"
+    record = run_task(task, config, baseline)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, path)  # atomic: a run file is whole or absent
+    return task.key
+
+
+# ------------------------------------------------------------------------------------------
+# the baseline and the output directory
+# ------------------------------------------------------------------------------------------
+
+
+def measure_baseline(config: Mapping[str, Any], repeats: int = 3) -> dict[str, Any]:
+    """Per scenario the figures of the median (by q95 CPU solve time) of ``repeats``
+    baseline measurements."""
+    from ocptune.tuner.objective import Evaluator
+
+    ev = Evaluator(_spec(config))
+    runs = [ev.run_baseline() for _ in range(repeats)]
+    out = {}
+    for name in SCENARIOS:
+        ranked = sorted(runs, key=lambda r: r[name]["solve_cpu_time_q95_s"])
+        out[name] = ranked[len(ranked) // 2][name]
+    return json.loads(json.dumps(out, default=float))
+
+
+def _prepare(out: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """The output directory's baseline, measured now if it has none; refuses a directory
+    made for another evaluation."""
+    (out / "runs").mkdir(parents=True, exist_ok=True)
+    cfg_path, base_path = out / "config.json", out / "baseline.json"
+    fixed = {k: config[k] for k in ("sim_time", "plant")}
+    if cfg_path.exists():
+        stored = json.loads(cfg_path.read_text())
+        if stored != fixed:
+            raise SystemExit(
+                f"{out} holds runs of another evaluation ({stored}, asked: {fixed}): give "
+                "another --out, or delete it."
+            )
+    else:
+        cfg_path.write_text(json.dumps(fixed))
+    if base_path.exists():
+        return dict(json.loads(base_path.read_text()))
+    _log("measuring the baseline (3 times per scenario) ...")
+    baseline = measure_baseline(config)
+    base_path.write_text(json.dumps(baseline))
+    return baseline
+
+
+# ------------------------------------------------------------------------------------------
+# analysis
+# ------------------------------------------------------------------------------------------
+
+
+def _feasible_points(trials: Sequence[Mapping[str, Any]]) -> list[np.ndarray | None]:
+    """Per trial its (J1, J2) if it is a feasible completed trial, else None."""
+    out: list[np.ndarray | None] = []
+    for r in trials:
+        ok = r["state"] == "complete" and max(r.get("constraint") or [0.0]) <= 0
+        out.append(np.asarray(r["values"], dtype=float) if ok else None)
+    return out
+
+
+def hv_history(trials: Sequence[Mapping[str, Any]]) -> list[float]:
+    """HV of the feasible completed trials after each trial."""
+    hv, front = [], np.zeros((0, 2))
+    for p in _feasible_points(trials):
+        if p is not None:
+            front = non_dominated(np.vstack([front, p]))
+        hv.append(hypervolume(front) if len(front) else 0.0)
+    return hv
+
+
+def front_after(trials: Sequence[Mapping[str, Any]], n: int) -> np.ndarray:
+    pts = [p for p in _feasible_points(trials[:n]) if p is not None]
+    return non_dominated(np.asarray(pts)) if pts else np.zeros((0, 2))
+
+
+def _quartiles(values: Sequence[float]) -> dict[str, float]:
+    q = np.percentile(np.asarray(values, dtype=float), [25, 50, 75])
+    return {"q25": float(q[0]), "median": float(q[1]), "q75": float(q[2]), "n": len(values)}
+
+
+def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
+    """HV and IGD per (sampler, variant) at the checkpoints; wins of ``ocptune``."""
+    checkpoints = sorted({c for c in CHECKPOINTS if c <= trials} | {trials})
+    everything = [p for r in records for p in _feasible_points(r["trials"]) if p is not None]
+    union = non_dominated(np.asarray(everything)) if everything else np.zeros((0, 2))
+    inside = union[np.all(union <= np.asarray(REFERENCE), axis=1)] if len(union) else union
+    union_hv = hypervolume(union)
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        groups.setdefault((r["task"]["sampler"], r["task"]["variant"]), []).append(r)
+    rows = []
+    for (sampler, variant), runs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
+        runs = sorted(runs, key=lambda r: r["task"]["seed"])
+        histories = [hv_history(r["trials"]) for r in runs]
+        row: dict[str, Any] = {
+            "sampler": sampler,
+            "variant": variant,
+            "seeds": [r["task"]["seed"] for r in runs],
+            "hv": {},
+            "igd": {},
+            "history": histories,
+        }
+        for c in checkpoints:
+            row["hv"][c] = _quartiles([h[c - 1] for h in histories])
+            if len(inside):
+                row["igd"][c] = _quartiles([igd(front_after(r["trials"], c), inside) for r in runs])
+        states = [t["state"] for r in runs for t in r["trials"]]
+        row["pruned"] = states.count("pruned")
+        row["failed"] = states.count("failed")
+        row["infeasible_complete"] = sum(
+            1
+            for r in runs
+            for t in r["trials"]
+            if t["state"] == "complete" and max(t.get("constraint") or [0.0]) > 0
+        )
+        row["sample_s_median"] = float(
+            np.median([t["sample_s"] for r in runs for t in r["trials"]])
+        )
+        row["evaluate_s_median"] = float(
+            np.median([t["evaluate_s"] for r in runs for t in r["trials"]])
+        )
+        row["run_minutes_median"] = float(np.median([r["seconds"] for r in runs]) / 60)
+        rows.append(row)
+    return {
+        "reference": list(REFERENCE),
+        "checkpoints": checkpoints,
+        "union_front": union.tolist(),
+        "union_hv": union_hv,
+        "rows": rows,
+        "wins": _wins(groups, trials),
+    }
+
+
+def _order(key: tuple[str, str]) -> tuple[int, int]:
+    sampler, variant = key
+    return (
+        VARIANTS.index(variant) if variant in VARIANTS else 99,
+        SAMPLERS.index(sampler) if sampler in SAMPLERS else 99,
+    )
+
+
+def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -> list[dict]:
+    """Per variant, in how many seeds ``ocptune`` has a higher HV than each other sampler
+    at 100 trials (or at --trials if fewer), paired by seed."""
+    at = min(100, trials)
+    out = []
+    for (sampler, variant), runs in groups.items():
+        if sampler == "ocptune" or ("ocptune", variant) not in groups:
+            continue
+        mine = {
+            r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in groups[("ocptune", variant)]
+        }
+        theirs = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in runs}
+        seeds = sorted(set(mine) & set(theirs))
+        out.append(
+            {
+                "variant": variant,
+                "against": sampler,
+                "at": at,
+                "seeds": len(seeds),
+                "ocptune_higher": sum(mine[s] > theirs[s] for s in seeds),
+            }
+        )
+    return sorted(out, key=lambda w: _order((w["against"], w["variant"])))
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    from matplotlib.figure import Figure
+
+    variants = [v for v in VARIANTS if any(r["variant"] == v for r in result["rows"])]
+    fig = Figure(figsize=(5.2 * len(variants), 4.2), layout="constrained")
+    axes = fig.subplots(1, len(variants), squeeze=False, sharey=True)[0]
+    colours = dict(zip(SAMPLERS, ("C3", "C0", "C2", "C4", "C7"), strict=True))
+    for ax, variant in zip(axes, variants, strict=True):
+        for row in (r for r in result["rows"] if r["variant"] == variant):
+            h = np.asarray(row["history"], dtype=float)
+            x = np.arange(1, h.shape[1] + 1)
+            q25, med, q75 = np.percentile(h, [25, 50, 75], axis=0)
+            c = colours.get(row["sampler"], "k")
+            ax.plot(x, med, color=c, label=f"{row['sampler']} ({h.shape[0]} seeds)")
+            ax.fill_between(x, q25, q75, color=c, alpha=0.2, linewidth=0)
+        ax.axhline(result["union_hv"], color="k", linestyle=":", linewidth=1, label="union front")
+        ax.set_title(f"variant: {variant}")
+        ax.set_xlabel("trials")
+        ax.set_ylabel(f"hypervolume to (J1, J2) = {tuple(result['reference'])}, higher is better")
+        ax.legend(fontsize=8, loc="lower right")
+        ax.grid(alpha=0.3)
+    fig.suptitle("median over seeds, band: quartiles", fontsize=9)
+    fig.savefig(path, dpi=110)
+
+
+def text(result: dict[str, Any], header: str) -> str:
+    cps = result["checkpoints"]
+    lines = [header]
+    lines.append(
+        f"hypervolume to reference (J1, J2) = {tuple(result['reference'])} (objectives are "
+        "ratios to the baseline, no further normalisation; max 9); union front of all runs: "
+        f"{len(result['union_front'])} points, HV {result['union_hv']:.4f}"
+    )
+    lines.append("HV: median [q25, q75] over seeds after N trials (% of the union front's HV)")
+    head = f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>26}" for c in cps)
+    lines.append(head)
+    for r in result["rows"]:
+        cells = []
+        for c in cps:
+            q = r["hv"][c]
+            pct = 100 * q["median"] / result["union_hv"] if result["union_hv"] else float("nan")
+            cells.append(f"{q['median']:.3f} [{q['q25']:.3f}, {q['q75']:.3f}] {pct:4.1f}%")
+        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>26}" for c in cells))
+    lines.append(
+        "IGD to the union front: median [q25, q75] over seeds after N trials (lower is better)"
+    )
+    lines.append(f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>22}" for c in cps))
+    for r in result["rows"]:
+        cells = [
+            f"{r['igd'][c]['median']:.4f} [{r['igd'][c]['q25']:.4f}, {r['igd'][c]['q75']:.4f}]"
+            if c in r["igd"]
+            else "-"
+            for c in cps
+        ]
+        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>22}" for c in cells))
+    lines.append(
+        "per run: trials pruned / failed / completed infeasible (all seeds), medians of the"
+    )
+    lines.append("sampler's time per trial and the evaluation's, and of a run's minutes")
+    for r in result["rows"]:
+        lines.append(
+            f"  {r['sampler']:<9} {r['variant']:<12} {r['pruned']:>4} / {r['failed']} / "
+            f"{r['infeasible_complete']:<4} sample {1e3 * r['sample_s_median']:7.1f} ms, "
+            f"evaluate {r['evaluate_s_median']:.2f} s, run {r['run_minutes_median']:.1f} min"
+        )
+    for w in result["wins"]:
+        lines.append(
+            f"ocptune vs {w['against']} ({w['variant']}), HV at {w['at']} trials: higher in "
+            f"{w['ocptune_higher']} of {w['seeds']} seeds"
+        )
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------------------
+# main
+# ------------------------------------------------------------------------------------------
+
+
+def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    doc = __doc__ or ""
+    ap = argparse.ArgumentParser(
+        description=doc.split("\n\n")[0],
+        epilog="\n\n".join(doc.split("\n\n")[1:]),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    ap.add_argument("--trials", type=int, default=100, help="trials per study [100]")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds 0..N-1 per sampler [3]")
+    ap.add_argument(
+        "--samplers", default=",".join(SAMPLERS), help=f"comma-separated [{','.join(SAMPLERS)}]"
+    )
+    ap.add_argument(
+        "--variants", default=",".join(VARIANTS), help=f"comma-separated [{','.join(VARIANTS)}]"
+    )
+    ap.add_argument(
+        "--sim-time", type=float, default=30.0, help="seconds simulated per scenario [30]"
+    )
+    ap.add_argument("--plant", choices=("fmu", "rk4"), default="fmu", help="OOS plant [fmu]")
+    ap.add_argument(
+        "--out", type=Path, default=Path("out/bench_sampler"), help="results [out/bench_sampler]"
+    )
+    ap.add_argument("--workers", type=int, default=2, help="processes running studies [2]")
+    ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        help="samplers ocptune,random, 1 seed, 20 trials, 5 s scenarios (overrides those)",
+    )
+    args = ap.parse_args(argv)
+    if args.smoke:
+        for k, v in SMOKE.items():
+            setattr(args, k, v)
+    bad = [s for s in args.samplers.split(",") if s not in SAMPLERS]
+    bad += [v for v in args.variants.split(",") if v not in VARIANTS]
+    if bad:
+        ap.error(f"unknown samplers or variants {bad}: samplers {SAMPLERS}, variants {VARIANTS}")
+    if args.trials < 1 or args.seeds < 1 or args.workers < 1 or not args.sim_time > 0:
+        ap.error("--trials, --seeds and --workers must be >= 1 and --sim-time > 0")
+    return args
+
+
+def tasks_of(args: argparse.Namespace) -> list[Task]:
+    """Seed by seed, so an interrupted bench has every sampler of the first seeds."""
+    out = []
+    for seed in range(args.seeds):
+        for variant in args.variants.split(","):
+            for sampler in args.samplers.split(","):
+                if variant == "constraints" and sampler == "random":
+                    continue  # random ignores constraints: the same candidates as plain
+                out.append(Task(sampler, variant, seed, args.trials))
+    return out
+
+
+def _commit() -> str:
+    try:
+        return subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse(argv)
+    # one thread per process (torch in the GP sampler, BLAS): the workers share 2 cores
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    config = {"sim_time": args.sim_time, "plant": args.plant, "trials": args.trials}
+    baseline = _prepare(args.out, config)
+    tasks = tasks_of(args)
+    todo = [t for t in tasks if not (args.out / "runs" / f"{t.key}.json").exists()]
+    found = len(tasks) - len(todo)
+    _log(f"{len(tasks)} runs, {found} found in {args.out / 'runs'}; running {len(todo)}")
+    t0 = time.perf_counter()
+    jobs = [(t, config, baseline, str(args.out)) for t in todo]
+    if jobs:
+        with mp.get_context("spawn").Pool(min(args.workers, len(jobs)), maxtasksperchild=1) as pool:
+            for i, key in enumerate(pool.imap_unordered(_worker, jobs), 1):
+                _log(f"run {key} done ({i}/{len(jobs)}, {time.perf_counter() - t0:.0f} s)")
+    records = [json.loads((args.out / "runs" / f"{t.key}.json").read_text()) for t in tasks]
+    result = analyse(records, args.trials)
+    plot(result, args.out / "hypervolume.png")
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    header = (
+        f"{stamp}, commit {_commit()}: {len(tasks)} runs ({args.samplers} x {args.variants} x "
+        f"{args.seeds} seeds) of {args.trials} trials on {', '.join(SCENARIOS)} "
+        f"({args.plant} plant, {args.sim_time:g} s each), {args.workers} worker processes; "
+        f"baseline q95 CPU "
+        + ", ".join(f"{1e3 * baseline[s]['solve_cpu_time_q95_s']:.2f} ms" for s in SCENARIOS)
+        + f"; figure {args.out / 'hypervolume.png'}"
+    )
+    if args.json:
+        result.update(
+            header=header, baseline=baseline, args={k: str(v) for k, v in vars(args).items()}
+        )
+        for row in result["rows"]:
+            row.pop("history")
+        print(json.dumps(result, indent=1))
+    else:
+        print(text(result, header))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
