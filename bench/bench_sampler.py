@@ -258,7 +258,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
             )
     return {
         "task": task.__dict__,
-        "commit": _commit(),
+        "commit": config["commit"],
         "seconds": time.perf_counter() - t_run,
         "trials": trials,
     }
@@ -582,7 +582,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     # one thread per process (torch in the GP sampler, BLAS): the workers share 2 cores
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ.setdefault(var, "1")
-    config = {"sim_time": args.sim_time, "plant": args.plant, "trials": args.trials}
+    # the code's commit when the bench started (runs in progress keep theirs)
+    config = {
+        "sim_time": args.sim_time,
+        "plant": args.plant,
+        "trials": args.trials,
+        "commit": _commit(),
+    }
     baseline = _prepare(args.out, config)
     tasks = tasks_of(args)
     todo = [t for t in tasks if not (args.out / "runs" / f"{t.key}.json").exists()]
@@ -598,8 +604,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     result = analyse(records, args.trials)
     plot(result, args.out / "hypervolume.png")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    commits = sorted({str(r.get("commit")) for r in records})
     header = (
-        f"{stamp}, commit {_commit()}: {len(tasks)} runs ({args.samplers} x {args.variants} x "
+        f"{stamp}, commit {config['commit']} (runs made on {', '.join(commits)}): "
+        f"{len(tasks)} runs ({args.samplers} x {args.variants} x "
         f"{args.seeds} seeds) of {args.trials} trials on {', '.join(SCENARIOS)} "
         f"({args.plant} plant, {args.sim_time:g} s each), {args.workers} worker processes; "
         f"baseline q95 CPU "
