@@ -396,11 +396,36 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
     return {
         "reference": list(REFERENCE),
         "checkpoints": checkpoints,
+        "repeats": _repeats(records),
         "union_front": union.tolist(),
         "union_hv": union_hv,
         "rows": rows,
         "wins": _wins(groups, trials),
     }
+
+
+def _repeats(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The noise of the evaluation: the ``seeded`` runs all start with :data:`SEED_GRIDS`,
+    so each grid is evaluated once per such run; per grid its J1 and J2 over those runs
+    (J2 is deterministic, J1 a measured time on a shared machine)."""
+    seeded = [r for r in records if r["task"]["variant"] == "seeded"]
+    out = []
+    for i, grid in enumerate(SEED_GRIDS):
+        done = [r["trials"][i] for r in seeded if len(r["trials"]) > i]
+        values = [t["values"] for t in done if t["state"] == "complete"]
+        if not values:
+            continue
+        j1, j2 = (np.asarray(v, dtype=float) for v in zip(*values, strict=True))
+        out.append(
+            {
+                "grid": grid,
+                "runs": len(done),
+                "complete": len(values),
+                "J1": {"min": j1.min(), "median": float(np.median(j1)), "max": j1.max()},
+                "J2": {"min": j2.min(), "median": float(np.median(j2)), "max": j2.max()},
+            }
+        )
+    return json.loads(json.dumps(out, default=float))
 
 
 def _order(key: tuple[str, str]) -> tuple[int, int]:
@@ -500,6 +525,21 @@ def text(result: dict[str, Any], header: str) -> str:
             f"  {r['sampler']:<9} {r['variant']:<12} {r['pruned']:>4} / {r['failed']} / "
             f"{r['infeasible_complete']:<4} sample {1e3 * r['sample_s_median']:7.1f} ms, "
             f"evaluate {r['evaluate_s_median']:.2f} s, run {r['run_minutes_median']:.1f} min"
+        )
+    if result["repeats"]:
+        lines.append(
+            "the same configuration in every seeded run (the evaluation's noise): J1 and J2 "
+            "min / median / max"
+        )
+    for r in result["repeats"]:
+        g = r["grid"]
+        grid = f"N_l={g['n_nodes']} " + (
+            f"borders {g['borders']}" if "borders" in g else f"lengths {g['lengths']}"
+        )
+        lines.append(
+            f"  {grid:<36} {r['complete']}/{r['runs']} complete: J1 "
+            f"{r['J1']['min']:.3f} / {r['J1']['median']:.3f} / {r['J1']['max']:.3f}, J2 "
+            f"{r['J2']['min']:.4f} / {r['J2']['median']:.4f} / {r['J2']['max']:.4f}"
         )
     for w in result["wins"]:
         lines.append(
