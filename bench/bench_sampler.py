@@ -495,7 +495,7 @@ def text(result: dict[str, Any], header: str) -> str:
         f"{len(result['union_front'])} points, HV {result['union_hv']:.4f}"
     )
     lines.append("HV: median [q25, q75] over seeds after N trials (% of the union front's HV)")
-    head = f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>26}" for c in cps)
+    head = f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>29}" for c in cps)
     lines.append(head)
     for r in result["rows"]:
         cells = []
@@ -503,11 +503,11 @@ def text(result: dict[str, Any], header: str) -> str:
             q = r["hv"][c]
             pct = 100 * q["median"] / result["union_hv"] if result["union_hv"] else float("nan")
             cells.append(f"{q['median']:.3f} [{q['q25']:.3f}, {q['q75']:.3f}] {pct:4.1f}%")
-        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>26}" for c in cells))
+        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>29}" for c in cells))
     lines.append(
         "IGD to the union front: median [q25, q75] over seeds after N trials (lower is better)"
     )
-    lines.append(f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>22}" for c in cps))
+    lines.append(f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>26}" for c in cps))
     for r in result["rows"]:
         cells = [
             f"{r['igd'][c]['median']:.4f} [{r['igd'][c]['q25']:.4f}, {r['igd'][c]['q75']:.4f}]"
@@ -515,7 +515,7 @@ def text(result: dict[str, Any], header: str) -> str:
             else "-"
             for c in cps
         ]
-        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>22}" for c in cells))
+        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>26}" for c in cells))
     lines.append(
         "per run: trials pruned / failed / completed infeasible (all seeds), medians of the"
     )
