@@ -462,27 +462,34 @@ def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
+    """HV over trials as the gap to the union front's HV (log scale, lower is better): the
+    samplers differ by a few per cent of HV, which a linear HV axis from 0 hides."""
     from matplotlib.figure import Figure
 
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in result["rows"])]
     fig = Figure(figsize=(5.2 * len(variants), 4.2), layout="constrained")
     axes = fig.subplots(1, len(variants), squeeze=False, sharey=True)[0]
     colours = dict(zip(SAMPLERS, ("C3", "C0", "C2", "C4", "C7"), strict=True))
+    floor = 1e-3  # a gap of 0 (the run found the whole union front) drawn here
     for ax, variant in zip(axes, variants, strict=True):
         for row in (r for r in result["rows"] if r["variant"] == variant):
-            h = np.asarray(row["history"], dtype=float)
-            x = np.arange(1, h.shape[1] + 1)
-            q25, med, q75 = np.percentile(h, [25, 50, 75], axis=0)
+            gap = np.maximum(result["union_hv"] - np.asarray(row["history"], dtype=float), floor)
+            x = np.arange(1, gap.shape[1] + 1)
+            q25, med, q75 = np.percentile(gap, [25, 50, 75], axis=0)
             c = colours.get(row["sampler"], "k")
-            ax.plot(x, med, color=c, label=f"{row['sampler']} ({h.shape[0]} seeds)")
+            ax.plot(x, med, color=c, label=f"{row['sampler']} ({gap.shape[0]} seeds)")
             ax.fill_between(x, q25, q75, color=c, alpha=0.2, linewidth=0)
-        ax.axhline(result["union_hv"], color="k", linestyle=":", linewidth=1, label="union front")
+        ax.set_yscale("log")
         ax.set_title(f"variant: {variant}")
         ax.set_xlabel("trials")
-        ax.set_ylabel(f"hypervolume to (J1, J2) = {tuple(result['reference'])}, higher is better")
-        ax.legend(fontsize=8, loc="lower right")
-        ax.grid(alpha=0.3)
-    fig.suptitle("median over seeds, band: quartiles", fontsize=9)
+        ax.set_ylabel(f"HV of the union front ({result['union_hv']:.3f}) - HV, lower is better")
+        ax.legend(fontsize=8, loc="upper right")
+        ax.grid(alpha=0.3, which="both")
+    fig.suptitle(
+        f"hypervolume to (J1, J2) = {tuple(result['reference'])}: median over seeds, band "
+        "between the quartiles",
+        fontsize=9,
+    )
     fig.savefig(path, dpi=110)
 
 
