@@ -28,7 +28,17 @@ candidates report constraints instead (``Evaluator(constraints=True)``, every sa
 ``random`` given :func:`tuner.study.trial_constraints` as its ``constraints_func``);
 ``seeded`` — as ``plain`` with :data:`SEED_GRIDS` (the seed's MS* grid and three more
 known-good grids) enqueued first, through :func:`tuner.study.configuration_params` as
-``create_study(enqueue=...)`` does. Enqueued trials take budget like any other.
+``create_study(enqueue=...)`` does. Enqueued trials take budget like any other;
+``fidelity`` — the multi-fidelity experiment: as ``plain``, but each candidate is first
+simulated for ``--short-time`` seconds (against a baseline of that length) and then for
+``--sim-time``; the sampler is told the full run, both are recorded, and the bench replays
+the rule "stop a candidate after its short run if the short-run objectives of a trial on the
+current front, times 1 + margin, dominate its own" (:data:`MARGINS`) over the recorded runs:
+the share of the run's final Pareto trials the rule would have stopped, and the evaluation
+time it needs to reach the full run's hypervolume (a stopped candidate costs its short run,
+a kept one its full run: a real implementation continues the closed loop from the short
+run). The replay tells the sampler every full run, which a study with the rule would not:
+it measures the rule's verdicts, not the changed search.
 
 **Normalisation and reference point.** The objectives are the study's: J1 the mean ratio of
 the 95 % quantile of the CPU solve time to the baseline's, J2 the mean ratio of the
@@ -57,6 +67,8 @@ again, so an interrupted bench resumes where it stopped. The figure of HV over t
 line per sampler, the median over seeds, the band between the quartiles; one panel per
 variant) is ``DIR/hypervolume.png``. ``--smoke``: 2 samplers, 1 seed, 20 trials, 5 s
 scenarios, every variant (a check that everything runs, not a measurement).
+``--trials-of SAMPLER=N`` gives one sampler more trials than ``--trials`` (e.g. the default
+to the seed's 600, for the goal "at 150 trials >= 98 % of today's default at 600").
 """
 
 from __future__ import annotations
@@ -79,11 +91,15 @@ from typing import Any
 import numpy as np
 
 SAMPLERS = ("ocptune", "tpe", "nsga2", "gp", "random")
-VARIANTS = ("plain", "constraints", "seeded")
+VARIANTS = ("plain", "constraints", "seeded", "fidelity")
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
 #: trial counts the tables report (those up to --trials, and --trials itself)
-CHECKPOINTS = (50, 100, 150, 300)
+CHECKPOINTS = (50, 100, 150, 300, 600)
+#: stop margins of the multi-fidelity replay (``fidelity`` variant): a candidate is stopped
+#: after its short run if a front trial's short-run objectives, times 1 + margin, dominate
+#: the candidate's short-run objectives
+MARGINS = (0.0, 0.05, 0.1, 0.2, 0.5)
 SCENARIOS = ("oos_tracking", "oos_hybrid")
 #: known-good grids enqueued first by the ``seeded`` variant: the seed's MS* grid (borders
 #: 0, 0.6, 2.1, 4.6 s, N_l = 1, seed 5.4), remark 5.3.8's long third interval, a short first
@@ -94,7 +110,13 @@ SEED_GRIDS = (
     {"n_nodes": 1, "lengths": [0.2, 2.0]},
     {"n_nodes": 2, "lengths": [0.6, 1.5, 2.5]},
 )
-SMOKE = {"samplers": "ocptune,random", "seeds": 1, "trials": 20, "sim_time": 5.0}
+SMOKE = {
+    "samplers": "ocptune,random",
+    "seeds": 1,
+    "trials": 20,
+    "sim_time": 5.0,
+    "short_time": 2.0,
+}
 
 
 def _log(msg: str) -> None:
@@ -206,6 +228,13 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
     constraints = task.variant == "constraints"
     evaluator = Evaluator(spec, constraints=constraints)
     evaluator.set_local_baseline(baseline)  # the bench's one baseline: J1 and J2 alike
+    short = None
+    if task.variant == "fidelity":  # the short run, against a baseline of its own length
+        short = Evaluator(_spec({**config, "sim_time": config["short_time"]}))
+        # the same scenarios and NLPs (a spec differing only in sim_time): built once
+        short.scenarios = evaluator.scenarios
+        short._solvers = evaluator._solvers
+        short.set_local_baseline(config["short_baseline"])
     period = next(iter(evaluator.scenarios.values())).control_period
     study = optuna.create_study(
         directions=["minimize", "minimize"],
@@ -226,6 +255,9 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
             "n_nodes": candidate.n_nodes,
             "lengths": [round(v, 6) for v in candidate.lengths],
         }
+        if short is not None:
+            row["short"] = _short_run(short, candidate, config["short_baseline"])
+        t_full = time.perf_counter()
         try:
             evaluation = evaluator.evaluate(candidate, baseline)
         except InfeasibleCandidate as exc:
@@ -248,7 +280,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
                 stored = study.get_trials(deepcopy=False)[trial.number].constraints
                 row["stored_constraints"] = [stored[k] for k in sorted(stored)]
         row["sample_s"] = t1 - t0
-        row["evaluate_s"] = t2 - t1
+        row["evaluate_s"] = t2 - t_full
         trials.append(row)
         if (k + 1) % 25 == 0 or k + 1 == task.trials:
             done = sum(r["state"] == "complete" for r in trials)
@@ -262,6 +294,21 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
         "seconds": time.perf_counter() - t_run,
         "trials": trials,
     }
+
+
+def _short_run(evaluator: Any, candidate: Any, baseline: dict[str, Any]) -> dict[str, Any]:
+    """The ``fidelity`` variant's short run of ``candidate``: its state, values, seconds."""
+    from ocptune.tuner.errors import InfeasibleCandidate
+
+    t0 = time.perf_counter()
+    try:
+        values = list(evaluator.evaluate(candidate, baseline).values)
+    except InfeasibleCandidate as exc:
+        return {"state": "pruned", "reason": exc.reason, "evaluate_s": time.perf_counter() - t0}
+    except Exception as exc:
+        reason = f"{type(exc).__name__}: {exc}"
+        return {"state": "failed", "reason": reason, "evaluate_s": time.perf_counter() - t0}
+    return {"state": "complete", "values": values, "evaluate_s": time.perf_counter() - t0}
 
 
 def _worker(args: tuple[Task, dict[str, Any], dict[str, Any], str]) -> str:
@@ -316,6 +363,17 @@ def _prepare(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     return baseline
 
 
+def _prepare_short(out: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """The baseline of the ``fidelity`` variant's short runs (``--short-time`` seconds)."""
+    path = out / f"baseline_short-{config['short_time']:g}s.json"
+    if path.exists():
+        return dict(json.loads(path.read_text()))
+    _log(f"measuring the {config['short_time']:g} s baseline (3 times per scenario) ...")
+    baseline = measure_baseline({**config, "sim_time": config["short_time"]})
+    path.write_text(json.dumps(baseline))
+    return baseline
+
+
 # ------------------------------------------------------------------------------------------
 # analysis
 # ------------------------------------------------------------------------------------------
@@ -351,8 +409,10 @@ def _quartiles(values: Sequence[float]) -> dict[str, float]:
 
 
 def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
-    """HV and IGD per (sampler, variant) at the checkpoints; wins of ``ocptune``."""
-    checkpoints = sorted({c for c in CHECKPOINTS if c <= trials} | {trials})
+    """HV and IGD per (sampler, variant) at the checkpoints (those a row's runs reach);
+    wins of ``ocptune``; the goal's ratio; the multi-fidelity replay."""
+    longest = max([trials, *(len(r["trials"]) for r in records)])
+    checkpoints = sorted({c for c in CHECKPOINTS if c <= longest} | {trials, longest})
     everything = [p for r in records for p in _feasible_points(r["trials"]) if p is not None]
     union = non_dominated(np.asarray(everything)) if everything else np.zeros((0, 2))
     inside = union[np.all(union <= np.asarray(REFERENCE), axis=1)] if len(union) else union
@@ -373,6 +433,8 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             "history": histories,
         }
         for c in checkpoints:
+            if any(len(h) < c for h in histories):
+                continue
             row["hv"][c] = _quartiles([h[c - 1] for h in histories])
             if len(inside):
                 row["igd"][c] = _quartiles([igd(front_after(r["trials"], c), inside) for r in runs])
@@ -401,6 +463,96 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "union_hv": union_hv,
         "rows": rows,
         "wins": _wins(groups, trials),
+        "goal": _goal(groups),
+        "fidelity": [
+            fidelity_replay(r, m) for m in MARGINS for r in groups.get(("ocptune", "fidelity"), [])
+        ],
+    }
+
+
+def _goal(groups: Mapping[tuple[str, str], list[dict[str, Any]]]) -> dict[str, Any] | None:
+    """Issue's goal: the default's median HV at 150 trials against its median at 600
+    (plain variant; the 150-trial prefix of a 600-trial run is that run at 150)."""
+    runs = [r for r in groups.get(("ocptune", "plain"), []) if len(r["trials"]) >= 600]
+    if not runs:
+        return None
+    histories = [hv_history(r["trials"]) for r in runs]
+    at150 = float(np.median([h[149] for h in histories]))
+    at600 = float(np.median([h[599] for h in histories]))
+    return {"seeds": len(runs), "hv150": at150, "hv600": at600, "ratio": at150 / at600}
+
+
+def _dominates(a: np.ndarray, b: np.ndarray) -> bool:
+    return bool(np.all(a <= b) and np.any(a < b))
+
+
+def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
+    """Replay the multi-fidelity rule on one ``fidelity`` run (see the module docstring).
+
+    In trial order: a candidate whose short run is not complete, or whose short-run
+    objectives are dominated by those of a trial on the current front (the kept feasible
+    trials' non-dominated set, by their full runs) times ``1 + margin``, is stopped and
+    costs its short run's seconds; otherwise it is kept and costs its full run's. Returns
+    the stopped trials, the final Pareto trials (of the run without the rule) among them,
+    the seconds with and without the rule, and when each reaches the run's final HV.
+    """
+    trials = record["trials"]
+    points = _feasible_points(trials)
+    feasible = [(i, p) for i, p in enumerate(points) if p is not None]
+    final = {i for i, p in feasible if not any(_dominates(q, p) for _, q in feasible)}
+    front: list[int] = []  # the kept trials' non-dominated set, by their full runs
+    stopped: set[int] = set()
+    t_plain = t_rule = 0.0
+    plain_pts: list[np.ndarray] = []
+    curve_plain: list[tuple[float, float]] = []
+    curve_rule: list[tuple[float, float]] = []
+    for i, r in enumerate(trials):
+        s = r.get("short") or {"state": "failed", "evaluate_s": 0.0}
+        stop = s["state"] != "complete"
+        if not stop:
+            mine = np.asarray(s["values"], dtype=float)
+            for k in front:
+                theirs = trials[k].get("short") or {}
+                if theirs.get("state") == "complete" and _dominates(
+                    (1 + margin) * np.asarray(theirs["values"], dtype=float), mine
+                ):
+                    stop = True
+                    break
+        t_plain += r["evaluate_s"]
+        if stop:
+            stopped.add(i)
+            t_rule += s["evaluate_s"]
+        else:
+            t_rule += r["evaluate_s"]
+            p = points[i]
+            if p is not None and not any(_dominates(points[k], p) for k in front):  # type: ignore[arg-type]
+                front = [k for k in front if not _dominates(p, points[k])]  # type: ignore[arg-type]
+                front.append(i)
+        if points[i] is not None:
+            plain_pts.append(points[i])  # type: ignore[arg-type]
+        hv_p = hypervolume(non_dominated(np.asarray(plain_pts))) if plain_pts else 0.0
+        hv_r = hypervolume(np.asarray([points[k] for k in front])) if front else 0.0
+        curve_plain.append((t_plain, hv_p))
+        curve_rule.append((t_rule, hv_r))
+    target = curve_plain[-1][1]
+
+    def reach(curve: list[tuple[float, float]], share: float) -> float | None:
+        return next((t for t, hv in curve if target and hv >= share * target), None)
+
+    return {
+        "seed": record["task"]["seed"],
+        "margin": margin,
+        "trials": len(trials),
+        "stopped": len(stopped),
+        "pareto": len(final),
+        "pareto_stopped": len(final & stopped),
+        "seconds_plain": t_plain,
+        "seconds_rule": t_rule,
+        "hv_plain": target,
+        "hv_rule": curve_rule[-1][1],
+        "reach99_plain_s": reach(curve_plain, 0.99),
+        "reach99_rule_s": reach(curve_rule, 0.99),
+        "reach100_rule_s": reach(curve_rule, 1.0),
     }
 
 
@@ -439,7 +591,7 @@ def _order(key: tuple[str, str]) -> tuple[int, int]:
 def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -> list[dict]:
     """Per variant, in how many seeds ``ocptune`` has a higher HV than each other sampler
     at 100 trials (or at --trials if fewer), paired by seed."""
-    at = min(100, trials)
+    at = min([100, trials, *(len(r["trials"]) for rs in groups.values() for r in rs)])
     out = []
     for (sampler, variant), runs in groups.items():
         if sampler == "ocptune" or ("ocptune", variant) not in groups:
@@ -507,6 +659,9 @@ def text(result: dict[str, Any], header: str) -> str:
     for r in result["rows"]:
         cells = []
         for c in cps:
+            if c not in r["hv"]:
+                cells.append("-")
+                continue
             q = r["hv"][c]
             pct = 100 * q["median"] / result["union_hv"] if result["union_hv"] else float("nan")
             cells.append(f"{q['median']:.3f} [{q['q25']:.3f}, {q['q75']:.3f}] {pct:4.1f}%")
@@ -553,6 +708,41 @@ def text(result: dict[str, Any], header: str) -> str:
             f"ocptune vs {w['against']} ({w['variant']}), HV at {w['at']} trials: higher in "
             f"{w['ocptune_higher']} of {w['seeds']} seeds"
         )
+    g = result.get("goal")
+    if g:
+        lines.append(
+            f"goal: the default's median HV at 150 trials {g['hv150']:.4f} = "
+            f"{100 * g['ratio']:.1f} % of its median at 600 ({g['hv600']:.4f}; "
+            f"{g['seeds']} seeds; goal >= 98 %)"
+        )
+    if result.get("fidelity"):
+        lines.append(
+            "multi-fidelity replay (fidelity variant, ocptune): per stop margin, sums over "
+            "seeds; evaluation time with the rule / without; time to 99 % of the run's "
+            "final HV with / without (median over seeds)"
+        )
+    for margin in MARGINS:
+        reps = [f for f in result.get("fidelity", []) if f["margin"] == margin]
+        if not reps:
+            continue
+        ratio = sum(f["seconds_rule"] for f in reps) / sum(f["seconds_plain"] for f in reps)
+        kept = [f["hv_rule"] / f["hv_plain"] if f["hv_plain"] else math.nan for f in reps]
+        r99 = [
+            f["reach99_rule_s"] / f["reach99_plain_s"]
+            for f in reps
+            if f["reach99_rule_s"] is not None and f["reach99_plain_s"]
+        ]
+        lines.append(
+            f"  margin {margin:4.0%}: stopped {sum(f['stopped'] for f in reps)} of "
+            f"{sum(f['trials'] for f in reps)} trials, final Pareto trials stopped "
+            f"{sum(f['pareto_stopped'] for f in reps)} of {sum(f['pareto'] for f in reps)}; "
+            f"time {ratio:.2f}x; final HV {min(kept):.3f}-{max(kept):.3f} of the run's; to 99 % HV "
+            + (
+                f"{np.median(r99):.2f}x ({len(r99)} of {len(reps)} seeds reach it)"
+                if r99
+                else "never"
+            )
+        )
     return "\n".join(lines)
 
 
@@ -579,6 +769,19 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--sim-time", type=float, default=30.0, help="seconds simulated per scenario [30]"
     )
+    ap.add_argument(
+        "--short-time",
+        type=float,
+        default=10.0,
+        help="seconds of the fidelity variant's short runs [10]",
+    )
+    ap.add_argument(
+        "--trials-of",
+        action="append",
+        default=[],
+        metavar="SAMPLER=N",
+        help="trials of one sampler's runs instead of --trials (e.g. ocptune=600); repeatable",
+    )
     ap.add_argument("--plant", choices=("fmu", "rk4"), default="fmu", help="OOS plant [fmu]")
     ap.add_argument(
         "--out", type=Path, default=Path("out/bench_sampler"), help="results [out/bench_sampler]"
@@ -600,6 +803,15 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error(f"unknown samplers or variants {bad}: samplers {SAMPLERS}, variants {VARIANTS}")
     if args.trials < 1 or args.seeds < 1 or args.workers < 1 or not args.sim_time > 0:
         ap.error("--trials, --seeds and --workers must be >= 1 and --sim-time > 0")
+    if not 0 < args.short_time < args.sim_time:
+        ap.error("0 < --short-time < --sim-time must hold")
+    trials_of = {}
+    for item in args.trials_of:
+        name, _, n = item.partition("=")
+        if name not in SAMPLERS or not n.isdigit() or int(n) < 1:
+            ap.error(f"--trials-of takes SAMPLER=N with a sampler of {SAMPLERS}, got {item!r}")
+        trials_of[name] = int(n)
+    args.trials_of = trials_of
     return args
 
 
@@ -611,8 +823,12 @@ def tasks_of(args: argparse.Namespace) -> list[Task]:
             for sampler in args.samplers.split(","):
                 if variant == "constraints" and sampler == "random":
                     continue  # random ignores constraints: the same candidates as plain
-                out.append(Task(sampler, variant, seed, args.trials))
-    return out
+                if variant == "fidelity" and sampler != "ocptune":
+                    continue  # the rule is an option of ocptune's study
+                n = args.trials_of.get(sampler, args.trials) if variant == "plain" else args.trials
+                out.append(Task(sampler, variant, seed, n))
+    # the longest runs first: two workers then end together
+    return sorted(out, key=lambda t: -t.trials)
 
 
 def _commit() -> str:
@@ -634,9 +850,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         "sim_time": args.sim_time,
         "plant": args.plant,
         "trials": args.trials,
+        "short_time": args.short_time,
         "commit": _commit(),
     }
     baseline = _prepare(args.out, config)
+    if "fidelity" in args.variants.split(","):
+        config["short_baseline"] = _prepare_short(args.out, config)
     tasks = tasks_of(args)
     todo = [t for t in tasks if not (args.out / "runs" / f"{t.key}.json").exists()]
     found = len(tasks) - len(todo)
