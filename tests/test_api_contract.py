@@ -365,6 +365,8 @@ INVALID: list[Any] = [
     ("n1_as_shooting-string", {"n1_as_shooting": "yes"}, ("body", "n1_as_shooting")),
     ("n1_as_shooting-int", {"n1_as_shooting": 1}, ("body", "n1_as_shooting")),
     ("stop_early-string", {"stop_early": "no"}, ("body", "stop_early")),
+    ("constraints-string", {"constraints": "yes"}, ("body", "constraints")),
+    ("constraints-int", {"constraints": 1}, ("body", "constraints")),
     ("jit-word", {"jit": "yes"}, ("body", "jit")),
     ("jit-int", {"jit": 1}, ("body", "jit")),
     (
@@ -459,10 +461,11 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     """The counterpart of the 422s: the cheap spec with an enqueued grid is accepted, and
     the study reads it back (waiting for a worker, the grid queued)."""
     api = postgresql_api
-    name = create(api, enqueue=[_OK_CONFIG], seed=7, clock="wall")
+    name = create(api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True)
     s = api.c.get(f"/studies/{name}").json()
     assert s["state"] == "waiting" and s["budget"] == 5
     assert s["spec"]["seed"] == 7 and s["spec"]["clock"] == "wall"
+    assert s["spec"]["constraints"] is True  # what a worker reads: StudySpec.from_dict
     assert s["spec"]["space"]["horizon_bounds"] == SPACE["horizon_bounds"]
     page = api.c.get(f"/studies/{name}/trials").json()
     assert [t["state"] for t in page["trials"]] == ["waiting"]  # the enqueued grid

@@ -7,9 +7,9 @@ candidates' fate from outside the evaluator: the verdict of the same evaluator w
 constraints, Optuna's own reading of the stored trials (``trial.constraints``,
 ``study.best_trials``), and ``ocptune report`` run as a separate process.
 
-A study's switch is ``StudySpec.constraints`` (:func:`tuner.objective.uses_constraints`),
-a field the spec does not have yet: the worker test sets it as a class attribute of
-``StudySpec`` for the test's duration.
+A study's switch is ``StudySpec.constraints`` (:func:`tuner.objective.uses_constraints`);
+a study stored before the field existed (its spec without the key) loads, prunes and
+reports as a study without constraints.
 """
 
 from __future__ import annotations
@@ -31,7 +31,13 @@ from ocptune.tuner.objective import Evaluator
 from ocptune.tuner.report import pareto_front
 from ocptune.tuner.space import Candidate, derive_space
 from ocptune.tuner.spec import StudySpec
-from ocptune.tuner.study import create_study, load_study, make_sampler, trial_constraints
+from ocptune.tuner.study import (
+    SPEC_ATTR,
+    create_study,
+    load_study,
+    make_sampler,
+    trial_constraints,
+)
 from ocptune.tuner.worker import run_worker
 
 pytestmark = [
@@ -51,9 +57,13 @@ CANDIDATES = (
 )
 
 
-def spec(n_trials: int = len(CANDIDATES)) -> StudySpec:
+def spec(n_trials: int = len(CANDIDATES), constraints: bool = False) -> StudySpec:
     return StudySpec(
-        scenarios=(SCENARIO,), space=derive_space((SCENARIO,)), sim_time=0.5, n_trials=n_trials
+        scenarios=(SCENARIO,),
+        space=derive_space((SCENARIO,)),
+        sim_time=0.5,
+        n_trials=n_trials,
+        constraints=constraints,
     )
 
 
@@ -105,12 +115,20 @@ def _enqueue() -> list[dict[str, Any]]:
     return [{"n_nodes": n, "lengths": list(lengths)} for lengths, n, _ in CANDIDATES]
 
 
-def _run(tmp_path: Path, name: str) -> tuple[str, list[optuna.trial.FrozenTrial]]:
+def _run(
+    tmp_path: Path, name: str, constraints: bool = False, *, legacy: bool = False
+) -> tuple[str, list[optuna.trial.FrozenTrial]]:
+    """Create and run the study; ``legacy``: its stored spec without the ``constraints``
+    key, as every study created before the field existed."""
     url = f"sqlite:///{tmp_path / 'study.db'}"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         storage = make_storage(url, create_tables=True, **FAST)
-        create_study(name, storage, spec(), enqueue=_enqueue())
+        study = create_study(name, storage, spec(constraints=constraints), enqueue=_enqueue())
+        if legacy:
+            stored = dict(study.user_attrs[SPEC_ATTR])
+            del stored["constraints"]
+            study.set_user_attr(SPEC_ATTR, stored)
         run_worker(name, url, artifact_dir=tmp_path / "a", storage_options=FAST, trial_timeout=None)
     trials = load_study(name, make_storage(url), worker_seed=0).get_trials(deepcopy=False)
     return url, sorted(trials, key=lambda t: t.number)
@@ -122,11 +140,8 @@ def _cli_report(url: str, name: str, out: Path) -> tuple[str, dict[str, Any]]:
     return text.stdout, json.loads((out / "summary.json").read_text())
 
 
-def test_a_worker_completes_infeasible_candidates_with_their_constraints(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setattr(StudySpec, "constraints", True, raising=False)
-    url, trials = _run(tmp_path, "constrained")
+def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_path: Path) -> None:
+    url, trials = _run(tmp_path, "constrained", constraints=True)
     assert [t.state for t in trials] == [TrialState.COMPLETE] * len(CANDIDATES)
     for t, (_, _, feasible) in zip(trials, CANDIDATES, strict=True):
         # Optuna's reading of what the sampler stored, the same values as the trial's attr
@@ -140,7 +155,6 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(
     assert best and not best & infeasible
     assert {t.number for t in pareto_front(study).trials} <= best
 
-    monkeypatch.undo()  # the report needs nothing but the stored study
     stdout, summary = _cli_report(url, "constrained", tmp_path / "report")
     c = summary["constraints"]
     assert (c["feasible"], c["infeasible"], c["without_values"]) == (2, 2, 0)
@@ -153,8 +167,13 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(
     assert "2 infeasible — left out of the Pareto front" in stdout
 
 
-def test_a_study_without_constraints_prunes_and_reports_as_before(tmp_path: Path) -> None:
-    url, trials = _run(tmp_path, "plain")
+@pytest.mark.parametrize("legacy", [False, True], ids=["new", "stored-before-the-field"])
+def test_a_study_without_constraints_prunes_and_reports_as_before(
+    tmp_path: Path, legacy: bool
+) -> None:
+    url, trials = _run(tmp_path, "plain", legacy=legacy)
+    stored = load_study("plain", make_storage(url), worker_seed=0).user_attrs[SPEC_ATTR]
+    assert ("constraints" in stored) is not legacy
     assert [t.state == TrialState.COMPLETE for t in trials] == [c[2] for c in CANDIDATES]
     assert all(t.constraints == {} for t in trials)
     assert all("constraint" not in t.user_attrs for t in trials)

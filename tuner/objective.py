@@ -100,9 +100,10 @@ INFEASIBLE_REASON_ATTR = "infeasible_reason"
 
 def uses_constraints(spec: StudySpec) -> bool:
     """Whether the candidates of ``spec``'s study report constraints instead of being
-    pruned when infeasible: the spec's ``constraints`` (a spec without the field: False,
-    the behaviour of every study created before it existed)."""
-    return bool(getattr(spec, "constraints", False))
+    pruned when infeasible: the spec's ``constraints`` (:meth:`StudySpec.from_dict` reads
+    a spec stored without the field as False, the behaviour of every study created before
+    it existed)."""
+    return spec.constraints
 
 
 def _metrics(summary: dict[str, Any]) -> dict[str, Any]:

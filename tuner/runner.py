@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import multiprocessing
 import multiprocessing.connection
 import os
@@ -17,7 +18,7 @@ import sys
 import threading
 import time
 import warnings
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, Literal
 
@@ -46,8 +47,10 @@ from ocptune.tuner.study import (
     BASELINE_ATTR,
     BASELINE_BY_ATTR,
     BASELINE_BY_WORKER,
+    PERIOD_ATTR,
     SPEC_ATTR,
     _jsonable,
+    configuration_params,
     create_study,
     load_study,
     spec_from_attrs,
@@ -79,6 +82,7 @@ def tune(
     force: bool = False,
     trial_timeout: float | Literal["auto"] | None = "auto",
     storage_retry: float = DEFAULT_RETRY_WINDOW,
+    enqueue: Sequence[Mapping[str, Any]] = (),
 ) -> dict[str, Any]:
     """Create (or resume) a study and evaluate it to its budget with local worker processes.
 
@@ -112,6 +116,11 @@ def tune(
     trial_timeout, storage_retry
         Time limit of one trial [s] and how long a storage call is retried across an
         outage [s]: see :func:`tuner.worker.run_worker`.
+    enqueue : sequence of mappings
+        Configurations evaluated first (:func:`tuner.study.create_study`'s ``enqueue``:
+        the seed's MS* grid, a user's current controller). A resumed study enqueues those
+        it has no trial of yet (the same call again adds nothing); more new ones than its
+        remaining budget are refused (:class:`~tuner.errors.InvalidStudySpecError`).
 
     Returns
     -------
@@ -139,7 +148,7 @@ def tune(
     store = artifact_store(artifact_dir, url=url)
     if spec is not None:  # a new study's baseline is measured here: its packages first
         fetch_all(store, spec.scenarios)
-    study, created = _create_or_resume(study_name, storage, url, spec)
+    study, created = _create_or_resume(study_name, storage, url, spec, enqueue)
     spec = study_spec(study)
     run_kwargs: dict[str, Any] = {
         "artifact_dir": artifact_dir,
@@ -244,7 +253,11 @@ def summarize_study(study: optuna.Study) -> dict[str, Any]:
 
 
 def _create_or_resume(
-    name: str, storage: RDBStorage, url: str, spec: StudySpec | None
+    name: str,
+    storage: RDBStorage,
+    url: str,
+    spec: StudySpec | None,
+    enqueue: Sequence[Mapping[str, Any]] = (),
 ) -> tuple[optuna.Study, bool]:
     # under the study's lock: a concurrent `tune` of the same name, or a worker that joins
     # early, waits until the spec and the baseline are stored
@@ -274,7 +287,7 @@ def _create_or_resume(
             logger.info("creating study %s in %s", name, redact(url))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-                return create_study(name, storage, spec), True
+                return create_study(name, storage, spec, enqueue=enqueue), True
         study = load_study(name, storage, worker_seed=0)  # this process samples nothing
         stored = study_spec(study)
         if spec is not None:
@@ -286,7 +299,50 @@ def _create_or_resume(
                     "or choose another study name."
                 )
         logger.info("resuming study %s in %s", name, redact(url))
+        if enqueue:
+            _enqueue_on_resume(study, enqueue)
         return study, False
+
+
+def _same_params(a: Mapping[str, Any], b: Mapping[str, Any]) -> bool:
+    if a.keys() != b.keys():
+        return False
+    return all(
+        math.isclose(v, b[k], rel_tol=1e-12, abs_tol=0.0)
+        if isinstance(v, float) and isinstance(b[k], int | float)
+        else v == b[k]
+        for k, v in a.items()
+    )
+
+
+def _enqueue_on_resume(study: optuna.Study, enqueue: Sequence[Mapping[str, Any]]) -> None:
+    """Enqueue the configurations a resumed study has no trial of yet (the same command
+    run again adds nothing); refused beyond the study's remaining budget."""
+    spec = study_spec(study)
+    period = float(study.user_attrs[PERIOD_ATTR])
+    params = [
+        configuration_params(spec.space, period, config, where=f"enqueue[{i}]")
+        for i, config in enumerate(enqueue)
+    ]
+    trials = study.get_trials(deepcopy=False)
+    known = [t.system_attrs.get("fixed_params", t.params) for t in trials]  # WAITING: fixed
+    new = [p for p in params if not any(_same_params(p, k) for k in known)]
+    counts = study_counts(study)
+    remaining = spec.n_trials - counts["complete"] - counts["pruned"] - counts["waiting"]
+    if len(new) > remaining:
+        raise InvalidStudySpecError(
+            f"Study {study.study_name!r} has budget for {max(remaining, 0)} more trials, but "
+            f"{len(new)} of the {len(params)} enqueued configurations are new to it: raise "
+            "--trials or enqueue fewer."
+        )
+    for p in new:
+        study.enqueue_trial(p)
+    logger.info(
+        "study %s: %d configurations enqueued (%d of them in the study already)",
+        study.study_name,
+        len(new),
+        len(params) - len(new),
+    )
 
 
 def _spec_diff(stored: StudySpec, given: StudySpec) -> list[str]:

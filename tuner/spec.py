@@ -210,6 +210,18 @@ class StudySpec:
         ``"auto"``: compiled NLP functions where the worker finds a C compiler), so both
         sides of J1 are timed the same way; each trial records ``compiled``. A spec stored
         before the field existed reads as False: its trials were timed uncompiled.
+    constraints : bool
+        Report an infeasible candidate's constraints instead of pruning it
+        (:func:`tuner.objective.uses_constraints`): a candidate with more fallbacks than
+        ``max_failure_share`` allows or plant checks beyond ``max_check_violation`` is a
+        COMPLETE trial with its constraint values (fallback share and check violation over
+        their limits, each <= 0 when feasible), which the sampler reads (Optuna's
+        ``constraints_func``) to learn where the border of the feasible region lies; the
+        report leaves such trials out of the Pareto front. A candidate that gives no
+        metrics (the method cannot represent its grid, non-finite results) is PRUNED with
+        its reason either way. Default False: infeasible candidates are PRUNED, as in
+        every study created before the field existed (bench/README.md "Samplers": on the
+        OOS bench the two variants reach the same front within the evaluation's noise).
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -227,6 +239,7 @@ class StudySpec:
     n1_as_shooting: bool = True
     stop_early: bool = True
     jit: bool | str = "auto"
+    constraints: bool = False
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -271,6 +284,10 @@ class StudySpec:
         if not isinstance(self.stop_early, bool):
             raise InvalidStudySpecError(
                 f"`stop_early` must be True or False, but got {self.stop_early!r}."
+            )
+        if not isinstance(self.constraints, bool):
+            raise InvalidStudySpecError(
+                f"`constraints` must be True or False, but got {self.constraints!r}."
             )
         if not (isinstance(self.jit, bool) or self.jit == "auto"):
             raise InvalidStudySpecError(
@@ -344,6 +361,7 @@ class StudySpec:
             "n1_as_shooting": self.n1_as_shooting,
             "stop_early": self.stop_early,
             "jit": self.jit,
+            "constraints": self.constraints,
         }
 
     @classmethod
@@ -353,7 +371,8 @@ class StudySpec:
         Unknown keys are refused with their names. A spec stored before ``n1_as_shooting``
         existed was evaluated in LGR-LOC*'s literal form, so it reads as False; one stored
         before ``jit`` existed was timed uncompiled, so it reads as False too (a resumed
-        study goes on timing as its baseline was timed).
+        study goes on timing as its baseline was timed); one stored before ``constraints``
+        existed pruned its infeasible candidates: False.
         """
         if not isinstance(d, Mapping):
             raise InvalidStudySpecError(f"A study spec must be a mapping, but got {d!r}.")
@@ -366,6 +385,7 @@ class StudySpec:
         d = dict(d)
         d.setdefault("n1_as_shooting", False)
         d.setdefault("jit", False)
+        d.setdefault("constraints", False)
         if "space" in d:
             d["space"] = SearchSpace.from_dict(d["space"])
         if "scenarios" in d:

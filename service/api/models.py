@@ -153,6 +153,12 @@ class StudyCreate(_In):
         default=_SPEC.stop_early,
         description="end an infeasible candidate's closed loop at the step that decides it",
     )
+    constraints: bool = Field(
+        default=_SPEC.constraints,
+        description="complete an infeasible candidate with its constraint values (fallback "
+        "share, plant-check violation; <= 0 feasible) for the sampler to learn from, instead "
+        "of pruning it",
+    )
     enqueue: list[Configuration] = Field(
         default_factory=list, description="configurations evaluated first, in this order"
     )

@@ -416,6 +416,19 @@ the study's spec: workers fetch it from there into their package cache ($OCPTUNE
 else ~/.cache/ocptune), so they need the same --artifacts directory, not the package's
 path. The same files give the same name: `tune` with the same path resumes the study.
 
+--enqueue FILE evaluates known configurations first — the seed's MS* grid, the controller
+a user runs today — before the sampler's own: FILE is a JSON list of objects such as
+  [{{"n_nodes": 1, "borders": [0, 0.6, 2.1, 4.6]}}, {{"n_nodes": 2, "lengths": [0.6, 1.5, 2.5]}}]
+(borders [s] from 0, or interval lengths [s]; "solver" too if --solvers searches them), the
+format of the HTTP API's "enqueue". Each must lie in the study's search space (the error
+names the entry and the bound); they take budget like any other trial. A resumed study
+enqueues only those it has no trial of yet: the same command again adds nothing.
+
+--constraints completes an infeasible candidate (fallbacks beyond the allowed share, plant
+checks beyond their limit) with its constraint values instead of pruning it, so the
+sampler learns where the feasible region ends; `ocptune report` counts them and leaves
+them out of the Pareto front.
+
 exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
   1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
@@ -574,6 +587,14 @@ def _add_tune(commands: Any) -> None:
     )
     group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
     group.add_argument(
+        "--constraints",
+        action="store_const",
+        const=True,
+        default=None,
+        help="complete infeasible candidates with their constraint values (fallback share, "
+        "plant-check violation) for the sampler to learn from [off: they are pruned]",
+    )
+    group.add_argument(
         "--no-stop-early",
         dest="stop_early",
         action="store_false",
@@ -583,12 +604,49 @@ def _add_tune(commands: Any) -> None:
         "verdict is the same]",
     )
     add_jit(group, default=None)
+    tune.add_argument(
+        "--enqueue",
+        metavar="FILE",
+        type=Path,
+        help='JSON list of configurations evaluated first, e.g. [{"n_nodes": 1, '
+        '"borders": [0, 0.6, 2.1, 4.6]}] (see below)',
+    )
     _add_fault_options(tune)
     tune.add_argument(
         "--json", action="store_true", help="print one JSON object instead of the summary"
     )
     add_no_progress(tune)
     tune.set_defaults(handler=_cmd_tune)
+
+
+def _read_enqueue(path: Path | None) -> list[dict[str, Any]]:
+    """The configurations of ``--enqueue FILE`` (their syntax only: create_study checks
+    each against the study's space and names the entry that does not fit)."""
+    if path is None:
+        return []
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UsageError(f"`--enqueue {path}` cannot be read: {exc}.") from None
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UsageError(
+            f"`--enqueue {path}` is not JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}."
+        ) from None
+    example = '[{"n_nodes": 1, "borders": [0, 0.6, 2.1, 4.6]}]'
+    if not isinstance(data, list) or not data:
+        raise UsageError(
+            f"`--enqueue {path}` must hold a non-empty JSON list of configurations such as "
+            f"{example}, but holds {type(data).__name__ if data else data!r}."
+        )
+    for i, entry in enumerate(data):
+        if not isinstance(entry, dict):
+            raise UsageError(
+                f"`--enqueue {path}`: entry {i} must be an object such as "
+                f'{{"n_nodes": 1, "lengths": [0.6, 1.5, 2.5]}}, but got {entry!r}.'
+            )
+    return data
 
 
 def _add_worker(commands: Any) -> None:
@@ -746,6 +804,8 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
             changes[key] = getattr(args, flag)
     if args.seed is not None:
         changes["seed"] = args.seed
+    if getattr(args, "constraints", None) is not None:
+        changes["constraints"] = args.constraints
     if getattr(args, "stop_early", None) is not None:
         changes["stop_early"] = args.stop_early
     if args.jit is not None:
@@ -842,6 +902,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
     if args.workers < 1:
         raise UsageError(f"`--workers >= 1` must hold, but got {args.workers}.")
     _spec_changes(args)  # malformed options fail before the storage is opened
+    enqueue = _read_enqueue(args.enqueue)
     faults = _fault_kwargs(args)
     optuna.logging.set_verbosity(logging.WARNING)  # tuner.worker logs each trial
     progress = sys.stderr.isatty() and not args.no_progress and not args.json
@@ -865,6 +926,7 @@ def _cmd_tune(args: argparse.Namespace) -> int:
             artifact_dir=args.artifacts,
             progress=progress,
             force=args.force,
+            enqueue=enqueue,
             **faults,
         )
     except (ImportError, FmuBuildError) as exc:
