@@ -1,8 +1,9 @@
 """bench/bench_sampler.py: its indicators on fronts known by hand, and a tiny run end to end.
 
 Hypervolume is Optuna's (``optuna._hypervolume.compute_hypervolume``), IGD pymoo's
-(``pymoo.indicators.igd.IGD``, the ``bench`` extra: its tests skip without it); the tests
-check the bench's use of them against areas and distances worked out by hand. The
+(``pymoo.indicators.igd.IGD``, in the test extra too); the tests check the bench's use of
+them against areas and distances worked out by hand, and the multi-fidelity replay on a
+run whose stops are worked out by hand. The
 end-to-end run is the bench as a separate process on 2 s scenarios, 6 trials per run: the
 same code path as a measurement, about as long as a few closed loops.
 """
@@ -22,11 +23,6 @@ import numpy as np
 import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "bench" / "bench_sampler.py"
-
-
-def needs_pymoo() -> None:
-    """IGD is pymoo's: the ``bench`` extra (``pip install -e '.[bench]'``)."""
-    pytest.importorskip("pymoo", reason="IGD is pymoo's: install the bench extra")
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +52,6 @@ def test_hypervolume_of_two_rectangles(bench: Any) -> None:
 
 
 def test_igd_of_fronts_known_by_hand(bench: Any) -> None:
-    needs_pymoo()
     ref = np.array([[0.0, 1.0], [1.0, 0.0]])
     assert bench.igd(ref, ref) == pytest.approx(0.0)
     # one end found: distances 0 and sqrt(2)
@@ -79,8 +74,82 @@ def test_only_feasible_completed_trials_count(bench: Any) -> None:
     assert sorted(map(tuple, front)) == [(1.0, 2.0), (2.0, 1.0)]
 
 
+def _trial(short: Any, full: Any, seconds: float = 3.0) -> dict[str, Any]:
+    """A ``fidelity`` trial: ``short``/``full`` are (J1, J2) or None (pruned)."""
+    row: dict[str, Any] = {"evaluate_s": seconds}
+    row.update({"state": "complete", "values": list(full)} if full else {"state": "pruned"})
+    row["short"] = (
+        {"state": "complete", "values": list(short), "evaluate_s": 1.0}
+        if short
+        else {"state": "pruned", "evaluate_s": 1.0}
+    )
+    return row
+
+
+#: kept (front empty); stopped by (1, 1) x 1.1 though its full run is on the final front;
+#: kept (its short run is not dominated); stopped (its short run pruned)
+REPLAYED = {
+    "task": {"seed": 0},
+    "trials": [
+        _trial((1.0, 1.0), (1.0, 1.0)),
+        _trial((2.0, 2.0), (0.5, 2.0)),
+        _trial((1.05, 0.5), (2.0, 0.5)),
+        _trial(None, None),
+    ],
+}
+
+
+def test_the_fidelity_replay_stops_what_the_rule_says_and_counts_the_pareto_losses(
+    bench: Any,
+) -> None:
+    r = bench.fidelity_replay(REPLAYED, 0.1)
+    assert (r["stopped"], r["pareto"], r["pareto_stopped"]) == (2, 3, 1)
+    # 4 full runs of 3 s without the rule; with it 3 + 1 + 3 + 1
+    assert (r["seconds_plain"], r["seconds_rule"]) == pytest.approx((12.0, 8.0))
+    # to (3, 3): (1,1), (0.5,2), (2,0.5) cover 4 + 2.5 + 2.5 - 2 - 2 - 1 + 1 = 5; without
+    # the stopped (0.5, 2): 4 + 2.5 - 2 = 4.5, short of 99 % of 5
+    assert (r["hv_plain"], r["hv_rule"]) == pytest.approx((5.0, 4.5))
+    assert r["reach99_plain_s"] == pytest.approx(9.0) and r["reach99_rule_s"] is None
+    # a margin of 150 %: (2.5, 2.5) does not dominate (2, 2): only the pruned one stops
+    wide = bench.fidelity_replay(REPLAYED, 1.5)
+    assert (wide["stopped"], wide["pareto_stopped"], wide["hv_rule"]) == (1, 0, pytest.approx(5.0))
+    assert wide["seconds_rule"] == pytest.approx(10.0)
+    assert wide["reach99_rule_s"] == pytest.approx(wide["reach100_rule_s"]) == pytest.approx(9.0)
+
+
+def test_the_goal_compares_the_default_at_150_with_its_own_600(bench: Any) -> None:
+    # HV 1 from trial 1 on ((2, 2) to (3, 3)), 4 from trial 301 on ((1, 1))
+    trials = [{"state": "pruned"} for _ in range(600)]
+    trials[0] = {"state": "complete", "values": [2.0, 2.0]}
+    trials[300] = {"state": "complete", "values": [1.0, 1.0]}
+    short = [{"state": "complete", "values": [1.5, 1.5]}] + [{"state": "pruned"}] * 149
+    for t in [*trials, *short]:
+        t.update(sample_s=0.0, evaluate_s=1.0)
+    records = [
+        {
+            "task": {"sampler": "ocptune", "variant": "plain", "seed": 0},
+            "trials": trials,
+            "seconds": 1,
+        },
+        {
+            "task": {"sampler": "random", "variant": "plain", "seed": 0},
+            "trials": short,
+            "seconds": 1,
+        },
+    ]
+    result = bench.analyse(records, 150)
+    assert result["goal"] == {"seeds": 1, "hv150": 1.0, "hv600": 4.0, "ratio": 0.25}
+    rows = {r["sampler"]: r for r in result["rows"]}
+    assert set(rows["ocptune"]["hv"]) == {50, 100, 150, 300, 600}
+    assert set(rows["random"]["hv"]) == {50, 100, 150}  # its runs end at 150
+    assert rows["random"]["hv"][150]["median"] == pytest.approx(1.5**2)
+    (win,) = result["wins"]
+    assert (win["at"], win["ocptune_higher"]) == (100, 0)  # 1 < 2.25
+
+
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
     args = ["--samplers", "ocptune,random", "--seeds", "1", "--trials", "6", "--sim-time", "2"]
+    args += ["--short-time", "1"]
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args, "--out", str(out), "--json"],
         capture_output=True,
@@ -90,8 +159,7 @@ def _run(out: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-def test_a_tiny_bench_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
-    needs_pymoo()
+def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) -> None:
     first = _run(tmp_path)
     result = json.loads(first.stdout)
     runs = sorted(p.name for p in (tmp_path / "runs").glob("*.json"))
@@ -100,6 +168,7 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
         f"{s}-{v}-seed0-n6.json"
         for s, v in [
             ("ocptune", "constraints"),
+            ("ocptune", "fidelity"),
             ("ocptune", "plain"),
             ("ocptune", "seeded"),
             ("random", "plain"),
@@ -120,6 +189,12 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(tmp_path: Path) -> None:
     for t in constrained["trials"]:
         if t["state"] == "complete":  # what Optuna stored is what the evaluator gave
             assert t["stored_constraints"] == pytest.approx(t["constraint"])
+    fidelity = json.loads((tmp_path / "runs" / "ocptune-fidelity-seed0-n6.json").read_text())
+    for t in fidelity["trials"]:  # each candidate's short run before its full one
+        assert t["short"]["state"] in {"complete", "pruned", "failed"}
+        assert t["short"]["evaluate_s"] > 0
+    assert {f["margin"] for f in result["fidelity"]} == set(bench.MARGINS)
+    assert all(f["trials"] == 6 for f in result["fidelity"])
     again = _run(tmp_path)
-    assert "5 runs, 5 found" in again.stderr and "running 0" in again.stderr
+    assert "6 runs, 6 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]
