@@ -21,24 +21,13 @@ from ocptune.storage import make_storage
 from ocptune.tuner.space import derive_space
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import create_study, study_spec
+from tests.test_cli_tune import QUICK  # the quick pendulum1 space and 0.1 s runs
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
     pytest.mark.filterwarnings("ignore:Heartbeat of storage:UserWarning"),
 ]
 
-QUICK = (
-    "--scenarios",
-    "pendulum1",
-    "--sim-time",
-    "0.1",
-    "--intervals",
-    "1,3",
-    "--length-bounds",
-    "0.1,1",
-    "--horizon-bounds",
-    "0.3,2",
-)
 #: two configurations of the QUICK space, one by borders and one by lengths
 CONFIGS = [
     {"n_nodes": 1, "borders": [0.0, 0.2, 0.6, 1.2]},
