@@ -789,6 +789,12 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--workers", type=int, default=2, help="processes running studies [2]")
     ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     ap.add_argument(
+        "--found",
+        action="store_true",
+        help="print the table of every run found in --out (any sampler, variant, seed, "
+        "length: several benches' runs together) and run nothing",
+    )
+    ap.add_argument(
         "--smoke",
         action="store_true",
         help="samplers ocptune,random, 1 seed, 20 trials, 5 s scenarios (overrides those)",
@@ -803,7 +809,8 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error(f"unknown samplers or variants {bad}: samplers {SAMPLERS}, variants {VARIANTS}")
     if args.trials < 1 or args.seeds < 1 or args.workers < 1 or not args.sim_time > 0:
         ap.error("--trials, --seeds and --workers must be >= 1 and --sim-time > 0")
-    if not 0 < args.short_time < args.sim_time:
+    fidelity = "fidelity" in args.variants.split(",") and not args.found
+    if fidelity and not 0 < args.short_time < args.sim_time:
         ap.error("0 < --short-time < --sim-time must hold")
     trials_of = {}
     for item in args.trials_of:
@@ -854,6 +861,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         "commit": _commit(),
     }
     baseline = _prepare(args.out, config)
+    if args.found:
+        return _report_found(args, config, baseline)
     if "fidelity" in args.variants.split(","):
         config["short_baseline"] = _prepare_short(args.out, config)
     tasks = tasks_of(args)
@@ -867,14 +876,51 @@ def main(argv: Sequence[str] | None = None) -> int:
             for i, key in enumerate(pool.imap_unordered(_worker, jobs), 1):
                 _log(f"run {key} done ({i}/{len(jobs)}, {time.perf_counter() - t0:.0f} s)")
     records = [json.loads((args.out / "runs" / f"{t.key}.json").read_text()) for t in tasks]
-    result = analyse(records, args.trials)
+    what = (
+        f"{len(tasks)} runs ({args.samplers} x {args.variants} x {args.seeds} seeds) of "
+        f"{args.trials} trials"
+        + "".join(f" ({k}: {n} in plain)" for k, n in args.trials_of.items())
+    )
+    return _print_result(args, config, baseline, records, what)
+
+
+def _report_found(args: argparse.Namespace, config: dict[str, Any], baseline: Any) -> int:
+    """``--found``: the table of every run in ``DIR/runs``; nothing is run."""
+    paths = sorted((args.out / "runs").glob("*.json"))
+    if not paths:
+        raise SystemExit(f"no runs in {args.out / 'runs'}")
+    records = [json.loads(p.read_text()) for p in paths]
+    groups: dict[tuple[str, str, int], int] = {}
+    for r in records:
+        key = (r["task"]["sampler"], r["task"]["variant"], len(r["trials"]))
+        groups[key] = groups.get(key, 0) + 1
+    what = (
+        f"{len(records)} runs found ("
+        + ", ".join(
+            f"{s} {v} {k} x {n}"
+            for (s, v, n), k in sorted(groups.items(), key=lambda kv: _order(kv[0][:2]))
+        )
+        + " trials)"
+    )
+    return _print_result(args, config, baseline, records, what)
+
+
+def _print_result(
+    args: argparse.Namespace,
+    config: dict[str, Any],
+    baseline: Any,
+    records: list[dict[str, Any]],
+    what: str,
+) -> int:
+    # --found: the checkpoints of the shortest runs found, not of --trials
+    trials = min(len(r["trials"]) for r in records) if args.found else args.trials
+    result = analyse(records, trials)
     plot(result, args.out / "hypervolume.png")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     commits = sorted({str(r.get("commit")) for r in records})
     header = (
         f"{stamp}, commit {config['commit']} (runs made on {', '.join(commits)}): "
-        f"{len(tasks)} runs ({args.samplers} x {args.variants} x "
-        f"{args.seeds} seeds) of {args.trials} trials on {', '.join(SCENARIOS)} "
+        f"{what} on {', '.join(SCENARIOS)} "
         f"({args.plant} plant, {args.sim_time:g} s each), {args.workers} worker processes; "
         f"baseline q95 CPU "
         + ", ".join(f"{1e3 * baseline[s]['solve_cpu_time_q95_s']:.2f} ms" for s in SCENARIOS)
