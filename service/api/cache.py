@@ -24,6 +24,13 @@ costs the queries that prove it current and no encoding:
   their views without a statement (:meth:`ReadCache.numbered`): the study's snapshot
   proves the trials numbered 0 … n − 1, so the page's trials are known by number.
 
+Concurrent requests of one study share its **snapshot read** (:class:`SharedReads`): a
+request joins the read that has not started yet, or starts one when none is running, so
+each study costs one statement in flight plus one waiting, however many requests arrive,
+and no request is answered from a read older than itself. Measured with
+``bench/bench_api.py`` (8 clients on a 1,000-trial study and on one being written): see
+bench/README.md "HTTP API".
+
 One process's memory, per app; nothing here outlives the process or is shared between
 API processes (each keeps its own, all read the same storage).
 """
@@ -33,8 +40,9 @@ from __future__ import annotations
 import threading
 import time
 from collections import OrderedDict
-from collections.abc import Callable, Iterable
-from typing import Any
+from collections.abc import Callable, Hashable, Iterable
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
 
 from optuna.storages import RDBStorage
 from optuna.trial import FrozenTrial, TrialState
@@ -46,7 +54,9 @@ from ocptune.tuner.report import pareto_front_of
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
 
-__all__ = ["STATUS_MAX_AGE", "ReadCache"]
+__all__ = ["STATUS_MAX_AGE", "ReadCache", "SharedReads"]
+
+T = TypeVar("T")
 
 #: [s] how old a kept status may be (its workers' heartbeat ages)
 STATUS_MAX_AGE = 1.0
@@ -59,10 +69,63 @@ _FINISHED = (TrialState.COMPLETE, TrialState.PRUNED, TrialState.FAIL)
 _N_RUNNING, _N_WAITING, _N_COMPLETE = 4, 5, 6
 
 
+@dataclass
+class _Read:
+    done: threading.Event = field(default_factory=threading.Event)
+    value: Any = None
+    error: BaseException | None = None
+    callers: int = 1  # the one that made it, and those that joined it
+
+
+class SharedReads:
+    """Concurrent calls for one key share one read, never one older than themselves.
+
+    :meth:`get` joins the read of ``key`` that has not started yet; if there is none it
+    makes one, which starts once no read of ``key`` is running (at once, mostly). So every
+    caller gets a value read after it called — what it would have read alone — while the
+    storage sees at most one read per key running and one waiting. An error of the read
+    is raised to each caller that shared it.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._waiting: dict[Hashable, _Read] = {}
+        self._running: dict[Hashable, _Read] = {}
+
+    def get(self, key: Hashable, read: Callable[[], T]) -> T:
+        with self._cond:
+            shared = self._waiting.get(key)
+            if shared is not None:
+                shared.callers += 1
+            else:
+                mine = self._waiting[key] = _Read()
+                while key in self._running:  # its read may have begun before this call
+                    self._cond.wait()
+                del self._waiting[key]
+                self._running[key] = mine
+        if shared is not None:
+            shared.done.wait()
+            if shared.error is not None:
+                raise shared.error
+            return shared.value
+        try:
+            mine.value = read()
+        except BaseException as exc:
+            mine.error = exc
+            raise
+        finally:
+            with self._cond:
+                del self._running[key]
+                self._cond.notify_all()
+            mine.done.set()
+        return mine.value
+
+
 class ReadCache:
     """Per app: statuses, COMPLETE trials, fronts and finished trials' views by study id."""
 
     def __init__(self) -> None:
+        self._reads = SharedReads()
         self._guard = threading.Lock()
         self._locks: dict[int, threading.Lock] = {}
         self._status: dict[int, tuple[Any, float, bytes]] = {}
@@ -95,8 +158,12 @@ class ReadCache:
     def snapshot(
         self, storage: RDBStorage, name: str, *, complete: bool = False, numbers: bool = False
     ) -> StudySnapshot:
-        """:func:`storage.study_snapshot`; :class:`UnknownStudyError` (404) if none."""
-        snap = study_snapshot(storage, name, complete=complete, numbers=numbers)
+        """:func:`storage.study_snapshot`, shared by the requests that arrive while one
+        is read (:class:`SharedReads`); :class:`UnknownStudyError` (404) if none."""
+        snap = self._reads.get(
+            (id(storage), name, complete, numbers),
+            lambda: study_snapshot(storage, name, complete=complete, numbers=numbers),
+        )
         if snap is None:
             raise UnknownStudyError(f"No study named {name!r} in this storage.")
         return snap
