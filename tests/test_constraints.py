@@ -161,6 +161,15 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_pat
     assert c["names"] == ["fallback_share", "check_violation"]
     assert [t["number"] for t in c["infeasible_trials"]] == sorted(infeasible)
     assert {n for t in summary["pareto_trials"] for n in [t["number"]]}.isdisjoint(infeasible)
+    # each Pareto trial with the values the sampler read, by name, in summary and CSV
+    by_number = {t.number: t for t in trials}
+    for row in summary["pareto_trials"]:
+        stored = list(by_number[row["number"]].constraints.values())
+        assert list(row["constraints"].values()) == pytest.approx(stored)
+        assert list(row["constraints"]) == ["fallback_share", "check_violation"]
+    with (tmp_path / "report" / "pareto.csv").open() as fh:
+        header = fh.readline().strip().split(",")
+    assert {"constraints_fallback_share", "constraints_check_violation"} <= set(header)
     assert "note: constraints (fallback_share, check_violation; <= 0 feasible): 2 completed " in (
         stdout
     )
@@ -181,6 +190,7 @@ def test_a_study_without_constraints_prunes_and_reports_as_before(
     assert summary["constraints"] is None
     assert summary["counts"]["PRUNED"] == 2 and summary["counts"]["COMPLETE"] == 2
     assert "constraints (" not in stdout
+    assert all("constraints" not in row for row in summary["pareto_trials"])
 
 
 def test_trial_constraints_reads_the_stored_attr_and_nothing_else() -> None:

@@ -74,7 +74,7 @@ import shlex
 import warnings
 from collections import Counter
 from collections.abc import Callable, Collection, Iterable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -140,6 +140,8 @@ class _Point:
     j1: float
     j2: float
     attrs: dict[str, Any]
+    #: the trial's constraint values by name (:func:`named_constraints`; empty without)
+    constraints: dict[str, float] = field(default_factory=dict)
 
     @property
     def n_intervals(self) -> int:
@@ -200,7 +202,19 @@ def _point(trial: FrozenTrial, space: SearchSpace, period: float) -> _Point | No
         j1=j1,
         j2=j2,
         attrs=dict(trial.user_attrs),
+        constraints=named_constraints(trial),
     )
+
+
+def named_constraints(trial: FrozenTrial) -> dict[str, float]:
+    """Optuna's ``trial.constraints`` (what the sampler read) by the names of
+    :data:`tuner.objective.CONSTRAINT_NAMES`, in their order; ``{}`` for a trial
+    without constraint values (every trial of a study created without constraints)."""
+    values = trial.constraints
+    keys = sorted(values, key=_constraint_order)
+    if keys == [str(i) for i in range(len(CONSTRAINT_NAMES))]:
+        return {n: float(values[k]) for n, k in zip(CONSTRAINT_NAMES, keys, strict=True)}
+    return {k: float(values[k]) for k in keys}
 
 
 def _pareto(points: Sequence[_Point]) -> list[_Point]:
@@ -269,7 +283,9 @@ def _row(p: _Point, scenarios: Sequence[str], timing: RealTime) -> dict[str, Any
     Per scenario: the ratios of its objectives, its own 95 % solve-time quantile on the
     study's clock [ms], the longest solve (wall clock, the cold first ones included) [ms],
     q95 over Δt, the solves longer than Δt (``overruns``) and its solves per class of
-    :data:`sim.runner.OUTCOMES`, named as there.
+    :data:`sim.runner.OUTCOMES`, named as there. In a study with constraints,
+    ``constraints``: the trial's values by name (each <= 0: feasible; pareto.csv's
+    ``constraints_<name>`` columns), how far the trial is from the border.
     """
     row: dict[str, Any] = {
         "number": p.number,
@@ -282,6 +298,8 @@ def _row(p: _Point, scenarios: Sequence[str], timing: RealTime) -> dict[str, Any
         "J1_study": p.attrs.get("J1_study"),
         "description": describe_configuration(p.n_nodes, p.borders),
     }
+    if p.constraints:  # a study with constraints: how far from infeasible (<= 0)
+        row["constraints"] = dict(p.constraints)
     for s in scenarios:
         m = _metrics_of(p, s)
         real_time = _dict(m.get("real_time"))
@@ -852,10 +870,8 @@ def _constraints(trials: Sequence[FrozenTrial]) -> dict[str, Any] | None:
     with_values = [t for t in complete if t.constraints]
     if not with_values:
         return None
-    keys = sorted({k for t in with_values for k in t.constraints}, key=_constraint_order)
-    names = (
-        list(CONSTRAINT_NAMES) if keys == [str(i) for i in range(len(CONSTRAINT_NAMES))] else keys
-    )
+    named = {t.number: named_constraints(t) for t in with_values}
+    names = list(dict.fromkeys(n for values in named.values() for n in values))
     infeasible = [t for t in with_values if not _feasible(t)]
     reasons = [str(t.user_attrs.get(INFEASIBLE_REASON_ATTR, "")) for t in infeasible]
     return {
@@ -864,19 +880,12 @@ def _constraints(trials: Sequence[FrozenTrial]) -> dict[str, Any] | None:
         "feasible": len(with_values) - len(infeasible),
         "infeasible": len(infeasible),
         "without_values": len(complete) - len(with_values),
-        "max": {
-            n: max(float(t.constraints[k]) for t in with_values if k in t.constraints)
-            for n, k in zip(names, keys, strict=True)
-        },
+        "max": {n: max(v[n] for v in named.values() if n in v) for n in names},
         "infeasible_reasons": dict(Counter(_reason_kind(r) for r in reasons).most_common()),
         "infeasible_trials": [
             {
                 "number": t.number,
-                "constraints": {
-                    n: float(t.constraints[k])
-                    for n, k in zip(names, keys, strict=True)
-                    if k in t.constraints
-                },
+                "constraints": named[t.number],
                 "reason": r,
             }
             for t, r in zip(infeasible, reasons, strict=True)
