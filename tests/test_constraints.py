@@ -21,6 +21,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import httpx
 import optuna
 import pytest
 from optuna.trial import TrialState
@@ -39,6 +40,7 @@ from ocptune.tuner.study import (
     trial_constraints,
 )
 from ocptune.tuner.worker import run_worker
+from tests._api import served
 
 pytestmark = [
     pytest.mark.filterwarnings("ignore::optuna.exceptions.ExperimentalWarning"),
@@ -170,6 +172,20 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_pat
     with (tmp_path / "report" / "pareto.csv").open() as fh:
         header = fh.readline().strip().split(",")
     assert {"constraints_fallback_share", "constraints_check_violation"} <= set(header)
+
+    # the API shows each trial's values by name, and why an infeasible one is so
+    with served(url, tmp_path / "api.log") as base:
+        page = httpx.get(f"{base}/studies/constrained/trials", timeout=30).json()
+    by_view = {v["number"]: v for v in page["trials"]}
+    for t, (_, _, feasible) in zip(trials, CANDIDATES, strict=True):
+        view = by_view[t.number]
+        assert view["state"] == "complete"
+        assert list(view["constraints"]) == ["fallback_share", "check_violation"]
+        assert list(view["constraints"].values()) == pytest.approx(list(t.constraints.values()))
+        assert (view["reason"] is None) == feasible
+        if not feasible:
+            assert view["reason"] == t.user_attrs["infeasible_reason"]
+        assert "constraint" not in view["attrs"] and "infeasible_reason" not in view["attrs"]
     assert "note: constraints (fallback_share, check_violation; <= 0 feasible): 2 completed " in (
         stdout
     )

@@ -259,7 +259,15 @@ class TrialOut(BaseModel):
     lengths: list[float] | None = Field(description="[s]")
     horizon: float | None = Field(description="T [s]")
     description: str | None = Field(description="the configuration in words")
-    reason: str | None = Field(description="why it was pruned or failed")
+    reason: str | None = Field(
+        description="why it was pruned or failed, or (a study with constraints) why a "
+        "complete trial is infeasible"
+    )
+    constraints: dict[str, float] | None = Field(
+        default=None,
+        description="a study with constraints: the values the sampler read, by name "
+        "(fallback_share, check_violation; each <= 0 when feasible)",
+    )
     worker: str | None
     started: str | None
     completed: str | None

@@ -28,7 +28,8 @@ from ocptune.service.api.models import TRIAL_STATES, TrialOut, TrialPage
 from ocptune.service.api.routers._common import finite, iso, study_id, study_path
 from ocptune.service.api.routers.problems import problem_refs
 from ocptune.storage import default_artifact_dir
-from ocptune.tuner.report import describe_configuration
+from ocptune.tuner.objective import CONSTRAINT_ATTR, INFEASIBLE_REASON_ATTR
+from ocptune.tuner.report import describe_configuration, named_constraints
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import PERIOD_ATTR, spec_from_attrs
 
@@ -37,7 +38,16 @@ router = APIRouter(prefix="/studies/{name}/trials", tags=["trials"])
 MAX_LIMIT, DEFAULT_LIMIT = 500, 100
 _STATES = {s.lower(): TrialState[s.upper()] for s in TRIAL_STATES}
 # the attrs a trial view lifts out of `attrs`
-_LIFTED = {"worker", "artifacts", "prune_reason", "fail_reason", "borders", "horizon"}
+_LIFTED = {
+    "worker",
+    "artifacts",
+    "prune_reason",
+    "fail_reason",
+    "borders",
+    "horizon",
+    CONSTRAINT_ATTR,
+    INFEASIBLE_REASON_ATTR,
+}
 # an artifact id as Optuna writes it (uuid4); the file name is never taken from a request
 _ARTIFACT_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
 
@@ -100,7 +110,10 @@ def trial_view(
         "values": None if not t.values else dict(zip(("J1", "J2"), t.values, strict=False)),
         "params": params,
         **grid,
-        "reason": attrs.get("prune_reason") or attrs.get("fail_reason"),
+        "reason": attrs.get("prune_reason")
+        or attrs.get("fail_reason")
+        or attrs.get(INFEASIBLE_REASON_ATTR),
+        "constraints": named_constraints(t) or None,
         "worker": attrs.get("worker"),
         "started": iso(t.datetime_start),
         "completed": iso(t.datetime_complete),
