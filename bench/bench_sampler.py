@@ -25,7 +25,8 @@ GP sampler). That is what a user gets from them on this space.
 
 Variants: ``plain`` — today's study, infeasible candidates PRUNED; ``constraints`` — the
 candidates report constraints instead (``Evaluator(constraints=True)``, every sampler but
-``random`` given :func:`tuner.study.trial_constraints` as its ``constraints_func``);
+each trial's values stored by :func:`tuner.study.set_trial_constraints` before it is
+told, as the worker does, which every sampler but ``random`` reads);
 ``seeded`` — as ``plain`` with :data:`SEED_GRIDS` (the seed's MS* grid and three more
 known-good grids) enqueued first, through :func:`tuner.study.configuration_params` as
 ``create_study(enqueue=...)`` does. Enqueued trials take budget like any other;
@@ -176,26 +177,24 @@ class Task:
         return f"{self.sampler}-{self.variant}-seed{self.seed}-n{self.trials}"
 
 
-def make_sampler(name: str, seed: int, constraints: bool) -> Any:
-    """The sampler ``name`` of :data:`SAMPLERS` with ``seed``; with ``constraints`` given
-    :func:`tuner.study.trial_constraints` (``random`` takes none)."""
+def make_sampler(name: str, seed: int) -> Any:
+    """The sampler ``name`` of :data:`SAMPLERS` with ``seed``. Each reads the trials'
+    constraints where they have any (Optuna 5's ``Trial.set_constraint``; ``random``
+    ignores them)."""
     import optuna
 
     from ocptune.tuner.study import make_sampler as ocptune_sampler
-    from ocptune.tuner.study import trial_constraints
 
-    func = trial_constraints if constraints else None
-    with warnings.catch_warnings():  # constraints_func is deprecated in Optuna 5 (ours: why)
-        warnings.simplefilter("ignore", FutureWarning)
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         if name == "ocptune":
-            return ocptune_sampler(seed, constraints=constraints)
+            return ocptune_sampler(seed)
         if name == "tpe":
-            return optuna.samplers.TPESampler(seed=seed, constraints_func=func)
+            return optuna.samplers.TPESampler(seed=seed)
         if name == "nsga2":
-            return optuna.samplers.NSGAIISampler(seed=seed, constraints_func=func)
+            return optuna.samplers.NSGAIISampler(seed=seed)
         if name == "gp":
-            return optuna.samplers.GPSampler(seed=seed, constraints_func=func)
+            return optuna.samplers.GPSampler(seed=seed)
         if name == "random":
             return optuna.samplers.RandomSampler(seed=seed)
     raise ValueError(f"unknown sampler {name!r}; choose from {', '.join(SAMPLERS)}")
@@ -219,8 +218,8 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
     from optuna.trial import TrialState
 
     from ocptune.tuner.errors import InfeasibleCandidate
-    from ocptune.tuner.objective import CONSTRAINT_ATTR, Evaluator
-    from ocptune.tuner.study import configuration_params
+    from ocptune.tuner.objective import CONSTRAINT_ATTR, CONSTRAINT_NAMES, Evaluator
+    from ocptune.tuner.study import configuration_params, set_trial_constraints
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)  # GP's fallback note, every trial
     warnings.simplefilter("ignore")
@@ -238,7 +237,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
     period = next(iter(evaluator.scenarios.values())).control_period
     study = optuna.create_study(
         directions=["minimize", "minimize"],
-        sampler=make_sampler(task.sampler, task.seed, constraints and task.sampler != "random"),
+        sampler=make_sampler(task.sampler, task.seed),
     )
     if task.variant == "seeded":
         for i, grid in enumerate(SEED_GRIDS):
@@ -272,13 +271,14 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
             t2 = time.perf_counter()
             if CONSTRAINT_ATTR in evaluation.attrs:
                 trial.set_user_attr(CONSTRAINT_ATTR, evaluation.attrs[CONSTRAINT_ATTR])
+                set_trial_constraints(trial, evaluation.attrs[CONSTRAINT_ATTR])
             study.tell(trial, list(evaluation.values))
             row.update(state="complete", values=list(evaluation.values))
             if CONSTRAINT_ATTR in evaluation.attrs:
                 row["constraint"] = evaluation.attrs[CONSTRAINT_ATTR]
                 # what the sampler read back (Optuna's trial.constraints)
                 stored = study.get_trials(deepcopy=False)[trial.number].constraints
-                row["stored_constraints"] = [stored[k] for k in sorted(stored)]
+                row["stored_constraints"] = [stored[n] for n in CONSTRAINT_NAMES]
         row["sample_s"] = t1 - t0
         row["evaluate_s"] = t2 - t_full
         trials.append(row)

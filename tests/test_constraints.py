@@ -29,7 +29,7 @@ from optuna.trial import TrialState
 from ocptune.storage import make_storage
 from ocptune.tuner.errors import InfeasibleCandidate
 from ocptune.tuner.objective import Evaluator
-from ocptune.tuner.report import pareto_front
+from ocptune.tuner.report import named_constraints, pareto_front
 from ocptune.tuner.space import Candidate, derive_space
 from ocptune.tuner.spec import StudySpec
 from ocptune.tuner.study import (
@@ -37,7 +37,7 @@ from ocptune.tuner.study import (
     create_study,
     load_study,
     make_sampler,
-    trial_constraints,
+    set_trial_constraints,
 )
 from ocptune.tuner.worker import run_worker
 from tests._api import served
@@ -146,9 +146,10 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_pat
     url, trials = _run(tmp_path, "constrained", constraints=True)
     assert [t.state for t in trials] == [TrialState.COMPLETE] * len(CANDIDATES)
     for t, (_, _, feasible) in zip(trials, CANDIDATES, strict=True):
-        # Optuna's reading of what the sampler stored, the same values as the trial's attr
-        assert list(t.constraints.values()) == t.user_attrs["constraint"]
-        assert len(t.constraints) == 2
+        # Optuna's reading of what the worker stored, by name, the trial's attr's values
+        assert t.constraints == dict(
+            zip(("fallback_share", "check_violation"), t.user_attrs["constraint"], strict=True)
+        )
         assert all(v <= 0 for v in t.constraints.values()) == feasible
         assert ("infeasible_reason" in t.user_attrs) == (not feasible)
     study = optuna.load_study(study_name="constrained", storage=url)
@@ -166,8 +167,7 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_pat
     # each Pareto trial with the values the sampler read, by name, in summary and CSV
     by_number = {t.number: t for t in trials}
     for row in summary["pareto_trials"]:
-        stored = list(by_number[row["number"]].constraints.values())
-        assert list(row["constraints"].values()) == pytest.approx(stored)
+        assert row["constraints"] == pytest.approx(by_number[row["number"]].constraints)
         assert list(row["constraints"]) == ["fallback_share", "check_violation"]
     with (tmp_path / "report" / "pareto.csv").open() as fh:
         header = fh.readline().strip().split(",")
@@ -181,7 +181,7 @@ def test_a_worker_completes_infeasible_candidates_with_their_constraints(tmp_pat
         view = by_view[t.number]
         assert view["state"] == "complete"
         assert list(view["constraints"]) == ["fallback_share", "check_violation"]
-        assert list(view["constraints"].values()) == pytest.approx(list(t.constraints.values()))
+        assert view["constraints"] == pytest.approx(t.constraints)
         assert (view["reason"] is None) == feasible
         if not feasible:
             assert view["reason"] == t.user_attrs["infeasible_reason"]
@@ -209,18 +209,38 @@ def test_a_study_without_constraints_prunes_and_reports_as_before(
     assert all("constraints" not in row for row in summary["pareto_trials"])
 
 
-def test_trial_constraints_reads_the_stored_attr_and_nothing_else() -> None:
-    study = optuna.create_study(directions=["minimize", "minimize"])
+def test_constraints_are_stored_by_name_and_every_sampler_reads_them() -> None:
+    """Optuna's own readings: ``trial.constraints`` and the split of TPE (the default
+    sampler, nothing configured) into infeasible and feasible trials."""
+    from optuna.samplers._tpe.sampler import _get_infeasible_trial_score
+
+    study = optuna.create_study(directions=["minimize", "minimize"], sampler=make_sampler(0))
     trial = study.ask()
-    trial.set_user_attr("constraint", [0.25, -0.5])
+    set_trial_constraints(trial, [0.25, -0.5])
     study.tell(trial, [1.0, 1.0])
+    ok = study.ask()
+    set_trial_constraints(ok, [-0.1, -0.5])
+    study.tell(ok, [2.0, 2.0])
     pruned = study.ask()
     study.tell(pruned, state=TrialState.PRUNED)
-    a, b = study.get_trials(deepcopy=False)
-    assert trial_constraints(a) == (0.25, -0.5)
-    assert trial_constraints(b) == ()
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")  # no deprecation warning reaches the user
-        sampler = make_sampler(0, constraints=True)
-    assert sampler._constraints_func is trial_constraints
-    assert make_sampler(0)._constraints_func is None
+    a, b, c = study.get_trials(deepcopy=False)
+    assert a.constraints == {"fallback_share": 0.25, "check_violation": -0.5}
+    assert _get_infeasible_trial_score(a) == pytest.approx(0.25)
+    assert _get_infeasible_trial_score(b) == 0 and c.constraints == {}
+    # the infeasible trial dominates by its values, but is not on Optuna's front
+    assert [t.number for t in study.best_trials] == [1]
+    with pytest.raises(ValueError, match="expected 2 constraint values"):
+        set_trial_constraints(study.ask(), [0.1])
+
+
+def test_a_study_stored_with_constraints_func_reads_by_name() -> None:
+    """Before Trial.set_constraint, the values were one list (keys "0", "1")."""
+    from optuna.study._constrained_optimization import _CONSTRAINTS_KEY
+
+    study = optuna.create_study(directions=["minimize", "minimize"])
+    trial = study.ask()
+    study._storage.set_trial_system_attr(trial._trial_id, _CONSTRAINTS_KEY, (0.25, -0.5))
+    study.tell(trial, [1.0, 1.0])
+    (t,) = study.get_trials(deepcopy=False)
+    assert t.constraints == {"0": 0.25, "1": -0.5}
+    assert named_constraints(t) == {"fallback_share": 0.25, "check_violation": -0.5}

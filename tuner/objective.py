@@ -26,8 +26,8 @@ fault of the software or the machine says nothing about the candidate.
 limit is not pruned but evaluated on every scenario and returned with its objectives and the
 constraint values :data:`CONSTRAINT_NAMES` in the trial attr ``constraint`` (each <= 0
 feasible, > 0 by how much it is infeasible, :meth:`Evaluator.constraint_values`) and the
-reason in ``infeasible_reason``; the sampler stores them as Optuna's constraints
-(:func:`tuner.study.trial_constraints`), so TPE, NSGA-II and the GP sampler learn where the
+reason in ``infeasible_reason``; the worker stores them as Optuna's constraints
+(:func:`tuner.study.set_trial_constraints`), so TPE, NSGA-II and the GP sampler learn where the
 border is, and ``study.best_trials`` leaves such a trial out. Numerical failures that give no
 metrics — a grid the method cannot represent, non-finite metrics — stay PRUNED with their
 reason. A run that its stop rule ended early (``spec.stop_early``) keeps the objectives of

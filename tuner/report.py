@@ -212,9 +212,13 @@ def named_constraints(trial: FrozenTrial) -> dict[str, float]:
     without constraint values (every trial of a study created without constraints)."""
     values = trial.constraints
     keys = sorted(values, key=_constraint_order)
-    if keys == [str(i) for i in range(len(CONSTRAINT_NAMES))]:
+    if keys == [str(i) for i in range(len(CONSTRAINT_NAMES))]:  # constraints_func's list
         return {n: float(values[k]) for n, k in zip(CONSTRAINT_NAMES, keys, strict=True)}
-    return {k: float(values[k]) for k in keys}
+    # Trial.set_constraint's names: ours in their order (a storage may sort them), then others
+    ordered = [n for n in CONSTRAINT_NAMES if n in values] + [
+        k for k in keys if k not in CONSTRAINT_NAMES
+    ]
+    return {k: float(values[k]) for k in ordered}
 
 
 def _pareto(points: Sequence[_Point]) -> list[_Point]:

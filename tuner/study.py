@@ -16,10 +16,10 @@ Layout of what a study stores:
   pruned trial, ``prune_reason``.
 * in a study with constraints (:func:`tuner.objective.uses_constraints`): trial user attr
   ``constraint`` (:data:`tuner.objective.CONSTRAINT_NAMES`, each <= 0 feasible) and, if it
-  is violated, ``infeasible_reason``; the sampler copies ``constraint`` into Optuna's trial
-  system attr ``constraints`` when the trial is told (:func:`trial_constraints`), which is
-  what TPE, NSGA-II, the GP sampler and ``study.best_trials`` read (``trial.constraints``).
-  A study created without constraints has neither.
+  is violated, ``infeasible_reason``; the worker stores the values as Optuna's constraints
+  by name before it tells the trial (:func:`set_trial_constraints`), which is what TPE,
+  NSGA-II, the GP sampler and ``study.best_trials`` read (``trial.constraints``). A study
+  created without constraints has neither.
 
 The schema and the study are created once, before any worker starts (concurrent first-time
 creation races, optuna#1092); workers only load. A study created to wait for a worker
@@ -44,7 +44,7 @@ import optuna
 
 from ocptune.storage import make_storage
 from ocptune.tuner.errors import InvalidStudySpecError, UnknownStudyError
-from ocptune.tuner.objective import CONSTRAINT_ATTR, Evaluator, uses_constraints
+from ocptune.tuner.objective import CONSTRAINT_NAMES, Evaluator
 from ocptune.tuner.space import SearchSpace, scenario_timing
 from ocptune.tuner.spec import StudySpec
 
@@ -55,10 +55,10 @@ __all__ = [
     "load_study",
     "make_sampler",
     "now_iso",
+    "set_trial_constraints",
     "spec_from_attrs",
     "stored_state",
     "study_spec",
-    "trial_constraints",
     "worker_name",
 ]
 
@@ -77,45 +77,41 @@ BASELINE_BY_WORKER = "the first worker"
 STORED_STATES = ("running", "paused", "stopped")
 
 
-def trial_constraints(trial: optuna.trial.FrozenTrial) -> tuple[float, ...]:
-    """The ``constraints_func`` of a study with constraints: the trial's ``constraint``
-    user attr (:data:`tuner.objective.CONSTRAINT_NAMES`, each <= 0 feasible), which the
-    worker stores before it tells the trial; ``()`` for a trial without one (a PRUNED
-    trial: it gave no metrics), which Optuna reads as "no constraint values".
+def set_trial_constraints(trial: optuna.Trial, values: Sequence[float]) -> None:
+    """Store a candidate's constraint values (its ``constraint`` attr, in the order of
+    :data:`tuner.objective.CONSTRAINT_NAMES`, each <= 0 feasible) as Optuna's
+    constraints by name (``Trial.set_constraint``), before the trial is told.
 
-    Optuna calls it when a COMPLETE or PRUNED trial is told and stores the values as the
-    trial's system attr ``constraints`` (read back as ``trial.constraints``).
+    TPE, NSGA-II and the GP sampler read them back as ``trial.constraints`` and split
+    infeasible trials from feasible ones by their violation; a trial without them (a
+    PRUNED one, or any trial of a study without constraints) has none. Optuna 5 replaced
+    the samplers' ``constraints_func`` by this (removal planned for Optuna 7); studies
+    stored with it (values as a list, keys ``"0"``, ``"1"``) read the same
+    (:func:`tuner.report.named_constraints`). A value set already is kept (a retry
+    across an outage sets it again: Optuna keeps the first and warns, which is dropped).
     """
-    values = trial.user_attrs.get(CONSTRAINT_ATTR)
-    if not isinstance(values, list | tuple):
-        return ()
-    return tuple(float(v) for v in values)
+    if len(values) != len(CONSTRAINT_NAMES):
+        raise ValueError(f"expected {len(CONSTRAINT_NAMES)} constraint values, got {values!r}")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "already set": a retried call
+        for name, value in zip(CONSTRAINT_NAMES, values, strict=True):
+            trial.set_constraint(name, float(value))
 
 
-def make_sampler(seed: int, *, constraints: bool = False) -> optuna.samplers.TPESampler:
+def make_sampler(seed: int) -> optuna.samplers.TPESampler:
     """Multi-objective TPE over a conditional space (seed 5.2).
 
     ``multivariate`` must be set explicitly: for several objectives Optuna 5 defaults it to
     False. ``group`` models each interval count's horizon and shares jointly;
-    ``constant_liar`` keeps concurrent workers from sampling the same point.
-    ``constraints``: the study's candidates report constraints
-    (:func:`tuner.objective.uses_constraints`); the sampler stores them on each trial
-    through :func:`trial_constraints` and splits infeasible trials from feasible ones by
-    their violation.
+    ``constant_liar`` keeps concurrent workers from sampling the same point. In a study
+    with constraints the trials carry them (:func:`set_trial_constraints`) and the
+    sampler reads them from there: nothing to configure.
     """
     with warnings.catch_warnings():
-        # `group` and `constant_liar` are "experimental"; Optuna 5 deprecates
-        # `constraints_func` (removal planned for Optuna 7) for `Trial.set_constraint` in
-        # the objective, but ocptune's objective runs in the worker's evaluation process
-        # and the trial is told later: the function reads what the worker stored
+        # `group` and `constant_liar` are "experimental"
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        warnings.simplefilter("ignore", FutureWarning)
         return optuna.samplers.TPESampler(
-            multivariate=True,
-            group=True,
-            constant_liar=True,
-            seed=seed,
-            constraints_func=trial_constraints if constraints else None,
+            multivariate=True, group=True, constant_liar=True, seed=seed
         )
 
 
@@ -198,7 +194,7 @@ def create_study(
         study = optuna.create_study(
             study_name=name,
             storage=storage,
-            sampler=make_sampler(spec.seed, constraints=uses_constraints(spec)),
+            sampler=make_sampler(spec.seed),
             directions=["minimize", "minimize"],
             load_if_exists=False,
         )
@@ -399,9 +395,7 @@ def load_study(name: str, storage: Any, *, worker_seed: int | None = None) -> op
     study = optuna.load_study(study_name=name, storage=storage, sampler=make_sampler(0))
     offset = os.getpid() if worker_seed is None else worker_seed
     # modulo: TPE's seed must lie in 0..2**32 - 1 whatever the study seed and the offset
-    study.sampler = make_sampler(
-        (spec.seed + 1 + offset) % 2**32, constraints=uses_constraints(spec)
-    )
+    study.sampler = make_sampler((spec.seed + 1 + offset) % 2**32)
     return study
 
 

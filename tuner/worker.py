@@ -97,7 +97,7 @@ from ocptune.storage import (
 from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.lifecycle import queue_studies
-from ocptune.tuner.objective import Evaluator
+from ocptune.tuner.objective import CONSTRAINT_ATTR, Evaluator
 from ocptune.tuner.packages import fetch_all
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
@@ -108,6 +108,7 @@ from ocptune.tuner.study import (
     PERIOD_ATTR,
     _jsonable,
     load_study,
+    set_trial_constraints,
     stored_state,
     study_spec,
     worker_name,
@@ -999,6 +1000,7 @@ class _Worker:
             if outcome.kind == "complete":
                 assert outcome.values is not None
                 self._set_attrs(trial, {**outcome.attrs, "seconds": seconds})
+                self._set_constraints(trial, outcome.attrs.get(CONSTRAINT_ATTR))
                 self._store_artifacts(trial, outcome)
                 self._tell(trial, TrialState.COMPLETE, list(outcome.values))
                 logger.info(
@@ -1035,6 +1037,14 @@ class _Worker:
     def _set_attrs(self, trial: optuna.Trial, attrs: Mapping[str, Any]) -> None:
         for key, value in _jsonable(dict(attrs)).items():
             self._call(trial.set_user_attr, key, value, what=f"store attrs of trial {trial.number}")
+
+    def _set_constraints(self, trial: optuna.Trial, values: Any) -> None:
+        """A study with constraints: the trial's values as Optuna's constraints by name
+        (:func:`tuner.study.set_trial_constraints`), before it is told."""
+        if values is not None:
+            self._call(
+                set_trial_constraints, trial, values, what=f"store constraints of {trial.number}"
+            )
 
     def _tell(
         self, trial: optuna.Trial, state: TrialState, values: list[float] | None = None
