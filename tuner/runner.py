@@ -328,7 +328,9 @@ def _enqueue_on_resume(study: optuna.Study, enqueue: Sequence[Mapping[str, Any]]
     known = [t.system_attrs.get("fixed_params", t.params) for t in trials]  # WAITING: fixed
     new = [p for p in params if not any(_same_params(p, k) for k in known)]
     counts = study_counts(study)
-    remaining = spec.n_trials - counts["complete"] - counts["pruned"] - counts["waiting"]
+    # trials done, claimed or queued all take budget
+    taken = counts["complete"] + counts["pruned"] + counts["running"] + counts["waiting"]
+    remaining = spec.n_trials - taken
     if len(new) > remaining:
         raise InvalidStudySpecError(
             f"Study {study.study_name!r} has budget for {max(remaining, 0)} more trials, but "
