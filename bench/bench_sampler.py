@@ -302,13 +302,23 @@ def _short_run(evaluator: Any, candidate: Any, baseline: dict[str, Any]) -> dict
 
     t0 = time.perf_counter()
     try:
-        values = list(evaluator.evaluate(candidate, baseline).values)
+        evaluation = evaluator.evaluate(candidate, baseline)
     except InfeasibleCandidate as exc:
         return {"state": "pruned", "reason": exc.reason, "evaluate_s": time.perf_counter() - t0}
     except Exception as exc:
         reason = f"{type(exc).__name__}: {exc}"
         return {"state": "failed", "reason": reason, "evaluate_s": time.perf_counter() - t0}
-    return {"state": "complete", "values": values, "evaluate_s": time.perf_counter() - t0}
+    # per scenario too (J1, J2 ratios): for rules that decide on the first scenario alone
+    per = {
+        n: [evaluation.attrs[f"{n}_q95_ratio"], evaluation.attrs[f"{n}_cost_ratio"]]
+        for n in SCENARIOS
+    }
+    return {
+        "state": "complete",
+        "values": list(evaluation.values),
+        "scenarios": per,
+        "evaluate_s": time.perf_counter() - t0,
+    }
 
 
 def _worker(args: tuple[Task, dict[str, Any], dict[str, Any], str]) -> str:
@@ -492,7 +502,9 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
     In trial order: a candidate whose short run is not complete, or whose short-run
     objectives are dominated by those of a trial on the current front (the kept feasible
     trials' non-dominated set, by their full runs) times ``1 + margin``, is stopped and
-    costs its short run's seconds; otherwise it is kept and costs its full run's. Returns
+    costs its short run's seconds; otherwise it is kept and costs its full run's (a rule
+    that continues the closed loop from the short run; ``*_rerun``: one that runs the
+    kept candidate again from the start, short + full: the two bound the saving). Returns
     the stopped trials, the final Pareto trials (of the run without the rule) among them,
     the seconds with and without the rule, and when each reaches the run's final HV.
     """
@@ -502,10 +514,11 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
     final = {i for i, p in feasible if not any(_dominates(q, p) for _, q in feasible)}
     front: list[int] = []  # the kept trials' non-dominated set, by their full runs
     stopped: set[int] = set()
-    t_plain = t_rule = 0.0
+    t_plain = t_rule = t_rerun = 0.0
     plain_pts: list[np.ndarray] = []
     curve_plain: list[tuple[float, float]] = []
     curve_rule: list[tuple[float, float]] = []
+    curve_rerun: list[tuple[float, float]] = []
     for i, r in enumerate(trials):
         s = r.get("short") or {"state": "failed", "evaluate_s": 0.0}
         stop = s["state"] != "complete"
@@ -522,8 +535,10 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
         if stop:
             stopped.add(i)
             t_rule += s["evaluate_s"]
+            t_rerun += s["evaluate_s"]
         else:
             t_rule += r["evaluate_s"]
+            t_rerun += s["evaluate_s"] + r["evaluate_s"]
             p = points[i]
             if p is not None and not any(_dominates(points[k], p) for k in front):  # type: ignore[arg-type]
                 front = [k for k in front if not _dominates(p, points[k])]  # type: ignore[arg-type]
@@ -534,6 +549,7 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
         hv_r = hypervolume(np.asarray([points[k] for k in front])) if front else 0.0
         curve_plain.append((t_plain, hv_p))
         curve_rule.append((t_rule, hv_r))
+        curve_rerun.append((t_rerun, hv_r))
     target = curve_plain[-1][1]
 
     def reach(curve: list[tuple[float, float]], share: float) -> float | None:
@@ -548,10 +564,12 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
         "pareto_stopped": len(final & stopped),
         "seconds_plain": t_plain,
         "seconds_rule": t_rule,
+        "seconds_rerun": t_rerun,
         "hv_plain": target,
         "hv_rule": curve_rule[-1][1],
         "reach99_plain_s": reach(curve_plain, 0.99),
         "reach99_rule_s": reach(curve_rule, 0.99),
+        "reach99_rerun_s": reach(curve_rerun, 0.99),
         "reach100_rule_s": reach(curve_rule, 1.0),
     }
 
@@ -717,31 +735,35 @@ def text(result: dict[str, Any], header: str) -> str:
         )
     if result.get("fidelity"):
         lines.append(
-            "multi-fidelity replay (fidelity variant, ocptune): per stop margin, sums over "
-            "seeds; evaluation time with the rule / without; time to 99 % of the run's "
-            "final HV with / without (median over seeds)"
+            "multi-fidelity replay (fidelity variant, ocptune), per stop margin: trials "
+            "stopped and final Pareto trials among them (sums over seeds); evaluation time "
+            "with the rule over without (sums), a kept candidate's closed loop continued "
+            "from its short run / run again; time to 99 % of the run's final HV over "
+            "without (median over seeds)"
         )
     for margin in MARGINS:
         reps = [f for f in result.get("fidelity", []) if f["margin"] == margin]
         if not reps:
             continue
-        ratio = sum(f["seconds_rule"] for f in reps) / sum(f["seconds_plain"] for f in reps)
+        plain = sum(f["seconds_plain"] for f in reps)
+        ratio = sum(f["seconds_rule"] for f in reps) / plain
+        rerun = sum(f["seconds_rerun"] for f in reps) / plain
         kept = [f["hv_rule"] / f["hv_plain"] if f["hv_plain"] else math.nan for f in reps]
-        r99 = [
-            f["reach99_rule_s"] / f["reach99_plain_s"]
-            for f in reps
-            if f["reach99_rule_s"] is not None and f["reach99_plain_s"]
-        ]
+
+        def to99(key: str, reps: list[dict[str, Any]] = reps) -> str:
+            r = [f[key] / f["reach99_plain_s"] for f in reps if f[key] is not None]
+            return f"{np.median(r):.2f}x" if r else "never"
+
+        reached = sum(f["reach99_rule_s"] is not None for f in reps)
         lines.append(
             f"  margin {margin:4.0%}: stopped {sum(f['stopped'] for f in reps)} of "
-            f"{sum(f['trials'] for f in reps)} trials, final Pareto trials stopped "
-            f"{sum(f['pareto_stopped'] for f in reps)} of {sum(f['pareto'] for f in reps)}; "
-            f"time {ratio:.2f}x; final HV {min(kept):.3f}-{max(kept):.3f} of the run's; to 99 % HV "
-            + (
-                f"{np.median(r99):.2f}x ({len(r99)} of {len(reps)} seeds reach it)"
-                if r99
-                else "never"
-            )
+            f"{sum(f['trials'] for f in reps)}; final Pareto trials stopped "
+            f"{sum(f['pareto_stopped'] for f in reps)} of {sum(f['pareto'] for f in reps)} "
+            f"(seeds losing one: {sum(f['pareto_stopped'] > 0 for f in reps)} of {len(reps)}); "
+            f"time {ratio:.2f}x continued / {rerun:.2f}x rerun; final HV "
+            f"{min(kept):.3f}-{max(kept):.3f} of the run's; to 99 % of it "
+            f"{to99('reach99_rule_s')} / {to99('reach99_rerun_s')} ({reached} of {len(reps)} "
+            "seeds reach it)"
         )
     return "\n".join(lines)
 
