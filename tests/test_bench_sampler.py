@@ -106,6 +106,8 @@ def test_the_fidelity_replay_stops_what_the_rule_says_and_counts_the_pareto_loss
     assert (r["stopped"], r["pareto"], r["pareto_stopped"]) == (2, 3, 1)
     # 4 full runs of 3 s without the rule; with it 3 + 1 + 3 + 1
     assert (r["seconds_plain"], r["seconds_rule"]) == pytest.approx((12.0, 8.0))
+    # run again from the start, a kept one costs its short run too: 1 + 4 + 4 + 1
+    assert r["seconds_rerun"] == pytest.approx(10.0)
     # to (3, 3): (1,1), (0.5,2), (2,0.5) cover 4 + 2.5 + 2.5 - 2 - 2 - 1 + 1 = 5; without
     # the stopped (0.5, 2): 4 + 2.5 - 2 = 4.5, short of 99 % of 5
     assert (r["hv_plain"], r["hv_rule"]) == pytest.approx((5.0, 4.5))
@@ -114,6 +116,7 @@ def test_the_fidelity_replay_stops_what_the_rule_says_and_counts_the_pareto_loss
     wide = bench.fidelity_replay(REPLAYED, 1.5)
     assert (wide["stopped"], wide["pareto_stopped"], wide["hv_rule"]) == (1, 0, pytest.approx(5.0))
     assert wide["seconds_rule"] == pytest.approx(10.0)
+    assert wide["seconds_rerun"] == pytest.approx(13.0)
     assert wide["reach99_rule_s"] == pytest.approx(wide["reach100_rule_s"]) == pytest.approx(9.0)
 
 
