@@ -408,6 +408,13 @@ def hv_history(trials: Sequence[Mapping[str, Any]]) -> list[float]:
     return hv
 
 
+def recommended_j2(trials: Sequence[Mapping[str, Any]], n: int, budget: float = 1.0) -> float:
+    """What a user is recommended after ``n`` trials (``ocptune report``'s rule): the
+    lowest J2 among the feasible completed trials with J1 <= ``budget``; nan if none."""
+    j2 = [p[1] for p in _feasible_points(trials[:n]) if p is not None and p[0] <= budget]
+    return float(min(j2)) if j2 else math.nan
+
+
 def front_after(trials: Sequence[Mapping[str, Any]], n: int) -> np.ndarray:
     pts = [p for p in _feasible_points(trials[:n]) if p is not None]
     return non_dominated(np.asarray(pts)) if pts else np.zeros((0, 2))
@@ -440,6 +447,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             "seeds": [r["task"]["seed"] for r in runs],
             "hv": {},
             "igd": {},
+            "recommended": {},
             "history": histories,
         }
         for c in checkpoints:
@@ -448,6 +456,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             row["hv"][c] = _quartiles([h[c - 1] for h in histories])
             if len(inside):
                 row["igd"][c] = _quartiles([igd(front_after(r["trials"], c), inside) for r in runs])
+            row["recommended"][c] = _quartiles([recommended_j2(r["trials"], c) for r in runs])
         states = [t["state"] for r in runs for t in r["trials"]]
         row["pruned"] = states.count("pruned")
         row["failed"] = states.count("failed")
@@ -692,6 +701,19 @@ def text(result: dict[str, Any], header: str) -> str:
         cells = [
             f"{r['igd'][c]['median']:.4f} [{r['igd'][c]['q25']:.4f}, {r['igd'][c]['q75']:.4f}]"
             if c in r["igd"]
+            else "-"
+            for c in cps
+        ]
+        lines.append(f"{r['sampler']:<9} {r['variant']:<12}" + "".join(f"{c:>26}" for c in cells))
+    lines.append(
+        "recommended J2 (the report's rule: lowest J2 with J1 <= 1): median [q25, q75] over "
+        "seeds after N trials"
+    )
+    lines.append(f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>26}" for c in cps))
+    for r in result["rows"]:
+        cells = [
+            f"{q['median']:.4f} [{q['q25']:.4f}, {q['q75']:.4f}]"
+            if (q := r["recommended"].get(c))
             else "-"
             for c in cps
         ]

@@ -72,6 +72,10 @@ def test_only_feasible_completed_trials_count(bench: Any) -> None:
     assert bench.hv_history(trials) == pytest.approx([0.0, 2.0, 2.0, 2.0, 3.0])
     front = bench.front_after(trials, 5)
     assert sorted(map(tuple, front)) == [(1.0, 2.0), (2.0, 1.0)]
+    # the report's rule at J1 <= 1: (1, 2) after 2 trials, not the infeasible (0, 0)
+    assert bench.recommended_j2(trials, 1) != bench.recommended_j2(trials, 1)  # nan: none yet
+    assert bench.recommended_j2(trials, 5) == 2.0
+    assert bench.recommended_j2(trials, 5, budget=2.0) == 1.0
 
 
 def _trial(short: Any, full: Any, seconds: float = 3.0) -> dict[str, Any]:
