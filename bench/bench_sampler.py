@@ -10,8 +10,10 @@ two OOS scenarios (``oos_tracking``, ``oos_hybrid``) shortened to ``--sim-time``
 FMU plant, the default search space and spec of ``ocptune tune`` — and records after every
 trial the hypervolume (HV) of the feasible completed trials so far. The samplers:
 
-* ``ocptune``: the study's default, :func:`tuner.study.make_sampler` (multivariate, grouped
-  TPE with constant liar);
+* ``ocptune``: the study's default, :func:`tuner.study.make_sampler` (since this bench:
+  Optuna's TPE defaults with constant liar, which acts only between concurrent workers);
+* ``tpe_mv``: the default before this bench — multivariate, grouped TPE with constant liar
+  (``TPESampler(multivariate=True, group=True, constant_liar=True)``);
 * ``tpe``: ``optuna.samplers.TPESampler()`` with Optuna's defaults (independent TPE) — what
   a user's own Optuna script would use;
 * ``nsga2``: ``NSGAIISampler()`` (population 50);
@@ -91,7 +93,7 @@ from typing import Any
 
 import numpy as np
 
-SAMPLERS = ("ocptune", "tpe", "nsga2", "gp", "random")
+SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random")
 VARIANTS = ("plain", "constraints", "seeded", "fidelity")
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
@@ -189,6 +191,10 @@ def make_sampler(name: str, seed: int) -> Any:
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         if name == "ocptune":
             return ocptune_sampler(seed)
+        if name == "tpe_mv":  # ocptune's default before this bench
+            return optuna.samplers.TPESampler(
+                multivariate=True, group=True, constant_liar=True, seed=seed
+            )
         if name == "tpe":
             return optuna.samplers.TPESampler(seed=seed)
         if name == "nsga2":
@@ -484,21 +490,34 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "wins": _wins(groups, trials),
         "goal": _goal(groups),
         "fidelity": [
-            fidelity_replay(r, m) for m in MARGINS for r in groups.get(("ocptune", "fidelity"), [])
+            {"sampler": sampler, **fidelity_replay(r, m)}
+            for m in MARGINS
+            for (sampler, variant), runs in sorted(groups.items())
+            if variant == "fidelity"
+            for r in runs
         ],
     }
 
 
 def _goal(groups: Mapping[tuple[str, str], list[dict[str, Any]]]) -> dict[str, Any] | None:
-    """Issue's goal: the default's median HV at 150 trials against its median at 600
-    (plain variant; the 150-trial prefix of a 600-trial run is that run at 150)."""
-    runs = [r for r in groups.get(("ocptune", "plain"), []) if len(r["trials"]) >= 600]
-    if not runs:
+    """The issue's goal: the default's median HV at 150 trials against the previous
+    default's (``tpe_mv``) median at 600, the seed's budget (plain variant; where the
+    default's own runs reach 600, against those)."""
+    before = "tpe_mv" if ("tpe_mv", "plain") in groups else "ocptune"
+    long = [r for r in groups.get((before, "plain"), []) if len(r["trials"]) >= 600]
+    mine = [r for r in groups.get(("ocptune", "plain"), []) if len(r["trials"]) >= 150]
+    if not long or not mine:
         return None
-    histories = [hv_history(r["trials"]) for r in runs]
-    at150 = float(np.median([h[149] for h in histories]))
-    at600 = float(np.median([h[599] for h in histories]))
-    return {"seeds": len(runs), "hv150": at150, "hv600": at600, "ratio": at150 / at600}
+    at150 = float(np.median([hv_history(r["trials"])[149] for r in mine]))
+    at600 = float(np.median([hv_history(r["trials"])[599] for r in long]))
+    return {
+        "seeds": len(mine),
+        "against": before,
+        "against_seeds": len(long),
+        "hv150": at150,
+        "hv600": at600,
+        "ratio": at150 / at600,
+    }
 
 
 def _dominates(a: np.ndarray, b: np.ndarray) -> bool:
@@ -648,7 +667,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in result["rows"])]
     fig = Figure(figsize=(5.2 * len(variants), 4.2), layout="constrained")
     axes = fig.subplots(1, len(variants), squeeze=False, sharey=True)[0]
-    colours = dict(zip(SAMPLERS, ("C3", "C0", "C2", "C4", "C7"), strict=True))
+    colours = dict(zip(SAMPLERS, ("C3", "C1", "C0", "C2", "C4", "C7"), strict=True))
     floor = 1e-3  # a gap of 0 (the run found the whole union front) drawn here
     for ax, variant in zip(axes, variants, strict=True):
         for row in (r for r in result["rows"] if r["variant"] == variant):
@@ -751,9 +770,9 @@ def text(result: dict[str, Any], header: str) -> str:
     g = result.get("goal")
     if g:
         lines.append(
-            f"goal: the default's median HV at 150 trials {g['hv150']:.4f} = "
-            f"{100 * g['ratio']:.1f} % of its median at 600 ({g['hv600']:.4f}; "
-            f"{g['seeds']} seeds; goal >= 98 %)"
+            f"goal: the default's median HV at 150 trials {g['hv150']:.4f} ({g['seeds']} "
+            f"seeds) = {100 * g['ratio']:.1f} % of {g['against']}'s median at 600 "
+            f"({g['hv600']:.4f}, {g['against_seeds']} seeds; goal >= 98 %)"
         )
     if result.get("fidelity"):
         lines.append(
@@ -875,7 +894,7 @@ def tasks_of(args: argparse.Namespace) -> list[Task]:
                 if variant == "constraints" and sampler == "random":
                     continue  # random ignores constraints: the same candidates as plain
                 if variant == "fidelity" and sampler != "ocptune":
-                    continue  # the rule is an option of ocptune's study
+                    continue  # the rule would be an option of ocptune's study
                 n = args.trials_of.get(sampler, args.trials) if variant == "plain" else args.trials
                 out.append(Task(sampler, variant, seed, n))
     # the longest runs first: two workers then end together

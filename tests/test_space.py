@@ -224,7 +224,7 @@ def test_every_sampled_candidate_satisfies_the_constraints(space, period, seed) 
         study.tell(trial, (c.horizon, float(c.n_intervals)))
 
 
-def test_tpe_samples_in_bounds_and_models_one_interval_counts_parameters_jointly() -> None:
+def test_tpe_samples_in_bounds_and_each_interval_count_has_its_own_parameters() -> None:
     space = SearchSpace(intervals=(2, 3))
     study = optuna.create_study(directions=["minimize", "minimize"], sampler=make_sampler(1))
     for _ in range(40):  # 10 startup trials, 30 from the model
@@ -234,7 +234,8 @@ def test_tpe_samples_in_bounds_and_models_one_interval_counts_parameters_jointly
         # near the seed's MS* in the long run, and cheap
         j2 = (c.horizon - 4.6) ** 2 + (c.lengths[0] - 0.6) ** 2
         study.tell(trial, (float(c.n_intervals), j2))
-    # the decomposition TPESampler(group=True) models jointly, one group at a time
+    # the parameters come in one group per interval count (what a grouped TPE would model
+    # jointly): the space's names keep N_int = 2 and 3 apart
     groups = optuna.search_space._GroupDecomposedSearchSpace().calculate(study).search_spaces
     names = sorted(sorted(g) for g in groups)
     assert names == [
@@ -284,3 +285,19 @@ def test_impossible_spaces_are_refused() -> None:
         SearchSpace(length_bounds=(0.01, 1.0), horizon_bounds=(0.01, 0.12)).check(0.1)
     with pytest.raises(InvalidStudySpecError, match="subset"):
         SearchSpace(solvers=("snopt",))
+
+
+def test_one_worker_samples_as_optunas_default_tpe() -> None:
+    """The study's sampler is Optuna's default TPE with constant liar, which acts only on
+    RUNNING trials: told one by one, it samples what ``TPESampler(seed)`` samples — so
+    the bench's ``tpe`` runs measure the study's default (bench/bench_sampler.py)."""
+    space = SearchSpace()
+    sampled = []
+    for sampler in (make_sampler(7), optuna.samplers.TPESampler(seed=7)):
+        study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
+        for _ in range(30):  # 10 startup trials, 20 from the model
+            trial = study.ask()
+            c = space.suggest(trial, PERIOD)
+            study.tell(trial, ((c.horizon - 4.6) ** 2, float(c.n_intervals * c.n_nodes)))
+        sampled.append([t.params for t in study.trials])
+    assert sampled[0] == sampled[1]

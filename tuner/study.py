@@ -99,20 +99,20 @@ def set_trial_constraints(trial: optuna.Trial, values: Sequence[float]) -> None:
 
 
 def make_sampler(seed: int) -> optuna.samplers.TPESampler:
-    """Multi-objective TPE over a conditional space (seed 5.2).
+    """The study's sampler: multi-objective TPE (seed 5.2) with Optuna's defaults and
+    ``constant_liar``, which keeps concurrent workers from sampling the same point (it acts
+    only on RUNNING trials: one worker samples exactly as ``TPESampler(seed=seed)``).
 
-    ``multivariate`` must be set explicitly: for several objectives Optuna 5 defaults it to
-    False. ``group`` models each interval count's horizon and shares jointly;
-    ``constant_liar`` keeps concurrent workers from sampling the same point. In a study
-    with constraints the trials carry them (:func:`set_trial_constraints`) and the
-    sampler reads them from there: nothing to configure.
+    Independent, not multivariate and grouped TPE (the default before issue 14):
+    ``bench/bench_sampler.py`` on the OOS scenarios (30 s, 5 seeds; bench/README.md
+    "Samplers") found Optuna's default TPE at 99.1 % of the union front's hypervolume after
+    100 trials, above the multivariate grouped TPE in 5 of 5 seeds (95.6 %; 99.1 % only
+    after 600 trials). In a study with constraints the trials carry them
+    (:func:`set_trial_constraints`) and the sampler reads them from there.
     """
-    with warnings.catch_warnings():
-        # `group` and `constant_liar` are "experimental"
+    with warnings.catch_warnings():  # `constant_liar` was "experimental" before Optuna 5.1
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        return optuna.samplers.TPESampler(
-            multivariate=True, group=True, constant_liar=True, seed=seed
-        )
+        return optuna.samplers.TPESampler(seed=seed, constant_liar=True)
 
 
 def create_study(
