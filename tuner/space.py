@@ -2,8 +2,9 @@
 
 Parameters, conditional on N_int = n: ``n_nodes`` (N_l), ``n_intervals`` (n), the horizon
 ``horizon_k{n}`` [s] and n - 1 shares ``share_k{n}_{i}`` in [0, 1]; optionally ``solver``.
-The n in every name lets the grouped multivariate TPE (``tuner.study.make_sampler``) model
-one interval count's horizon and shares jointly.
+The n in every name keeps the parameters of each interval count apart (a grouped,
+multivariate TPE models one count's horizon and shares jointly; the study's default,
+``tuner.study.make_sampler``, is the independent TPE, see below).
 
 The feasible grids of n intervals are the lengths ``Δt_i ∈ [len_min, len_max]`` with the
 first one at least the control period (seed 3.4: ``t_adp,2 >= Δt``) and ``T = Σ Δt_i ∈
@@ -26,8 +27,10 @@ What a user gives up: the parameters are not lengths in seconds, so Optuna's own
 and importances of raw parameters show T and shares (``tuner.report`` converts to seconds;
 :meth:`SearchSpace.candidate` rebuilds the grid of stored parameters), and a known grid is
 enqueued through :meth:`SearchSpace.params_for`. A share means a length only given T and
-the earlier lengths, which the joint (multivariate, grouped) TPE models and an independent
-one would not. The prior of the random startup trials is uniform in T and the shares, not
+the earlier lengths, which a joint (multivariate, grouped) TPE models and the independent
+one does not; on the OOS bench the independent TPE reached the front sooner all the same
+(bench/README.md "Samplers": 99.1 % of the union front's hypervolume after 100 trials
+against 95.6 %, 5 seeds). The prior of the random startup trials is uniform in T and the shares, not
 in the lengths: earlier intervals get the wider ranges (default space, n = 3, 1e5 uniform
 parameter draws: mean lengths 1.80, 1.23, 1.23 s), and the larger space is explored more
 thinly (2.4 % of those draws fall in the seed's region, against 6.2 % of uniform draws
