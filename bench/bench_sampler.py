@@ -776,14 +776,17 @@ def text(result: dict[str, Any], header: str) -> str:
         )
     if result.get("fidelity"):
         lines.append(
-            "multi-fidelity replay (fidelity variant, ocptune), per stop margin: trials "
+            "multi-fidelity replay (fidelity variant), per sampler and stop margin: trials "
             "stopped and final Pareto trials among them (sums over seeds); evaluation time "
             "with the rule over without (sums), a kept candidate's closed loop continued "
             "from its short run / run again; time to 99 % of the run's final HV over "
             "without (median over seeds)"
         )
-    for margin in MARGINS:
-        reps = [f for f in result.get("fidelity", []) if f["margin"] == margin]
+    fidelity = result.get("fidelity", [])
+    for sampler, margin in [
+        (s, m) for s in dict.fromkeys(f["sampler"] for f in fidelity) for m in MARGINS
+    ]:
+        reps = [f for f in fidelity if f["margin"] == margin and f["sampler"] == sampler]
         if not reps:
             continue
         plain = sum(f["seconds_plain"] for f in reps)
@@ -797,7 +800,7 @@ def text(result: dict[str, Any], header: str) -> str:
 
         reached = sum(f["reach99_rule_s"] is not None for f in reps)
         lines.append(
-            f"  margin {margin:4.0%}: stopped {sum(f['stopped'] for f in reps)} of "
+            f"  {sampler} margin {margin:4.0%}: stopped {sum(f['stopped'] for f in reps)} of "
             f"{sum(f['trials'] for f in reps)}; final Pareto trials stopped "
             f"{sum(f['pareto_stopped'] for f in reps)} of {sum(f['pareto'] for f in reps)} "
             f"(seeds losing one: {sum(f['pareto_stopped'] > 0 for f in reps)} of {len(reps)}); "
@@ -893,8 +896,6 @@ def tasks_of(args: argparse.Namespace) -> list[Task]:
             for sampler in args.samplers.split(","):
                 if variant == "constraints" and sampler == "random":
                     continue  # random ignores constraints: the same candidates as plain
-                if variant == "fidelity" and sampler != "ocptune":
-                    continue  # the rule would be an option of ocptune's study
                 n = args.trials_of.get(sampler, args.trials) if variant == "plain" else args.trials
                 out.append(Task(sampler, variant, seed, n))
     # the longest runs first: two workers then end together

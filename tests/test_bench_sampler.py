@@ -124,34 +124,37 @@ def test_the_fidelity_replay_stops_what_the_rule_says_and_counts_the_pareto_loss
     assert wide["reach99_rule_s"] == pytest.approx(wide["reach100_rule_s"]) == pytest.approx(9.0)
 
 
-def test_the_goal_compares_the_default_at_150_with_its_own_600(bench: Any) -> None:
-    # HV 1 from trial 1 on ((2, 2) to (3, 3)), 4 from trial 301 on ((1, 1))
+def test_the_goal_compares_the_default_at_150_with_the_previous_default_at_600(
+    bench: Any,
+) -> None:
+    # tpe_mv (the previous default): HV 1 from trial 1 on ((2, 2) to (3, 3)), 4 from
+    # trial 301 on ((1, 1)); the default: 2.25 from trial 1 on ((1.5, 1.5))
     trials = [{"state": "pruned"} for _ in range(600)]
     trials[0] = {"state": "complete", "values": [2.0, 2.0]}
     trials[300] = {"state": "complete", "values": [1.0, 1.0]}
     short = [{"state": "complete", "values": [1.5, 1.5]}] + [{"state": "pruned"}] * 149
     for t in [*trials, *short]:
         t.update(sample_s=0.0, evaluate_s=1.0)
+    task = {"variant": "plain", "seed": 0}
     records = [
-        {
-            "task": {"sampler": "ocptune", "variant": "plain", "seed": 0},
-            "trials": trials,
-            "seconds": 1,
-        },
-        {
-            "task": {"sampler": "random", "variant": "plain", "seed": 0},
-            "trials": short,
-            "seconds": 1,
-        },
+        {"task": {**task, "sampler": "tpe_mv"}, "trials": trials, "seconds": 1},
+        {"task": {**task, "sampler": "ocptune"}, "trials": short, "seconds": 1},
     ]
     result = bench.analyse(records, 150)
-    assert result["goal"] == {"seeds": 1, "hv150": 1.0, "hv600": 4.0, "ratio": 0.25}
+    assert result["goal"] == {
+        "seeds": 1,
+        "against": "tpe_mv",
+        "against_seeds": 1,
+        "hv150": 2.25,
+        "hv600": 4.0,
+        "ratio": 2.25 / 4.0,
+    }
     rows = {r["sampler"]: r for r in result["rows"]}
-    assert set(rows["ocptune"]["hv"]) == {50, 100, 150, 300, 600}
-    assert set(rows["random"]["hv"]) == {50, 100, 150}  # its runs end at 150
-    assert rows["random"]["hv"][150]["median"] == pytest.approx(1.5**2)
+    assert set(rows["tpe_mv"]["hv"]) == {50, 100, 150, 300, 600}
+    assert set(rows["ocptune"]["hv"]) == {50, 100, 150}  # its runs end at 150
+    assert rows["tpe_mv"]["hv"][150]["median"] == pytest.approx(1.0)
     (win,) = result["wins"]
-    assert (win["at"], win["ocptune_higher"]) == (100, 0)  # 1 < 2.25
+    assert (win["against"], win["at"], win["ocptune_higher"]) == ("tpe_mv", 100, 1)  # 2.25 > 1
 
 
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
@@ -178,6 +181,7 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
             ("ocptune", "fidelity"),
             ("ocptune", "plain"),
             ("ocptune", "seeded"),
+            ("random", "fidelity"),
             ("random", "plain"),
             ("random", "seeded"),
         ]
@@ -202,6 +206,7 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
         assert t["short"]["evaluate_s"] > 0
     assert {f["margin"] for f in result["fidelity"]} == set(bench.MARGINS)
     assert all(f["trials"] == 6 for f in result["fidelity"])
+    assert {f["sampler"] for f in result["fidelity"]} == {"ocptune", "random"}
     again = _run(tmp_path)
-    assert "6 runs, 6 found" in again.stderr and "running 0" in again.stderr
+    assert "7 runs, 7 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]
