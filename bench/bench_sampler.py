@@ -496,6 +496,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             if variant == "fidelity"
             for r in runs
         ],
+        "fidelity_ranks": fidelity_ranks(records),
     }
 
 
@@ -691,6 +692,37 @@ def plot(result: dict[str, Any], path: Path) -> None:
     fig.savefig(path, dpi=110)
 
 
+def _front_range(front: Sequence[Sequence[float]]) -> str:
+    if not len(front):
+        return ""
+    a = np.asarray(front, dtype=float)
+    return (
+        f" (J1 {a[:, 0].min():.3f}-{a[:, 0].max():.3f}, J2 {a[:, 1].min():.4f}-{a[:, 1].max():.4f})"
+    )
+
+
+def fidelity_ranks(records: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """How the short runs rank the candidates against their full runs: Spearman's rho of
+    J1 and of J2 over the trials of the ``fidelity`` runs complete in both."""
+    from scipy.stats import spearmanr
+
+    pairs = [
+        (t["short"]["values"], t["values"])
+        for r in records
+        if r["task"]["variant"] == "fidelity"
+        for t in r["trials"]
+        if t["state"] == "complete" and (t.get("short") or {}).get("state") == "complete"
+    ]
+    if len(pairs) < 3:
+        return None
+    short, full = (np.asarray(v, dtype=float) for v in zip(*pairs, strict=True))
+    return {
+        "trials": len(pairs),
+        "J1": float(spearmanr(short[:, 0], full[:, 0]).statistic),
+        "J2": float(spearmanr(short[:, 1], full[:, 1]).statistic),
+    }
+
+
 def text(result: dict[str, Any], header: str) -> str:
     cps = result["checkpoints"]
     lines = [header]
@@ -698,6 +730,7 @@ def text(result: dict[str, Any], header: str) -> str:
         f"hypervolume to reference (J1, J2) = {tuple(result['reference'])} (objectives are "
         "ratios to the baseline, no further normalisation; max 9); union front of all runs: "
         f"{len(result['union_front'])} points, HV {result['union_hv']:.4f}"
+        + _front_range(result["union_front"])
     )
     lines.append("HV: median [q25, q75] over seeds after N trials (% of the union front's HV)")
     head = f"{'sampler':<9} {'variant':<12}" + "".join(f"{'N=' + str(c):>29}" for c in cps)
@@ -781,6 +814,12 @@ def text(result: dict[str, Any], header: str) -> str:
             "with the rule over without (sums), a kept candidate's closed loop continued "
             "from its short run / run again; time to 99 % of the run's final HV over "
             "without (median over seeds)"
+        )
+    ranks = result.get("fidelity_ranks")
+    if ranks:
+        lines.append(
+            f"  the short runs rank the candidates as their full runs do: Spearman rho J1 "
+            f"{ranks['J1']:.3f}, J2 {ranks['J2']:.3f} ({ranks['trials']} trials complete in both)"
         )
     fidelity = result.get("fidelity", [])
     for sampler, margin in [
