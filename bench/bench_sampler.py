@@ -599,7 +599,9 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
         "reach99_plain_s": reach(curve_plain, 0.99),
         "reach99_rule_s": reach(curve_rule, 0.99),
         "reach99_rerun_s": reach(curve_rerun, 0.99),
+        "reach100_plain_s": reach(curve_plain, 1.0),
         "reach100_rule_s": reach(curve_rule, 1.0),
+        "reach100_rerun_s": reach(curve_rerun, 1.0),
     }
 
 
@@ -812,8 +814,8 @@ def text(result: dict[str, Any], header: str) -> str:
             "multi-fidelity replay (fidelity variant), per sampler and stop margin: trials "
             "stopped and final Pareto trials among them (sums over seeds); evaluation time "
             "with the rule over without (sums), a kept candidate's closed loop continued "
-            "from its short run / run again; time to 99 % of the run's final HV over "
-            "without (median over seeds)"
+            "from its short run / run again; time to 99 % of the run's final HV, and to "
+            "all of it, over without (median over seeds)"
         )
     ranks = result.get("fidelity_ranks")
     if ranks:
@@ -833,8 +835,8 @@ def text(result: dict[str, Any], header: str) -> str:
         rerun = sum(f["seconds_rerun"] for f in reps) / plain
         kept = [f["hv_rule"] / f["hv_plain"] if f["hv_plain"] else math.nan for f in reps]
 
-        def to99(key: str, reps: list[dict[str, Any]] = reps) -> str:
-            r = [f[key] / f["reach99_plain_s"] for f in reps if f[key] is not None]
+        def to99(key: str, reps: list[dict[str, Any]] = reps, base: str = "reach99_plain_s") -> str:
+            r = [f[key] / f[base] for f in reps if f[key] is not None and f[base]]
             return f"{np.median(r):.2f}x" if r else "never"
 
         reached = sum(f["reach99_rule_s"] is not None for f in reps)
@@ -846,7 +848,9 @@ def text(result: dict[str, Any], header: str) -> str:
             f"time {ratio:.2f}x continued / {rerun:.2f}x rerun; final HV "
             f"{min(kept):.3f}-{max(kept):.3f} of the run's; to 99 % of it "
             f"{to99('reach99_rule_s')} / {to99('reach99_rerun_s')} ({reached} of {len(reps)} "
-            "seeds reach it)"
+            "seeds reach it), to all of it "
+            f"{to99('reach100_rule_s', base='reach100_plain_s')} / "
+            f"{to99('reach100_rerun_s', base='reach100_plain_s')}"
         )
     return "\n".join(lines)
 
