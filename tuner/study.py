@@ -43,7 +43,7 @@ from typing import Any
 import optuna
 
 from ocptune.storage import make_storage
-from ocptune.tuner.errors import InvalidStudySpecError, UnknownStudyError
+from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, UnknownStudyError
 from ocptune.tuner.objective import CONSTRAINT_NAMES, Evaluator
 from ocptune.tuner.space import SearchSpace, scenario_timing
 from ocptune.tuner.spec import StudySpec
@@ -91,7 +91,9 @@ def set_trial_constraints(trial: optuna.Trial, values: Sequence[float]) -> None:
     across an outage sets it again: Optuna keeps the first and warns, which is dropped).
     """
     if len(values) != len(CONSTRAINT_NAMES):
-        raise ValueError(f"expected {len(CONSTRAINT_NAMES)} constraint values, got {values!r}")
+        raise InvalidOptionError(
+            f"expected {len(CONSTRAINT_NAMES)} constraint values {CONSTRAINT_NAMES}, got {values!r}"
+        )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # "already set": a retried call
         for name, value in zip(CONSTRAINT_NAMES, values, strict=True):
