@@ -41,7 +41,13 @@ the share of the run's final Pareto trials the rule would have stopped, and the 
 time it needs to reach the full run's hypervolume (a stopped candidate costs its short run,
 a kept one its full run: a real implementation continues the closed loop from the short
 run). The replay tells the sampler every full run, which a study with the rule would not:
-it measures the rule's verdicts, not the changed search.
+it measures the rule's verdicts, not the changed search;
+``short`` — the rule as a study runs it (``StudySpec.short_time = --short-time``, margin
+5 %, :mod:`tuner.fidelity`): each candidate's closed loops pause after ``--short-time``
+seconds and go on only if the front's short runs do not dominate it; a stopped candidate
+is PRUNED and the sampler never sees its full run. Compare it with ``plain`` by the
+evaluation time each run needs to reach a share of the union front's HV (the table
+"time to ..."): run both in one bench, so that the machine's load is the same for both.
 
 **Normalisation and reference point.** The objectives are the study's: J1 the mean ratio of
 the 95 % quantile of the CPU solve time to the baseline's, J2 the mean ratio of the
@@ -94,7 +100,7 @@ from typing import Any
 import numpy as np
 
 SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random")
-VARIANTS = ("plain", "constraints", "seeded", "fidelity")
+VARIANTS = ("plain", "constraints", "seeded", "fidelity", "short")
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
 #: trial counts the tables report (those up to --trials, and --trials itself)
@@ -223,6 +229,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
     import optuna
     from optuna.trial import TrialState
 
+    from ocptune.tuner import fidelity
     from ocptune.tuner.errors import InfeasibleCandidate
     from ocptune.tuner.objective import CONSTRAINT_ATTR, CONSTRAINT_NAMES, Evaluator
     from ocptune.tuner.study import configuration_params, set_trial_constraints
@@ -245,6 +252,14 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
         directions=["minimize", "minimize"],
         sampler=make_sampler(task.sampler, task.seed),
     )
+    rule = task.variant == "short"
+    if rule:  # the shipped rule: the evaluator pauses its loops at short_time
+        import dataclasses
+
+        spec = dataclasses.replace(spec, short_time=config["short_time"])
+        evaluator = Evaluator(spec)
+        baseline = {n: {**baseline[n], "short": config["short_baseline"][n]} for n in baseline}
+        evaluator.set_local_baseline(baseline)
     if task.variant == "seeded":
         for i, grid in enumerate(SEED_GRIDS):
             study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
@@ -262,13 +277,16 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
         }
         if short is not None:
             row["short"] = _short_run(short, candidate, config["short_baseline"])
+        front = fidelity.front_short_values(study) if rule else None
         t_full = time.perf_counter()
         try:
-            evaluation = evaluator.evaluate(candidate, baseline)
+            evaluation = evaluator.evaluate(candidate, baseline, front)
         except InfeasibleCandidate as exc:
             t2 = time.perf_counter()
             study.tell(trial, state=TrialState.PRUNED)
             row.update(state="pruned", reason=exc.reason)
+            if rule and "short_values" in exc.attrs:
+                row["short_values"] = exc.attrs["short_values"]
         except Exception as exc:  # a fault, not the candidate's: the worker records FAIL
             t2 = time.perf_counter()
             study.tell(trial, state=TrialState.FAIL)
@@ -278,6 +296,9 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
             if CONSTRAINT_ATTR in evaluation.attrs:
                 trial.set_user_attr(CONSTRAINT_ATTR, evaluation.attrs[CONSTRAINT_ATTR])
                 set_trial_constraints(trial, evaluation.attrs[CONSTRAINT_ATTR])
+            if rule and "short_values" in evaluation.attrs:
+                trial.set_user_attr("short_values", evaluation.attrs["short_values"])
+                row["short_values"] = evaluation.attrs["short_values"]
             study.tell(trial, list(evaluation.values))
             row.update(state="complete", values=list(evaluation.values))
             if CONSTRAINT_ATTR in evaluation.attrs:
@@ -479,6 +500,27 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             np.median([t["evaluate_s"] for r in runs for t in r["trials"]])
         )
         row["run_minutes_median"] = float(np.median([r["seconds"] for r in runs]) / 60)
+        row["dominated"] = sum(
+            1
+            for r in runs
+            for t in r["trials"]
+            if t["state"] == "pruned" and "dominated" in t.get("reason", "")
+        )
+        row["evaluate_s_total"] = _quartiles(
+            [sum(t["evaluate_s"] for t in r["trials"]) for r in runs]
+        )
+        row["reach_s"] = {}
+        for share in REACH:
+            times = [
+                _reach_s(r["trials"], h, share * union_hv)
+                for r, h in zip(runs, histories, strict=True)
+            ]
+            got = [t for t in times if t is not None]
+            row["reach_s"][share] = {
+                **(_quartiles(got) if got else {"median": math.nan}),
+                "reached": len(got),
+                "runs": len(runs),
+            }
         rows.append(row)
     return {
         "reference": list(REFERENCE),
@@ -498,6 +540,23 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         ],
         "fidelity_ranks": fidelity_ranks(records),
     }
+
+
+#: shares of the union front's HV whose evaluation time to reach is reported per row
+REACH = (0.95, 0.98, 0.99)
+
+
+def _reach_s(
+    trials: Sequence[Mapping[str, Any]], history: Sequence[float], hv: float
+) -> float | None:
+    """Evaluation seconds (the trials' ``evaluate_s`` summed) until the run's HV reaches
+    ``hv``; None if it never does."""
+    spent = 0.0
+    for t, h in zip(trials, history, strict=True):
+        spent += t["evaluate_s"]
+        if h >= hv:
+            return spent
+    return None
 
 
 def _goal(groups: Mapping[tuple[str, str], list[dict[str, Any]]]) -> dict[str, Any] | None:
@@ -782,6 +841,34 @@ def text(result: dict[str, Any], header: str) -> str:
             f"{r['infeasible_complete']:<4} sample {1e3 * r['sample_s_median']:7.1f} ms, "
             f"evaluate {r['evaluate_s_median']:.2f} s, run {r['run_minutes_median']:.1f} min"
         )
+    lines.append(
+        "evaluation time to reach a share of the union front's HV: median [q25, q75] over "
+        "the seeds that reach it, in minutes (reached/runs); the whole run's evaluation time; "
+        "trials pruned as dominated (short variant)"
+    )
+    lines.append(
+        f"{'sampler':<9} {'variant':<12}"
+        + "".join(f"{f'{100 * s:.0f} %':>24}" for s in REACH)
+        + f"{'all trials':>24}{'dominated':>11}"
+    )
+    for r in result["rows"]:
+        cells = []
+        for share in REACH:
+            q = r["reach_s"][share]
+            if not q["reached"]:
+                cells.append(f"never (0/{q['runs']})")
+                continue
+            cells.append(
+                f"{q['median'] / 60:.1f} [{q['q25'] / 60:.1f}, {q['q75'] / 60:.1f}] "
+                f"({q['reached']}/{q['runs']})"
+            )
+        tot = r["evaluate_s_total"]
+        cells.append(f"{tot['median'] / 60:.1f} [{tot['q25'] / 60:.1f}, {tot['q75'] / 60:.1f}]")
+        lines.append(
+            f"{r['sampler']:<9} {r['variant']:<12}"
+            + "".join(f"{c:>24}" for c in cells)
+            + f"{r['dominated']:>11}"
+        )
     if result["repeats"]:
         lines.append(
             "the same configuration in every seeded run (the evaluation's noise): J1 and J2 "
@@ -918,7 +1005,7 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         ap.error(f"unknown samplers or variants {bad}: samplers {SAMPLERS}, variants {VARIANTS}")
     if args.trials < 1 or args.seeds < 1 or args.workers < 1 or not args.sim_time > 0:
         ap.error("--trials, --seeds and --workers must be >= 1 and --sim-time > 0")
-    fidelity = "fidelity" in args.variants.split(",") and not args.found
+    fidelity = any(v in ("fidelity", "short") for v in args.variants.split(",")) and not args.found
     if fidelity and not 0 < args.short_time < args.sim_time:
         ap.error("0 < --short-time < --sim-time must hold")
     trials_of = {}
@@ -970,7 +1057,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     baseline = _prepare(args.out, config)
     if args.found:
         return _report_found(args, config, baseline)
-    if "fidelity" in args.variants.split(","):
+    if any(v in ("fidelity", "short") for v in args.variants.split(",")):
         config["short_baseline"] = _prepare_short(args.out, config)
     tasks = tasks_of(args)
     todo = [t for t in tasks if not (args.out / "runs" / f"{t.key}.json").exists()]

@@ -50,6 +50,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -66,6 +67,7 @@ __all__ = [
     "OUTCOMES",
     "OUTCOME_MEANINGS",
     "OUTCOME_WORDS",
+    "ClosedLoop",
     "ClosedLoopResult",
     "EarlyStop",
     "RunRecord",
@@ -636,157 +638,195 @@ def _applied_input(
     return np.zeros(res.solution.nlp.problem.nu), "zero"
 
 
-def _run_one(
-    scenario: Scenario,
-    solver: Solver,
-    plant: Any,
-    x0: np.ndarray,
-    n_steps: int,
-    stage_cost: ca.Function,
-    tick: Callable[[], None] | None,
-    borders: Any = None,
-    predict_at: frozenset[int] = frozenset(),
-    watch: _StopWatch | None = None,
-) -> RunRecord:
-    """One run. The loop does only what a real controller does (solve, apply, measure);
-    references, costs, signals, checks and the predictions of the steps ``predict_at`` are
-    evaluated on the recorded results afterwards.
+class _Run:
+    """One run from one initial state, advanced in pieces (:meth:`advance`) and recorded
+    at any step (:meth:`record`). The loop does only what a real controller does (solve,
+    apply, measure); references, costs, signals, checks and the predictions of the steps
+    ``predict_at`` are evaluated on the recorded results in :meth:`record`.
     """
-    problem = scenario.problem
-    dt = scenario.control_period
-    nx, nu = problem.nx, problem.nu
-    K = n_steps
-    # values the loop creates itself go into lists, made arrays after the loop (the same
-    # values): a list append 0.04 µs against 0.11 µs for a store into a numpy element and
-    # 0.24 µs into a row (timeit, warm, the call included; seven per step, more right
-    # after a solve with the interpreter's caches cold). What the plant returns is copied
-    # into rows: a plant may reuse its arrays.
-    xs = np.empty((K + 1, nx))
-    applied = np.empty((K, nu))
-    us_l: list[np.ndarray] = []
-    ureq_l: list[np.ndarray] = []
-    wall_l: list[float] = []
-    bare_l: list[float] = []
-    cpu_l: list[float] = []
-    iters_l: list[int] = []
-    ok_l: list[bool] = []
-    status: list[str] = []
-    fallback: list[str] = []
-    applied_input = getattr(plant, "applied_input", None)
-    u_min, u_max = problem.u_min, problem.u_max
 
-    plant.reset(x0, 0.0)
-    x = np.asarray(x0, dtype=float).copy()
-    last_good: tuple[int, SolveResult] | None = None  # last converged solve (step, result)
-    usable: tuple[int, SolveResult] | None = None  # last converged or usable-limit solve
-    kept: dict[int, SolveResult] = {}  # the solves whose plans are shown (predict_at)
-    adjust = scenario.adjust_reference
-    reference_fn = scenario.reference
-    t_start = time.perf_counter()
-    for k in range(K):
-        t = k * dt
-        if adjust is None:
-            reference: Any = reference_fn
+    def __init__(
+        self,
+        scenario: Scenario,
+        solver: Solver,
+        plant: Any,
+        x0: np.ndarray,
+        n_steps: int,
+        stage_cost: ca.Function,
+        tick: Callable[[], None] | None,
+        borders: Any = None,
+        predict_at: frozenset[int] = frozenset(),
+        watch: _StopWatch | None = None,
+    ) -> None:
+        self.scenario, self.solver, self.plant = scenario, solver, plant
+        self.stage_cost, self.tick, self.borders = stage_cost, tick, borders
+        self.predict_at, self.watch = predict_at, watch
+        problem = scenario.problem
+        #: steps planned; ``k`` steps made so far; ``stopped``: its stop rule ended it
+        self.n_steps = n_steps
+        self.k = 0
+        self.stopped = False
+        # values the loop creates itself go into lists, made arrays in record() (the same
+        # values): a list append 0.04 µs against 0.11 µs for a store into a numpy element
+        # and 0.24 µs into a row (timeit, warm, the call included; seven per step, more
+        # right after a solve with the interpreter's caches cold). What the plant returns
+        # is copied into rows: a plant may reuse its arrays.
+        self.xs = np.empty((n_steps + 1, problem.nx))
+        self.applied = np.empty((n_steps, problem.nu))
+        self.lists: tuple[list[Any], ...] = tuple([] for _ in range(9))
+        self.loop_time = 0.0
+        self.last_good: tuple[int, SolveResult] | None = None  # last converged (step, result)
+        self.usable: tuple[int, SolveResult] | None = None  # ... or usable-limit solve
+        self.kept: dict[int, SolveResult] = {}  # the solves whose plans are shown (predict_at)
+        plant.reset(x0, 0.0)
+        self.x = np.asarray(x0, dtype=float).copy()
+
+    @property
+    def done(self) -> bool:
+        return self.stopped or self.k >= self.n_steps
+
+    def advance(self, until: int) -> None:
+        """Make the steps ``self.k .. until - 1`` (to at most :attr:`n_steps`), unless the
+        stop rule ends the run first."""
+        if self.done:
+            return
+        scenario, solver, plant, watch = self.scenario, self.solver, self.plant, self.watch
+        problem = scenario.problem
+        dt = scenario.control_period
+        K = min(until, self.n_steps)
+        xs, applied = self.xs, self.applied
+        us_l, ureq_l, wall_l, bare_l, cpu_l, iters_l, ok_l, status, fallback = self.lists
+        applied_input = getattr(plant, "applied_input", None)
+        u_min, u_max = problem.u_min, problem.u_max
+        tick, borders, predict_at, kept = self.tick, self.borders, self.predict_at, self.kept
+        x, last_good, usable = self.x, self.last_good, self.usable
+        adjust = scenario.adjust_reference
+        reference_fn = scenario.reference
+        stage_params = scenario.stage_params
+        k = self.k
+        t_start = time.perf_counter()
+        for k in range(self.k, K):
+            t = k * dt
+            if adjust is None:
+                reference: Any = reference_fn
+            else:
+
+                def reference(times: np.ndarray, x_meas: np.ndarray = x) -> np.ndarray:
+                    return adjust(x_meas, reference_fn(times))
+
+            warm, shift = _warm_start(k, usable, dt)
+            res = solver.solve(
+                x,
+                reference,
+                stage_params=stage_params,
+                t0=t,
+                warm_start=warm,
+                shift=shift,
+                borders=borders,
+            )
+            u_req = res.u0
+            if res.success:  # what _applied_input returns then, without calling it
+                u, note = u_req, ""
+                last_good = usable = (k, res)
+            else:
+                u, note = _applied_input(res, k, last_good, dt)
+                if res.iteration_limit and np.all(np.isfinite(res.x)):
+                    # the cap interrupted a solve under way: its iterate is progress
+                    usable = (k, res)
+                logger.debug(
+                    "t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note
+                )
+            u = np.minimum(np.maximum(u, u_min), u_max)
+            xs[k] = x
+            us_l.append(u)
+            ureq_l.append(u_req)
+            wall_l.append(res.wall_time)
+            cpu_l.append(res.cpu_time)
+            iters_l.append(res.iterations)
+            ok_l.append(res.success)
+            bare_l.append(res.solver_time)
+            if k in predict_at:
+                kept[k] = res
+            status.append(res.status)
+            fallback.append(note)
+            x = plant.step(u, dt)
+            applied[k] = u if applied_input is None else applied_input()
+            if tick is not None:
+                tick()
+            if watch is not None:
+                xs[k + 1] = x
+                if watch.after_step(k, note, xs, applied, dt):
+                    self.stopped = True  # the verdict is decided: the run ends here
+                    break
         else:
+            k = K - 1
+        self.loop_time += time.perf_counter() - t_start
+        self.k = max(self.k, k + 1)
+        self.x, self.last_good, self.usable = x, last_good, usable
 
-            def reference(times: np.ndarray, x_meas: np.ndarray = x) -> np.ndarray:
-                return adjust(x_meas, reference_fn(times))
-
-        warm, shift = _warm_start(k, usable, dt)
-        res = solver.solve(
-            x,
-            reference,
-            stage_params=scenario.stage_params,
-            t0=t,
-            warm_start=warm,
-            shift=shift,
-            borders=borders,
-        )
-        u_req = res.u0
-        if res.success:  # what _applied_input returns then, without calling it
-            u, note = u_req, ""
-            last_good = usable = (k, res)
+    def record(self) -> RunRecord:
+        """The run so far: its :attr:`k` steps (all of them once it is :attr:`done`)."""
+        scenario = self.scenario
+        problem = scenario.problem
+        dt = scenario.control_period
+        nu = problem.nu
+        u_min, u_max = problem.u_min, problem.u_max
+        K = self.k
+        xs, applied = self.xs[: K + 1].copy(), self.applied[:K].copy()
+        xs[K] = self.x
+        us_l, ureq_l, wall_l, bare_l, cpu_l, iters_l, ok_l, status, fallback = self.lists
+        us = np.array(us_l, dtype=float).reshape(K, nu)
+        ureq = np.array(ureq_l, dtype=float).reshape(K, nu)
+        times = np.arange(K) * dt
+        t_all = np.arange(K + 1) * dt
+        reference_fn, adjust = scenario.reference, scenario.adjust_reference
+        refs = np.asarray(reference_fn(t_all), dtype=float)
+        if adjust is not None:
+            refs = np.stack([adjust(xs[k], refs[k : k + 1])[0] for k in range(K + 1)])
+        if K:
+            costs = np.asarray(self.stage_cost.map(K)(xs[:K].T, us.T, refs[:K].T)).ravel()
         else:
-            u, note = _applied_input(res, k, last_good, dt)
-            if res.iteration_limit and np.all(np.isfinite(res.x)):
-                usable = (k, res)  # the cap interrupted a solve under way: its iterate is progress
-            logger.debug("t=%.3f s: %s failed (%s); fallback %s", t, solver.name, res.status, note)
-        u = np.minimum(np.maximum(u, u_min), u_max)
-        xs[k] = x
-        us_l.append(u)
-        ureq_l.append(u_req)
-        wall_l.append(res.wall_time)
-        cpu_l.append(res.cpu_time)
-        iters_l.append(res.iterations)
-        ok_l.append(res.success)
-        bare_l.append(res.solver_time)
-        if k in predict_at:
-            kept[k] = res
-        status.append(res.status)
-        fallback.append(note)
-        x = plant.step(u, dt)
-        applied[k] = u if applied_input is None else applied_input()
-        if tick is not None:
-            tick()
-        if watch is not None:
-            xs[k + 1] = x
-            if watch.after_step(k, note, xs, applied, dt):
-                K = k + 1  # the verdict is decided: the run ends here, cut to its steps
-                xs, applied = xs[: K + 1], applied[:K]
-                break
-    loop_time = time.perf_counter() - t_start
-    xs[K] = x
-    us = np.array(us_l, dtype=float).reshape(K, nu)
-    ureq = np.array(ureq_l, dtype=float).reshape(K, nu)
-    wall = np.array(wall_l, dtype=float)
-    bare = np.array(bare_l, dtype=float)
-    cpu = np.array(cpu_l, dtype=float)
-    iters = np.array(iters_l, dtype=int)
-    ok = np.array(ok_l, dtype=bool)
-    times = np.arange(K) * dt
-    t_all = np.arange(K + 1) * dt
-    refs = np.asarray(reference_fn(t_all), dtype=float)
-    if adjust is not None:
-        refs = np.stack([adjust(xs[k], refs[k : k + 1])[0] for k in range(K + 1)])
-    costs = np.asarray(stage_cost.map(K)(xs[:K].T, us.T, refs[:K].T)).ravel()
-    checks: dict[str, np.ndarray] = {
-        "input_violation": np.maximum(np.max(np.maximum(ureq - u_max, u_min - ureq), axis=1), 0.0)
-    }
-    params = (
-        np.asarray(scenario.stage_params(t_all[1:]))
-        if scenario.stage_params is not None
-        else np.zeros((K, 0))
-    )
-    for name, fn in scenario.plant_checks.items():
-        checks[name] = np.asarray(fn(xs[1:], applied, params), dtype=float)
-    signals = {name: fn(xs[:K], refs[:K]) for name, fn in scenario.signals.items()}
-    predictions = {}
-    for k, res in kept.items():
-        s = np.linspace(0.0, float(res.solution.borders[-1]), _PREDICTION_SAMPLES)
-        predictions[k] = {
-            "t": k * dt + s,
-            "x": res.solution.state_at(s),
-            "u": res.solution.control_at(s),
+            costs = np.zeros(0)
+        checks: dict[str, np.ndarray] = {
+            "input_violation": np.maximum(
+                np.max(np.maximum(ureq - u_max, u_min - ureq), axis=1, initial=-np.inf), 0.0
+            )
         }
-    return RunRecord(
-        t=times,
-        x=xs,
-        u=us,
-        u_requested=ureq,
-        reference=refs,
-        solve_wall=wall,
-        solver_time=bare,
-        solve_cpu=cpu,
-        iterations=iters,
-        success=ok,
-        status=tuple(status),
-        fallback=tuple(fallback),
-        stage_cost=costs,
-        signals=signals,
-        checks=checks,
-        loop_time=loop_time,
-        predictions=predictions,
-    )
+        params = (
+            np.asarray(scenario.stage_params(t_all[1:]))
+            if scenario.stage_params is not None and K
+            else np.zeros((K, 0))
+        )
+        for name, fn in scenario.plant_checks.items():
+            checks[name] = np.asarray(fn(xs[1:], applied, params), dtype=float)
+        signals = {name: fn(xs[:K], refs[:K]) for name, fn in scenario.signals.items()}
+        predictions = {}
+        for k, res in self.kept.items():
+            s = np.linspace(0.0, float(res.solution.borders[-1]), _PREDICTION_SAMPLES)
+            predictions[k] = {
+                "t": k * dt + s,
+                "x": res.solution.state_at(s),
+                "u": res.solution.control_at(s),
+            }
+        return RunRecord(
+            t=times,
+            x=xs,
+            u=us,
+            u_requested=ureq,
+            reference=refs,
+            solve_wall=np.array(wall_l, dtype=float),
+            solver_time=np.array(bare_l, dtype=float),
+            solve_cpu=np.array(cpu_l, dtype=float),
+            iterations=np.array(iters_l, dtype=int),
+            success=np.array(ok_l, dtype=bool),
+            status=tuple(status),
+            fallback=tuple(fallback),
+            stage_cost=costs,
+            signals=signals,
+            checks=checks,
+            loop_time=self.loop_time,
+            predictions=predictions,
+        )
 
 
 def planned_steps(scenario: Scenario, sim_time: float | None = None) -> int:
@@ -837,101 +877,219 @@ def simulate(
         check beyond its limit): the run is cut after that step, later runs are not made,
         and :attr:`ClosedLoopResult.stopped` says where and why. Without it every run
         goes to its end.
-    """
-    config = ControllerConfig() if config is None else config
-    duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
-    n_steps = planned_steps(scenario, sim_time) // len(scenario.initial_states)
-    bad = [k for k in predictions if not 0 <= int(k) < n_steps]
-    if bad:
-        raise InvalidScenarioError(
-            f"`predictions` must be control steps in 0..{n_steps - 1} (the run has {n_steps} "
-            f"steps of {scenario.control_period:g} s), but got {bad}."
-        )
-    t0 = time.perf_counter()
-    disc = config.discretization(scenario)
-    borders = None
-    compile_time = 0.0
-    if solver is None:
-        solver = make_solver(
-            transcribe(scenario.problem, disc), config.solver, config.solver_options()
-        )
-        compile_time = solver.build_info.compile_time
-    else:
-        check_solver_matches(solver, scenario, config)
-        borders = solver.nlp.check_borders(disc.borders)
-    build_time = time.perf_counter() - t0
-    stage_cost = _stage_cost_fn(scenario)
-    bar = None
-    tick = None
-    if progress:
-        from tqdm import tqdm
 
-        bar = tqdm(
-            total=n_steps * len(scenario.initial_states),
-            unit="solve",
-            desc=f"{scenario.name} {config.method}/{config.solver}",
-            leave=False,
+    See :class:`ClosedLoop` for a closed loop that pauses at a time and goes on.
+    """
+    with ClosedLoop(
+        scenario,
+        config,
+        sim_time=sim_time,
+        progress=progress,
+        solver=solver,
+        predictions=predictions,
+        stop=stop,
+    ) as loop:
+        return loop.finish()
+
+
+class ClosedLoop:
+    """A closed loop that can pause: :func:`simulate` in pieces.
+
+    ``ClosedLoop(scenario, config, ...)`` takes :func:`simulate`'s arguments and builds the
+    solver; :meth:`run_until` advances every run (one per initial state) to a time and
+    returns the result so far, each run cut there; :meth:`finish` goes on to the end and
+    returns what :func:`simulate` returns — the same steps, solves and plant as one
+    uninterrupted call, because the plant, the solver's warm start and the records stay
+    alive in between. A run that paused keeps its plant open, so a scenario of several
+    initial states paused before its end holds one plant per started run (the FMU
+    instantiated once for each); a run that ended hands its plant to the next.
+
+    Used as a context manager (or :meth:`close`), which releases the plants. A study's
+    multi-fidelity rule (``StudySpec.short_time``) decides on ``run_until(short_time)``
+    whether the rest of a candidate's closed loops is worth simulating.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        config: ControllerConfig | None = None,
+        *,
+        sim_time: float | None = None,
+        progress: bool = False,
+        solver: Solver | None = None,
+        predictions: Sequence[int] = (),
+        stop: StopRule | None = None,
+    ) -> None:
+        config = ControllerConfig() if config is None else config
+        self.scenario, self.config = scenario, config
+        self.duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
+        n_steps = planned_steps(scenario, sim_time) // len(scenario.initial_states)
+        bad = [k for k in predictions if not 0 <= int(k) < n_steps]
+        if bad:
+            raise InvalidScenarioError(
+                f"`predictions` must be control steps in 0..{n_steps - 1} (the run has "
+                f"{n_steps} steps of {scenario.control_period:g} s), but got {bad}."
+            )
+        self.n_steps = n_steps
+        self._predict_at = frozenset(int(k) for k in predictions)
+        t0 = time.perf_counter()
+        disc = config.discretization(scenario)
+        self._borders = None
+        self.compile_time = 0.0
+        if solver is None:
+            solver = make_solver(
+                transcribe(scenario.problem, disc), config.solver, config.solver_options()
+            )
+            self.compile_time = solver.build_info.compile_time
+        else:
+            check_solver_matches(solver, scenario, config)
+            self._borders = solver.nlp.check_borders(disc.borders)
+        self.solver = solver
+        self.build_time = time.perf_counter() - t0
+        self._stage_cost = _stage_cost_fn(scenario)
+        n_runs = len(scenario.initial_states)
+        self._watch = None if stop is None else _StopWatch(stop, scenario, n_steps * n_runs)
+        self._bar: Any = None
+        self._tick: Callable[[], None] | None = None
+        if progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(
+                total=n_steps * n_runs,
+                unit="solve",
+                desc=f"{scenario.name} {config.method}/{config.solver}",
+                leave=False,
+            )
+            self._tick = self._bar.update
+        self._plants = ExitStack()
+        self._idle: list[Any] = []  # plants of runs that ended, free for the next run
+        self._runs: list[_Run] = []
+        self._logged = False
+
+    # ---- advancing ------------------------------------------------------------------------
+    @property
+    def stopped(self) -> EarlyStop | None:
+        """Where and why the stop rule ended the call (None: it did not)."""
+        return None if self._watch is None else self._watch.stopped
+
+    @property
+    def done(self) -> bool:
+        """Every run is at its end, or the stop rule ended the call."""
+        return self.stopped is not None or (
+            len(self._runs) == len(self.scenario.initial_states) and all(r.done for r in self._runs)
         )
-        tick = bar.update
-    runs = []
-    watch = (
-        None if stop is None else _StopWatch(stop, scenario, n_steps * len(scenario.initial_states))
-    )
-    try:
-        with scenario.plant_factory() as plant:
-            for i, x0 in enumerate(scenario.initial_states):
-                if watch is not None:
-                    watch.run = i
-                runs.append(
-                    _run_one(
+
+    def run_until(self, t: float) -> ClosedLoopResult:
+        """Advance every run to ``t`` seconds (at most the duration), run after run, and
+        return the result so far: each run cut at ``round(t / Δt)`` steps (at least one).
+        Runs already past ``t`` stay where they are."""
+        if not t > 0:
+            raise InvalidScenarioError(f"`t > 0` must hold, but got {t=}.")
+        until = min(self.n_steps, max(1, round(t / self.scenario.control_period)))
+        self._advance(until)
+        return self._result(min(t, self.duration))
+
+    def finish(self) -> ClosedLoopResult:
+        """Run to the end (or to the stop rule's verdict) and return the whole result."""
+        self._advance(self.n_steps)
+        result = self._result(self.duration)
+        if not self._logged:
+            self._logged = True
+            self._log(result)
+        return result
+
+    def _advance(self, until: int) -> None:
+        scenario = self.scenario
+        for i, x0 in enumerate(scenario.initial_states):
+            if self.stopped is not None:
+                return
+            if i == len(self._runs):
+                self._runs.append(
+                    _Run(
                         scenario,
-                        solver,
-                        plant,
+                        self.solver,
+                        self._plant(),
                         np.asarray(x0, float),
-                        n_steps,
-                        stage_cost,
-                        tick,
-                        borders,
-                        frozenset(int(k) for k in predictions),
-                        watch,
+                        self.n_steps,
+                        self._stage_cost,
+                        self._tick,
+                        self._borders,
+                        self._predict_at,
+                        self._watch,
                     )
                 )
-                if watch is not None and watch.stopped is not None:
-                    break
-    finally:
-        if bar is not None:
-            bar.close()
-    result = ClosedLoopResult(
-        scenario=scenario.name,
-        config=config,
-        runs=tuple(runs),
-        n_x=solver.nlp.n_x,
-        n_g=solver.nlp.n_g,
-        build_time=build_time,
-        compiled=solver.build_info.compiled,
-        uncompiled_reason=solver.build_info.reason,
-        uncompiled_note=solver.build_info.note,
-        compile_time=compile_time,
-        checkpoints=tuple((n, t) for n, t in scenario.checkpoints if t <= duration),
-        control_period=scenario.control_period,
-        state_names=tuple(scenario.model.state_names),
-        state_units=tuple(scenario.model.state_units),
-        input_names=tuple(scenario.model.input_names),
-        input_units=tuple(scenario.model.input_units),
-        stopped=None if watch is None else watch.stopped,
-        scenario_options=dict(scenario.options),
-    )
-    if result.stopped is not None:
-        logger.info(
-            "%s %s/%s: %s", scenario.name, config.method, config.solver, result.stopped.describe()
+            run = self._runs[i]
+            if self._watch is not None:
+                self._watch.run = i
+            run.advance(until)
+            if run.done and run.plant is not None:
+                self._idle.append(run.plant)
+                run.plant = None
+
+    def _plant(self) -> Any:
+        if self._idle:
+            return self._idle.pop()
+        return self._plants.enter_context(self.scenario.plant_factory())
+
+    # ---- results --------------------------------------------------------------------------
+    def _result(self, t: float) -> ClosedLoopResult:
+        scenario, solver = self.scenario, self.solver
+        return ClosedLoopResult(
+            scenario=scenario.name,
+            config=self.config,
+            runs=tuple(r.record() for r in self._runs),
+            n_x=solver.nlp.n_x,
+            n_g=solver.nlp.n_g,
+            build_time=self.build_time,
+            compiled=solver.build_info.compiled,
+            uncompiled_reason=solver.build_info.reason,
+            uncompiled_note=solver.build_info.note,
+            compile_time=self.compile_time,
+            checkpoints=tuple((n, tc) for n, tc in scenario.checkpoints if tc <= t),
+            control_period=scenario.control_period,
+            state_names=tuple(scenario.model.state_names),
+            state_units=tuple(scenario.model.state_units),
+            input_names=tuple(scenario.model.input_names),
+            input_units=tuple(scenario.model.input_units),
+            stopped=self.stopped,
+            scenario_options=dict(scenario.options),
         )
-    logger.info(
-        "%s %s/%s: Π=%.4g, fallbacks=%d, q95=%.3g ms",
-        scenario.name,
-        config.method,
-        config.solver,
-        result.closed_loop_cost,
-        result.fallbacks,
-        1e3 * (result.solve_time_stats()["q95_s"] or float("nan")),
-    )
-    return result
+
+    def _log(self, result: ClosedLoopResult) -> None:
+        config = self.config
+        if result.stopped is not None:
+            logger.info(
+                "%s %s/%s: %s",
+                self.scenario.name,
+                config.method,
+                config.solver,
+                result.stopped.describe(),
+            )
+        logger.info(
+            "%s %s/%s: Π=%.4g, fallbacks=%d, q95=%.3g ms",
+            self.scenario.name,
+            config.method,
+            config.solver,
+            result.closed_loop_cost,
+            result.fallbacks,
+            1e3 * (result.solve_time_stats()["q95_s"] or float("nan")),
+        )
+
+    # ---- resources ------------------------------------------------------------------------
+    def close(self) -> None:
+        """Release the plants and the progress bar (the results stay valid)."""
+        for run in self._runs:
+            run.plant = None
+        self._idle.clear()
+        try:
+            self._plants.close()
+        finally:
+            if self._bar is not None:
+                self._bar.close()
+                self._bar = None
+
+    def __enter__(self) -> ClosedLoop:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

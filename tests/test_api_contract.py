@@ -367,6 +367,10 @@ INVALID: list[Any] = [
     ("stop_early-string", {"stop_early": "no"}, ("body", "stop_early")),
     ("constraints-string", {"constraints": "yes"}, ("body", "constraints")),
     ("constraints-int", {"constraints": 1}, ("body", "constraints")),
+    ("short_time-not-below-sim_time", {"short_time": 0.3}, ("body", "short_time")),
+    ("short_time-string", {"short_time": "5"}, ("body", "short_time")),
+    ("short_margin-negative", {"short_margin": -0.1}, ("body", "short_margin")),
+    ("short_margin-nan", {"short_margin": float("nan")}, ("body", "short_margin")),
     ("jit-word", {"jit": "yes"}, ("body", "jit")),
     ("jit-int", {"jit": 1}, ("body", "jit")),
     (
@@ -461,11 +465,14 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     """The counterpart of the 422s: the cheap spec with an enqueued grid is accepted, and
     the study reads it back (waiting for a worker, the grid queued)."""
     api = postgresql_api
-    name = create(api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True)
+    name = create(
+        api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True, short_time=0.1
+    )
     s = api.c.get(f"/studies/{name}").json()
     assert s["state"] == "waiting" and s["budget"] == 5
     assert s["spec"]["seed"] == 7 and s["spec"]["clock"] == "wall"
     assert s["spec"]["constraints"] is True  # what a worker reads: StudySpec.from_dict
+    assert (s["spec"]["short_time"], s["spec"]["short_margin"]) == (0.1, 0.05)
     assert s["spec"]["space"]["horizon_bounds"] == SPACE["horizon_bounds"]
     page = api.c.get(f"/studies/{name}/trials").json()
     assert [t["state"] for t in page["trials"]] == ["waiting"]  # the enqueued grid

@@ -181,9 +181,11 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
             ("ocptune", "fidelity"),
             ("ocptune", "plain"),
             ("ocptune", "seeded"),
+            ("ocptune", "short"),
             ("random", "fidelity"),
             ("random", "plain"),
             ("random", "seeded"),
+            ("random", "short"),
         ]
     ]
     assert (tmp_path / "hypervolume.png").read_bytes()[:4] == b"\x89PNG"
@@ -207,6 +209,16 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
     assert {f["margin"] for f in result["fidelity"]} == set(bench.MARGINS)
     assert all(f["trials"] == 6 for f in result["fidelity"])
     assert {f["sampler"] for f in result["fidelity"]} == {"ocptune", "random"}
+    rule = json.loads((tmp_path / "runs" / "ocptune-short-seed0-n6.json").read_text())
+    for t in rule["trials"]:  # the study's rule: a short run first, stored for the front
+        if t["state"] == "complete" or "dominated" in t.get("reason", ""):
+            assert len(t["short_values"]) == 2
+    short_row = rows[("ocptune", "short")]
+    assert short_row["dominated"] == sum("dominated" in t.get("reason", "") for t in rule["trials"])
+    total = sum(t["evaluate_s"] for t in rule["trials"])
+    assert short_row["evaluate_s_total"]["median"] == pytest.approx(total)
+    for q in short_row["reach_s"].values():  # evaluation time to a share of the union HV
+        assert q["reached"] == 0 or 0 < q["median"] <= total
     again = _run(tmp_path)
-    assert "7 runs, 7 found" in again.stderr and "running 0" in again.stderr
+    assert "9 runs, 9 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]

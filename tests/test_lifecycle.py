@@ -95,7 +95,7 @@ def test_a_study_created_without_a_baseline_simulates_nothing_and_waits(
     def no_simulation(*args: Any, **kwargs: Any) -> None:
         raise AssertionError("simulated in the creating process")
 
-    monkeypatch.setattr("ocptune.tuner.objective.simulate", no_simulation)
+    monkeypatch.setattr("ocptune.tuner.objective.ClosedLoop", no_simulation)
     name, study = waiting_study(pg_url, names)
     attrs = study.user_attrs
     assert BASELINE_ATTR not in attrs and SPEC_ATTR in attrs

@@ -1,7 +1,8 @@
 """What becomes of a trial: numerical infeasibility is PRUNED, a fault is FAIL.
 
 The workers here evaluate in their own process (``trial_timeout=None``): the tests patch
-``objective.simulate``, which an evaluation process would not see.
+the evaluator's closed loops (``objective.ClosedLoop``: a fault while it runs, in
+``finish``), which an evaluation process would not see.
 
 A PRUNED trial tells the sampler "this region of the space is bad"; a structure mismatch,
 an FMU that does not load or a bug says nothing about the candidate, so it must not be
@@ -75,7 +76,7 @@ def evaluator() -> Evaluator:
 def test_a_fault_propagates_instead_of_pruning(
     evaluator: Evaluator, exc: BaseException, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(objective, "simulate", raising(exc))
+    monkeypatch.setattr(objective.ClosedLoop, "finish", raising(exc))
     with pytest.raises(type(exc)):
         evaluator.evaluate(CANDIDATE, evaluator.local_baseline())
 
@@ -83,7 +84,8 @@ def test_a_fault_propagates_instead_of_pruning(
 def test_a_grid_the_method_cannot_represent_is_infeasible(
     evaluator: Evaluator, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(objective, "simulate", raising(InvalidDiscretizationError("t_1 < Δt")))
+    # raised where the method first sees the grid: building the candidate's closed loop
+    monkeypatch.setattr(objective, "ClosedLoop", raising(InvalidDiscretizationError("t_1 < Δt")))
     with pytest.raises(InfeasibleCandidate, match="InvalidDiscretizationError: t_1 < Δt"):
         evaluator.evaluate(CANDIDATE, evaluator.local_baseline())
 
@@ -102,7 +104,7 @@ def test_a_structure_mismatch_fails_the_trial_with_its_error(
     tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     url = _study(tmp_path, "mismatch", 2)
-    real = objective.simulate
+    real = objective.ClosedLoop.finish
     calls = []
 
     def simulate(*args: Any, **kwargs: Any) -> Any:
@@ -111,7 +113,7 @@ def test_a_structure_mismatch_fails_the_trial_with_its_error(
             raise StructureMismatchError("FATROP detected another structure")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(objective, "simulate", simulate)
+    monkeypatch.setattr(objective.ClosedLoop, "finish", simulate)
     report = run_worker(
         "mismatch", url, artifact_dir=tmp_path / "a", storage_options=FAST, trial_timeout=None
     )
@@ -134,7 +136,7 @@ def test_a_worker_stops_after_the_same_error_in_a_row_and_says_which(
         # the same fault on every candidate; only a number in the message changes
         raise FmuError(f"fmi2DoStep failed at t={next(count)}.5 s")
 
-    monkeypatch.setattr(objective, "simulate", simulate)
+    monkeypatch.setattr(objective.ClosedLoop, "finish", simulate)
     report = run_worker(
         "same",
         url,
@@ -151,7 +153,7 @@ def test_different_errors_in_a_row_do_not_stop_a_worker(
     tmp_path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     url = _study(tmp_path, "different", 3)
-    real = objective.simulate
+    real = objective.ClosedLoop.finish
     faults = iter([RuntimeError("one"), OSError("two"), FmuError("three")])
 
     def simulate(*args: Any, **kwargs: Any) -> Any:
@@ -160,7 +162,7 @@ def test_different_errors_in_a_row_do_not_stop_a_worker(
             raise exc
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(objective, "simulate", simulate)
+    monkeypatch.setattr(objective.ClosedLoop, "finish", simulate)
     report = run_worker(
         "different",
         url,

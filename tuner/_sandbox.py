@@ -38,6 +38,7 @@ import signal
 import threading
 import time
 import traceback
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,14 +91,16 @@ def evaluate_candidate(
     study_baseline: dict[str, dict[str, Any]],
     out_dir: Path,
     stem: str,
+    short_front: Sequence[tuple[int, Sequence[float]]] | None = None,
 ) -> Outcome:
     """Evaluate ``candidate`` and save its trajectories as ``out_dir/{stem}_{scenario}.npz``.
+    ``short_front``: the study's front for the multi-fidelity rule (:meth:`Evaluator.evaluate`).
 
     Every ``Exception`` becomes an :class:`Outcome`; ``KeyboardInterrupt`` propagates.
     """
     t0 = time.perf_counter()
     try:
-        evaluation = evaluator.evaluate(candidate, study_baseline)
+        evaluation = evaluator.evaluate(candidate, study_baseline, short_front)
     except InfeasibleCandidate as exc:
         return Outcome(
             kind="pruned", attrs=exc.attrs, reason=exc.reason, seconds=time.perf_counter() - t0
@@ -250,6 +253,7 @@ class Sandbox:
         study_baseline: dict[str, dict[str, Any]],
         out_dir: Path,
         stem: str,
+        short_front: Sequence[tuple[int, Sequence[float]]] | None = None,
     ) -> Outcome | None:
         """Evaluate ``candidate`` in the child within the time limit (see
         :func:`evaluate_candidate`); None if :attr:`stop` was set meanwhile."""
@@ -258,7 +262,9 @@ class Sandbox:
             return None if self.stop.is_set() else failed
         t0 = time.perf_counter()
         try:
-            self._conn.send(("evaluate", candidate, study_baseline, str(out_dir), stem))
+            self._conn.send(
+                ("evaluate", candidate, study_baseline, str(out_dir), stem, short_front)
+            )
         except OSError as exc:
             self.kill()
             return Outcome(kind="failed", reason=f"the evaluation process is gone: {exc}")
@@ -335,7 +341,8 @@ def _child_main(
             return
         if message[0] != "evaluate":
             return
-        _, candidate, study_baseline, out_dir, stem = message
-        conn.send(
-            ("done", evaluate_candidate(evaluator, candidate, study_baseline, Path(out_dir), stem))
+        _, candidate, study_baseline, out_dir, stem, short_front = message
+        outcome = evaluate_candidate(
+            evaluator, candidate, study_baseline, Path(out_dir), stem, short_front
         )
+        conn.send(("done", outcome))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 __all__ = [
     "AnalysisError",
+    "DominatedCandidate",
     "InfeasibleCandidate",
     "InvalidOptionError",
     "InvalidStudySpecError",
@@ -33,6 +34,12 @@ class InfeasibleCandidate(TunerError):
         super().__init__(reason)
         self.reason = reason
         self.attrs = attrs or {}
+
+
+class DominatedCandidate(InfeasibleCandidate):
+    """A candidate whose short run the study's front dominates (``StudySpec.short_time``):
+    not infeasible, but not worth the rest of its closed loops; recorded as a pruned trial
+    with ``reason`` like every :class:`InfeasibleCandidate`."""
 
 
 class AnalysisError(TunerError, ValueError):

@@ -33,6 +33,13 @@ metrics — a grid the method cannot represent, non-finite metrics — stay PRUN
 reason. A run that its stop rule ended early (``spec.stop_early``) keeps the objectives of
 the steps it ran: its J2 is the cost of a shorter run, lower than the whole run's would be,
 which is why an infeasible trial never enters the Pareto front or a report's figures.
+
+**Multi-fidelity** (``spec.short_time``, :mod:`tuner.fidelity`): :meth:`Evaluator.evaluate`
+opens one paused closed loop per scenario (:class:`sim.runner.ClosedLoop`), runs each to
+``short_time`` and scores that short run against the baseline's (measured in the same
+baseline loops, :meth:`Evaluator.run_baseline`); a candidate whose short-run objectives a
+front trial's dominate (given as ``short_front``) raises
+:class:`~tuner.errors.DominatedCandidate`, otherwise the loops go on to the end.
 """
 
 from __future__ import annotations
@@ -40,6 +47,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
+from collections.abc import Sequence
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -52,10 +61,15 @@ from ocptune.mpc import (
     make_solver,
     transcribe,
 )
-from ocptune.sim.runner import ClosedLoopResult, StopRule, planned_steps, simulate
+from ocptune.sim.runner import ClosedLoop, ClosedLoopResult, StopRule, planned_steps
 from ocptune.sim.scenario import ControllerConfig, Scenario
 from ocptune.sim.scenarios import get_scenario
-from ocptune.tuner.errors import InfeasibleCandidate
+from ocptune.tuner import fidelity
+from ocptune.tuner.errors import (
+    DominatedCandidate,
+    InfeasibleCandidate,
+    InvalidStudySpecError,
+)
 from ocptune.tuner.space import Candidate
 from ocptune.tuner.spec import StudySpec
 
@@ -149,11 +163,20 @@ class Evaluator:
 
     # ---- baseline ------------------------------------------------------------------------
     def run_baseline(self) -> dict[str, dict[str, Any]]:
-        """Run the baseline on every scenario (on this machine)."""
+        """Run the baseline on every scenario (on this machine). With ``spec.short_time``
+        each scenario's figures hold those of its first ``short_time`` seconds under
+        ``"short"``, from the same closed loop (paused there)."""
         out = {}
+        short_time = self.spec.short_time
         for name, scenario in self.scenarios.items():
-            res = simulate(scenario, self.spec.baseline_config(), sim_time=self.spec.sim_time)
+            with ClosedLoop(
+                scenario, self.spec.baseline_config(), sim_time=self.spec.sim_time
+            ) as loop:
+                short = None if short_time is None else loop.run_until(short_time)
+                res = loop.finish()
             out[name] = baseline_figures(res)
+            if short is not None:
+                out[name]["short"] = baseline_figures(short)
             logger.info(
                 "baseline %s: Π=%.6g, q95(cpu)=%.3g ms",
                 name,
@@ -254,7 +277,8 @@ class Evaluator:
         violation = max(checks, default=0.0) - self.spec.max_check_violation
         return float(share), float(violation)
 
-    def _simulate(self, name: str, config: ControllerConfig) -> ClosedLoopResult:
+    def _loop(self, name: str, config: ControllerConfig) -> ClosedLoop:
+        """A closed loop of ``config`` on scenario ``name``, not started."""
         scenario = self.scenarios[name]
         solver = self._solver(name, scenario, config)
         stop = (
@@ -267,16 +291,132 @@ class Evaluator:
         )
         sim_time = self.spec.sim_time
         try:
-            return simulate(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
+            return ClosedLoop(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
         except GridStructureError:
             # the borders move a control node across Δt: this grid needs its own NLP
             solver = self._solver(name, scenario, config, rebuild=True)
-            return simulate(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
+            return ClosedLoop(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
+
+    def _short_rule(
+        self,
+        loops: dict[str, ClosedLoop],
+        short_front: Sequence[tuple[int, Sequence[float]]],
+        local: dict[str, dict[str, Any]],
+        study_baseline: dict[str, dict[str, Any]],
+        attrs: dict[str, Any],
+    ) -> None:
+        """Run every loop to ``spec.short_time``, store the short-run objectives in
+        ``attrs`` and raise :class:`DominatedCandidate` if ``short_front`` dominates them.
+        A short run that its stop rule ended, or whose metrics are not finite, decides
+        nothing: the full run's verdict follows."""
+        spec = self.spec
+        assert spec.short_time is not None
+        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
+        j1, j2 = [], []
+        detail: dict[str, Any] = {"time_s": spec.short_time}
+        for name, loop in loops.items():
+            short = loop.run_until(spec.short_time)
+            if short.stopped is not None:
+                return
+            m = _metrics(short.summary())
+            try:
+                local_short = local[name]["short"]
+                study_short = study_baseline[name]["short"]
+            except KeyError:
+                raise InvalidStudySpecError(
+                    f"{name}: the baseline has no short run, but the study's spec has "
+                    f"short_time={spec.short_time:g}: the baseline was measured without it"
+                ) from None
+            cost, q95 = m["closed_loop_cost"], m[clock_key]
+            if not (
+                cost is not None and math.isfinite(cost) and q95 is not None and math.isfinite(q95)
+            ):
+                return
+            j1.append(q95 / local_short[clock_key])
+            j2.append(cost / study_short["closed_loop_cost"])
+            detail[name] = {
+                "q95_ratio": j1[-1],
+                "cost_ratio": j2[-1],
+                "fallbacks": m["fallbacks"],
+                "n_steps": m["n_steps"],
+            }
+        values = [float(np.mean(j1)), float(np.mean(j2))]
+        attrs[fidelity.SHORT_VALUES_ATTR] = values
+        attrs[fidelity.SHORT_RUN_ATTR] = detail
+        hit = fidelity.dominating(short_front, values, spec.short_margin)
+        if hit is not None:
+            raise DominatedCandidate(fidelity.describe(hit[0], hit[1], values, spec), attrs)
+
+    def _score(
+        self,
+        name: str,
+        res: ClosedLoopResult,
+        attrs: dict[str, Any],
+        local: dict[str, dict[str, Any]],
+        study_baseline: dict[str, dict[str, Any]],
+        scores: tuple[list[float], list[float], list[float], list[Any], list[str]],
+    ) -> None:
+        """Score one scenario's closed loop into ``attrs`` and ``scores`` (J1, J1 of the
+        study's baseline, J2, constraints, infeasible reasons); raise
+        :class:`InfeasibleCandidate` as :meth:`evaluate` says."""
+        spec = self.spec
+        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
+        j1, j1_study, j2, constraints, infeasible = scores
+        m = _metrics(res.summary())
+        attrs[name] = m
+        # the timed code ran compiled on every scenario so far (the baseline's too:
+        # both are built with spec.jit on this machine)
+        attrs["compiled"] = bool(attrs.get("compiled", True) and m["compiled"])
+        planned = planned_steps(self.scenarios[name], spec.sim_time)
+        stopped = "" if res.stopped is None else f"; {res.stopped.describe()}"
+        reasons = []
+        if (m["fallbacks"] or 0) > self.allowed_fallbacks(name):
+            reasons.append(
+                f"{name}: fallbacks {m['fallbacks']} of {planned} solves (previous plan "
+                f"+ failed, > {spec.max_failure_share:.0%}){stopped}"
+            )
+        checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]
+        bad_checks = {
+            k: m[k] for k in checks if m.get(k) is not None and m[k] > spec.max_check_violation
+        }
+        if bad_checks:
+            reasons.append(
+                f"{name}: plant checks beyond {spec.max_check_violation}: {bad_checks}{stopped}"
+            )
+        if reasons and not self.constraints:
+            raise InfeasibleCandidate(reasons[0], attrs)
+        if res.stopped is not None and not reasons:  # a stop rule is a verdict
+            raise AssertionError(f"{name}: {res.stopped.describe()}, but the run is feasible")
+        if self.constraints:
+            constraints.append(self.constraint_values(name, m))
+            m[CONSTRAINT_ATTR] = list(constraints[-1])  # this scenario's
+            infeasible.extend(reasons)
+        cost = m["closed_loop_cost"]
+        q95 = m[clock_key]
+        if not (
+            cost is not None and math.isfinite(cost) and q95 is not None and math.isfinite(q95)
+        ):
+            raise InfeasibleCandidate(f"{name}: non-finite closed-loop metrics", attrs)
+        j1.append(q95 / local[name][clock_key])
+        j1_study.append(q95 / study_baseline[name][clock_key])
+        j2.append(cost / study_baseline[name]["closed_loop_cost"])
+        attrs[f"{name}_q95_ratio"] = j1[-1]
+        attrs[f"{name}_cost_ratio"] = j2[-1]
 
     def evaluate(
-        self, candidate: Candidate, study_baseline: dict[str, dict[str, Any]]
+        self,
+        candidate: Candidate,
+        study_baseline: dict[str, dict[str, Any]],
+        short_front: Sequence[tuple[int, Sequence[float]]] | None = None,
     ) -> Evaluation:
         """Simulate ``candidate`` on every scenario.
+
+        With ``spec.short_time``, the closed loops pause at ``short_time`` and go on only
+        if no trial of ``short_front`` (``(number, short-run objectives)`` of the study's
+        Pareto front, :func:`tuner.fidelity.front_short_values`) dominates the
+        candidate's short run by the margin (:class:`~tuner.errors.DominatedCandidate`);
+        without ``short_front`` (None) the short run is scored and stored but decides
+        nothing.
 
         Raises :class:`~tuner.errors.InfeasibleCandidate` if the candidate is numerically
         infeasible (see the module docstring) — with :attr:`constraints` only if it gives no
@@ -296,55 +436,28 @@ class Evaluator:
             "timed_as": config.method,
         }
         results: dict[str, ClosedLoopResult] = {}
-        j1, j1_study, j2 = [], [], []
-        constraints: list[tuple[float, float]] = []
-        infeasible: list[str] = []
-        for name in spec.scenarios:
-            try:
-                res = self._simulate(name, config)
-            except InvalidDiscretizationError as exc:  # the method cannot represent this grid
-                raise InfeasibleCandidate(f"{name}: {type(exc).__name__}: {exc}", attrs) from exc
-            results[name] = res
-            m = _metrics(res.summary())
-            attrs[name] = m
-            # the timed code ran compiled on every scenario so far (the baseline's too:
-            # both are built with spec.jit on this machine)
-            attrs["compiled"] = bool(attrs.get("compiled", True) and m["compiled"])
-            planned = planned_steps(self.scenarios[name], spec.sim_time)
-            stopped = "" if res.stopped is None else f"; {res.stopped.describe()}"
-            reasons = []
-            if (m["fallbacks"] or 0) > self.allowed_fallbacks(name):
-                reasons.append(
-                    f"{name}: fallbacks {m['fallbacks']} of {planned} solves (previous plan "
-                    f"+ failed, > {spec.max_failure_share:.0%}){stopped}"
-                )
-            checks = [f"{c}_max" for c in self.scenarios[name].plant_checks]
-            bad_checks = {
-                k: m[k] for k in checks if m.get(k) is not None and m[k] > spec.max_check_violation
-            }
-            if bad_checks:
-                reasons.append(
-                    f"{name}: plant checks beyond {spec.max_check_violation}: {bad_checks}{stopped}"
-                )
-            if reasons and not self.constraints:
-                raise InfeasibleCandidate(reasons[0], attrs)
-            if res.stopped is not None and not reasons:  # a stop rule is a verdict
-                raise AssertionError(f"{name}: {res.stopped.describe()}, but the run is feasible")
-            if self.constraints:
-                constraints.append(self.constraint_values(name, m))
-                m[CONSTRAINT_ATTR] = list(constraints[-1])  # this scenario's
-                infeasible.extend(reasons)
-            cost = m["closed_loop_cost"]
-            q95 = m[clock_key]
-            if not (
-                cost is not None and math.isfinite(cost) and q95 is not None and math.isfinite(q95)
-            ):
-                raise InfeasibleCandidate(f"{name}: non-finite closed-loop metrics", attrs)
-            j1.append(q95 / local[name][clock_key])
-            j1_study.append(q95 / study_baseline[name][clock_key])
-            j2.append(cost / study_baseline[name]["closed_loop_cost"])
-            attrs[f"{name}_q95_ratio"] = j1[-1]
-            attrs[f"{name}_cost_ratio"] = j2[-1]
+        scores: tuple[list[float], list[float], list[float], list[Any], list[str]] = (
+            [],
+            [],
+            [],
+            [],
+            [],
+        )
+        with ExitStack() as plants:
+            loops: dict[str, ClosedLoop] = {}
+            for name in spec.scenarios:
+                try:
+                    loops[name] = plants.enter_context(self._loop(name, config))
+                except InvalidDiscretizationError as exc:  # the method cannot represent this grid
+                    raise InfeasibleCandidate(
+                        f"{name}: {type(exc).__name__}: {exc}", attrs
+                    ) from exc
+            if spec.short_time is not None:
+                self._short_rule(loops, short_front or (), local, study_baseline, attrs)
+            for name in spec.scenarios:
+                results[name] = loops[name].finish()
+                self._score(name, results[name], attrs, local, study_baseline, scores)
+        j1, j1_study, j2, constraints, infeasible = scores
         attrs["J1_study"] = float(np.mean(j1_study))
         attrs["J1_local"] = float(np.mean(j1))
         attrs["local_baseline_q95_s"] = {n: local[n][clock_key] for n in spec.scenarios}

@@ -222,6 +222,19 @@ class StudySpec:
         its reason either way. Default False: infeasible candidates are PRUNED, as in
         every study created before the field existed (bench/README.md "Samplers": on the
         OOS bench the two variants reach the same front within the evaluation's noise).
+    short_time : float or None
+        Multi-fidelity (:mod:`tuner.fidelity`): simulate each candidate first for this many
+        seconds on every scenario (its *short run*, scored against the baseline's first
+        ``short_time`` seconds) and go on to the end only if no trial of the study's
+        current Pareto front has short-run objectives that, times ``1 + short_margin``,
+        dominate the candidate's; otherwise it is PRUNED as dominated. The closed loops
+        pause there and go on (:class:`sim.runner.ClosedLoop`), so a kept candidate costs
+        what it costs without the rule. Must be shorter than ``sim_time``. Default None:
+        every candidate runs to the end.
+    short_margin : float
+        The margin of the multi-fidelity rule (default 0.05): a front trial's short-run
+        objectives are multiplied by ``1 + short_margin`` before they are compared, so a
+        candidate within 5 % of the front on its short run goes on.
     """
 
     scenarios: tuple[str, ...] = ("oos_tracking", "oos_hybrid")
@@ -240,6 +253,8 @@ class StudySpec:
     stop_early: bool = True
     jit: bool | str = "auto"
     constraints: bool = False
+    short_time: float | None = None
+    short_margin: float = 0.05
 
     def __post_init__(self) -> None:
         scenarios = tuple(self.scenarios)
@@ -288,6 +303,30 @@ class StudySpec:
         if not isinstance(self.constraints, bool):
             raise InvalidStudySpecError(
                 f"`constraints` must be True or False, but got {self.constraints!r}."
+            )
+        if self.short_time is not None:
+            if isinstance(self.short_time, bool) or not isinstance(self.short_time, (int, float)):
+                raise InvalidStudySpecError(
+                    f"`short_time` must be a number of seconds or None, but got "
+                    f"{self.short_time!r}."
+                )
+            if not self.short_time > 0:
+                raise InvalidStudySpecError(
+                    f"`short_time > 0` must hold, but got {self.short_time=}."
+                )
+            if self.sim_time is not None and not self.short_time < self.sim_time:
+                raise InvalidStudySpecError(
+                    "`short_time < sim_time` must hold (the short run is a part of the "
+                    f"closed loop), but got short_time={self.short_time}, "
+                    f"sim_time={self.sim_time}."
+                )
+        if (
+            isinstance(self.short_margin, bool)
+            or not isinstance(self.short_margin, (int, float))
+            or not self.short_margin >= 0
+        ):
+            raise InvalidStudySpecError(
+                f"`short_margin >= 0` must hold, but got short_margin={self.short_margin!r}."
             )
         if not (isinstance(self.jit, bool) or self.jit == "auto"):
             raise InvalidStudySpecError(
@@ -362,6 +401,8 @@ class StudySpec:
             "stop_early": self.stop_early,
             "jit": self.jit,
             "constraints": self.constraints,
+            "short_time": self.short_time,
+            "short_margin": self.short_margin,
         }
 
     @classmethod

@@ -94,6 +94,7 @@ from ocptune.storage import (
     is_transient,
     make_storage,
 )
+from ocptune.tuner import fidelity
 from ocptune.tuner._sandbox import Outcome, Sandbox, evaluate_candidate
 from ocptune.tuner.errors import InvalidOptionError, InvalidStudySpecError, TunerError
 from ocptune.tuner.lifecycle import queue_studies
@@ -971,15 +972,24 @@ class _Worker:
         out_dir = Path(tempfile.mkdtemp(prefix="ocptune-trial-"))
         self._out_dirs.append(out_dir)
         stem = f"trial{trial.number}"
+        # the multi-fidelity rule compares with the front as it stands when the trial starts
+        front = None if self.spec.short_time is None else self._short_front()
         if self.sandbox is not None:
-            return self.sandbox.evaluate(candidate, self.baseline, out_dir, stem)
+            return self.sandbox.evaluate(candidate, self.baseline, out_dir, stem, front)
         self.signals.raise_now = True
         try:
             if self.signals.event.is_set():
                 return None
-            return evaluate_candidate(self.evaluator, candidate, self.baseline, out_dir, stem)
+            return evaluate_candidate(
+                self.evaluator, candidate, self.baseline, out_dir, stem, front
+            )
         finally:
             self.signals.raise_now = False
+
+    def _short_front(self) -> list[tuple[int, tuple[float, float]]]:
+        """The short-run objectives of the study's current front (:mod:`tuner.fidelity`),
+        read across an outage like every storage call."""
+        return self._call(fidelity.front_short_values, self.study, what="read the front")
 
     def _record(self, trial: optuna.Trial, outcome: Outcome, seconds: float) -> str:
         """Store the outcome (retried across an outage) and return its kind."""

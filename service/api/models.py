@@ -159,6 +159,16 @@ class StudyCreate(_In):
         "share, plant-check violation; <= 0 feasible) for the sampler to learn from, instead "
         "of pruning it",
     )
+    short_time: float | None = Field(
+        default=_SPEC.short_time,
+        description="[s] multi-fidelity: stop a candidate after its first seconds if a "
+        "front trial's first seconds dominate it by short_margin (shorter than sim_time)",
+    )
+    short_margin: float = Field(
+        default=_SPEC.short_margin,
+        description="the margin of short_time's rule: the front's short-run objectives × "
+        "(1 + short_margin)",
+    )
     enqueue: list[Configuration] = Field(
         default_factory=list, description="configurations evaluated first, in this order"
     )

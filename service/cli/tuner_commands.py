@@ -429,6 +429,12 @@ checks beyond their limit) with its constraint values instead of pruning it, so 
 sampler learns where the feasible region ends; `ocptune report` counts them and leaves
 them out of the Pareto front.
 
+--short-time SECONDS stops a candidate after its first SECONDS on every scenario if a trial
+of the current Pareto front was better on its own first SECONDS, in both objectives, by more
+than --short-margin (default 5 %): the trial is pruned as dominated; otherwise its closed
+loops go on from there, so a kept candidate costs nothing extra (bench/README.md
+"Samplers": the same front in 0.76x the time on the OOS bench).
+
 exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
   1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
@@ -593,6 +599,20 @@ def _add_tune(commands: Any) -> None:
         default=None,
         help="complete infeasible candidates with their constraint values (fallback share, "
         "plant-check violation) for the sampler to learn from [off: they are pruned]",
+    )
+    group.add_argument(
+        "--short-time",
+        type=float,
+        metavar="SECONDS",
+        help="multi-fidelity: stop a candidate after its first SECONDS if the front's short "
+        "runs dominate it by --short-margin; shorter than --sim-time [off]",
+    )
+    group.add_argument(
+        "--short-margin",
+        type=float,
+        metavar="SHARE",
+        help=f"margin of --short-time's rule: the front's short-run objectives × (1 + SHARE) "
+        f"[{spec.short_margin:g}]",
     )
     group.add_argument(
         "--no-stop-early",
@@ -806,6 +826,12 @@ def _spec_changes(args: argparse.Namespace) -> tuple[dict[str, Any], dict[str, A
         changes["seed"] = args.seed
     if getattr(args, "constraints", None) is not None:
         changes["constraints"] = args.constraints
+    for key in ("short_time", "short_margin"):
+        if getattr(args, key, None) is not None:
+            value = getattr(args, key)
+            if not math.isfinite(value):
+                raise UsageError(f"`--{key.replace('_', '-')}` must be finite, but got {value}.")
+            changes[key] = value
     if getattr(args, "stop_early", None) is not None:
         changes["stop_early"] = args.stop_early
     if args.jit is not None:
