@@ -70,7 +70,11 @@ so runs differ only by their candidates (and the load of the machine while they 
 
 Both cores: ``--workers`` processes each run whole studies, one at a time, in process (no
 storage, no worker loop: ask, evaluate, tell), so trials of one study are sequential and
-TPE's constant liar never engages. Each finished run is stored as
+TPE's constant liar never engages. ``--interleave``: a process runs the variants of one
+sampler and seed together, a trial of each in turn, so that their J1 (a measured time,
+against the one baseline) drift with the machine's load together; a comparison of
+variants, above all by evaluation time, needs it (J1 of the same candidate differed by
+0.6-2x between runs made minutes apart on a shared machine). Each finished run is stored as
 ``DIR/runs/<sampler>-<variant>-seed<k>-n<trials>.json``; a run found there is not run
 again, so an interrupted bench resumes where it stopped. The figure of HV over trials (one
 line per sampler, the median over seeds, the band between the quartiles; one panel per
@@ -92,7 +96,7 @@ import subprocess
 import sys
 import time
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Generator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -226,6 +230,35 @@ def _spec(config: Mapping[str, Any]) -> Any:
 
 def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) -> dict[str, Any]:
     """Run one study in this process and return its record (every trial's outcome)."""
+    return run_together([task], config, baseline)[0]
+
+
+def run_together(
+    tasks: Sequence[Task], config: Mapping[str, Any], baseline: dict[str, Any]
+) -> list[dict[str, Any]]:
+    """Run the studies of ``tasks`` in this process, one trial of each in turn (the first
+    of a round alternating), and return their records: interleaved, they see the same
+    load of the machine, so their J1 drift together (``--interleave``)."""
+    steps = [_steps(task, config, baseline) for task in tasks]
+    records: list[dict[str, Any] | None] = [None] * len(tasks)
+    turn = 0
+    while any(r is None for r in records):
+        order = list(range(len(steps)))
+        for i in order if turn % 2 == 0 else order[::-1]:
+            if records[i] is not None:
+                continue
+            try:
+                next(steps[i])
+            except StopIteration as done:
+                records[i] = done.value
+        turn += 1
+    return [r for r in records if r is not None]
+
+
+def _steps(
+    task: Task, config: Mapping[str, Any], baseline: dict[str, Any]
+) -> Generator[None, None, dict[str, Any]]:
+    """One study, a trial per step; its record is the generator's return value."""
     import optuna
     from optuna.trial import TrialState
 
@@ -265,7 +298,10 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
             study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
     trials: list[dict[str, Any]] = []
     t_run = time.perf_counter()
+    own = 0.0  # this study's own seconds (interleaved studies share the wall time)
     for k in range(task.trials):
+        if k:
+            yield
         t0 = time.perf_counter()
         trial = study.ask()
         candidate = spec.space.suggest(trial, period)
@@ -309,6 +345,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
         row["sample_s"] = t1 - t0
         row["evaluate_s"] = t2 - t_full
         trials.append(row)
+        own += time.perf_counter() - t0
         if (k + 1) % 25 == 0 or k + 1 == task.trials:
             done = sum(r["state"] == "complete" for r in trials)
             _log(
@@ -318,7 +355,7 @@ def run_task(task: Task, config: Mapping[str, Any], baseline: dict[str, Any]) ->
     return {
         "task": task.__dict__,
         "commit": config["commit"],
-        "seconds": time.perf_counter() - t_run,
+        "seconds": own,
         "trials": trials,
     }
 
@@ -348,14 +385,15 @@ def _short_run(evaluator: Any, candidate: Any, baseline: dict[str, Any]) -> dict
     }
 
 
-def _worker(args: tuple[Task, dict[str, Any], dict[str, Any], str]) -> str:
-    task, config, baseline, out = args
-    path = Path(out) / "runs" / f"{task.key}.json"
-    record = run_task(task, config, baseline)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, path)  # atomic: a run file is whole or absent
-    return task.key
+def _worker(args: tuple[tuple[Task, ...], dict[str, Any], dict[str, Any], str]) -> str:
+    tasks, config, baseline, out = args
+    records = run_together(tasks, config, baseline)
+    for task, record in zip(tasks, records, strict=True):
+        path = Path(out) / "runs" / f"{task.key}.json"
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record))
+        os.replace(tmp, path)  # atomic: a run file is whole or absent
+    return ", ".join(t.key for t in tasks)
 
 
 # ------------------------------------------------------------------------------------------
@@ -539,7 +577,37 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             for r in runs
         ],
         "fidelity_ranks": fidelity_ranks(records),
+        "paired": paired(groups),
     }
+
+
+def paired(groups: Mapping[tuple[str, str], list[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Per sampler and seed with a ``plain`` and a ``short`` run: the evaluation seconds
+    each needs to reach the ``plain`` run's final HV (``short_s`` None if it never does),
+    and the ``short`` run's final HV over the ``plain`` run's."""
+    out = []
+    for (sampler, variant), runs in sorted(groups.items()):
+        if variant != "short":
+            continue
+        plain = {r["task"]["seed"]: r for r in groups.get((sampler, "plain"), [])}
+        for r in sorted(runs, key=lambda r: r["task"]["seed"]):
+            base = plain.get(r["task"]["seed"])
+            if base is None:
+                continue
+            hp, hs = hv_history(base["trials"]), hv_history(r["trials"])
+            target = hp[-1]
+            out.append(
+                {
+                    "sampler": sampler,
+                    "seed": r["task"]["seed"],
+                    "plain_s": _reach_s(base["trials"], hp, target),
+                    "short_s": _reach_s(r["trials"], hs, target),
+                    "hv_ratio": hs[-1] / target if target else math.nan,
+                    "seconds_ratio": sum(t["evaluate_s"] for t in r["trials"])
+                    / sum(t["evaluate_s"] for t in base["trials"]),
+                }
+            )
+    return out
 
 
 #: shares of the union front's HV whose evaluation time to reach is reported per row
@@ -869,6 +937,18 @@ def text(result: dict[str, Any], header: str) -> str:
             + "".join(f"{c:>24}" for c in cells)
             + f"{r['dominated']:>11}"
         )
+    for sampler in dict.fromkeys(p["sampler"] for p in result.get("paired", [])):
+        pairs = [p for p in result["paired"] if p["sampler"] == sampler]
+        reached = [p["short_s"] / p["plain_s"] for p in pairs if p["short_s"] is not None]
+        lines.append(
+            f"{sampler} short against plain, seed by seed ({len(pairs)} seeds): short "
+            f"reaches plain's final HV in {len(reached)} (evaluation time to it over "
+            f"plain's: median {np.median(reached) if reached else math.nan:.2f}x, "
+            f"{', '.join(f'{x:.2f}' for x in sorted(reached))}); final HV short/plain "
+            f"median {np.median([p['hv_ratio'] for p in pairs]):.4f} "
+            f"(min {min(p['hv_ratio'] for p in pairs):.4f}); all trials' evaluation time "
+            f"short/plain median {np.median([p['seconds_ratio'] for p in pairs]):.2f}x"
+        )
     if result["repeats"]:
         lines.append(
             "the same configuration in every seeded run (the evaluation's noise): J1 and J2 "
@@ -926,7 +1006,7 @@ def text(result: dict[str, Any], header: str) -> str:
             r = [f[key] / f[base] for f in reps if f[key] is not None and f[base]]
             return f"{np.median(r):.2f}x" if r else "never"
 
-        reached = sum(f["reach99_rule_s"] is not None for f in reps)
+        n_reached = sum(f["reach99_rule_s"] is not None for f in reps)
         lines.append(
             f"  {sampler} margin {margin:4.0%}: stopped {sum(f['stopped'] for f in reps)} of "
             f"{sum(f['trials'] for f in reps)}; final Pareto trials stopped "
@@ -934,7 +1014,7 @@ def text(result: dict[str, Any], header: str) -> str:
             f"(seeds losing one: {sum(f['pareto_stopped'] > 0 for f in reps)} of {len(reps)}); "
             f"time {ratio:.2f}x continued / {rerun:.2f}x rerun; final HV "
             f"{min(kept):.3f}-{max(kept):.3f} of the run's; to 99 % of it "
-            f"{to99('reach99_rule_s')} / {to99('reach99_rerun_s')} ({reached} of {len(reps)} "
+            f"{to99('reach99_rule_s')} / {to99('reach99_rerun_s')} ({n_reached} of {len(reps)} "
             "seeds reach it), to all of it "
             f"{to99('reach100_rule_s', base='reach100_plain_s')} / "
             f"{to99('reach100_rerun_s', base='reach100_plain_s')}"
@@ -991,6 +1071,12 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "length: several benches' runs together) and run nothing",
     )
     ap.add_argument(
+        "--interleave",
+        action="store_true",
+        help="run the variants of one sampler and seed in one process, a trial of each in "
+        "turn, so that they see the same load of the machine (J1 is a measured time)",
+    )
+    ap.add_argument(
         "--smoke",
         action="store_true",
         help="samplers ocptune,random, 1 seed, 20 trials, 5 s scenarios (overrides those)",
@@ -1032,6 +1118,17 @@ def tasks_of(args: argparse.Namespace) -> list[Task]:
     return sorted(out, key=lambda t: -t.trials)
 
 
+def _groups(tasks: Sequence[Task], interleave: bool) -> list[tuple[Task, ...]]:
+    """The tasks each worker process runs together: with ``interleave`` those of one
+    sampler and seed (its variants, a trial of each in turn), else one each."""
+    if not interleave:
+        return [(t,) for t in tasks]
+    groups: dict[tuple[str, int], list[Task]] = {}
+    for t in tasks:
+        groups.setdefault((t.sampler, t.seed), []).append(t)
+    return [tuple(g) for g in groups.values()]
+
+
 def _commit() -> str:
     try:
         return subprocess.run(
@@ -1064,7 +1161,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     found = len(tasks) - len(todo)
     _log(f"{len(tasks)} runs, {found} found in {args.out / 'runs'}; running {len(todo)}")
     t0 = time.perf_counter()
-    jobs = [(t, config, baseline, str(args.out)) for t in todo]
+    jobs = [(group, config, baseline, str(args.out)) for group in _groups(todo, args.interleave)]
     if jobs:
         with mp.get_context("spawn").Pool(min(args.workers, len(jobs)), maxtasksperchild=1) as pool:
             for i, key in enumerate(pool.imap_unordered(_worker, jobs), 1):

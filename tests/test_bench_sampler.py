@@ -157,9 +157,41 @@ def test_the_goal_compares_the_default_at_150_with_the_previous_default_at_600(
     assert (win["against"], win["at"], win["ocptune_higher"]) == ("tpe_mv", 100, 1)  # 2.25 > 1
 
 
+def test_the_short_rule_is_compared_with_plain_by_the_time_to_plains_final_front(
+    bench: Any,
+) -> None:
+    # plain: (1, 1) then (0.5, 0.5), 1 s each: final HV 2.5^2 = 6.25 after 2 s; short: a
+    # dominated trial of 0.25 s, then (0.5, 0.5) in 0.5 s: 6.25 after 0.75 s of its 0.75 s
+    plain = [
+        {"state": "complete", "values": [1.0, 1.0], "evaluate_s": 1.0, "sample_s": 0.0},
+        {"state": "complete", "values": [0.5, 0.5], "evaluate_s": 1.0, "sample_s": 0.0},
+    ]
+    short = [
+        {"state": "pruned", "reason": "dominated after ...", "evaluate_s": 0.25, "sample_s": 0},
+        {"state": "complete", "values": [0.5, 0.5], "evaluate_s": 0.5, "sample_s": 0.0},
+    ]
+    records = [
+        {"task": {"sampler": "ocptune", "variant": v, "seed": 3}, "trials": t, "seconds": 1}
+        for v, t in (("plain", plain), ("short", short))
+    ]
+    result = bench.analyse(records, 2)
+    (pair,) = result["paired"]
+    assert pair["seed"] == 3 and pair["plain_s"] == 2.0 and pair["short_s"] == 0.75
+    assert pair["hv_ratio"] == pytest.approx(1.0) and pair["seconds_ratio"] == 0.75 / 2.0
+    rows = {r["variant"]: r for r in result["rows"]}
+    assert rows["short"]["dominated"] == 1 and rows["plain"]["dominated"] == 0
+    # 95 % of the union front's HV (6.25): plain after 2 s, short after 0.75 s
+    assert rows["plain"]["reach_s"][0.95]["median"] == 2.0
+    assert rows["short"]["reach_s"][0.95]["median"] == 0.75
+    assert (
+        "short reaches plain's final HV in 1 (evaluation time to it over plain's: median 0.38x"
+        in (bench.text(result, "header"))
+    )
+
+
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
     args = ["--samplers", "ocptune,random", "--seeds", "1", "--trials", "6", "--sim-time", "2"]
-    args += ["--short-time", "1"]
+    args += ["--short-time", "1", "--interleave"]
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args, "--out", str(out), "--json"],
         capture_output=True,
