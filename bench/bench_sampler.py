@@ -396,6 +396,76 @@ def _worker(args: tuple[tuple[Task, ...], dict[str, Any], dict[str, Any], str]) 
     return ", ".join(t.key for t in tasks)
 
 
+def _check_worker(args: tuple[str, dict[str, Any], dict[str, Any], str]) -> str:
+    """``--check-stopped``: evaluate in full the candidates a ``short`` run stopped as
+    dominated (as ``plain`` evaluates them) and store their outcomes in
+    ``DIR/stopped/<key>.json``."""
+    key, config, baseline, out = args
+    from ocptune.tuner.errors import InfeasibleCandidate
+    from ocptune.tuner.objective import Evaluator
+    from ocptune.tuner.space import Candidate
+
+    warnings.simplefilter("ignore")
+    record = json.loads((Path(out) / "runs" / f"{key}.json").read_text())
+    evaluator = Evaluator(_spec(config))
+    evaluator.set_local_baseline(baseline)
+    rows = []
+    for t in record["trials"]:
+        if t["state"] != "pruned" or "dominated" not in t.get("reason", ""):
+            continue
+        candidate = Candidate(n_nodes=t["n_nodes"], lengths=tuple(t["lengths"]))
+        try:
+            values = list(evaluator.evaluate(candidate, baseline).values)
+        except InfeasibleCandidate as exc:
+            rows.append({"number": t["number"], "state": "pruned", "reason": exc.reason})
+            continue
+        rows.append({"number": t["number"], "state": "complete", "values": values})
+    path = Path(out) / "stopped" / f"{key}.json"
+    path.parent.mkdir(exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(rows))
+    os.replace(tmp, path)
+    return key
+
+
+def check_stopped(
+    records: Sequence[Mapping[str, Any]], checks: Mapping[str, Sequence[Mapping[str, Any]]]
+) -> dict[str, Any] | None:
+    """How many of the candidates the ``short`` runs stopped would have been Pareto trials:
+    each stopped candidate evaluated in full (``checks[key]``) against its run's final front
+    (its completed trials and the other stopped ones) and against the union front of every
+    run of the directory."""
+    everything = [p for r in records for p in _feasible_points(r["trials"]) if p is not None]
+    if not checks or not everything:
+        return None
+    union = non_dominated(np.asarray(everything))
+    evaluated = on_run = on_union = 0
+    seeds_losing = 0
+    runs = 0
+    for r in records:
+        key = Task(**r["task"]).key
+        if r["task"]["variant"] != "short" or key not in checks:
+            continue
+        runs += 1
+        mine = [p for p in _feasible_points(r["trials"]) if p is not None]
+        full = [
+            np.asarray(c["values"], dtype=float) for c in checks[key] if c["state"] == "complete"
+        ]
+        evaluated += len(checks[key])
+        pool = mine + full
+        lost = [q for q in full if not any(_dominates(o, q) for o in pool)]
+        on_run += len(lost)
+        seeds_losing += bool(lost)
+        on_union += sum(1 for q in full if not any(_dominates(o, q) for o in union))
+    return {
+        "runs": runs,
+        "evaluated": evaluated,
+        "on_run_front": on_run,
+        "runs_losing": seeds_losing,
+        "on_union_front": on_union,
+    }
+
+
 # ------------------------------------------------------------------------------------------
 # the baseline and the output directory
 # ------------------------------------------------------------------------------------------
@@ -949,6 +1019,14 @@ def text(result: dict[str, Any], header: str) -> str:
             f"(min {min(p['hv_ratio'] for p in pairs):.4f}); all trials' evaluation time "
             f"short/plain median {np.median([p['seconds_ratio'] for p in pairs]):.2f}x"
         )
+    c = result.get("stopped_check")
+    if c:
+        lines.append(
+            f"the candidates the short runs stopped, evaluated in full (--check-stopped): "
+            f"{c['evaluated']} of {c['runs']} runs; on their run's final front "
+            f"{c['on_run_front']} (runs losing one: {c['runs_losing']} of {c['runs']}); on "
+            f"the union front {c['on_union_front']}"
+        )
     if result["repeats"]:
         lines.append(
             "the same configuration in every seeded run (the evaluation's noise): J1 and J2 "
@@ -1071,6 +1149,12 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "length: several benches' runs together) and run nothing",
     )
     ap.add_argument(
+        "--check-stopped",
+        action="store_true",
+        help="after the runs, evaluate in full every candidate a short run stopped as "
+        "dominated, and count those that would have been Pareto trials",
+    )
+    ap.add_argument(
         "--interleave",
         action="store_true",
         help="run the variants of one sampler and seed in one process, a trial of each in "
@@ -1167,6 +1251,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             for i, key in enumerate(pool.imap_unordered(_worker, jobs), 1):
                 _log(f"run {key} done ({i}/{len(jobs)}, {time.perf_counter() - t0:.0f} s)")
     records = [json.loads((args.out / "runs" / f"{t.key}.json").read_text()) for t in tasks]
+    if args.check_stopped:
+        keys = [t.key for t in tasks if t.variant == "short"]
+        todo_keys = [k for k in keys if not (args.out / "stopped" / f"{k}.json").exists()]
+        _log(f"evaluating the stopped candidates of {len(todo_keys)} short runs in full ...")
+        if todo_keys:
+            with mp.get_context("spawn").Pool(min(args.workers, len(todo_keys))) as pool:
+                jobs2 = [(k, config, baseline, str(args.out)) for k in todo_keys]
+                for key in pool.imap_unordered(_check_worker, jobs2):
+                    _log(f"stopped candidates of {key} evaluated")
     what = (
         f"{len(tasks)} runs ({args.samplers} x {args.variants} x {args.seeds} seeds) of "
         f"{args.trials} trials"
@@ -1206,6 +1299,10 @@ def _print_result(
     # --found: the checkpoints of the shortest runs found, not of --trials
     trials = min(len(r["trials"]) for r in records) if args.found else args.trials
     result = analyse(records, trials)
+    checks = {
+        p.stem: json.loads(p.read_text()) for p in sorted((args.out / "stopped").glob("*.json"))
+    }
+    result["stopped_check"] = check_stopped(records, checks)
     plot(result, args.out / "hypervolume.png")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     commits = sorted({str(r.get("commit")) for r in records})
