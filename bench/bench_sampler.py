@@ -1023,7 +1023,7 @@ def text(result: dict[str, Any], header: str) -> str:
     if c:
         lines.append(
             f"the candidates the short runs stopped, evaluated in full (--check-stopped): "
-            f"{c['evaluated']} of {c['runs']} runs; on their run's final front "
+            f"{c['evaluated']} ({c['runs']} runs); on their run's final front "
             f"{c['on_run_front']} (runs losing one: {c['runs_losing']} of {c['runs']}); on "
             f"the union front {c['on_union_front']}"
         )

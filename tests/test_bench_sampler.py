@@ -189,9 +189,43 @@ def test_the_short_rule_is_compared_with_plain_by_the_time_to_plains_final_front
     )
 
 
+def test_the_stopped_candidates_are_counted_against_their_run_and_the_union_front(
+    bench: Any,
+) -> None:
+    # short run: (1, 1) completed, trials 1 and 2 stopped; evaluated in full, trial 1 is
+    # (0.5, 2) — not dominated by (1, 1): a Pareto trial of its run, lost — and trial 2
+    # (2, 2), dominated; the plain run's (0.4, 1.5) dominates (0.5, 2) on the union front
+    short = [
+        {"state": "complete", "values": [1.0, 1.0]},
+        {"state": "pruned", "reason": "dominated after ..."},
+        {"state": "pruned", "reason": "dominated after ..."},
+    ]
+    plain = [{"state": "complete", "values": [0.4, 1.5]}]
+    task = {"sampler": "ocptune", "seed": 0, "trials": 3}
+    records = [
+        {"task": {**task, "variant": "short"}, "trials": short},
+        {"task": {**task, "variant": "plain", "trials": 1}, "trials": plain},
+    ]
+    checks = {
+        "ocptune-short-seed0-n3": [
+            {"number": 1, "state": "complete", "values": [0.5, 2.0]},
+            {"number": 2, "state": "complete", "values": [2.0, 2.0]},
+        ]
+    }
+    assert bench.check_stopped(records, checks) == {
+        "runs": 1,
+        "evaluated": 2,
+        "on_run_front": 1,
+        "runs_losing": 1,
+        "on_union_front": 0,
+    }
+    checks["ocptune-short-seed0-n3"][0]["values"] = [0.3, 2.0]  # now on the union front too
+    assert bench.check_stopped(records, checks)["on_union_front"] == 1
+
+
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
     args = ["--samplers", "ocptune,random", "--seeds", "1", "--trials", "6", "--sim-time", "2"]
-    args += ["--short-time", "1", "--interleave"]
+    args += ["--short-time", "1", "--interleave", "--check-stopped"]
     return subprocess.run(
         [sys.executable, str(SCRIPT), *args, "--out", str(out), "--json"],
         capture_output=True,
@@ -251,6 +285,14 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
     assert short_row["evaluate_s_total"]["median"] == pytest.approx(total)
     for q in short_row["reach_s"].values():  # evaluation time to a share of the union HV
         assert q["reached"] == 0 or 0 < q["median"] <= total
+    check = result["stopped_check"]  # the stopped candidates, evaluated in full
+    stopped = sum(
+        "dominated" in t.get("reason", "")
+        for s in ("ocptune", "random")
+        for t in json.loads((tmp_path / "runs" / f"{s}-short-seed0-n6.json").read_text())["trials"]
+    )
+    if stopped:
+        assert check["runs"] == 2 and check["evaluated"] == stopped
     again = _run(tmp_path)
     assert "9 runs, 9 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]

@@ -10,12 +10,15 @@ complete, feasible, non-dominated trials by their full runs); if one of them, ti
 as dominated (:class:`~tuner.errors.DominatedCandidate`); otherwise its closed loops go on
 from where they paused, so a kept candidate costs what it costs without the rule.
 
-Why the rule and this margin: ``python bench/bench_sampler.py --variants fidelity`` (OOS,
-30 s runs, short runs of 10 s, 5 seeds × 150 trials, bench/README.md "Samplers") replayed it
-on 750 trials: 268 stopped, none of the 45 final Pareto trials among them, the same final
-hypervolume, 0.80× the evaluation time and 0.76× the time to reach the whole final front
-(run again from the start instead of continued: 1.08× and 1.01×, no gain). The short runs
-rank the candidates as the full runs do (Spearman ρ 0.883 for J1, 0.977 for J2).
+Why the rule and this margin (bench/README.md "Samplers", OOS scenarios at 30 s, short runs
+of 10 s, 150 trials): replayed on 5 seeds' recorded runs, the rule stopped 268 of 750
+candidates and none of the 45 final Pareto trials, 0.76x the time to the whole final front
+if the loops continue (run again from the start instead: 1.01x, no gain, hence the paused
+loops). As a study runs it (``bench_sampler.py --variants plain,short --interleave
+--check-stopped``, 10 seeds, each beside a plain run of the same seed): 540 of 1500
+candidates stopped, none of them a Pareto trial when evaluated in full, 0.83x the
+evaluation time, a higher hypervolume at 50, 100 and 150 trials (99.2 % of the union
+front's against 98.6 % at 150), 99 % of it reached in 6 of 10 seeds against 2 of 10.
 """
 
 from __future__ import annotations

@@ -230,7 +230,10 @@ class StudySpec:
         dominate the candidate's; otherwise it is PRUNED as dominated. The closed loops
         pause there and go on (:class:`sim.runner.ClosedLoop`), so a kept candidate costs
         what it costs without the rule. Must be shorter than ``sim_time``. Default None:
-        every candidate runs to the end.
+        every candidate runs to the end (the rule judges a candidate by its first seconds;
+        a scenario whose hard part comes late needs a ``short_time`` that reaches it). On
+        the OOS bench (30 s, ``short_time`` 10 s) it stopped a third of the candidates,
+        none a Pareto trial, in 0.83x the evaluation time (bench/README.md "Samplers").
     short_margin : float
         The margin of the multi-fidelity rule (default 0.05): a front trial's short-run
         objectives are multiplied by ``1 + short_margin`` before they are compared, so a
