@@ -584,6 +584,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
             "igd": {},
             "recommended": {},
             "history": histories,
+            "spent": [np.cumsum([t["evaluate_s"] for t in r["trials"]]).tolist() for r in runs],
         }
         for c in checkpoints:
             if any(len(h) < c for h in histories):
@@ -889,6 +890,44 @@ def plot(result: dict[str, Any], path: Path) -> None:
         fontsize=9,
     )
     fig.savefig(path, dpi=110)
+
+
+def plot_time(result: dict[str, Any], path: Path) -> bool:
+    """HV gap to the union front over the evaluation time (minutes), one line per sampler
+    and variant, for comparing ``short`` with ``plain``; False (no figure) without a
+    ``short`` row."""
+    from matplotlib.figure import Figure
+
+    rows = [r for r in result["rows"] if r["variant"] in ("plain", "short")]
+    if not any(r["variant"] == "short" for r in rows):
+        return False
+    fig = Figure(figsize=(6.4, 4.2), layout="constrained")
+    ax = fig.subplots()
+    end = max(s[-1] for r in rows for s in r["spent"])
+    grid = np.linspace(0.0, end, 400)
+    floor = 1e-3
+    for i, row in enumerate(rows):
+        gaps = []
+        for spent, hv in zip(row["spent"], row["history"], strict=True):
+            k = np.searchsorted(np.asarray(spent), grid, side="right") - 1
+            have = np.where(k >= 0, np.asarray(hv)[np.maximum(k, 0)], 0.0)
+            gaps.append(np.maximum(result["union_hv"] - have, floor))
+        q25, med, q75 = np.percentile(np.asarray(gaps), [25, 50, 75], axis=0)
+        c = f"C{i}"
+        label = f"{row['sampler']} {row['variant']} ({len(gaps)} seeds)"
+        ax.plot(grid / 60, med, color=c, label=label)
+        ax.fill_between(grid / 60, q25, q75, color=c, alpha=0.2, linewidth=0)
+    ax.set_yscale("log")
+    ax.set_xlabel("evaluation time [min] (the trials' evaluations, summed)")
+    ax.set_ylabel(f"HV of the union front ({result['union_hv']:.3f}) - HV, lower is better")
+    ax.legend(fontsize=8, loc="upper right")
+    ax.grid(alpha=0.3, which="both")
+    ax.set_title(
+        "hypervolume over evaluation time: median over seeds, band between the quartiles",
+        fontsize=9,
+    )
+    fig.savefig(path, dpi=110)
+    return True
 
 
 def _front_range(front: Sequence[Sequence[float]]) -> str:
@@ -1304,6 +1343,7 @@ def _print_result(
     }
     result["stopped_check"] = check_stopped(records, checks)
     plot(result, args.out / "hypervolume.png")
+    plot_time(result, args.out / "hypervolume_time.png")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")
     commits = sorted({str(r.get("commit")) for r in records})
     header = (

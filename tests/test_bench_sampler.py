@@ -255,6 +255,7 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
         ]
     ]
     assert (tmp_path / "hypervolume.png").read_bytes()[:4] == b"\x89PNG"
+    assert (tmp_path / "hypervolume_time.png").read_bytes()[:4] == b"\x89PNG"  # short vs plain
     assert result["reference"] == [3.0, 3.0] and result["checkpoints"] == [6]
     rows = {(r["sampler"], r["variant"]): r for r in result["rows"]}
     assert set(rows) == {tuple(n.split("-")[:2]) for n in runs}
