@@ -39,7 +39,12 @@ from ocptune.storage._queries import (
     trial_rows,
     trial_summary,
 )
-from ocptune.storage._rdb import has_schema, make_storage
+from ocptune.storage._rdb import (
+    DEFAULT_GRACE_PERIOD,
+    DEFAULT_HEARTBEAT_INTERVAL,
+    has_schema,
+    make_storage,
+)
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
 from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
 from ocptune.storage.errors import (
@@ -53,6 +58,8 @@ from ocptune.storage.errors import (
 
 __all__ = [
     "DEFAULT_ARTIFACT_DIR",
+    "DEFAULT_GRACE_PERIOD",
+    "DEFAULT_HEARTBEAT_INTERVAL",
     "DEFAULT_RETRY_WINDOW",
     "DEFAULT_URL",
     "ORPHAN_REASON",

@@ -45,11 +45,17 @@ _SCHEMA_LOCK = "ocptune-schema"
 _SQLITE_NOTADB_OR_CORRUPT = (26, 11)
 
 
+#: seconds between a running trial's heartbeats, and the age of the last one after which
+#: the trial is taken for a dead worker's (``make_storage``'s defaults)
+DEFAULT_HEARTBEAT_INTERVAL = 5
+DEFAULT_GRACE_PERIOD = 20
+
+
 def make_storage(
     url: str | None = None,
     *,
-    heartbeat_interval: int = 5,
-    grace_period: int = 20,
+    heartbeat_interval: int = DEFAULT_HEARTBEAT_INTERVAL,
+    grace_period: int = DEFAULT_GRACE_PERIOD,
     max_retry: int | None = 3,
     create_tables: bool = False,
     force: bool = False,

@@ -357,12 +357,15 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
         httpx.Client(base_url=base, timeout=60) as client,
     ):
         submit(client, "kill", **OOS, n_trials=n)
-        args = worker_args(db, tmp_path / "artifacts")
+        # 1 s heartbeats, stale after 3 s (the storage's defaults: 5 s and 20 s)
+        beats = ("--heartbeat-interval", "1", "--grace-period", "3")
+        args = worker_args(db, tmp_path / "artifacts", *beats)
         with watched(base, "kill") as seen:
             log = tmp_path / "first.log"
             with started(args, log=log) as first:
                 stop_in_a_trial(first.pid, client, 120, log)
                 os.killpg(first.pid, signal.SIGKILL)  # the worker and its evaluation process
+                killed_at = datetime.now()
                 first.wait(10)
             assert first.returncode == -signal.SIGKILL
             (killed,) = [
@@ -370,8 +373,8 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
                 for t in client.get("/studies/kill/trials").json()["trials"]
                 if t["state"] == "running"
             ]
-            # a queue worker takes over: it fails the stale trial (after the storage's grace
-            # period, 20 s) and evaluates its retry
+            # a queue worker takes over: it fails the stale trial (after the grace period,
+            # --grace-period) and evaluates its retry
             log = tmp_path / "second.log"
             with started(args, log=log) as second:
                 wait_for(
@@ -385,6 +388,9 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
         trials = {t["number"]: t for t in client.get("/studies/kill/trials").json()["trials"]}
         assert trials[killed["number"]]["state"] == "fail"
         study = optuna.load_study(study_name="kill", storage=make_storage(db))
+        # failed as stale after --grace-period 3, not the storage's default of 20 s
+        failed_at = study.get_trials(deepcopy=False)[killed["number"]].datetime_complete
+        assert failed_at is not None and (failed_at - killed_at).total_seconds() < 15
         (retry,) = [
             t
             for t in study.get_trials(deepcopy=False)

@@ -148,6 +148,8 @@ def test_tune_refuses_to_change_the_spec_of_a_study(finished: dict, capsys) -> N
         (["--short-time", "0.1"], "`short_time < sim_time` must hold"),
         (["--short-time", "nan"], "`--short-time` must be finite"),
         (["--short-margin", "-1"], "`short_margin >= 0` must hold"),
+        (["--grace-period", "5"], "`--grace-period > --heartbeat-interval` must hold"),
+        (["--heartbeat-interval", "0"], "`--heartbeat-interval >= 1` must hold"),
         (["--plant", "rk4"], "`--plant` is only for scenarios with a choice of plant"),
         (["--storage", "nosuchdb://x/y"], "'nosuchdb' (in 'nosuchdb://x/y') is not supported"),
     ],

@@ -33,7 +33,12 @@ from ocptune.service.cli._common import (
 )
 from ocptune.sim.errors import FmuBuildError, InvalidScenarioError
 from ocptune.sim.scenarios import SCENARIOS, get_scenario, is_package_name
-from ocptune.storage import DEFAULT_URL, StorageError
+from ocptune.storage import (
+    DEFAULT_GRACE_PERIOD,
+    DEFAULT_HEARTBEAT_INTERVAL,
+    DEFAULT_URL,
+    StorageError,
+)
 from ocptune.tuner.packages import PACKAGE_PREFIX
 from ocptune.tuner.space import SearchSpace, derive_space
 from ocptune.tuner.spec import CLOCKS, StudySpec, shorten_packages
@@ -741,6 +746,21 @@ def _add_fault_options(parser: Any) -> None:
         help="keep retrying the storage this long when it is unreachable before giving up "
         "(default: %(default)g)",
     )
+    parser.add_argument(
+        "--heartbeat-interval",
+        type=int,
+        metavar="SECONDS",
+        help=f"seconds between the heartbeats a running trial records "
+        f"[{DEFAULT_HEARTBEAT_INTERVAL}]",
+    )
+    parser.add_argument(
+        "--grace-period",
+        type=int,
+        metavar="SECONDS",
+        help="a RUNNING trial whose heartbeat is older than this is taken for a dead "
+        f"worker's: FAILed and its parameters retried, once [{DEFAULT_GRACE_PERIOD}; more "
+        "than --heartbeat-interval]",
+    )
 
 
 def _fault_kwargs(args: argparse.Namespace) -> dict[str, Any]:
@@ -750,10 +770,27 @@ def _fault_kwargs(args: argparse.Namespace) -> dict[str, Any]:
         raise UsageError(f"`--trial-timeout > 0` must hold, but got {args.trial_timeout}.")
     if not (math.isfinite(args.storage_retry) and args.storage_retry >= 0):
         raise UsageError(f"`--storage-retry >= 0` must hold, but got {args.storage_retry}.")
-    return {
+    out: dict[str, Any] = {
         "trial_timeout": "auto" if args.trial_timeout is None else args.trial_timeout,
         "storage_retry": args.storage_retry,
     }
+    beats = {
+        key: getattr(args, key)
+        for key in ("heartbeat_interval", "grace_period")
+        if getattr(args, key, None) is not None
+    }
+    if beats:
+        heartbeat = beats.get("heartbeat_interval", DEFAULT_HEARTBEAT_INTERVAL)
+        grace = beats.get("grace_period", DEFAULT_GRACE_PERIOD)
+        if heartbeat < 1:
+            raise UsageError(f"`--heartbeat-interval >= 1` must hold, but got {heartbeat}.")
+        if not grace > heartbeat:
+            raise UsageError(
+                "`--grace-period > --heartbeat-interval` must hold (else live trials are "
+                f"taken for stale), but got {grace} and {heartbeat}."
+            )
+        out["storage_options"] = {"heartbeat_interval": heartbeat, "grace_period": grace}
+    return out
 
 
 def _csv(values: Sequence[Any]) -> str:
