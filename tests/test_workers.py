@@ -246,7 +246,7 @@ def test_infeasible_and_failing_trials_are_recorded_and_the_study_goes_on(
     real = Evaluator.evaluate
     calls = []
 
-    def evaluate(self: Evaluator, candidate: Any, baseline: Any) -> Any:
+    def evaluate(self: Evaluator, candidate: Any, baseline: Any, short_front: Any = None) -> Any:
         calls.append(candidate)
         if len(calls) == 1:
             raise InfeasibleCandidate("forced for the test", {"borders": [0.0, 1.0]})
@@ -289,7 +289,7 @@ def test_a_worker_whose_trials_keep_failing_stops(
 ) -> None:
     new_study(study_name, pg_url, pendulum_spec(10))
 
-    def evaluate(self: Evaluator, candidate: Any, baseline: Any) -> Any:
+    def evaluate(self: Evaluator, candidate: Any, baseline: Any, short_front: Any = None) -> Any:
         raise OSError("disk full")
 
     monkeypatch.setattr(Evaluator, "evaluate", evaluate)
