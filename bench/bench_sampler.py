@@ -48,6 +48,9 @@ seconds and go on only if the front's short runs do not dominate it; a stopped c
 is PRUNED and the sampler never sees its full run. Compare it with ``plain`` by the
 evaluation time each run needs to reach a share of the union front's HV (the table
 "time to ..."): run both in one bench, so that the machine's load is the same for both.
+``parallel`` — two workers' pipeline in one process: each trial is asked (and sampled) while
+the one before it is still being evaluated, so that the sampler sees one RUNNING trial at
+every ask, as a second worker's does; ``constant_liar`` (the default's) acts only here.
 
 **Normalisation and reference point.** The objectives are the study's: J1 the mean ratio of
 the 95 % quantile of the CPU solve time to the baseline's, J2 the mean ratio of the
@@ -70,9 +73,9 @@ so runs differ only by their candidates (and the load of the machine while they 
 
 Both cores: ``--workers`` processes each run whole studies, one at a time, in process (no
 storage, no worker loop: ask, evaluate, tell), so trials of one study are sequential and
-TPE's constant liar never engages. ``--interleave``: a process runs the variants of one
-sampler and seed together, a trial of each in turn, so that their J1 (a measured time,
-against the one baseline) drift with the machine's load together; a comparison of
+TPE's constant liar never engages (but in ``parallel``). ``--interleave``: a process runs
+the samplers and variants of one seed together, a trial of each in turn, so that their J1
+(a measured time, against the one baseline) drift with the machine's load together; a comparison of
 variants, above all by evaluation time, needs it (J1 of the same candidate differed by
 0.6-2x between runs made minutes apart on a shared machine). Each finished run is stored as
 ``DIR/runs/<sampler>-<variant>-seed<k>-n<trials>.json``; a run found there is not run
@@ -104,7 +107,7 @@ from typing import Any
 import numpy as np
 
 SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random")
-VARIANTS = ("plain", "constraints", "seeded", "fidelity", "short")
+VARIANTS = ("plain", "constraints", "seeded", "fidelity", "short", "parallel")
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
 #: trial counts the tables report (those up to --trials, and --trials itself)
@@ -299,15 +302,31 @@ def _steps(
     trials: list[dict[str, Any]] = []
     t_run = time.perf_counter()
     own = 0.0  # this study's own seconds (interleaved studies share the wall time)
+    # parallel: two workers' pipeline, each trial asked (and sampled) while the one before
+    # it is still being evaluated, as a second worker asks while the first computes
+    ahead: tuple[Any, Any, int] | None = None
     for k in range(task.trials):
         if k:
             yield
         t0 = time.perf_counter()
-        trial = study.ask()
-        candidate = spec.space.suggest(trial, period)
+        if ahead is None:
+            running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
+            trial = study.ask()
+            candidate = spec.space.suggest(trial, period)
+        else:
+            trial, candidate, running = ahead
+        if task.variant == "parallel" and k + 1 < task.trials:
+            # `trial` is RUNNING now: constant liar sees it when the next is sampled
+            ahead_running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
+            nxt = study.ask()
+            ahead = (nxt, spec.space.suggest(nxt, period), ahead_running)
+        else:
+            ahead = None
         t1 = time.perf_counter()
         row: dict[str, Any] = {
             "number": trial.number,
+            # other trials RUNNING when it was sampled (parallel: the one before it)
+            "running_at_ask": running,
             "n_nodes": candidate.n_nodes,
             "lengths": [round(v, 6) for v in candidate.lengths],
         }
@@ -1196,7 +1215,7 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument(
         "--interleave",
         action="store_true",
-        help="run the variants of one sampler and seed in one process, a trial of each in "
+        help="run the samplers and variants of one seed in one process, a trial of each in "
         "turn, so that they see the same load of the machine (J1 is a measured time)",
     )
     ap.add_argument(
@@ -1242,13 +1261,13 @@ def tasks_of(args: argparse.Namespace) -> list[Task]:
 
 
 def _groups(tasks: Sequence[Task], interleave: bool) -> list[tuple[Task, ...]]:
-    """The tasks each worker process runs together: with ``interleave`` those of one
-    sampler and seed (its variants, a trial of each in turn), else one each."""
+    """The tasks each worker process runs together: with ``interleave`` those of one seed
+    (its samplers and variants, a trial of each in turn), else one each."""
     if not interleave:
         return [(t,) for t in tasks]
-    groups: dict[tuple[str, int], list[Task]] = {}
+    groups: dict[int, list[Task]] = {}
     for t in tasks:
-        groups.setdefault((t.sampler, t.seed), []).append(t)
+        groups.setdefault(t.seed, []).append(t)
     return [tuple(g) for g in groups.values()]
 
 

@@ -245,10 +245,12 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
         for s, v in [
             ("ocptune", "constraints"),
             ("ocptune", "fidelity"),
+            ("ocptune", "parallel"),
             ("ocptune", "plain"),
             ("ocptune", "seeded"),
             ("ocptune", "short"),
             ("random", "fidelity"),
+            ("random", "parallel"),
             ("random", "plain"),
             ("random", "seeded"),
             ("random", "short"),
@@ -286,6 +288,11 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
     assert short_row["evaluate_s_total"]["median"] == pytest.approx(total)
     for q in short_row["reach_s"].values():  # evaluation time to a share of the union HV
         assert q["reached"] == 0 or 0 < q["median"] <= total
+    # parallel: each trial but the first sampled while the one before it ran
+    par = json.loads((tmp_path / "runs" / "ocptune-parallel-seed0-n6.json").read_text())
+    assert [t["running_at_ask"] for t in par["trials"]] == [0, 1, 1, 1, 1, 1]
+    plain = json.loads((tmp_path / "runs" / "ocptune-plain-seed0-n6.json").read_text())
+    assert [t["running_at_ask"] for t in plain["trials"]] == [0] * 6
     check = result["stopped_check"]  # the stopped candidates, evaluated in full
     stopped = sum(
         "dominated" in t.get("reason", "")
@@ -295,5 +302,5 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
     if stopped:
         assert check["runs"] == 2 and check["evaluated"] == stopped
     again = _run(tmp_path)
-    assert "9 runs, 9 found" in again.stderr and "running 0" in again.stderr
+    assert "11 runs, 11 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]
