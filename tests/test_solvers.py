@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ocptune.mpc import (
+    DenseFatropWarning,
     Discretization,
     SolveFailedError,
     SolverOptions,
@@ -59,7 +60,9 @@ def test_fatrop_detects_lgr_loc_star_structure(pendulum1, n_nodes: int, n_int: i
 def test_unstructured_methods_run_on_fatrop_and_say_so(pendulum1) -> None:
     nlp = transcribe(pendulum1.problem, pendulum1.discretization("hermite_simpson"))
     assert nlp.structure is None
-    res = make_solver(nlp, "fatrop", OPTS).solve(pendulum1.x0, pendulum1.reference)
+    with pytest.warns(DenseFatropWarning, match="declares no stage structure"):
+        solver = make_solver(nlp, "fatrop", OPTS)
+    res = solver.solve(pendulum1.x0, pendulum1.reference)
     assert res.success and not res.structured
 
 
