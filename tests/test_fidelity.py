@@ -9,6 +9,7 @@ dominate. ``pendulum1`` shortened to 0.3 s with short runs of 0.1 s.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import warnings
 
@@ -140,6 +141,14 @@ def test_dominating_is_pareto_dominance_after_the_margin() -> None:
 def test_bad_short_run_options_are_refused(kwargs, match) -> None:
     with pytest.raises(InvalidStudySpecError, match=match):
         spec(**{"short_time": SHORT, **kwargs})
+
+
+def test_a_short_run_as_long_as_a_scenario_is_refused() -> None:
+    # pendulum1 lasts 2 s: without sim_time a short run of 2 s would be the whole run
+    whole = StudySpec(scenarios=(SCENARIO,), space=derive_space((SCENARIO,)), short_time=2.0)
+    with pytest.raises(InvalidStudySpecError, match=r"short_time < 2.*pendulum1.*whole run"):
+        Evaluator(whole)
+    Evaluator(dataclasses.replace(whole, short_time=1.5))  # shorter: fine
 
 
 def test_a_spec_stored_before_the_option_reads_without_it() -> None:

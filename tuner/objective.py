@@ -160,6 +160,15 @@ class Evaluator:
         }
         self._solvers: dict[tuple[Any, ...], Solver] = {}
         self._local_baseline: dict[str, dict[str, Any]] | None = None
+        if spec.short_time is not None:
+            for name, scenario in self.scenarios.items():
+                duration = min(scenario.duration, spec.sim_time or scenario.duration)
+                if not spec.short_time < duration:
+                    raise InvalidStudySpecError(
+                        f"`short_time < {duration:g}` must hold for {name} (its duration"
+                        f"{', cut to sim_time' if duration < scenario.duration else ''}): a "
+                        f"short run of {spec.short_time:g} s would be its whole run."
+                    )
 
     # ---- baseline ------------------------------------------------------------------------
     def run_baseline(self) -> dict[str, dict[str, Any]]:
