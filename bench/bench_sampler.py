@@ -18,7 +18,10 @@ trial the hypervolume (HV) of the feasible completed trials so far. The samplers
   a user's own Optuna script would use;
 * ``nsga2``: ``NSGAIISampler()`` (population 50);
 * ``gp``: ``GPSampler()`` (needs torch: the ``bench`` extra);
-* ``random``: ``RandomSampler()``.
+* ``random``: ``RandomSampler()``;
+* ``tpe_mv1``: multivariate TPE without ``group`` (with constant liar), and ``tpe_ei``: the
+  default with ``n_ei_candidates=96`` instead of 24 — candidates for a default that beats
+  ``TPESampler()``.
 
 Each gets the run's seed. NSGA-II and the GP sampler model only the parameters every trial
 has (Optuna's intersection search space: ``n_nodes``, ``n_intervals``); the conditional
@@ -106,7 +109,7 @@ from typing import Any
 
 import numpy as np
 
-SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random")
+SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random", "tpe_mv1", "tpe_ei")
 VARIANTS = ("plain", "constraints", "seeded", "fidelity", "short", "parallel")
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
@@ -210,6 +213,10 @@ def make_sampler(name: str, seed: int) -> Any:
             )
         if name == "tpe":
             return optuna.samplers.TPESampler(seed=seed)
+        if name == "tpe_mv1":  # multivariate without group (conditional params independent)
+            return optuna.samplers.TPESampler(multivariate=True, constant_liar=True, seed=seed)
+        if name == "tpe_ei":  # more candidates per sample: exploits its model harder
+            return optuna.samplers.TPESampler(n_ei_candidates=96, constant_liar=True, seed=seed)
         if name == "nsga2":
             return optuna.samplers.NSGAIISampler(seed=seed)
         if name == "gp":
@@ -887,7 +894,7 @@ def plot(result: dict[str, Any], path: Path) -> None:
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in result["rows"])]
     fig = Figure(figsize=(5.2 * len(variants), 4.2), layout="constrained")
     axes = fig.subplots(1, len(variants), squeeze=False, sharey=True)[0]
-    colours = dict(zip(SAMPLERS, ("C3", "C1", "C0", "C2", "C4", "C7"), strict=True))
+    colours = dict(zip(SAMPLERS, ("C3", "C1", "C0", "C2", "C4", "C7", "C5", "C6"), strict=True))
     floor = 1e-3  # a gap of 0 (the run found the whole union front) drawn here
     for ax, variant in zip(axes, variants, strict=True):
         for row in (r for r in result["rows"] if r["variant"] == variant):
