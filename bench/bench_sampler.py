@@ -665,6 +665,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "union_hv": union_hv,
         "rows": rows,
         "wins": _wins(groups, trials),
+        "wins_over_tpe": _wins_over_tpe(groups, trials),
         "goal": _goal(groups),
         "fidelity": [
             {"sampler": sampler, **fidelity_replay(r, m)}
@@ -884,6 +885,32 @@ def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -
             }
         )
     return sorted(out, key=lambda w: _order((w["against"], w["variant"])))
+
+
+def _wins_over_tpe(
+    groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int
+) -> list[dict[str, Any]]:
+    """Per variant and sampler but ``tpe`` and ``ocptune``: in how many seeds it has a
+    higher HV than ``TPESampler()`` (``tpe``) at 100 trials (or fewer), paired by seed —
+    the candidates for a default that beats Optuna's."""
+    at = min([100, trials, *(len(r["trials"]) for rs in groups.values() for r in rs)])
+    out = []
+    for (sampler, variant), runs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
+        if sampler in ("tpe", "ocptune") or ("tpe", variant) not in groups:
+            continue
+        tpe = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in groups[("tpe", variant)]}
+        mine = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in runs}
+        seeds = sorted(set(mine) & set(tpe))
+        out.append(
+            {
+                "sampler": sampler,
+                "variant": variant,
+                "at": at,
+                "seeds": len(seeds),
+                "higher": sum(mine[k] > tpe[k] for k in seeds),
+            }
+        )
+    return out
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
@@ -1111,6 +1138,11 @@ def text(result: dict[str, Any], header: str) -> str:
         lines.append(
             f"ocptune vs {w['against']} ({w['variant']}), HV at {w['at']} trials: higher in "
             f"{w['ocptune_higher']} of {w['seeds']} seeds"
+        )
+    for w in result.get("wins_over_tpe", []):
+        lines.append(
+            f"{w['sampler']} vs tpe ({w['variant']}), HV at {w['at']} trials: higher in "
+            f"{w['higher']} of {w['seeds']} seeds"
         )
     g = result.get("goal")
     if g:

@@ -223,6 +223,28 @@ def test_the_stopped_candidates_are_counted_against_their_run_and_the_union_fron
     assert bench.check_stopped(records, checks)["on_union_front"] == 1
 
 
+def test_candidates_for_the_default_are_counted_against_tpe_seed_by_seed(bench: Any) -> None:
+    # seed 0: tpe (1, 1) -> HV 4, tpe_ei (2, 2) -> 1; seed 1: tpe (2, 2), tpe_ei (1, 1)
+    def run(sampler: str, seed: int, point: list[float]) -> dict[str, Any]:
+        trial = {"state": "complete", "values": point, "evaluate_s": 1.0, "sample_s": 0.0}
+        task = {"sampler": sampler, "variant": "plain", "seed": seed, "trials": 1}
+        return {"task": task, "trials": [trial], "seconds": 1}
+
+    records = [
+        run("tpe", 0, [1.0, 1.0]),
+        run("tpe_ei", 0, [2.0, 2.0]),
+        run("tpe", 1, [2.0, 2.0]),
+        run("tpe_ei", 1, [1.0, 1.0]),
+    ]
+    result = bench.analyse(records, 1)
+    assert result["wins_over_tpe"] == [
+        {"sampler": "tpe_ei", "variant": "plain", "at": 1, "seeds": 2, "higher": 1}
+    ]
+    assert "tpe_ei vs tpe (plain), HV at 1 trials: higher in 1 of 2 seeds" in bench.text(
+        result, "header"
+    )
+
+
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
     args = ["--samplers", "ocptune,random", "--seeds", "1", "--trials", "6", "--sim-time", "2"]
     args += ["--short-time", "1", "--interleave", "--check-stopped"]
