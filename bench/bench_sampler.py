@@ -870,10 +870,7 @@ def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -
     for (sampler, variant), runs in groups.items():
         if sampler == "ocptune" or ("ocptune", variant) not in groups:
             continue
-        mine = {
-            r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in groups[("ocptune", variant)]
-        }
-        theirs = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in runs}
+        mine, theirs = _hv_at(groups[("ocptune", variant)], at), _hv_at(runs, at)
         seeds = sorted(set(mine) & set(theirs))
         out.append(
             {
@@ -887,6 +884,11 @@ def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -
     return sorted(out, key=lambda w: _order((w["against"], w["variant"])))
 
 
+def _hv_at(runs: Sequence[Mapping[str, Any]], at: int) -> dict[int, float]:
+    """Seed -> HV after ``at`` trials."""
+    return {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in runs}
+
+
 def _wins_over_tpe(
     groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int
 ) -> list[dict[str, Any]]:
@@ -898,8 +900,7 @@ def _wins_over_tpe(
     for (sampler, variant), runs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
         if sampler in ("tpe", "ocptune") or ("tpe", variant) not in groups:
             continue
-        tpe = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in groups[("tpe", variant)]}
-        mine = {r["task"]["seed"]: hv_history(r["trials"])[at - 1] for r in runs}
+        tpe, mine = _hv_at(groups[("tpe", variant)], at), _hv_at(runs, at)
         seeds = sorted(set(mine) & set(tpe))
         out.append(
             {
