@@ -10,9 +10,9 @@ dominate. ``pendulum1`` shortened to 0.3 s with short runs of 0.1 s.
 from __future__ import annotations
 
 import dataclasses
-import json
 import warnings
 
+import optuna
 import pytest
 from optuna.trial import TrialState
 
@@ -162,32 +162,34 @@ def test_a_spec_stored_before_the_option_reads_without_it() -> None:
 def test_a_study_prunes_the_dominated_and_names_the_trial_that_dominated(tmp_path) -> None:
     url = f"sqlite:///{tmp_path / 'study.db'}"
     storage = make_storage(url, create_tables=True, **FAST)
-    create_study("mf", storage, spec(n_trials=14, short_margin=0.0))
+    # a candidate known to run clean first, then the sampler's
+    known = [{"n_nodes": CANDIDATE.n_nodes, "lengths": list(CANDIDATE.lengths)}]
+    study = create_study("mf", storage, spec(n_trials=6), enqueue=known)
+    # a front trial whose short run no real candidate can match: every candidate whose
+    # short run ends (not stopped as infeasible) must be stopped as dominated by it
+    study.add_trial(
+        optuna.trial.create_trial(
+            values=[0.01, 0.01], user_attrs={fidelity.SHORT_VALUES_ATTR: [0.01, 0.01]}
+        )
+    )
+    (front,) = [t.number for t in study.get_trials() if t.state == TrialState.COMPLETE]
     # the evaluation process of a worker (the default trial time limit): the front goes
     # to it with each candidate
     report = run_worker("mf", url, artifact_dir=tmp_path / "a", storage_options=FAST)
-    assert report.evaluated == 14 and report.failed == 0
+    assert report.failed == 0 and report.completed == 0, report
     trials = load_study("mf", make_storage(url), worker_seed=0).get_trials(deepcopy=False)
-    dominated = [
-        t
-        for t in trials
-        if t.state == TrialState.PRUNED and "dominated" in t.user_attrs["prune_reason"]
-    ]
-    assert dominated, [t.user_attrs.get("prune_reason") for t in trials]
-    for t in trials:
-        if t.state == TrialState.COMPLETE:
-            assert len(t.user_attrs[fidelity.SHORT_VALUES_ATTR]) == 2
-    by_number = {t.number: t for t in trials}
-    for t in dominated:
-        number = int(t.user_attrs["prune_reason"].split("trial ")[1].split("'")[0])
-        theirs = by_number[number]
-        # a trial that was complete when this one started, and whose short run dominates
-        assert theirs.state == TrialState.COMPLETE and theirs.datetime_complete <= t.datetime_start
-        mine = t.user_attrs[fidelity.SHORT_VALUES_ATTR]
-        assert fidelity.dominating([(number, theirs.user_attrs["short_values"])], mine, 0.0)
-        # nothing of the full run was stored: it never ran
-        assert SCENARIO not in t.user_attrs
-    json.dumps([t.user_attrs for t in trials])  # what the API and report read
+    evaluated = [t for t in trials if t.number != front]
+    assert len(evaluated) == 5 and all(t.state == TrialState.PRUNED for t in evaluated)
+    first = next(t for t in evaluated if t.params == study.trials[0].params)
+    for t in evaluated:
+        reason = t.user_attrs["prune_reason"]
+        if "dominated" not in reason:
+            assert t is not first and ("fallbacks" in reason or "plant checks" in reason)
+            continue
+        assert f"trial {front}'s (0.01, 0.01)" in reason
+        assert len(t.user_attrs[fidelity.SHORT_VALUES_ATTR]) == 2
+        assert SCENARIO not in t.user_attrs  # nothing of the full run: it never ran
+    assert "dominated" in first.user_attrs["prune_reason"]  # the known-clean candidate
 
 
 def test_tune_short_time_stores_the_rule_and_runs_it(tmp_path, capsys) -> None:
