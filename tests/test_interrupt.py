@@ -33,6 +33,7 @@ pytestmark = [
 
 N_TRIALS = 30  # enough that neither interrupted run meets the budget first
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
+STOP_BOUND_S = 20.0  # [s] from the signal to `tune`'s exit
 
 
 def tune_args(name: str, url: str, tmp: Path) -> list[str]:
@@ -136,12 +137,15 @@ def test_sigterm_and_ctrl_c_stop_the_workers_and_the_study_resumes(tmp_path: Pat
 
     # SIGTERM to `tune` alone: it stops its workers too, and exits 143
     seconds, running, sent = interrupt(name, url, tmp_path, signal.SIGTERM, group=False)
-    assert seconds < 10
+    # a bound against a hang; that nothing was claimed after the signal (check_interrupted)
+    # is what shows the workers stopped. 10.5 s was seen with the suite's two processes
+    # sharing the 2 cores with this test's `tune --workers 2`
+    assert seconds < STOP_BOUND_S
     check_interrupted(name, url, running, sent, signal.SIGTERM)
 
     # Ctrl-C (SIGINT to the group) on the resumed study: exit 130
     seconds, running, sent = interrupt(name, url, tmp_path, signal.SIGINT, group=True)
-    assert seconds < 10
+    assert seconds < STOP_BOUND_S
     check_interrupted(name, url, running, sent, signal.SIGINT)
 
     # resumed once more, the study meets its budget; the interrupted trials were retried
