@@ -703,7 +703,6 @@ class _Run:
         adjust = scenario.adjust_reference
         reference_fn = scenario.reference
         stage_params = scenario.stage_params
-        k = self.k
         t_start = time.perf_counter()
         for k in range(self.k, K):
             t = k * dt
@@ -757,11 +756,10 @@ class _Run:
                 xs[k + 1] = x
                 if watch.after_step(k, note, xs, applied, dt):
                     self.stopped = True  # the verdict is decided: the run ends here
+                    K = k + 1
                     break
-        else:
-            k = K - 1
         self.loop_time += time.perf_counter() - t_start
-        self.k = max(self.k, k + 1)
+        self.k = max(self.k, K)
         self.x, self.last_good, self.usable = x, last_good, usable
 
     def record(self) -> RunRecord:
@@ -789,7 +787,7 @@ class _Run:
             costs = np.zeros(0)
         checks: dict[str, np.ndarray] = {
             "input_violation": np.maximum(
-                np.max(np.maximum(ureq - u_max, u_min - ureq), axis=1, initial=-np.inf), 0.0
+                np.max(np.maximum(ureq - u_max, u_min - ureq), axis=1), 0.0
             )
         }
         params = (

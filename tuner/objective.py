@@ -139,6 +139,18 @@ def baseline_figures(result: ClosedLoopResult) -> dict[str, Any]:
     return _metrics(result.summary())
 
 
+@dataclass
+class _Scores:
+    """What :meth:`Evaluator.evaluate` collects over the scenarios, one entry each."""
+
+    j1: list[float] = field(default_factory=list)
+    j1_study: list[float] = field(default_factory=list)
+    j2: list[float] = field(default_factory=list)
+    constraints: list[tuple[float, float]] = field(default_factory=list)
+    #: why the candidate is infeasible (with constraints), every scenario's reasons
+    infeasible: list[str] = field(default_factory=list)
+
+
 @dataclass(frozen=True)
 class Evaluation:
     """Objectives and everything stored on the trial."""
@@ -169,6 +181,11 @@ class Evaluator:
                         f"{', cut to sim_time' if duration < scenario.duration else ''}): a "
                         f"short run of {spec.short_time:g} s would be its whole run."
                     )
+
+    @property
+    def _clock_key(self) -> str:
+        """The baseline figure J1 is a ratio to: the q95 of the spec's clock."""
+        return "solve_cpu_time_q95_s" if self.spec.clock == "cpu" else "solve_time_q95_s"
 
     # ---- baseline ------------------------------------------------------------------------
     def run_baseline(self) -> dict[str, dict[str, Any]]:
@@ -320,7 +337,7 @@ class Evaluator:
         nothing: the full run's verdict follows."""
         spec = self.spec
         assert spec.short_time is not None
-        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
+        clock_key = self._clock_key
         j1, j2 = [], []
         detail: dict[str, Any] = {"time_s": spec.short_time}
         for name, loop in loops.items():
@@ -363,14 +380,12 @@ class Evaluator:
         attrs: dict[str, Any],
         local: dict[str, dict[str, Any]],
         study_baseline: dict[str, dict[str, Any]],
-        scores: tuple[list[float], list[float], list[float], list[Any], list[str]],
+        scores: _Scores,
     ) -> None:
-        """Score one scenario's closed loop into ``attrs`` and ``scores`` (J1, J1 of the
-        study's baseline, J2, constraints, infeasible reasons); raise
+        """Score one scenario's closed loop into ``attrs`` and ``scores``; raise
         :class:`InfeasibleCandidate` as :meth:`evaluate` says."""
         spec = self.spec
-        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
-        j1, j1_study, j2, constraints, infeasible = scores
+        clock_key = self._clock_key
         m = _metrics(res.summary())
         attrs[name] = m
         # the timed code ran compiled on every scenario so far (the baseline's too:
@@ -397,20 +412,20 @@ class Evaluator:
         if res.stopped is not None and not reasons:  # a stop rule is a verdict
             raise AssertionError(f"{name}: {res.stopped.describe()}, but the run is feasible")
         if self.constraints:
-            constraints.append(self.constraint_values(name, m))
-            m[CONSTRAINT_ATTR] = list(constraints[-1])  # this scenario's
-            infeasible.extend(reasons)
+            scores.constraints.append(self.constraint_values(name, m))
+            m[CONSTRAINT_ATTR] = list(scores.constraints[-1])  # this scenario's
+            scores.infeasible.extend(reasons)
         cost = m["closed_loop_cost"]
         q95 = m[clock_key]
         if not (
             cost is not None and math.isfinite(cost) and q95 is not None and math.isfinite(q95)
         ):
             raise InfeasibleCandidate(f"{name}: non-finite closed-loop metrics", attrs)
-        j1.append(q95 / local[name][clock_key])
-        j1_study.append(q95 / study_baseline[name][clock_key])
-        j2.append(cost / study_baseline[name]["closed_loop_cost"])
-        attrs[f"{name}_q95_ratio"] = j1[-1]
-        attrs[f"{name}_cost_ratio"] = j2[-1]
+        scores.j1.append(q95 / local[name][clock_key])
+        scores.j1_study.append(q95 / study_baseline[name][clock_key])
+        scores.j2.append(cost / study_baseline[name]["closed_loop_cost"])
+        attrs[f"{name}_q95_ratio"] = scores.j1[-1]
+        attrs[f"{name}_cost_ratio"] = scores.j2[-1]
 
     def evaluate(
         self,
@@ -436,7 +451,7 @@ class Evaluator:
         spec = self.spec
         config = self.config(candidate)
         local = self.local_baseline()
-        clock_key = "solve_cpu_time_q95_s" if spec.clock == "cpu" else "solve_time_q95_s"
+        clock_key = self._clock_key
         attrs: dict[str, Any] = {
             "borders": list(candidate.borders),
             "horizon": candidate.horizon,
@@ -445,13 +460,7 @@ class Evaluator:
             "timed_as": config.method,
         }
         results: dict[str, ClosedLoopResult] = {}
-        scores: tuple[list[float], list[float], list[float], list[Any], list[str]] = (
-            [],
-            [],
-            [],
-            [],
-            [],
-        )
+        scores = _Scores()
         with ExitStack() as plants:
             loops: dict[str, ClosedLoop] = {}
             for name in spec.scenarios:
@@ -466,7 +475,8 @@ class Evaluator:
             for name in spec.scenarios:
                 results[name] = loops[name].finish()
                 self._score(name, results[name], attrs, local, study_baseline, scores)
-        j1, j1_study, j2, constraints, infeasible = scores
+        j1, j1_study, j2 = scores.j1, scores.j1_study, scores.j2
+        constraints, infeasible = scores.constraints, scores.infeasible
         attrs["J1_study"] = float(np.mean(j1_study))
         attrs["J1_local"] = float(np.mean(j1))
         attrs["local_baseline_q95_s"] = {n: local[n][clock_key] for n in spec.scenarios}

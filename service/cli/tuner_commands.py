@@ -438,7 +438,8 @@ them out of the Pareto front.
 of the current Pareto front was better on its own first SECONDS, in both objectives, by more
 than --short-margin (default 5 %): the trial is pruned as dominated; otherwise its closed
 loops go on from there, so a kept candidate costs nothing extra (bench/README.md
-"Samplers": the same front in 0.76x the time on the OOS bench).
+"Samplers": on the OOS bench it stopped a third of the candidates, none a Pareto trial, in
+0.83x the evaluation time).
 
 exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
