@@ -110,7 +110,16 @@ from typing import Any
 import numpy as np
 
 SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random", "tpe_mv1", "tpe_ei")
-VARIANTS = ("plain", "constraints", "seeded", "fidelity", "short", "parallel")
+VARIANTS = (
+    "plain",
+    "constraints",
+    "seeded",
+    "fidelity",
+    "short",
+    "parallel",
+    "pool_h",
+    "pool_hs",
+)
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
 #: trial counts the tables report (those up to --trials, and --trials itself)
@@ -119,6 +128,8 @@ CHECKPOINTS = (50, 100, 150, 300, 600)
 #: after its short run if a front trial's short-run objectives, times 1 + margin, dominate
 #: the candidate's short-run objectives
 MARGINS = (0.0, 0.05, 0.1, 0.2, 0.5)
+#: variants that change the space's parametrisation (``_Pooled``), not the sampler
+POOLED = ("pool_h", "pool_hs")
 SCENARIOS = ("oos_tracking", "oos_hybrid")
 #: known-good grids enqueued first by the ``seeded`` variant: the seed's MS* grid (borders
 #: 0, 0.6, 2.1, 4.6 s, N_l = 1, seed 5.4), remark 5.3.8's long third interval, a short first
@@ -181,6 +192,33 @@ def igd(front: np.ndarray, reference_front: np.ndarray) -> float:
 # ------------------------------------------------------------------------------------------
 # one run
 # ------------------------------------------------------------------------------------------
+
+
+class _Pooled:
+    """A trial whose ``suggest_*`` pool the per-interval-count parameters (``pool_h``,
+    ``pool_hs`` variants): ``horizon_k{n}`` is one ``horizon`` over the union of the counts'
+    ranges (clipped to count n's range by the space), and with ``shares`` also
+    ``share_k{n}_{i}`` is one ``share_{i}``, so the independent TPE learns them from every
+    trial instead of only the trials of the same count."""
+
+    def __init__(self, trial: Any, horizon_range: tuple[float, float], shares: bool) -> None:
+        self._trial = trial
+        self._range = horizon_range
+        self._shares = shares
+
+    def suggest_categorical(self, name: str, choices: Any) -> Any:
+        return self._trial.suggest_categorical(name, choices)
+
+    def suggest_int(self, name: str, low: int, high: int) -> int:
+        return int(self._trial.suggest_int(name, low, high))
+
+    def suggest_float(self, name: str, low: float, high: float) -> float:
+        if name.startswith("horizon_k"):
+            value = float(self._trial.suggest_float("horizon", *self._range))
+            return min(max(value, low), high)
+        if self._shares and name.startswith("share_k"):
+            return float(self._trial.suggest_float(f"share_{name.rsplit('_', 1)[1]}", low, high))
+        return float(self._trial.suggest_float(name, low, high))
 
 
 @dataclass(frozen=True)
@@ -306,6 +344,16 @@ def _steps(
     if task.variant == "seeded":
         for i, grid in enumerate(SEED_GRIDS):
             study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
+    suggest = spec.space.suggest
+    if task.variant in POOLED:
+        lo, hi = spec.space.intervals
+        ranges = [spec.space.horizon_range(n, period) for n in range(lo, hi + 1)]
+        union = (min(r[0] for r in ranges), max(r[1] for r in ranges))
+
+        def suggest(trial: Any, period: float) -> Any:
+            pooled = _Pooled(trial, union, shares=task.variant == "pool_hs")
+            return spec.space.suggest(pooled, period)
+
     trials: list[dict[str, Any]] = []
     t_run = time.perf_counter()
     own = 0.0  # this study's own seconds (interleaved studies share the wall time)
@@ -319,14 +367,14 @@ def _steps(
         if ahead is None:
             running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
             trial = study.ask()
-            candidate = spec.space.suggest(trial, period)
+            candidate = suggest(trial, period)
         else:
             trial, candidate, running = ahead
         if task.variant == "parallel" and k + 1 < task.trials:
             # `trial` is RUNNING now: constant liar sees it when the next is sampled
             ahead_running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
             nxt = study.ask()
-            ahead = (nxt, spec.space.suggest(nxt, period), ahead_running)
+            ahead = (nxt, suggest(nxt, period), ahead_running)
         else:
             ahead = None
         t1 = time.perf_counter()
@@ -898,9 +946,12 @@ def _wins_over_tpe(
     at = min([100, trials, *(len(r["trials"]) for rs in groups.values() for r in rs)])
     out = []
     for (sampler, variant), runs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
-        if sampler in ("tpe", "ocptune") or ("tpe", variant) not in groups:
+        # a sampler against TPESampler() in the same variant; a change of the space
+        # (pool_*) of either TPE against TPESampler() on the space as it is
+        against = ("tpe", "plain") if variant in POOLED else ("tpe", variant)
+        if (sampler in ("tpe", "ocptune") and variant not in POOLED) or against not in groups:
             continue
-        tpe, mine = _hv_at(groups[("tpe", variant)], at), _hv_at(runs, at)
+        tpe, mine = _hv_at(groups[against], at), _hv_at(runs, at)
         seeds = sorted(set(mine) & set(tpe))
         out.append(
             {
@@ -908,6 +959,7 @@ def _wins_over_tpe(
                 "variant": variant,
                 "at": at,
                 "seeds": len(seeds),
+                "against": against[1],
                 "higher": sum(mine[k] > tpe[k] for k in seeds),
             }
         )
@@ -1142,7 +1194,8 @@ def text(result: dict[str, Any], header: str) -> str:
         )
     for w in result.get("wins_over_tpe", []):
         lines.append(
-            f"{w['sampler']} vs tpe ({w['variant']}), HV at {w['at']} trials: higher in "
+            f"{w['sampler']} ({w['variant']}) vs tpe ({w.get('against', w['variant'])}), "
+            f"HV at {w['at']} trials: higher in "
             f"{w['higher']} of {w['seeds']} seeds"
         )
     g = result.get("goal")
