@@ -712,8 +712,8 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "union_front": union.tolist(),
         "union_hv": union_hv,
         "rows": rows,
-        "wins": _wins(groups, trials),
-        "wins_over_tpe": _wins_over_tpe(groups, trials),
+        "wins": _wins(groups, trials, union_hv),
+        "wins_over_tpe": _wins_over_tpe(groups, trials, union_hv),
         "goal": _goal(groups),
         "fidelity": [
             {"sampler": sampler, **fidelity_replay(r, m)}
@@ -910,7 +910,22 @@ def _order(key: tuple[str, str]) -> tuple[int, int]:
     )
 
 
-def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -> list[dict]:
+def _differences(
+    mine: Mapping[int, float], theirs: Mapping[int, float], seeds: Sequence[int], union_hv: float
+) -> dict[str, float]:
+    """The paired HV differences ``mine - theirs`` over ``seeds``, in points (per cent) of
+    the union front's HV: their median and mean absolute value (what a difference between
+    two samplers is to be read against: the same sampler twice, ``ocptune`` against ``tpe``
+    with one worker, gives the evaluation's own spread)."""
+    d = np.asarray([mine[k] - theirs[k] for k in seeds], dtype=float) * 100 / union_hv
+    if not len(d):
+        return {"diff_median": math.nan, "diff_abs_mean": math.nan}
+    return {"diff_median": float(np.median(d)), "diff_abs_mean": float(np.mean(np.abs(d)))}
+
+
+def _wins(
+    groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int, union_hv: float
+) -> list[dict]:
     """Per variant, in how many seeds ``ocptune`` has a higher HV than each other sampler
     at 100 trials (or at --trials if fewer), paired by seed."""
     at = min([100, trials, *(len(r["trials"]) for rs in groups.values() for r in rs)])
@@ -927,6 +942,7 @@ def _wins(groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int) -
                 "at": at,
                 "seeds": len(seeds),
                 "ocptune_higher": sum(mine[s] > theirs[s] for s in seeds),
+                **_differences(mine, theirs, seeds, union_hv),
             }
         )
     return sorted(out, key=lambda w: _order((w["against"], w["variant"])))
@@ -938,7 +954,7 @@ def _hv_at(runs: Sequence[Mapping[str, Any]], at: int) -> dict[int, float]:
 
 
 def _wins_over_tpe(
-    groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int
+    groups: Mapping[tuple[str, str], list[dict[str, Any]]], trials: int, union_hv: float
 ) -> list[dict[str, Any]]:
     """Per variant and sampler but ``tpe`` and ``ocptune``: in how many seeds it has a
     higher HV than ``TPESampler()`` (``tpe``) at 100 trials (or fewer), paired by seed —
@@ -961,6 +977,7 @@ def _wins_over_tpe(
                 "seeds": len(seeds),
                 "against": against[1],
                 "higher": sum(mine[k] > tpe[k] for k in seeds),
+                **_differences(mine, tpe, seeds, union_hv),
             }
         )
     return out
@@ -1065,6 +1082,16 @@ def fidelity_ranks(records: Sequence[Mapping[str, Any]]) -> dict[str, Any] | Non
         "J1": float(spearmanr(short[:, 0], full[:, 0]).statistic),
         "J2": float(spearmanr(short[:, 1], full[:, 1]).statistic),
     }
+
+
+def _spread(w: Mapping[str, Any]) -> str:
+    """A win count's paired differences, as a line's tail ("" for records without them)."""
+    if not math.isfinite(w.get("diff_median", math.nan)):
+        return ""
+    return (
+        f"; difference median {w['diff_median']:+.2f}, mean |difference| "
+        f"{w['diff_abs_mean']:.2f} points of the union front's HV"
+    )
 
 
 def text(result: dict[str, Any], header: str) -> str:
@@ -1190,13 +1217,13 @@ def text(result: dict[str, Any], header: str) -> str:
     for w in result["wins"]:
         lines.append(
             f"ocptune vs {w['against']} ({w['variant']}), HV at {w['at']} trials: higher in "
-            f"{w['ocptune_higher']} of {w['seeds']} seeds"
+            f"{w['ocptune_higher']} of {w['seeds']} seeds{_spread(w)}"
         )
     for w in result.get("wins_over_tpe", []):
         lines.append(
             f"{w['sampler']} ({w['variant']}) vs tpe ({w.get('against', w['variant'])}), "
             f"HV at {w['at']} trials: higher in "
-            f"{w['higher']} of {w['seeds']} seeds"
+            f"{w['higher']} of {w['seeds']} seeds{_spread(w)}"
         )
     g = result.get("goal")
     if g:
