@@ -10,7 +10,8 @@ every trial of every study.
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections import namedtuple
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
@@ -322,57 +323,98 @@ class _Loaded:
 
 def load_trials(storage: RDBStorage, study_id: int, trial_ids: Iterable[int]) -> list[FrozenTrial]:
     """The study's trials of ``trial_ids`` (those that exist), by trial id, as Optuna reads
-    them (``RDBStorage._get_trials``, whose own conversion builds them), in five statements
-    on one connection without the ORM: a page's running trials in a third of the time of
-    Optuna's session with its eager loads (``bench/bench_api.py``)."""
+    them (``RDBStorage._get_trials``, whose own conversion builds them), in two statements
+    on one connection without the ORM: the trials' rows, and their params, values,
+    intermediate values and both kinds of attrs as one ``UNION ALL`` (each kind's columns
+    in the same five slots). A page's two running trials on PostgreSQL: 4.6 ms in the five
+    statements of one per table before, a third of Optuna's session with its eager loads
+    (``bench/bench_api.py``; the statements are most of it, 0.7-1 ms each)."""
     ids = sorted(set(trial_ids))
     out: dict[int, _Loaded] = {}
-    t = models.TrialModel.__table__
-    related = (
-        (models.TrialParamModel.__table__, "params"),
-        (models.TrialValueModel.__table__, "values"),
-        (models.TrialIntermediateValueModel.__table__, "intermediate_values"),
-    )
-    user, system = (
-        models.TrialUserAttributeModel.__table__,
-        models.TrialSystemAttributeModel.__table__,
-    )
     with storage.engine.connect() as conn:
         for k in range(0, len(ids), _CHUNK):
             chunk = ids[k : k + _CHUNK]
-            rows = conn.execute(
-                sqlalchemy.select(
-                    t.c.trial_id, t.c.number, t.c.state, t.c.datetime_start, t.c.datetime_complete
-                ).where(t.c.study_id == study_id, t.c.trial_id.in_(chunk))
-            )
-            for row in rows:
+            for row in conn.execute(_TRIAL_ROWS, {"study_id": study_id, "ids": chunk}):
                 out[row.trial_id] = _Loaded(*row)
             found = [i for i in chunk if i in out]
             if not found:
                 continue
-            for table, attr in related:
-                for row in conn.execute(
-                    sqlalchemy.select(table).where(table.c.trial_id.in_(found))
-                ):
-                    getattr(out[row.trial_id], attr).append(row)
-            attrs = sqlalchemy.union_all(  # both kinds of attrs in one statement
-                *(
-                    sqlalchemy.select(
-                        a.c.trial_id,
-                        a.c.key,
-                        a.c.value_json,
-                        sqlalchemy.literal(kind).label("kind"),
-                    ).where(a.c.trial_id.in_(found))
-                    for a, kind in ((user, "user_attributes"), (system, "system_attributes"))
-                )
-            )
-            for row in conn.execute(attrs):
-                getattr(out[row.trial_id], row.kind).append(row)
+            for row in conn.execute(_RELATED_ROWS, {"ids": found}):
+                kind, make = _RELATED[row.kind]
+                getattr(out[row.trial_id], kind).append(make(row))
     return [
         storage._build_frozen_trial_from_trial_model(out[i])  # type: ignore[arg-type]
         for i in ids
         if i in out
     ]
+
+
+# what `_build_frozen_trial_from_trial_model` reads of each related row
+_Param = namedtuple("_Param", "param_id param_name param_value distribution_json")
+_Value = namedtuple("_Value", "objective value value_type")
+_Intermediate = namedtuple("_Intermediate", "step intermediate_value intermediate_value_type")
+_Attr = namedtuple("_Attr", "key value_json")
+_VALUE_TYPE = models.TrialValueModel.TrialValueType
+_INTERMEDIATE_TYPE = models.TrialIntermediateValueModel.TrialIntermediateValueType
+
+#: kind code -> (_Loaded's list, the row's object from the union's slots n, key, x, text)
+_RELATED: dict[int, tuple[str, Callable[[Any], Any]]] = {
+    0: ("params", lambda r: _Param(r.n, r.key, r.x, r.text)),
+    1: ("values", lambda r: _Value(r.n, r.x, _VALUE_TYPE[r.text])),
+    2: ("intermediate_values", lambda r: _Intermediate(r.n, r.x, _INTERMEDIATE_TYPE[r.text])),
+    3: ("user_attributes", lambda r: _Attr(r.key, r.text)),
+    4: ("system_attributes", lambda r: _Attr(r.key, r.text)),
+}
+
+
+def _related() -> Any:
+    """One statement for the related rows of the trials ``:ids`` (an expanding parameter):
+    ``(trial_id, kind, n, key, x, text)`` with ``kind`` a key of :data:`_RELATED` (the enums
+    as their names, as SQLAlchemy stores them). Built once: building and keying it took a
+    fifth of a call's time."""
+    ids = sqlalchemy.bindparam("ids", expanding=True)
+    int_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.Integer)
+    str_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.String)
+    float_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.Float)
+    p = models.TrialParamModel.__table__.c
+    v = models.TrialValueModel.__table__.c
+    i = models.TrialIntermediateValueModel.__table__.c
+    u = models.TrialUserAttributeModel.__table__.c
+    a = models.TrialSystemAttributeModel.__table__.c
+
+    def text(column: Any) -> Any:
+        return sqlalchemy.cast(column, sqlalchemy.String)
+
+    parts = [
+        (p.trial_id, 0, p.param_id, p.param_name, p.param_value, p.distribution_json),
+        (v.trial_id, 1, v.objective, str_null, v.value, text(v.value_type)),
+        (i.trial_id, 2, i.step, str_null, i.intermediate_value, text(i.intermediate_value_type)),
+        (u.trial_id, 3, int_null, u.key, float_null, u.value_json),
+        (a.trial_id, 4, int_null, a.key, float_null, a.value_json),
+    ]
+    return sqlalchemy.union_all(
+        *(
+            sqlalchemy.select(
+                trial_id.label("trial_id"),
+                sqlalchemy.literal(kind, sqlalchemy.Integer).label("kind"),
+                n.label("n"),
+                key.label("key"),
+                x.label("x"),
+                txt.label("text"),
+            ).where(trial_id.in_(ids))
+            for trial_id, kind, n, key, x, txt in parts
+        )
+    )
+
+
+_T = models.TrialModel.__table__.c
+_TRIAL_ROWS = sqlalchemy.select(
+    _T.trial_id, _T.number, _T.state, _T.datetime_start, _T.datetime_complete
+).where(
+    _T.study_id == sqlalchemy.bindparam("study_id"),
+    _T.trial_id.in_(sqlalchemy.bindparam("ids", expanding=True)),
+)
+_RELATED_ROWS = _related()
 
 
 def heartbeat_ages(storage: RDBStorage, study_id: int) -> dict[int, float]:

@@ -465,9 +465,7 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     """The counterpart of the 422s: the cheap spec with an enqueued grid is accepted, and
     the study reads it back (waiting for a worker, the grid queued)."""
     api = postgresql_api
-    name = create(
-        api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True, short_time=0.1
-    )
+    name = create(api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True, short_time=0.1)
     s = api.c.get(f"/studies/{name}").json()
     assert s["state"] == "waiting" and s["budget"] == 5
     assert s["spec"]["seed"] == 7 and s["spec"]["clock"] == "wall"
@@ -1041,6 +1039,8 @@ def test_a_page_of_one_state_and_other_offsets(api: Api, paged: tuple[str, int])
     assert tail["links"]["next"] is None
     beyond = api.c.get(f"/studies/{name}/trials", params={"offset": 5000}).json()
     assert beyond["trials"] == [] and beyond["total"] == n
+    past = api.c.get(f"/studies/{name}/trials", params={"state": "pruned", "offset": 5000})
+    assert past.json()["trials"] == [] and past.json()["total"] == len(pruned)
     running = api.c.get(f"/studies/{name}/trials", params={"state": "running"}).json()
     assert running["total"] == 0 and running["trials"] == []
 

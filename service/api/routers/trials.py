@@ -1,9 +1,10 @@
 """``/studies/{name}/trials``: pages of trials, one trial, a trial's trajectory file.
 
-A page is read as one query for its trial ids and one (with Optuna's eager loads) for
-those of its trials whose views are not kept (:mod:`..cache`: finished trials never
-change): never the whole study (``RDBStorage.get_all_trials`` reads every trial with its
-params and attrs, 1,000 trials for a page of 100). A page (without ``state``) whose
+A page is read as one query for its trial ids and the total (a window count), and
+:func:`storage.load_trials` (two statements) for those of its trials whose views are not
+kept (:mod:`..cache`: finished trials never change): never the whole study
+(``RDBStorage.get_all_trials`` reads every trial with its params and attrs, 1,000 trials
+for a page of 100). A page (without ``state``) whose
 trials are all finished and kept needs neither query: the study's snapshot numbers them.
 """
 
@@ -169,16 +170,22 @@ def get_trials(
         if state is not None:
             where.append(t.state == _STATES[state])
         with storage.engine.connect() as conn:
-            total = conn.execute(
-                sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
-            ).scalar()
-            trials = conn.execute(
-                sa.select(t.trial_id, t.number)
+            # the page and the total in one statement (a window count); a page past the
+            # end has no row to carry the total: counted alone
+            rows = conn.execute(
+                sa.select(t.trial_id, t.number, sa.func.count().over().label("total"))
                 .where(*where)
                 .order_by(t.number)
                 .offset(offset)
                 .limit(limit)
             ).all()
+            if rows:
+                total = rows[0].total
+            else:
+                total = conn.execute(
+                    sa.select(sa.func.count()).select_from(models.TrialModel).where(*where)
+                ).scalar()
+        trials = [(r.trial_id, r.number) for r in rows]
 
         def render(tr: FrozenTrial) -> bytes:
             return (
