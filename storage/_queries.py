@@ -326,9 +326,11 @@ def load_trials(storage: RDBStorage, study_id: int, trial_ids: Iterable[int]) ->
     them (``RDBStorage._get_trials``, whose own conversion builds them), in two statements
     on one connection without the ORM: the trials' rows, and their params, values,
     intermediate values and both kinds of attrs as one ``UNION ALL`` (each kind's columns
-    in the same five slots). A page's two running trials on PostgreSQL: 4.6 ms in the five
-    statements of one per table before, a third of Optuna's session with its eager loads
-    (``bench/bench_api.py``; the statements are most of it, 0.7-1 ms each)."""
+    in the same five slots). A page's two running trials on PostgreSQL, old and new
+    interleaved in one process: 4.3-6.2 ms in the five statements of one per table before,
+    1.6-2.5 ms now (100 trials about 30 ms either way: Optuna's FrozenTrial building);
+    Optuna's session with its eager loads took three times the five statements
+    (``bench/bench_api.py``, bench/README.md "HTTP API")."""
     ids = sorted(set(trial_ids))
     out: dict[int, _Loaded] = {}
     with storage.engine.connect() as conn:
