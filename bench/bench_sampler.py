@@ -1296,7 +1296,9 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--samplers", default=",".join(SAMPLERS), help=f"comma-separated [{','.join(SAMPLERS)}]"
     )
     ap.add_argument(
-        "--variants", default=",".join(VARIANTS), help=f"comma-separated [{','.join(VARIANTS)}]"
+        "--variants",
+        default=",".join(v for v in VARIANTS if v not in POOLED),
+        help=f"comma-separated [{','.join(VARIANTS)}] (default: all but {','.join(POOLED)})",
     )
     ap.add_argument(
         "--sim-time", type=float, default=30.0, help="seconds simulated per scenario [30]"

@@ -356,8 +356,8 @@ _Param = namedtuple("_Param", "param_id param_name param_value distribution_json
 _Value = namedtuple("_Value", "objective value value_type")
 _Intermediate = namedtuple("_Intermediate", "step intermediate_value intermediate_value_type")
 _Attr = namedtuple("_Attr", "key value_json")
-_VALUE_TYPE = models.TrialValueModel.TrialValueType
-_INTERMEDIATE_TYPE = models.TrialIntermediateValueModel.TrialIntermediateValueType
+_VALUE_TYPE: Any = models.TrialValueModel.TrialValueType
+_INTERMEDIATE_TYPE: Any = models.TrialIntermediateValueModel.TrialIntermediateValueType
 
 #: kind code -> (_Loaded's list, the row's object from the union's slots n, key, x, text)
 _RELATED: dict[int, tuple[str, Callable[[Any], Any]]] = {
@@ -374,7 +374,7 @@ def _related() -> Any:
     ``(trial_id, kind, n, key, x, text)`` with ``kind`` a key of :data:`_RELATED` (the enums
     as their names, as SQLAlchemy stores them). Built once: building and keying it took a
     fifth of a call's time."""
-    ids = sqlalchemy.bindparam("ids", expanding=True)
+    ids: Any = sqlalchemy.bindparam("ids", expanding=True)
     int_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.Integer)
     str_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.String)
     float_null = sqlalchemy.cast(sqlalchemy.null(), sqlalchemy.Float)

@@ -237,12 +237,36 @@ def test_candidates_for_the_default_are_counted_against_tpe_seed_by_seed(bench: 
         run("tpe_ei", 1, [1.0, 1.0]),
     ]
     result = bench.analyse(records, 1)
+    # union front (1, 1): HV 4; the paired differences -3 and +3 are -75 and +75 points
     assert result["wins_over_tpe"] == [
-        {"sampler": "tpe_ei", "variant": "plain", "at": 1, "seeds": 2, "higher": 1}
+        {
+            "sampler": "tpe_ei",
+            "variant": "plain",
+            "at": 1,
+            "seeds": 2,
+            "against": "plain",
+            "higher": 1,
+            "diff_median": pytest.approx(0.0),
+            "diff_abs_mean": pytest.approx(75.0),
+        }
     ]
-    assert "tpe_ei vs tpe (plain), HV at 1 trials: higher in 1 of 2 seeds" in bench.text(
-        result, "header"
-    )
+    assert (
+        "tpe_ei (plain) vs tpe (plain), HV at 1 trials: higher in 1 of 2 seeds; difference "
+        "median +0.00, mean |difference| 75.00 points of the union front's HV"
+    ) in bench.text(result, "header")
+
+
+def test_a_change_of_the_space_is_counted_against_tpe_on_the_space_as_it_is(bench: Any) -> None:
+    # tpe pool_h against tpe plain (not against a tpe pool_h): seed 0 (1, 1) vs (2, 2)
+    def run(variant: str, point: list[float]) -> dict[str, Any]:
+        trial = {"state": "complete", "values": point, "evaluate_s": 1.0, "sample_s": 0.0}
+        task = {"sampler": "tpe", "variant": variant, "seed": 0, "trials": 1}
+        return {"task": task, "trials": [trial], "seconds": 1}
+
+    result = bench.analyse([run("plain", [2.0, 2.0]), run("pool_h", [1.0, 1.0])], 1)
+    (w,) = result["wins_over_tpe"]
+    assert (w["sampler"], w["variant"], w["against"], w["higher"]) == ("tpe", "pool_h", "plain", 1)
+    assert w["diff_median"] == pytest.approx(75.0)  # (4 - 1) / 4
 
 
 def _run(out: Path) -> subprocess.CompletedProcess[str]:
@@ -326,3 +350,25 @@ def test_a_tiny_bench_runs_end_to_end_and_resumes(bench: Any, tmp_path: Path) ->
     again = _run(tmp_path)
     assert "11 runs, 11 found" in again.stderr and "running 0" in again.stderr
     assert json.loads(again.stdout)["rows"] == result["rows"]
+
+
+def test_the_pooled_space_answers_each_count_from_one_horizon_and_shares_by_position(
+    bench: Any,
+) -> None:
+    import optuna
+
+    from ocptune.tuner.space import SearchSpace
+
+    space = SearchSpace()  # lengths 0.1-5 s, horizons 0.5-8 s: one interval holds <= 5 s
+    assert space.horizon_range(1, 0.1) == (0.5, 5.0)
+    union = (0.5, 8.0)
+    one = optuna.trial.FixedTrial({"n_nodes": 1, "n_intervals": 1, "horizon": 7.5})
+    assert space.suggest(bench._Pooled(one, union, shares=False), 0.1).lengths == (5.0,)
+    # pool_hs: share_0 is the first share of any count; shares 0 and 1 place the first
+    # length at its lowest and highest
+    for share, first in ((0.0, 0.1), (1.0, 5.0)):
+        three = optuna.trial.FixedTrial(
+            {"n_nodes": 2, "n_intervals": 3, "horizon": 6.0, "share_0": share, "share_1": 0.0}
+        )
+        c = space.suggest(bench._Pooled(three, union, shares=True), 0.1)
+        assert c.horizon == pytest.approx(6.0) and c.lengths[0] == pytest.approx(first)

@@ -4,8 +4,8 @@ A page is read as one query for its trial ids and the total (a window count), an
 :func:`storage.load_trials` (two statements) for those of its trials whose views are not
 kept (:mod:`..cache`: finished trials never change): never the whole study
 (``RDBStorage.get_all_trials`` reads every trial with its params and attrs, 1,000 trials
-for a page of 100). A page (without ``state``) whose
-trials are all finished and kept needs neither query: the study's snapshot numbers them.
+for a page of 100). A page (without ``state``) whose trials are all finished and kept
+needs neither query: the study's snapshot numbers them.
 """
 
 from __future__ import annotations
