@@ -119,6 +119,7 @@ VARIANTS = (
     "parallel",
     "pool_h",
     "pool_hs",
+    "classic",
 )
 #: HV reference point (J1, J2): see the module docstring
 REFERENCE = (3.0, 3.0)
@@ -128,8 +129,9 @@ CHECKPOINTS = (50, 100, 150, 300, 600)
 #: after its short run if a front trial's short-run objectives, times 1 + margin, dominate
 #: the candidate's short-run objectives
 MARGINS = (0.0, 0.05, 0.1, 0.2, 0.5)
-#: variants that change the space's parametrisation (``_Pooled``), not the sampler
-POOLED = ("pool_h", "pool_hs")
+#: variants that change the space's parametrisation (``_Pooled``) or its start
+#: (``classic``), not the sampler: counted against ``TPESampler()`` on the space as it is
+POOLED = ("pool_h", "pool_hs", "classic")
 SCENARIOS = ("oos_tracking", "oos_hybrid")
 #: known-good grids enqueued first by the ``seeded`` variant: the seed's MS* grid (borders
 #: 0, 0.6, 2.1, 4.6 s, N_l = 1, seed 5.4), remark 5.3.8's long third interval, a short first
@@ -264,6 +266,20 @@ def make_sampler(name: str, seed: int) -> Any:
     raise ValueError(f"unknown sampler {name!r}; choose from {', '.join(SAMPLERS)}")
 
 
+def classic_grids(space: Any, period: float) -> list[dict[str, Any]]:
+    """The ``classic`` variant's start, from the space alone (any scenario's): the classical
+    transcriptions, each N_l of the space (1: multiple shooting, 2: trapezoidal, ...) on
+    uniform borders with the fewest, the middle and the most intervals, at the middle of
+    the horizons that interval count allows; TPE's 10 startup trials count them."""
+    lo, hi = space.intervals
+    out = []
+    for n_nodes in space.nodes:
+        for n in sorted({lo, (lo + hi) // 2, hi}):
+            t_lo, t_hi = space.horizon_range(n, period)
+            out.append({"n_nodes": n_nodes, "lengths": [(t_lo + t_hi) / 2 / n] * n})
+    return out
+
+
 def _spec(config: Mapping[str, Any]) -> Any:
     from ocptune.tuner.spec import StudySpec
 
@@ -341,6 +357,11 @@ def _steps(
         evaluator = Evaluator(spec)
         baseline = {n: {**baseline[n], "short": config["short_baseline"][n]} for n in baseline}
         evaluator.set_local_baseline(baseline)
+    if task.variant == "classic":
+        for i, grid in enumerate(classic_grids(spec.space, period)):
+            study.enqueue_trial(
+                configuration_params(spec.space, period, grid, where=f"classic {i}")
+            )
     if task.variant == "seeded":
         for i, grid in enumerate(SEED_GRIDS):
             study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
