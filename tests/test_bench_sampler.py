@@ -372,3 +372,21 @@ def test_the_pooled_space_answers_each_count_from_one_horizon_and_shares_by_posi
         )
         c = space.suggest(bench._Pooled(three, union, shares=True), 0.1)
         assert c.horizon == pytest.approx(6.0) and c.lengths[0] == pytest.approx(first)
+
+
+def test_the_classic_start_is_each_nodes_count_on_uniform_grids_inside_the_space(
+    bench: Any,
+) -> None:
+    from ocptune.tuner.space import SearchSpace
+    from ocptune.tuner.study import configuration_params
+
+    space = SearchSpace()  # N_l 1, 2; 1..5 intervals; horizons 0.5-5 s (one), 0.5-8 s
+    grids = bench.classic_grids(space, 0.1)
+    assert [(g["n_nodes"], len(g["lengths"])) for g in grids] == [
+        (n, k) for n in (1, 2) for k in (1, 3, 5)
+    ]
+    for g in grids:
+        assert sum(g["lengths"]) == pytest.approx(2.75 if len(g["lengths"]) == 1 else 4.25)
+        assert len(set(g["lengths"])) == 1
+        params = configuration_params(space, 0.1, g)  # raises if outside the space
+        assert space.candidate(params, 0.1).lengths == pytest.approx(g["lengths"])
