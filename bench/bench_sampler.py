@@ -430,8 +430,14 @@ def _steps(
             if rule and "short_values" in evaluation.attrs:
                 trial.set_user_attr("short_values", evaluation.attrs["short_values"])
                 row["short_values"] = evaluation.attrs["short_values"]
-            study.tell(trial, list(evaluation.values))
-            row.update(state="complete", values=list(evaluation.values))
+            values = list(evaluation.values)
+            if config.get("repeats", 1) > 1:  # --repeats: the median of R closed loops
+                values = _repeated(evaluator, candidate, baseline, values, config["repeats"])
+                row["repeat_values"] = values[2:]
+                values = values[:2]
+                t2 = time.perf_counter()
+            study.tell(trial, values)
+            row.update(state="complete", values=values)
             if CONSTRAINT_ATTR in evaluation.attrs:
                 row["constraint"] = evaluation.attrs[CONSTRAINT_ATTR]
                 # what the sampler read back (Optuna's trial.constraints)
@@ -453,6 +459,23 @@ def _steps(
         "seconds": own,
         "trials": trials,
     }
+
+
+def _repeated(
+    evaluator: Any, candidate: Any, baseline: dict[str, Any], first: list[float], repeats: int
+) -> list[float]:
+    """``[median J1, median J2, *each repeat's (J1, J2)]`` of ``first`` and ``repeats`` - 1
+    more closed loops of ``candidate`` (a repeat that fails is left out)."""
+    from ocptune.tuner.errors import InfeasibleCandidate
+
+    runs = [first]
+    for _ in range(repeats - 1):
+        try:
+            runs.append(list(evaluator.evaluate(candidate, baseline).values))
+        except InfeasibleCandidate:
+            continue
+    med = np.median(np.asarray(runs, dtype=float), axis=0)
+    return [float(med[0]), float(med[1]), *(v for r in runs for v in r)]
 
 
 def _short_run(evaluator: Any, candidate: Any, baseline: dict[str, Any]) -> dict[str, Any]:
@@ -586,6 +609,8 @@ def _prepare(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     (out / "runs").mkdir(parents=True, exist_ok=True)
     cfg_path, base_path = out / "config.json", out / "baseline.json"
     fixed = {k: config[k] for k in ("sim_time", "plant")}
+    if config.get("repeats", 1) != 1:  # an evaluation of its own (older dirs have 1)
+        fixed["repeats"] = config["repeats"]
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
         if stored != fixed:
@@ -1342,6 +1367,13 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--out", type=Path, default=Path("out/bench_sampler"), help="results [out/bench_sampler]"
     )
     ap.add_argument("--workers", type=int, default=2, help="processes running studies [2]")
+    ap.add_argument(
+        "--repeats",
+        type=int,
+        default=1,
+        help="closed loops per candidate [1]: the study is told the median of their J1 and "
+        "J2, a bench-only way to lower the noise of the measured solve time (R times the cost)",
+    )
     ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     ap.add_argument(
         "--found",
@@ -1370,6 +1402,8 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     if args.smoke:
         for k, v in SMOKE.items():
             setattr(args, k, v)
+    if args.repeats < 1:
+        ap.error(f"--repeats takes a count >= 1, got {args.repeats}")
     bad = [s for s in args.samplers.split(",") if s not in SAMPLERS]
     bad += [v for v in args.variants.split(",") if v not in VARIANTS]
     if bad:
@@ -1434,6 +1468,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "plant": args.plant,
         "trials": args.trials,
         "short_time": args.short_time,
+        "repeats": args.repeats,
         "commit": _commit(),
     }
     baseline = _prepare(args.out, config)
