@@ -755,6 +755,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "reference": list(REFERENCE),
         "checkpoints": checkpoints,
         "repeats": _repeats(records),
+        "loop_spread": loop_spread(records),
         "union_front": union.tolist(),
         "union_hv": union_hv,
         "rows": rows,
@@ -922,6 +923,25 @@ def fidelity_replay(record: Mapping[str, Any], margin: float) -> dict[str, Any]:
         "reach100_rule_s": reach(curve_rule, 1.0),
         "reach100_rerun_s": reach(curve_rerun, 1.0),
     }
+
+
+def loop_spread(records: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """How far the J1 of one candidate's repeated closed loops (``--repeats``) spread:
+    quartiles of (max - min) / median over the candidates whose loops all ran, and in how
+    many of them J2 was the same every time (None without repeats)."""
+    runs = [
+        (np.asarray(rv[0::2], dtype=float), np.asarray(rv[1::2], dtype=float))
+        for r in records
+        for t in r["trials"]
+        if len(rv := t.get("repeat_values") or []) >= 4
+    ]
+    loops = max((len(j1) for j1, _ in runs), default=0)
+    full = [(j1, j2) for j1, j2 in runs if len(j1) == loops]  # not those with a failed loop
+    spreads = [float((j1.max() - j1.min()) / np.median(j1)) for j1, _ in full]
+    same = sum(bool(np.all(j2 == j2[0])) for _, j2 in full)
+    if not spreads:
+        return None
+    return {**_quartiles(spreads), "loops": loops, "j2_same": same}
 
 
 def _repeats(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -1244,6 +1264,13 @@ def text(result: dict[str, Any], header: str) -> str:
             f"{c['evaluated']} ({c['runs']} runs); on their run's final front "
             f"{c['on_run_front']} (runs losing one: {c['runs_losing']} of {c['runs']}); on "
             f"the union front {c['on_union_front']}"
+        )
+    spread = result.get("loop_spread")
+    if spread:
+        lines.append(
+            f"J1 of one candidate over its {spread['loops']} closed loops (--repeats), "
+            f"(max - min) / median: median {spread['median']:.3f}, q75 {spread['q75']:.3f} "
+            f"over {spread['n']} candidates; J2 the same in {spread['j2_same']} of them"
         )
     if result["repeats"]:
         lines.append(

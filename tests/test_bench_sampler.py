@@ -390,3 +390,36 @@ def test_the_classic_start_is_each_nodes_count_on_uniform_grids_inside_the_space
         assert len(set(g["lengths"])) == 1
         params = configuration_params(space, 0.1, g)  # raises if outside the space
         assert space.candidate(params, 0.1).lengths == pytest.approx(g["lengths"])
+
+
+def test_repeats_tell_the_median_of_the_closed_loops_that_ran(bench: Any) -> None:
+    from types import SimpleNamespace
+
+    from ocptune.tuner.errors import InfeasibleCandidate
+
+    class Evaluator:  # J1 0.8 then a failed loop then 1.4 after a first of 1.0
+        def __init__(self) -> None:
+            self.outcomes: list[Any] = [(0.8, 0.5), None, (1.4, 0.5)]
+
+        def evaluate(self, candidate: Any, baseline: Any) -> Any:
+            got = self.outcomes.pop(0)
+            if got is None:
+                raise InfeasibleCandidate("the solver failed")
+            return SimpleNamespace(values=got)
+
+    out = bench._repeated(Evaluator(), None, {}, [1.0, 0.5], 4)
+    assert out[:2] == [pytest.approx(1.0), pytest.approx(0.5)]  # median of 1.0, 0.8, 1.4
+    assert out[2:] == [1.0, 0.5, 0.8, 0.5, 1.4, 0.5]
+
+
+def test_the_loops_spread_is_read_off_the_repeats_of_each_candidate(bench: Any) -> None:
+    def trial(rv: list[float] | None) -> dict[str, Any]:
+        return {"state": "complete", "values": [1.0, 1.0], "repeat_values": rv}
+
+    # J1 1, 2, 4 (spread (4 - 1) / 2 = 1.5) and 2, 2, 2 (0); one loop failed: left out
+    trials = [trial([1, 0.5, 2, 0.5, 4, 0.5]), trial([2, 0.5, 2, 0.6, 2, 0.5])]
+    trials += [trial([9, 0.5, 1, 0.5]), trial(None)]
+    spread = bench.loop_spread([{"trials": trials}])
+    assert (spread["loops"], spread["n"], spread["j2_same"]) == (3, 2, 1)
+    assert spread["median"] == pytest.approx(0.75)
+    assert bench.loop_spread([{"trials": [trial(None)]}]) is None
