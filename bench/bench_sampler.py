@@ -129,9 +129,11 @@ CHECKPOINTS = (50, 100, 150, 300, 600)
 #: after its short run if a front trial's short-run objectives, times 1 + margin, dominate
 #: the candidate's short-run objectives
 MARGINS = (0.0, 0.05, 0.1, 0.2, 0.5)
-#: variants that change the space's parametrisation (``_Pooled``) or its start
-#: (``classic``), not the sampler: counted against ``TPESampler()`` on the space as it is
-POOLED = ("pool_h", "pool_hs", "classic")
+#: variants that pool the space's parameters over interval counts (``_Pooled``)
+POOLED = ("pool_h", "pool_hs")
+#: variants that change the space's parametrisation or its start (``classic``), not the
+#: sampler: counted against ``TPESampler()``'s ``plain`` runs
+SPACE_VARIANTS = (*POOLED, "classic")
 SCENARIOS = ("oos_tracking", "oos_hybrid")
 #: known-good grids enqueued first by the ``seeded`` variant: the seed's MS* grid (borders
 #: 0, 0.6, 2.1, 4.6 s, N_l = 1, seed 5.4), remark 5.3.8's long third interval, a short first
@@ -215,9 +217,8 @@ class _Pooled:
         return int(self._trial.suggest_int(name, low, high))
 
     def suggest_float(self, name: str, low: float, high: float) -> float:
-        if name.startswith("horizon_k"):
-            value = float(self._trial.suggest_float("horizon", *self._range))
-            return min(max(value, low), high)
+        if name.startswith("horizon_k"):  # the space clips it to count n's range
+            return float(self._trial.suggest_float("horizon", *self._range))
         if self._shares and name.startswith("share_k"):
             return float(self._trial.suggest_float(f"share_{name.rsplit('_', 1)[1]}", low, high))
         return float(self._trial.suggest_float(name, low, high))
@@ -264,6 +265,21 @@ def make_sampler(name: str, seed: int) -> Any:
         if name == "random":
             return optuna.samplers.RandomSampler(seed=seed)
     raise ValueError(f"unknown sampler {name!r}; choose from {', '.join(SAMPLERS)}")
+
+
+def suggest_for(variant: str, space: Any, period: float) -> Any:
+    """``space.suggest``, or for the :data:`POOLED` variants the same through
+    :class:`_Pooled` (one horizon over the union of the interval counts' ranges)."""
+    if variant not in POOLED:
+        return space.suggest
+    lo, hi = space.intervals
+    ranges = [space.horizon_range(n, period) for n in range(lo, hi + 1)]
+    union = (min(r[0] for r in ranges), max(r[1] for r in ranges))
+
+    def suggest(trial: Any, period: float) -> Any:
+        return space.suggest(_Pooled(trial, union, shares=variant == "pool_hs"), period)
+
+    return suggest
 
 
 def classic_grids(space: Any, period: float) -> list[dict[str, Any]]:
@@ -365,16 +381,7 @@ def _steps(
     if task.variant == "seeded":
         for i, grid in enumerate(SEED_GRIDS):
             study.enqueue_trial(configuration_params(spec.space, period, grid, where=f"seed {i}"))
-    suggest = spec.space.suggest
-    if task.variant in POOLED:
-        lo, hi = spec.space.intervals
-        ranges = [spec.space.horizon_range(n, period) for n in range(lo, hi + 1)]
-        union = (min(r[0] for r in ranges), max(r[1] for r in ranges))
-
-        def suggest(trial: Any, period: float) -> Any:
-            pooled = _Pooled(trial, union, shares=task.variant == "pool_hs")
-            return spec.space.suggest(pooled, period)
-
+    suggest = suggest_for(task.variant, spec.space, period)
     trials: list[dict[str, Any]] = []
     t_run = time.perf_counter()
     own = 0.0  # this study's own seconds (interleaved studies share the wall time)
@@ -1028,10 +1035,11 @@ def _wins_over_tpe(
     at = min([100, trials, *(len(r["trials"]) for rs in groups.values() for r in rs)])
     out = []
     for (sampler, variant), runs in sorted(groups.items(), key=lambda kv: _order(kv[0])):
-        # a sampler against TPESampler() in the same variant; a change of the space
-        # (pool_*) of either TPE against TPESampler() on the space as it is
-        against = ("tpe", "plain") if variant in POOLED else ("tpe", variant)
-        if (sampler in ("tpe", "ocptune") and variant not in POOLED) or against not in groups:
+        # a sampler against TPESampler() in the same variant; a change of the space or
+        # its start (SPACE_VARIANTS) of either TPE against TPESampler()'s plain runs
+        space_change = variant in SPACE_VARIANTS
+        against = ("tpe", "plain") if space_change else ("tpe", variant)
+        if (sampler in ("tpe", "ocptune") and not space_change) or against not in groups:
             continue
         tpe, mine = _hv_at(groups[against], at), _hv_at(runs, at)
         seeds = sorted(set(mine) & set(tpe))
@@ -1370,8 +1378,9 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     ap.add_argument(
         "--variants",
-        default=",".join(v for v in VARIANTS if v not in POOLED),
-        help=f"comma-separated [{','.join(VARIANTS)}] (default: all but {','.join(POOLED)})",
+        default=",".join(v for v in VARIANTS if v not in SPACE_VARIANTS),
+        help=f"comma-separated [{','.join(VARIANTS)}] (default: all but "
+        f"{','.join(SPACE_VARIANTS)})",
     )
     ap.add_argument(
         "--sim-time", type=float, default=30.0, help="seconds simulated per scenario [30]"

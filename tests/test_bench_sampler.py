@@ -423,3 +423,21 @@ def test_the_loops_spread_is_read_off_the_repeats_of_each_candidate(bench: Any) 
     assert (spread["loops"], spread["n"], spread["j2_same"]) == (3, 2, 1)
     assert spread["median"] == pytest.approx(0.75)
     assert bench.loop_spread([{"trials": [trial(None)]}]) is None
+
+
+def test_the_classic_variant_evaluates_its_grids_as_enqueued(bench: Any) -> None:
+    import optuna
+
+    from ocptune.tuner.space import SearchSpace
+    from ocptune.tuner.study import configuration_params
+
+    space = SearchSpace()
+    study = optuna.create_study(directions=["minimize", "minimize"])
+    grids = bench.classic_grids(space, 0.1)
+    for g in grids:
+        study.enqueue_trial(configuration_params(space, 0.1, g))
+    suggest = bench.suggest_for("classic", space, 0.1)
+    for g in grids:  # the space's own parameters, not the pooled ones
+        trial = study.ask()
+        assert suggest(trial, 0.1).lengths == pytest.approx(g["lengths"])
+        study.tell(trial, [1.0, 1.0])
