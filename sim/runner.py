@@ -260,6 +260,9 @@ class RunRecord:
     #: step k -> the plan solved there, sampled on its horizon: "t" (n,) absolute [s],
     #: "x" (n, nx) from the transcription's own interpolation, "u" (n, nu)
     predictions: dict[int, dict[str, np.ndarray]] = field(default_factory=dict)
+    #: (K,) [s] CPU time of the calibration run right after each step's solve (the loop's
+    #: ``calibration``), None without one
+    solve_reference: np.ndarray | None = None
 
     @property
     def closed_loop_cost(self) -> float:
@@ -418,15 +421,38 @@ class ClosedLoopResult:
         }
 
     def solve_time_stats(self, clock: str = "wall") -> dict[str, Any]:
-        """Quantiles (5 %, median, 95 %, max) without the cold first solve of each run."""
+        """Quantiles (5 %, median, 95 %, max) without the cold first solve of each run.
+
+        ``clock``: ``"wall"``, ``"cpu"`` [s], or ``"calibrated"``: each solve's CPU time
+        over the calibration run beside it (dimensionless, keys without ``_s``; see
+        :func:`simulate`'s ``calibration``), which a loop without one cannot give
+        (:class:`InvalidScenarioError`).
+        """
+        if clock == "calibrated":
+            return self._calibrated_stats()
         name = "solve_wall" if clock == "wall" else "solve_cpu"
         out: dict[str, Any] = _quantiles(self._cat(name))
         out["first_s"] = float(np.max([getattr(r, name)[0] for r in self.runs]))
         out["clock"] = clock
         return out
 
+    @property
+    def calibrated(self) -> bool:
+        """Every run recorded a calibration beside its solves."""
+        return bool(self.runs) and all(r.solve_reference is not None for r in self.runs)
+
+    def _calibrated_stats(self) -> dict[str, Any]:
+        if not self.calibrated:
+            raise InvalidScenarioError(
+                "The calibrated clock needs a closed loop run with a `calibration`."
+            )
+        ratios = [r.solve_cpu / r.solve_reference for r in self.runs if r.solve_cpu.size]
+        q = _quantiles(np.concatenate([x[1:] for x in ratios]) if ratios else np.zeros(0))
+        first = float(np.max([x[0] for x in ratios])) if ratios else None
+        return {**{k[:-2]: v for k, v in q.items()}, "first": first, "clock": "calibrated"}
+
     def summary(self) -> dict[str, Any]:
-        """JSON-ready metrics."""
+        """JSON-ready metrics (``solve_calibrated`` only from a loop with a calibration)."""
         signals: dict[str, Any] = {}
         for key in self.runs[0].signals:
             all_v = np.concatenate([r.signals[key] for r in self.runs])
@@ -461,6 +487,7 @@ class ClosedLoopResult:
             "n_g": self.n_g,
             "solve_time": self.solve_time_stats("wall"),
             "solve_cpu_time": self.solve_time_stats("cpu"),
+            **({"solve_calibrated": self._calibrated_stats()} if self.calibrated else {}),
             "iterations_mean": float(np.mean(iters)) if iters.size else None,
             "iterations_max": int(np.max(iters)) if iters.size else None,
             "closed_loop_cost": self.closed_loop_cost,
@@ -509,6 +536,8 @@ class ClosedLoopResult:
                 "stage_cost",
             ):
                 arrays[f"run{i}_{name}"] = np.asarray(getattr(r, name))
+            if r.solve_reference is not None:
+                arrays[f"run{i}_solve_reference"] = r.solve_reference
             for key, v in {**r.signals, **r.checks}.items():
                 arrays[f"run{i}_{key}"] = v
         for name in ("state_names", "state_units", "input_names", "input_units"):
@@ -657,8 +686,11 @@ class _Run:
         borders: Any = None,
         predict_at: frozenset[int] = frozenset(),
         watch: _StopWatch | None = None,
+        calibration: Callable[[], float] | None = None,
     ) -> None:
         self.scenario, self.solver, self.plant = scenario, solver, plant
+        self.calibration = calibration
+        self.reference_l: list[float] = []
         self.stage_cost, self.tick, self.borders = stage_cost, tick, borders
         self.predict_at, self.watch = predict_at, watch
         problem = scenario.problem
@@ -703,6 +735,7 @@ class _Run:
         adjust = scenario.adjust_reference
         reference_fn = scenario.reference
         stage_params = scenario.stage_params
+        calibration, reference_l = self.calibration, self.reference_l
         t_start = time.perf_counter()
         for k in range(self.k, K):
             t = k * dt
@@ -723,6 +756,8 @@ class _Run:
                 shift=shift,
                 borders=borders,
             )
+            if calibration is not None:  # beside the solve, not in its time
+                reference_l.append(calibration())
             u_req = res.u0
             if res.success:  # what _applied_input returns then, without calling it
                 u, note = u_req, ""
@@ -824,6 +859,9 @@ class _Run:
             checks=checks,
             loop_time=self.loop_time,
             predictions=predictions,
+            solve_reference=(
+                None if self.calibration is None else np.array(self.reference_l[:K], dtype=float)
+            ),
         )
 
 
@@ -850,6 +888,7 @@ def simulate(
     solver: Solver | None = None,
     predictions: Sequence[int] = (),
     stop: StopRule | None = None,
+    calibration: Callable[[], float] | None = None,
 ) -> ClosedLoopResult:
     """Run ``scenario`` in closed loop under ``config`` (default: the MS baseline).
 
@@ -875,6 +914,17 @@ def simulate(
         check beyond its limit): the run is cut after that step, later runs are not made,
         and :attr:`ClosedLoopResult.stopped` says where and why. Without it every run
         goes to its end.
+    calibration : callable, optional
+        A fixed computation, run right after each step's solve (outside its timing), that
+        returns its own CPU time [s] — e.g. one fixed solve of a baseline controller. Each
+        run records it (``RunRecord.solve_reference``) and the result's
+        ``solve_time_stats("calibrated")`` gives the quantiles of each solve's CPU time
+        over the calibration beside it: a slowdown of the machine that lasts longer than a
+        step (another process, another virtual machine on the host) slows both and
+        cancels. Measured on the OOS scenarios (30 s, FMU plant, nothing else running):
+        three candidates' q95 CPU time spread 44-92 % (max - min over median) over four
+        closed loops each, their calibrated q95 3-12 % (``bench/bench_sampler.py
+        --clock calibrated`` uses it).
 
     See :class:`ClosedLoop` for a closed loop that pauses at a time and goes on.
     """
@@ -886,6 +936,7 @@ def simulate(
         solver=solver,
         predictions=predictions,
         stop=stop,
+        calibration=calibration,
     ) as loop:
         return loop.finish()
 
@@ -917,8 +968,10 @@ class ClosedLoop:
         solver: Solver | None = None,
         predictions: Sequence[int] = (),
         stop: StopRule | None = None,
+        calibration: Callable[[], float] | None = None,
     ) -> None:
         config = ControllerConfig() if config is None else config
+        self._calibration = calibration
         self.scenario, self.config = scenario, config
         self.duration = scenario.duration if sim_time is None else min(sim_time, scenario.duration)
         n_steps = planned_steps(scenario, sim_time) // len(scenario.initial_states)
@@ -1014,6 +1067,7 @@ class ClosedLoop:
                         self._borders,
                         self._predict_at,
                         self._watch,
+                        self._calibration,
                     )
                 )
             run = self._runs[i]

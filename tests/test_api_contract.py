@@ -465,10 +465,12 @@ def test_a_valid_spec_is_created_as_given(postgresql_api: Api) -> None:
     """The counterpart of the 422s: the cheap spec with an enqueued grid is accepted, and
     the study reads it back (waiting for a worker, the grid queued)."""
     api = postgresql_api
-    name = create(api, enqueue=[_OK_CONFIG], seed=7, clock="wall", constraints=True, short_time=0.1)
+    name = create(
+        api, enqueue=[_OK_CONFIG], seed=7, clock="calibrated", constraints=True, short_time=0.1
+    )
     s = api.c.get(f"/studies/{name}").json()
     assert s["state"] == "waiting" and s["budget"] == 5
-    assert s["spec"]["seed"] == 7 and s["spec"]["clock"] == "wall"
+    assert s["spec"]["seed"] == 7 and s["spec"]["clock"] == "calibrated"
     assert s["spec"]["constraints"] is True  # what a worker reads: StudySpec.from_dict
     assert (s["spec"]["short_time"], s["spec"]["short_margin"]) == (0.1, 0.05)
     assert s["spec"]["space"]["horizon_bounds"] == SPACE["horizon_bounds"]

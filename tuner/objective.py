@@ -47,7 +47,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from typing import Any
@@ -71,7 +71,7 @@ from ocptune.tuner.errors import (
     InvalidStudySpecError,
 )
 from ocptune.tuner.space import Candidate
-from ocptune.tuner.spec import StudySpec
+from ocptune.tuner.spec import CLOCK_KEYS, StudySpec
 
 __all__ = [
     "CONSTRAINT_ATTR",
@@ -122,8 +122,8 @@ def uses_constraints(spec: StudySpec) -> bool:
 
 def _metrics(summary: dict[str, Any]) -> dict[str, Any]:
     out = {k: summary.get(k) for k in METRIC_KEYS}
-    for clock in ("solve_time", "solve_cpu_time"):
-        for q, v in summary[clock].items():
+    for clock in ("solve_time", "solve_cpu_time", "solve_calibrated"):
+        for q, v in summary.get(clock, {}).items():
             if q != "clock":
                 out[f"{clock}_{q}"] = v
     for k, v in summary.items():
@@ -171,6 +171,7 @@ class Evaluator:
             name: get_scenario(name, **options) for name, options in spec.options_of.items()
         }
         self._solvers: dict[tuple[Any, ...], Solver] = {}
+        self._calibrations: dict[str, Callable[[], float]] = {}
         self._local_baseline: dict[str, dict[str, Any]] | None = None
         if spec.short_time is not None:
             for name, scenario in self.scenarios.items():
@@ -185,7 +186,28 @@ class Evaluator:
     @property
     def _clock_key(self) -> str:
         """The baseline figure J1 is a ratio to: the q95 of the spec's clock."""
-        return "solve_cpu_time_q95_s" if self.spec.clock == "cpu" else "solve_time_q95_s"
+        return CLOCK_KEYS[self.spec.clock]
+
+    def calibration(self, name: str) -> Callable[[], float] | None:
+        """The calibration of scenario ``name``'s closed loops on the ``"calibrated"`` clock
+        (None on the others): one cold-start solve of the baseline controller from the
+        scenario's first initial state at t = 0, always the same inputs, returning its CPU
+        time [s]. A fixed workload of the same kind as the solves it calibrates (a FATROP
+        solve of the same problem), run beside each of them."""
+        if self.spec.clock != "calibrated":
+            return None
+        run = self._calibrations.get(name)
+        if run is None:
+            scenario = self.scenarios[name]
+            solver = self._solver(name, scenario, self.spec.baseline_config())
+            x0 = np.asarray(scenario.initial_states[0], dtype=float)
+            reference, params = scenario.reference, scenario.stage_params
+
+            def run() -> float:
+                return solver.solve(x0, reference, stage_params=params, t0=0.0).cpu_time
+
+            self._calibrations[name] = run
+        return run
 
     # ---- baseline ------------------------------------------------------------------------
     def run_baseline(self) -> dict[str, dict[str, Any]]:
@@ -196,7 +218,10 @@ class Evaluator:
         short_time = self.spec.short_time
         for name, scenario in self.scenarios.items():
             with ClosedLoop(
-                scenario, self.spec.baseline_config(), sim_time=self.spec.sim_time
+                scenario,
+                self.spec.baseline_config(),
+                sim_time=self.spec.sim_time,
+                calibration=self.calibration(name),
             ) as loop:
                 short = None if short_time is None else loop.run_until(short_time)
                 res = loop.finish()
@@ -315,13 +340,27 @@ class Evaluator:
             if self.spec.stop_early
             else None
         )
-        sim_time = self.spec.sim_time
+        sim_time, calibration = self.spec.sim_time, self.calibration(name)
         try:
-            return ClosedLoop(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
+            return ClosedLoop(
+                scenario,
+                config,
+                sim_time=sim_time,
+                solver=solver,
+                stop=stop,
+                calibration=calibration,
+            )
         except GridStructureError:
             # the borders move a control node across Δt: this grid needs its own NLP
             solver = self._solver(name, scenario, config, rebuild=True)
-            return ClosedLoop(scenario, config, sim_time=sim_time, solver=solver, stop=stop)
+            return ClosedLoop(
+                scenario,
+                config,
+                sim_time=sim_time,
+                solver=solver,
+                stop=stop,
+                calibration=calibration,
+            )
 
     def _short_rule(
         self,

@@ -319,7 +319,7 @@ def _row(p: _Point, scenarios: Sequence[str], timing: RealTime) -> dict[str, Any
             else 1e3 * longest * real_time["period_s"]
         )
         row[f"{s}_q95_over_period"] = real_time.get(
-            "cpu_q95_over_period" if timing.clock == "cpu" else "q95_over_period"
+            "q95_over_period" if timing.clock == "wall" else "cpu_q95_over_period"
         )
         row[f"{s}_overruns"] = real_time.get("overruns")
         for c in OUTCOMES:
@@ -346,7 +346,7 @@ class RealTime:
     """The control period a solve must fit, and the study's stored baseline.
 
     ``period`` is the control period Δt [s] (None: not stored on the study), ``clock`` the
-    study's clock of J1 (``"cpu"`` or ``"wall"``), ``baseline_q95`` the 95 % quantile of
+    study's clock of J1 (:data:`tuner.spec.CLOCKS`), ``baseline_q95`` the 95 % quantile of
     the solve time of the study's stored baseline on that clock [s], per scenario (empty
     if the study has no baseline yet). J1 is not relative to that baseline but to the one
     the trial's worker measured, so a trial's milliseconds are its own q95
@@ -384,7 +384,7 @@ class RealTime:
 
     def explanation(self) -> str:
         """J1, the milliseconds and Δt, in words."""
-        clock = "CPU" if self.clock == "cpu" else "wall-clock"
+        clock = clock_words(self.clock)
         parts = [
             f"J1 = 1 is the 95 % quantile of the solve time ({clock} clock) of the baseline "
             "measured by the worker that ran the trial; the milliseconds given for a trial "
@@ -410,9 +410,18 @@ class RealTime:
         }
 
 
+def clock_words(clock: str) -> str:
+    """The clock of J1 in words."""
+    if clock == "calibrated":
+        return "CPU, each solve over a fixed calibration solve run beside it,"
+    return "CPU" if clock == "cpu" else "wall-clock"
+
+
 def q95_key(clock: str) -> str:
-    """The trial and baseline figure J1 is made of on ``clock`` (``"cpu"`` or ``"wall"``)."""
-    return "solve_cpu_time_q95_s" if clock == "cpu" else "solve_time_q95_s"
+    """The trial and baseline solve time [s] shown for ``clock``: the wall-clock q95 on
+    ``"wall"``, else the CPU q95 (``"calibrated"`` makes J1 of CPU times over a calibration
+    solve, :data:`tuner.spec.CLOCK_KEYS`; its milliseconds are the CPU ones)."""
+    return "solve_time_q95_s" if clock == "wall" else "solve_cpu_time_q95_s"
 
 
 def _positive(value: Any) -> bool:
@@ -960,7 +969,7 @@ def _summary(a: _Analysis) -> dict[str, Any]:
         "failed": [{"number": t.number, "reason": _reason(t)} for t in failed],
         "constraints": a.constraints,
         "objectives": {
-            k: v.format(clock="CPU" if a.spec.clock == "cpu" else "wall-clock")
+            k: v.format(clock=clock_words(a.spec.clock))
             for k, v in OBJECTIVES_IN_WORDS.items()
         },
         "real_time": a.timing.as_dict(a.budget),
@@ -1497,7 +1506,7 @@ def _q95_panel(
             xycoords=("axes fraction", "data"), xytext=(0, 3), textcoords="offset points",
             color="0.35", fontsize="small",
         )  # fmt: skip
-    clock = "CPU" if t.clock == "cpu" else "wall-clock"
+    clock = "wall-clock" if t.clock == "wall" else "CPU"
     mean = ", mean over the scenarios" if scenarios > 1 else ""
     ax.set_ylabel(f"the trial's own q95 [ms]\n({clock}{mean}), lower is better")
     ax.set_xlabel("horizon T [s]")
@@ -1743,7 +1752,7 @@ def _plot_real_time(a: _Analysis, colours: dict[Group, Any]) -> Figure | None:
     flat = list(axes.flat)
     for ax in flat[len(scenarios) :]:
         fig.delaxes(ax)  # no empty panel slots
-    clock = "CPU" if t.clock == "cpu" else "wall-clock"
+    clock = "wall-clock" if t.clock == "wall" else "CPU"
     for ax, s in zip(flat, scenarios, strict=False):
         _real_time_panel(ax, a, s, rows, colours)
         ax.set_xlabel(f"$\\Pi / \\Pi_\\mathrm{{ref}}$ on {s} (closed-loop cost, lower is better)")

@@ -26,7 +26,15 @@ from ocptune.tuner.space import SearchSpace
 
 __all__ = ["StudySpec", "shorten_packages"]
 
-CLOCKS = ("cpu", "wall")
+CLOCKS = ("cpu", "wall", "calibrated")
+#: per clock, the closed-loop figure J1 is a ratio of (the trial's over the baseline's):
+#: the 95 % quantile of the solve times [s], or on ``"calibrated"`` of each solve's CPU time
+#: over a fixed calibration solve run beside it (:meth:`tuner.objective.Evaluator.calibration`)
+CLOCK_KEYS = {
+    "cpu": "solve_cpu_time_q95_s",
+    "wall": "solve_time_q95_s",
+    "calibrated": "solve_calibrated_q95",
+}
 _HEX = frozenset("0123456789abcdef")
 
 
@@ -181,7 +189,11 @@ class StudySpec:
     max_iter : int
         Solver iterations per MPC step (seed: 15).
     clock : str
-        ``"cpu"`` (default, less disturbed on shared nodes) or ``"wall"`` solve times for J1.
+        The solve times J1 is made of: ``"cpu"`` (default, less disturbed on shared nodes
+        than ``"wall"``), ``"wall"``, or ``"calibrated"``: each solve's CPU time over that
+        of a fixed baseline solve run right after it, so that the machine's speed changes
+        cancel (a shared machine: the same candidate's J1 spread 3-12 % over four closed
+        loops instead of 44-92 % on ``"cpu"``; costs one more solve per step).
     n_trials : int
         Study-wide budget of evaluated trials (COMPLETE or PRUNED; retries of crashed
         trials do not count).

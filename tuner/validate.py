@@ -113,7 +113,7 @@ def validate_trial(
     for scenario in built.values():
         for _, config in configs:
             config.discretization(scenario)  # e.g. a first interval shorter than its Δt
-    clock_key = "solve_cpu_time" if spec.clock == "cpu" else "solve_time"
+    clock_key = "solve_time" if spec.clock == "wall" else "solve_cpu_time"
     measured: dict[str, dict[str, dict[str, Any]]] = {label: {} for label, _ in configs}
     for name, scenario in built.items():
         for label, config in configs:

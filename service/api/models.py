@@ -139,7 +139,7 @@ class StudyCreate(_In):
     method: str = _SPEC.method
     solver: str = _SPEC.solver
     max_iter: int = Field(default=_SPEC.max_iter, description="solver iterations per MPC step")
-    clock: Literal["cpu", "wall"] = _SPEC.clock  # type: ignore[assignment]
+    clock: Literal["cpu", "wall", "calibrated"] = _SPEC.clock  # type: ignore[assignment]
     n_trials: int = Field(default=_SPEC.n_trials, description="the budget of evaluated trials")
     seed: int = _SPEC.seed
     max_failure_share: float = _SPEC.max_failure_share

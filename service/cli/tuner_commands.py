@@ -595,7 +595,9 @@ def _add_tune(commands: Any) -> None:
     group.add_argument(
         "--clock",
         choices=CLOCKS,
-        help=f"solve time of J1: CPU or wall-clock time [{spec.clock}]",
+        help="solve time of J1: CPU or wall-clock time, or calibrated: each solve's CPU time "
+        "over a fixed baseline solve run right after it, so that a shared machine's speed "
+        f"changes cancel (one more solve per step) [{spec.clock}]",
     )
     group.add_argument("--seed", type=int, metavar="N", help=f"TPE sampler seed [{spec.seed}]")
     group.add_argument(
