@@ -305,6 +305,7 @@ def _spec(config: Mapping[str, Any]) -> Any:
         scenario_options={s: opts for s in SCENARIOS},
         sim_time=config["sim_time"],
         n_trials=config["trials"],
+        clock=config.get("clock", "cpu"),
     )
 
 
@@ -597,15 +598,17 @@ def check_stopped(
 
 
 def measure_baseline(config: Mapping[str, Any], repeats: int = 3) -> dict[str, Any]:
-    """Per scenario the figures of the median (by q95 CPU solve time) of ``repeats``
-    baseline measurements."""
+    """Per scenario the figures of the median (by J1's figure, the q95 of the clock's
+    solve times) of ``repeats`` baseline measurements."""
     from ocptune.tuner.objective import Evaluator
+    from ocptune.tuner.spec import CLOCK_KEYS
 
     ev = Evaluator(_spec(config))
     runs = [ev.run_baseline() for _ in range(repeats)]
+    key = CLOCK_KEYS[ev.spec.clock]
     out = {}
     for name in SCENARIOS:
-        ranked = sorted(runs, key=lambda r: r[name]["solve_cpu_time_q95_s"])
+        ranked = sorted(runs, key=lambda r: r[name][key])
         out[name] = ranked[len(ranked) // 2][name]
     return json.loads(json.dumps(out, default=float))
 
@@ -618,6 +621,8 @@ def _prepare(out: Path, config: dict[str, Any]) -> dict[str, Any]:
     fixed = {k: config[k] for k in ("sim_time", "plant")}
     if config.get("repeats", 1) != 1:  # an evaluation of its own (older dirs have 1)
         fixed["repeats"] = config["repeats"]
+    if config.get("clock", "cpu") != "cpu":  # likewise (older dirs are on the CPU clock)
+        fixed["clock"] = config["clock"]
     if cfg_path.exists():
         stored = json.loads(cfg_path.read_text())
         if stored != fixed:
@@ -1410,6 +1415,13 @@ def _parse(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="closed loops per candidate [1]: the study is told the median of their J1 and "
         "J2, a bench-only way to lower the noise of the measured solve time (R times the cost)",
     )
+    ap.add_argument(
+        "--clock",
+        choices=("cpu", "calibrated"),
+        default="cpu",
+        help="J1's clock (StudySpec.clock) [cpu]; calibrated: each solve's CPU time over a "
+        "fixed baseline solve run beside it, so that the machine's speed changes cancel",
+    )
     ap.add_argument("--json", action="store_true", help="print the result as JSON on stdout")
     ap.add_argument(
         "--found",
@@ -1505,6 +1517,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "trials": args.trials,
         "short_time": args.short_time,
         "repeats": args.repeats,
+        "clock": args.clock,
         "commit": _commit(),
     }
     baseline = _prepare(args.out, config)
@@ -1583,7 +1596,7 @@ def _print_result(
         f"{stamp}, commit {config['commit']} (runs made on {', '.join(commits)}): "
         f"{what} on {', '.join(SCENARIOS)} "
         f"({args.plant} plant, {args.sim_time:g} s each), {args.workers} worker processes; "
-        f"baseline q95 CPU "
+        f"J1 on the {args.clock} clock; baseline q95 CPU "
         + ", ".join(f"{1e3 * baseline[s]['solve_cpu_time_q95_s']:.2f} ms" for s in SCENARIOS)
         + f"; figure {args.out / 'hypervolume.png'}"
     )
