@@ -27,6 +27,12 @@ subcommands:
              -O0/-O1/-O2 on the ms_euler baseline NLP and LGR-LOC* N_l = 2 of
              get_model("spacecraft") (FATROP, fresh cache), and their bare solver call
              against the uncompiled one on bench_mpc.py's recorded sequence, interleaved
+  clock      J1's clock (tuner.spec.CLOCKS): J1 of three fixed candidates on the OOS
+             scenarios (30 s, FMU plant) over --repeat closed loops each, on the CPU clock
+             and on the calibrated one (each solve's CPU time over a fixed baseline solve
+             run beside it), and how far each spreads over the loops ((max - min) /
+             median); the CPU clock both from the calibrated loops themselves and from
+             plain loops alternating with them, and what the calibration costs in wall time
   all        every subcommand with its defaults, in this order
 
 Progress goes to stderr; stdout carries the results only (with ``--json``: one JSON object,
@@ -611,6 +617,99 @@ def cmd_calls(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     return figs, lines
 
 
+#: the clock subcommand's candidates: (label, N_l, interval lengths [s])
+CLOCK_CANDIDATES = (
+    ("N_l=2, 3 intervals", 2, (0.6, 1.5, 2.5)),
+    ("MS* (N_l=1)", 1, (0.6, 1.5, 2.5)),
+    ("N_l=2, 5 intervals", 2, (0.3, 0.5, 1.0, 1.5, 2.0)),
+)
+
+
+def _spread(values: Sequence[float]) -> float:
+    v = np.asarray(values, dtype=float)
+    return float((v.max() - v.min()) / np.median(v))
+
+
+def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
+    from ocptune.tuner.objective import Evaluator
+    from ocptune.tuner.space import Candidate
+    from ocptune.tuner.spec import StudySpec
+
+    names = ("oos_tracking", "oos_hybrid")
+    calibrated = StudySpec(
+        scenarios=names,
+        scenario_options={n: {"plant": args.plant} for n in names},
+        sim_time=args.sim_time,
+        clock="calibrated",
+    )
+    evaluators = {
+        "calibrated": Evaluator(calibrated),
+        "cpu": Evaluator(dataclasses.replace(calibrated, clock="cpu")),
+    }
+    base = {k: ev.local_baseline() for k, ev in evaluators.items()}
+    rows: dict[str, dict[str, list[float]]] = {
+        label: {"cpu_same_loops": [], "calibrated": [], "cpu": [], "wall_cal": [], "wall_cpu": []}
+        for label, _, _ in CLOCK_CANDIDATES
+    }
+
+    def mean_ratio(results: Any, baseline: Any) -> float:
+        return float(
+            np.mean(
+                [
+                    results[n].solve_time_stats("cpu")["q95_s"]
+                    / baseline[n]["solve_cpu_time_q95_s"]
+                    for n in names
+                ]
+            )
+        )
+
+    for loop in range(args.repeat):
+        for label, n_nodes, lengths in CLOCK_CANDIDATES:
+            cand = Candidate(n_nodes=n_nodes, lengths=lengths)
+            _log(f"clock: loop {loop + 1}/{args.repeat}, {label}")
+            for kind in ("calibrated", "cpu") if loop % 2 == 0 else ("cpu", "calibrated"):
+                t0 = time.perf_counter()
+                ev = evaluators[kind].evaluate(cand, base[kind])
+                rows[label][f"wall_{kind[:3]}"].append(time.perf_counter() - t0)
+                if kind == "calibrated":
+                    rows[label]["calibrated"].append(float(ev.values[0]))
+                    rows[label]["cpu_same_loops"].append(mean_ratio(ev.results, base[kind]))
+                else:
+                    rows[label]["cpu"].append(float(ev.values[0]))
+    figs: dict[str, Any] = {"sim_time_s": args.sim_time, "loops": args.repeat, "candidates": {}}
+    lines = [
+        f"clock: OOS scenarios ({args.plant} plant, {args.sim_time:g} s), {args.repeat} closed "
+        "loops per candidate, calibrated and plain loops alternating; J1 per loop and its "
+        "spread (max - min) / median over the loops"
+    ]
+    spreads: dict[str, list[float]] = {"calibrated": [], "cpu_same_loops": [], "cpu": []}
+    costs = []
+    for label, r in rows.items():
+        row = {k: v for k, v in r.items()}
+        for k in spreads:
+            row[f"{k}_spread"] = _spread(r[k])
+            spreads[k].append(row[f"{k}_spread"])
+        row["wall_ratio"] = float(np.median(r["wall_cal"]) / np.median(r["wall_cpu"]))
+        costs.append(row["wall_ratio"])
+        figs["candidates"][label] = row
+        lines.append(
+            f"  {label}: J1 calibrated {np.round(r['calibrated'], 3).tolist()} "
+            f"({row['calibrated_spread']:.0%}), CPU in the same loops "
+            f"{np.round(r['cpu_same_loops'], 3).tolist()} ({row['cpu_same_loops_spread']:.0%}), "
+            f"CPU in plain loops {np.round(r['cpu'], 3).tolist()} ({row['cpu_spread']:.0%}); "
+            f"a calibrated loop takes {row['wall_ratio']:.2f}x a plain one's wall time"
+        )
+    figs["median_spread"] = {k: float(np.median(v)) for k, v in spreads.items()}
+    figs["median_wall_ratio"] = float(np.median(costs))
+    m = figs["median_spread"]
+    lines.append(
+        f"  median spread: calibrated {m['calibrated']:.0%}, CPU same loops "
+        f"{m['cpu_same_loops']:.0%}, CPU plain loops {m['cpu']:.0%}; calibrated loops cost "
+        f"{figs['median_wall_ratio']:.2f}x the wall time (median)"
+    )
+    return figs, lines
+
+
 # ------------------------------------------------------------------------------------------
 # CLI
 # ------------------------------------------------------------------------------------------
@@ -623,6 +722,7 @@ COMMANDS: dict[str, Callable[[argparse.Namespace], tuple[dict[str, Any], list[st
     "n1": cmd_n1,
     "jit": cmd_jit,
     "calls": cmd_calls,
+    "clock": cmd_clock,
 }
 
 
@@ -678,6 +778,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--solves", type=int, default=300, help="recorded steps (default 300)")
     p = add("calls", "pendulum3's large NLPs: dynamics inlined uncompiled against calls compiled")
     p.add_argument("--solves", type=int, default=60, help="recorded steps (default 60)")
+    p = add("clock", "J1 on the CPU clock against the calibrated one: spread over loops")
+    p.add_argument("--plant", default="fmu", choices=("rk4", "fmu"), help="OOS plant (fmu)")
+    p.add_argument("--sim-time", type=float, default=30.0, help="simulated seconds (30)")
+    p.add_argument("--repeat", type=int, default=4, help="closed loops per candidate (4)")
     add("all", "every subcommand with its defaults")
     return ap
 
