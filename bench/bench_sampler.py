@@ -2,7 +2,7 @@
 
 Run ``python bench/bench_sampler.py [--trials 100] [--seeds 3] [--samplers a,b]
 [--variants plain,constraints,seeded] [--sim-time 30] [--plant fmu|rk4] [--out DIR]
-[--workers 2] [--json] [--smoke]`` from the repository root.
+[--workers 2] [--clock cpu|calibrated] [--json] [--smoke]`` from the repository root.
 
 For each sampler of :data:`SAMPLERS` x variant x seed it runs one study of ``--trials``
 trials on a fixed, cheap but real evaluation — :class:`tuner.objective.Evaluator` on the
@@ -73,6 +73,9 @@ front (lower is better; 0 = the union front found).
 One baseline, measured in this process before the runs (the median of three measurements
 of each scenario) and stored in the output directory, is every run's J1 and J2 reference,
 so runs differ only by their candidates (and the load of the machine while they ran).
+``--clock calibrated`` (``StudySpec.clock``) makes J1 of each solve's CPU time over a fixed
+baseline solve run beside it, so that the machine's load cancels (``python
+bench/decisions.py clock``); an output directory holds runs of one clock.
 
 Both cores: ``--workers`` processes each run whole studies, one at a time, in process (no
 storage, no worker loop: ask, evaluate, tell), so trials of one study are sequential and
@@ -768,6 +771,7 @@ def analyse(records: Sequence[dict[str, Any]], trials: int) -> dict[str, Any]:
         "checkpoints": checkpoints,
         "repeats": _repeats(records),
         "loop_spread": loop_spread(records),
+        "twins": twin_runs(records),
         "union_front": union.tolist(),
         "union_hv": union_hv,
         "rows": rows,
@@ -954,6 +958,35 @@ def loop_spread(records: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
     if not spreads:
         return None
     return {**_quartiles(spreads), "loops": loops, "j2_same": same}
+
+
+def twin_runs(records: Sequence[dict[str, Any]]) -> dict[str, Any] | None:
+    """The same sampler twice: ``ocptune`` and ``tpe`` sample alike with one worker, so
+    their runs of one seed and variant ask the same candidates until a told value differs
+    enough to change a sample. Per such pair the first trial whose candidate differs, and
+    the J1 difference |a - b| / b of the candidates both evaluated before it (the
+    evaluation's own noise); None without such pairs."""
+    runs = {(r["task"]["sampler"], r["task"]["variant"], r["task"]["seed"]): r for r in records}
+    first, noise = [], []
+    for (sampler, variant, seed), a in sorted(runs.items()):
+        b = runs.get(("tpe", variant, seed))
+        if sampler != "ocptune" or b is None or variant == "parallel":  # parallel: liar acts
+            continue
+        k = 0
+        for x, y in zip(a["trials"], b["trials"], strict=False):
+            if (x["n_nodes"], x["lengths"]) != (y["n_nodes"], y["lengths"]):
+                break
+            if x["state"] == y["state"] == "complete":
+                noise.append(abs(x["values"][0] - y["values"][0]) / y["values"][0])
+            k += 1
+        first.append(k)
+    if not first:
+        return None
+    return {
+        "pairs": len(first),
+        "first_differing": _quartiles(first),
+        "j1_difference": _quartiles(noise) if noise else None,
+    }
 
 
 def _repeats(records: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -1277,6 +1310,20 @@ def text(result: dict[str, Any], header: str) -> str:
             f"{c['evaluated']} ({c['runs']} runs); on their run's final front "
             f"{c['on_run_front']} (runs losing one: {c['runs_losing']} of {c['runs']}); on "
             f"the union front {c['on_union_front']}"
+        )
+    twins = result.get("twins")
+    if twins:
+        f, d = twins["first_differing"], twins["j1_difference"]
+        lines.append(
+            f"the same sampler twice (ocptune and tpe, {twins['pairs']} seed pairs): the same "
+            f"candidates until trial {f['median']:.0f} (median; q25 {f['q25']:.0f}, q75 "
+            f"{f['q75']:.0f}), then apart"
+            + (
+                ""
+                if d is None
+                else f"; J1 of the same candidate in the two runs |a - b| / b median "
+                f"{d['median']:.3f}, q75 {d['q75']:.3f} ({d['n']} candidates)"
+            )
         )
     spread = result.get("loop_spread")
     if spread:

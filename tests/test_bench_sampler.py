@@ -425,6 +425,28 @@ def test_the_loops_spread_is_read_off_the_repeats_of_each_candidate(bench: Any) 
     assert bench.loop_spread([{"trials": [trial(None)]}]) is None
 
 
+def test_twin_runs_end_at_the_first_other_candidate(bench: Any) -> None:
+    def trial(n: int, j1: float, state: str = "complete") -> dict[str, Any]:
+        return {"n_nodes": n, "lengths": [0.5] * n, "state": state, "values": [j1, 1.0]}
+
+    def run(sampler: str, trials: list[dict[str, Any]], seed: int = 0) -> dict[str, Any]:
+        return {"task": {"sampler": sampler, "variant": "plain", "seed": seed}, "trials": trials}
+
+    # seed 0: the same three candidates (the second pruned in both), the fourth differs;
+    # J1 1.0 against 1.1 and 2.0 against 2.0: differences 0.1 / 1.1 and 0
+    a = [trial(1, 1.0), trial(2, 0, "pruned"), trial(3, 2.0), trial(1, 5.0)]
+    b = [trial(1, 1.1), trial(2, 0, "pruned"), trial(3, 2.0), trial(2, 5.0)]
+    # seed 1: apart from the first trial; a run of another sampler is no twin
+    records = [run("ocptune", a), run("tpe", b), run("ocptune", [trial(1, 1)], 1)]
+    records += [run("tpe", [trial(2, 1)], 1), run("random", a)]
+    twins = bench.twin_runs(records)
+    assert twins["pairs"] == 2
+    assert (twins["first_differing"]["q25"], twins["first_differing"]["q75"]) == (0.75, 2.25)
+    assert twins["j1_difference"]["n"] == 2
+    assert twins["j1_difference"]["median"] == pytest.approx(0.1 / 1.1 / 2)
+    assert bench.twin_runs([run("random", a)]) is None
+
+
 def test_the_classic_variant_evaluates_its_grids_as_enqueued(bench: Any) -> None:
     import optuna
 
