@@ -45,6 +45,7 @@ front trial's dominate (given as ``short_front``) raises
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -340,27 +341,19 @@ class Evaluator:
             if self.spec.stop_early
             else None
         )
-        sim_time, calibration = self.spec.sim_time, self.calibration(name)
+        loop = functools.partial(
+            ClosedLoop,
+            scenario,
+            config,
+            sim_time=self.spec.sim_time,
+            stop=stop,
+            calibration=self.calibration(name),
+        )
         try:
-            return ClosedLoop(
-                scenario,
-                config,
-                sim_time=sim_time,
-                solver=solver,
-                stop=stop,
-                calibration=calibration,
-            )
+            return loop(solver=solver)
         except GridStructureError:
             # the borders move a control node across Δt: this grid needs its own NLP
-            solver = self._solver(name, scenario, config, rebuild=True)
-            return ClosedLoop(
-                scenario,
-                config,
-                sim_time=sim_time,
-                solver=solver,
-                stop=stop,
-                calibration=calibration,
-            )
+            return loop(solver=self._solver(name, scenario, config, rebuild=True))
 
     def _short_rule(
         self,
