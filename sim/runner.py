@@ -921,10 +921,10 @@ def simulate(
         ``solve_time_stats("calibrated")`` gives the quantiles of each solve's CPU time
         over the calibration beside it: a slowdown of the machine that lasts longer than a
         step (another process, another virtual machine on the host) slows both and
-        cancels. Measured on the OOS scenarios (30 s, FMU plant, nothing else running):
-        three candidates' q95 CPU time spread 44-92 % (max - min over median) over four
-        closed loops each, their calibrated q95 3-12 % (``bench/bench_sampler.py
-        --clock calibrated`` uses it).
+        cancels. Measured on the OOS scenarios (30 s, FMU plant), three candidates' J1
+        spread (max - min over median) over four closed loops: 33 % on the CPU clock, 6 %
+        calibrated, for 1.86x the wall time (median; ``python bench/decisions.py
+        clock``).
 
     See :class:`ClosedLoop` for a closed loop that pauses at a time and goes on.
     """

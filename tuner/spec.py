@@ -192,8 +192,8 @@ class StudySpec:
         The solve times J1 is made of: ``"cpu"`` (default, less disturbed on shared nodes
         than ``"wall"``), ``"wall"``, or ``"calibrated"``: each solve's CPU time over that
         of a fixed baseline solve run right after it, so that the machine's speed changes
-        cancel (a shared machine: the same candidate's J1 spread 3-12 % over four closed
-        loops instead of 44-92 % on ``"cpu"``; costs one more solve per step).
+        cancel (the same candidate's J1 spread 6 % over four closed loops instead of 33 %
+        on ``"cpu"``, for 1.86x the wall time: ``python bench/decisions.py clock``).
     n_trials : int
         Study-wide budget of evaluated trials (COMPLETE or PRUNED; retries of crashed
         trials do not count).
