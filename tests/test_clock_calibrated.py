@@ -152,3 +152,12 @@ def test_a_study_on_the_calibrated_clock_times_the_baseline_at_one(scenario) -> 
 def test_an_unknown_clock_is_refused_naming_the_clocks() -> None:
     with pytest.raises(InvalidStudySpecError, match="calibrated"):
         _spec(clock="calibrate")
+
+
+def test_a_calibrated_study_reports_cpu_milliseconds_and_says_its_clock() -> None:
+    from ocptune.tuner.report import RealTime, q95_key
+
+    # J1 is made of ratios, but a trial's milliseconds are its CPU ones, not wall-clock
+    assert q95_key("calibrated") == q95_key("cpu") == "solve_cpu_time_q95_s"
+    words = RealTime(period=0.1, clock="calibrated", baseline_q95={}).explanation()
+    assert "calibrated CPU clock" in words

@@ -412,8 +412,8 @@ class RealTime:
 
 def clock_words(clock: str) -> str:
     """The clock of J1 in words."""
-    if clock == "calibrated":
-        return "CPU, each solve over a fixed calibration solve run beside it,"
+    if clock == "calibrated":  # each solve's CPU time over a fixed solve run beside it
+        return "calibrated CPU"
     return "CPU" if clock == "cpu" else "wall-clock"
 
 
