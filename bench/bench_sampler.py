@@ -1113,6 +1113,13 @@ def plot(result: dict[str, Any], path: Path) -> None:
             c = colours.get(row["sampler"], "k")
             ax.plot(x, med, color=c, label=f"{row['sampler']} ({gap.shape[0]} seeds)")
             ax.fill_between(x, q25, q75, color=c, alpha=0.2, linewidth=0)
+        # a change of the space or its start is counted against TPESampler()'s plain runs
+        ref = [r for r in result["rows"] if (r["sampler"], r["variant"]) == ("tpe", "plain")]
+        if variant in SPACE_VARIANTS and ref:
+            gap = np.maximum(result["union_hv"] - np.asarray(ref[0]["history"], float), floor)
+            x = np.arange(1, gap.shape[1] + 1)
+            ax.plot(x, np.median(gap, axis=0), color="0.4", linestyle="--", linewidth=1,
+                    label="tpe plain (what it is counted against)")  # fmt: skip
         ax.set_yscale("log")
         ax.set_title(f"variant: {variant}")
         ax.set_xlabel("trials")
@@ -1120,8 +1127,8 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.legend(fontsize=8, loc="upper right")
         ax.grid(alpha=0.3, which="both")
     fig.suptitle(
-        f"hypervolume to (J1, J2) = {tuple(result['reference'])}: median over seeds, band "
-        "between the quartiles",
+        f"hypervolume to (J1, J2) = {tuple(result['reference'])}, J1 on the "
+        f"{result.get('clock', 'cpu')} clock: median over seeds, band between the quartiles",
         fontsize=9,
     )
     fig.savefig(path, dpi=110)
@@ -1635,6 +1642,7 @@ def _print_result(
         p.stem: json.loads(p.read_text()) for p in sorted((args.out / "stopped").glob("*.json"))
     }
     result["stopped_check"] = check_stopped(records, checks)
+    result["clock"] = args.clock
     plot(result, args.out / "hypervolume.png")
     plot_time(result, args.out / "hypervolume_time.png")
     stamp = datetime.datetime.now(datetime.UTC).strftime("%Y-%m-%d %H:%M UTC")

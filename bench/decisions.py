@@ -685,7 +685,7 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     spreads: dict[str, list[float]] = {"calibrated": [], "cpu_same_loops": [], "cpu": []}
     costs = []
     for label, r in rows.items():
-        row = {k: v for k, v in r.items()}
+        row: dict[str, Any] = dict(r)
         for k in spreads:
             row[f"{k}_spread"] = _spread(r[k])
             spreads[k].append(row[f"{k}_spread"])

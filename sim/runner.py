@@ -860,7 +860,7 @@ class _Run:
             loop_time=self.loop_time,
             predictions=predictions,
             solve_reference=(
-                None if self.calibration is None else np.array(self.reference_l[:K], dtype=float)
+                None if self.calibration is None else np.array(self.reference_l, dtype=float)
             ),
         )
 
@@ -919,12 +919,12 @@ def simulate(
         returns its own CPU time [s] — e.g. one fixed solve of a baseline controller. Each
         run records it (``RunRecord.solve_reference``) and the result's
         ``solve_time_stats("calibrated")`` gives the quantiles of each solve's CPU time
-        over the calibration beside it: a slowdown of the machine that lasts longer than a
-        step (another process, another virtual machine on the host) slows both and
-        cancels. Measured on the OOS scenarios (30 s, FMU plant), three candidates' J1
-        spread (max - min over median) over four closed loops: 33 % on the CPU clock, 6 %
-        calibrated, for 1.86x the wall time (median; ``python bench/decisions.py
-        clock``).
+        over the calibration beside it: a slowdown of the machine that lasts over a solve
+        and the calibration right after it (another process, another virtual machine on
+        the host) slows both and cancels. Measured on the OOS scenarios (30 s, FMU
+        plant), three candidates' J1 spread (max - min over median) over four closed
+        loops: 33 % on the CPU clock, 6 % calibrated, for 1.86x the wall time (median;
+        ``python bench/decisions.py clock``).
 
     See :class:`ClosedLoop` for a closed loop that pauses at a time and goes on.
     """

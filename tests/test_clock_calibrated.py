@@ -161,3 +161,11 @@ def test_a_calibrated_study_reports_cpu_milliseconds_and_says_its_clock() -> Non
     assert q95_key("calibrated") == q95_key("cpu") == "solve_cpu_time_q95_s"
     words = RealTime(period=0.1, clock="calibrated", baseline_q95={}).explanation()
     assert "calibrated CPU clock" in words
+
+
+def test_the_figures_name_the_clock_of_j1() -> None:
+    from ocptune.tuner.report import _objective_label
+
+    assert "calibrated CPU clock" in _objective_label("J1", "calibrated")
+    assert "(solve time, wall clock)" in _objective_label("J1", "wall")
+    assert "clock" not in _objective_label("J2", "calibrated")

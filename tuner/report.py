@@ -117,6 +117,14 @@ _OBJECTIVE_LABELS = {
     "J1": r"$J_1$ = mean $q_{95} / q_{95,\mathrm{ref}}$ (solve time), lower is better",
     "J2": r"$J_2$ = mean $\Pi / \Pi_{\mathrm{ref}}$ (closed-loop cost), lower is better",
 }
+
+
+def _objective_label(objective: str, clock: str) -> str:
+    """An objective's axis label; J1's names the study's clock."""
+    label = _OBJECTIVE_LABELS[objective]
+    return label.replace("(solve time), ", f"(solve time, {clock_words(clock)} clock),\n")
+
+
 _MARKERS = {1: "o", 2: "s", 3: "^", 4: "D"}  # by N_l
 _GROUP_TEX = r"($N_l$, $N_\mathrm{int}$)"
 _DPI = 120
@@ -414,7 +422,7 @@ def clock_words(clock: str) -> str:
     """The clock of J1 in words."""
     if clock == "calibrated":  # each solve's CPU time over a fixed solve run beside it
         return "calibrated CPU"
-    return "CPU" if clock == "cpu" else "wall-clock"
+    return "CPU" if clock == "cpu" else "wall"  # "(wall clock)", not "(wall-clock clock)"
 
 
 def q95_key(clock: str) -> str:
@@ -969,8 +977,7 @@ def _summary(a: _Analysis) -> dict[str, Any]:
         "failed": [{"number": t.number, "reason": _reason(t)} for t in failed],
         "constraints": a.constraints,
         "objectives": {
-            k: v.format(clock=clock_words(a.spec.clock))
-            for k, v in OBJECTIVES_IN_WORDS.items()
+            k: v.format(clock=clock_words(a.spec.clock)) for k, v in OBJECTIVES_IN_WORDS.items()
         },
         "real_time": a.timing.as_dict(a.budget),
         "pareto_trials": [_pareto_row(a, p) for p in a.front],
@@ -1575,7 +1582,7 @@ def _plot_pareto(a: _Analysis, colours: dict[Group, Any]) -> Figure:
         _baseline_lines(ax)
         _budget_line(ax, a.budget)
         ax.set_title(title, fontsize="medium")
-        ax.set_xlabel(_OBJECTIVE_LABELS["J1"])
+        ax.set_xlabel(_objective_label("J1", a.spec.clock))
         ax.grid(True, linewidth=0.3, alpha=0.5)
     axes[0].set_ylabel(_OBJECTIVE_LABELS["J2"])
     for ax, (_, shown, _, _) in zip(axes, panels, strict=True):
@@ -1720,7 +1727,7 @@ def _plot_horizon(a: _Analysis, colours: dict[Group, Any]) -> Figure:
                 )
         _baseline_lines(ax, x=False)
         ax.set_xlabel("horizon T [s]")
-        ax.set_ylabel(_OBJECTIVE_LABELS[objective])
+        ax.set_ylabel(_objective_label(objective, a.spec.clock))
         ax.grid(True, linewidth=0.3, alpha=0.5)
     worse = {p.number for p in points if p.number not in kept_numbers}
     _q95_panel(axes[2], points, colours, t, len(a.spec.scenarios), worse)
@@ -1884,7 +1891,7 @@ def _plot_group_horizon(
         )
         _baseline_lines(ax, x=False)
         ax.set_xlabel("horizon T [s]")
-        ax.set_ylabel(_OBJECTIVE_LABELS[objective])
+        ax.set_ylabel(_objective_label(objective, t.clock))
         ax.grid(True, linewidth=0.3, alpha=0.5)
     _period_rings(axes[1], members, t, lambda p: (p.horizon, p.j1))
     _q95_panel(axes[2], members, colours, t, scenarios)
@@ -1908,7 +1915,7 @@ def _value_norm(values: np.ndarray) -> Any:
 def _colorbar(fig: Figure, mappable: Any, ax: Any, objective: str, t: RealTime) -> None:
     from matplotlib.ticker import ScalarFormatter
 
-    cb = fig.colorbar(mappable, ax=ax, label=_OBJECTIVE_LABELS[objective])
+    cb = fig.colorbar(mappable, ax=ax, label=_objective_label(objective, t.clock))
     cb.formatter = ScalarFormatter(useOffset=False)
     cb.update_ticks()
 
@@ -1918,7 +1925,7 @@ def _plot_lengths(members: Sequence[_Point], g: Group, objective: str, t: RealTi
     lengths = np.array([p.lengths for p in members])  # (n, N_int)
     norm = _value_norm(values)
     cmap = "viridis"
-    label = _OBJECTIVE_LABELS[objective]
+    label = _objective_label(objective, t.clock)
     symbol = f"${objective[0]}_{objective[1]}$"
     title = f"{_GROUP_TEX} = {_group_label(g)}: {symbol} over the interval lengths"
     if g[1] == 1:
