@@ -29,8 +29,8 @@ and importances of raw parameters show T and shares (``tuner.report`` converts t
 enqueued through :meth:`SearchSpace.params_for`. A share means a length only given T and
 the earlier lengths, which a joint (multivariate, grouped) TPE models and the independent
 one does not; on the OOS bench the independent TPE reached the front sooner all the same
-(bench/README.md "Samplers": 99.1 % of the union front's hypervolume after 100 trials
-against 95.6 %, 5 seeds). The prior of the random startup trials is uniform in T and the shares, not
+(bench/README.md "Samplers": 98.5 % of the union front's hypervolume after 100 trials
+against 95.1 %, 5 seeds). The prior of the random startup trials is uniform in T and the shares, not
 in the lengths: earlier intervals get the wider ranges (default space, n = 3, 1e5 uniform
 parameter draws: mean lengths 1.80, 1.23, 1.23 s), and the larger space is explored more
 thinly (2.4 % of those draws fall in the seed's region, against 6.2 % of uniform draws

@@ -107,9 +107,9 @@ def make_sampler(seed: int) -> optuna.samplers.TPESampler:
 
     Independent, not multivariate and grouped TPE (the default before issue 14):
     ``bench/bench_sampler.py`` on the OOS scenarios (30 s, 5 seeds; bench/README.md
-    "Samplers") found Optuna's default TPE at 99.1 % of the union front's hypervolume after
-    100 trials, above the multivariate grouped TPE in 5 of 5 seeds (95.6 %; 99.1 % only
-    after 600 trials). In a study with constraints the trials carry them
+    "Samplers") found Optuna's default TPE at 98.5 % of the union front's hypervolume after
+    100 trials (a replicate of it 99.3 %), above the multivariate grouped TPE in 5 of 5 seeds
+    (95.1 %; 98.6 % only after 600 trials). In a study with constraints the trials carry them
     (:func:`set_trial_constraints`) and the sampler reads them from there.
     """
     with warnings.catch_warnings():  # `constant_liar` was "experimental" before Optuna 5.1
