@@ -112,7 +112,21 @@ from typing import Any
 
 import numpy as np
 
-SAMPLERS = ("ocptune", "tpe_mv", "tpe", "nsga2", "gp", "random", "tpe_mv1", "tpe_ei")
+SAMPLERS = (
+    "ocptune",
+    "tpe_mv",
+    "tpe",
+    "nsga2",
+    "gp",
+    "random",
+    "tpe_mv1",
+    "tpe_ei",
+    "tpe_ls3",
+    "tpe_ls5",
+)
+#: share of the trials after TPE's startup that ``tpe_ls3`` / ``tpe_ls5`` sample as a
+#: neighbour of a Pareto trial (:class:`_LocalTPE`)
+LOCAL_SHARES = {"tpe_ls3": 0.3, "tpe_ls5": 0.5}
 VARIANTS = (
     "plain",
     "constraints",
@@ -227,6 +241,79 @@ class _Pooled:
         return float(self._trial.suggest_float(name, low, high))
 
 
+def _local_tpe(seed: int, share: float) -> Any:
+    """:class:`_LocalTPE` (built here: the class needs Optuna's ``BaseSampler``, which this
+    module imports only in the worker processes)."""
+    import optuna
+
+    class _LocalTPE(optuna.samplers.BaseSampler):
+        """``TPESampler(constant_liar=True)`` that samples a share of its trials (after
+        TPE's startup trials) as a neighbour of a Pareto trial picked at random: each
+        parameter the parent has is kept or moved a step (``n_nodes`` to another choice
+        with probability 0.2, ``n_intervals`` by one with probability 0.3, a float by a
+        normal step of a tenth of its range, folded back into it); a parameter the parent
+        lacks (the horizon and shares of another interval count) TPE samples. A Pareto
+        local search beside TPE's model: TPE's density of good trials widens as the front
+        fills, the neighbours stay close to the front's own points."""
+
+        def __init__(self) -> None:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                self._tpe = optuna.samplers.TPESampler(seed=seed, constant_liar=True)
+            self._rng = np.random.RandomState(seed + 7919)
+            self._parents: dict[int, Any] = {}
+
+        def reseed_rng(self) -> None:
+            self._tpe.reseed_rng()
+            self._rng = np.random.RandomState()
+
+        def infer_relative_search_space(self, study: Any, trial: Any) -> dict[str, Any]:
+            return self._tpe.infer_relative_search_space(study, trial)
+
+        def sample_relative(self, study: Any, trial: Any, search_space: Any) -> dict[str, Any]:
+            return self._tpe.sample_relative(study, trial, search_space)
+
+        def before_trial(self, study: Any, trial: Any) -> None:
+            self._tpe.before_trial(study, trial)
+            states = (optuna.trial.TrialState.COMPLETE,)
+            done = study.get_trials(deepcopy=False, states=states)
+            if len(done) < 10 or self._rng.random_sample() >= share:
+                return
+            front = study.best_trials
+            if front:
+                self._parents[trial.number] = front[self._rng.randint(len(front))]
+
+        def sample_independent(
+            self, study: Any, trial: Any, param_name: str, param_distribution: Any
+        ) -> Any:
+            parent = self._parents.get(trial.number)
+            if parent is None or param_name not in parent.params:
+                return self._tpe.sample_independent(study, trial, param_name, param_distribution)
+            value = parent.params[param_name]
+            d = param_distribution
+            rng = self._rng
+            if isinstance(d, optuna.distributions.CategoricalDistribution):
+                others = [c for c in d.choices if c != value]
+                if others and rng.random_sample() < 0.2:
+                    return others[rng.randint(len(others))]
+                return value
+            if isinstance(d, optuna.distributions.IntDistribution):
+                if rng.random_sample() < 0.3:
+                    value = int(np.clip(value + rng.choice((-1, 1)), d.low, d.high))
+                return value
+            lo, hi = d.low, d.high
+            x = value + rng.normal(0.0, 0.1 * (hi - lo))
+            while x < lo or x > hi:  # fold back into [lo, hi]
+                x = 2 * lo - x if x < lo else 2 * hi - x
+            return float(x)
+
+        def after_trial(self, study: Any, trial: Any, state: Any, values: Any) -> None:
+            self._parents.pop(trial.number, None)
+            self._tpe.after_trial(study, trial, state, values)
+
+    return _LocalTPE()
+
+
 @dataclass(frozen=True)
 class Task:
     sampler: str
@@ -261,6 +348,8 @@ def make_sampler(name: str, seed: int) -> Any:
             return optuna.samplers.TPESampler(multivariate=True, constant_liar=True, seed=seed)
         if name == "tpe_ei":  # more candidates per sample: exploits its model harder
             return optuna.samplers.TPESampler(n_ei_candidates=96, constant_liar=True, seed=seed)
+        if name in LOCAL_SHARES:  # TPE beside a Pareto local search
+            return _local_tpe(seed, LOCAL_SHARES[name])
         if name == "nsga2":
             return optuna.samplers.NSGAIISampler(seed=seed)
         if name == "gp":
@@ -1098,12 +1187,21 @@ def _wins_over_tpe(
 def plot(result: dict[str, Any], path: Path) -> None:
     """HV over trials as the gap to the union front's HV (log scale, lower is better): the
     samplers differ by a few per cent of HV, which a linear HV axis from 0 hides."""
+    hv_figure(result).savefig(path, dpi=110)
+
+
+def hv_figure(result: dict[str, Any]) -> Any:
+    """:func:`plot`'s figure: a panel per variant, the title wrapped to the figure's width."""
+    import textwrap
+
     from matplotlib.figure import Figure
 
     variants = [v for v in VARIANTS if any(r["variant"] == v for r in result["rows"])]
     fig = Figure(figsize=(5.2 * len(variants), 4.2), layout="constrained")
     axes = fig.subplots(1, len(variants), squeeze=False, sharey=True)[0]
-    colours = dict(zip(SAMPLERS, ("C3", "C1", "C0", "C2", "C4", "C7", "C5", "C6"), strict=True))
+    colours = dict(
+        zip(SAMPLERS, ("C3", "C1", "C0", "C2", "C4", "C7", "C5", "C6", "C8", "C9"), strict=True)
+    )
     floor = 1e-3  # a gap of 0 (the run found the whole union front) drawn here
     for ax, variant in zip(axes, variants, strict=True):
         for row in (r for r in result["rows"] if r["variant"] == variant):
@@ -1126,12 +1224,13 @@ def plot(result: dict[str, Any], path: Path) -> None:
         ax.set_ylabel(f"HV of the union front ({result['union_hv']:.3f}) - HV, lower is better")
         ax.legend(fontsize=8, loc="upper right")
         ax.grid(alpha=0.3, which="both")
-    fig.suptitle(
+    title = (
         f"hypervolume to (J1, J2) = {tuple(result['reference'])}, J1 on the "
-        f"{result.get('clock', 'cpu')} clock: median over seeds, band between the quartiles",
-        fontsize=9,
+        f"{result.get('clock', 'cpu')} clock: median over seeds, band between the quartiles"
     )
-    fig.savefig(path, dpi=110)
+    # about 12 characters of 9-point text to the inch: one line per panel's width
+    fig.suptitle(textwrap.fill(title, width=int(12 * 5.2 * len(variants))), fontsize=9)
+    return fig
 
 
 def plot_time(result: dict[str, Any], path: Path) -> bool:

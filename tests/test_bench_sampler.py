@@ -463,3 +463,67 @@ def test_the_classic_variant_evaluates_its_grids_as_enqueued(bench: Any) -> None
         trial = study.ask()
         assert suggest(trial, 0.1).lengths == pytest.approx(g["lengths"])
         study.tell(trial, [1.0, 1.0])
+
+
+def test_the_local_tpe_samples_neighbours_of_pareto_trials(bench: Any) -> None:
+    """``tpe_ls*`` with every trial local after TPE's 10 startup trials: each trial's parent
+    is a trial of the front it was sampled from, its count within one of the parent's and
+    its float a normal step of a tenth of the range from the parent's (median distance
+    ~0.67 sigma: a TPE or uniform draw would be several sigma away), folded into range."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    sampler = bench._local_tpe(seed=3, share=1.0)
+    study = optuna.create_study(directions=["minimize", "minimize"], sampler=sampler)
+
+    def objective(trial: optuna.Trial) -> tuple[float, float]:
+        n = trial.suggest_int("n", 1, 6)
+        kind = trial.suggest_categorical("kind", ["a", "b", "c"])
+        x = trial.suggest_float(f"x_k{n}", 0.0, 10.0)
+        return x + n, (10.0 - x) + (0.0 if kind == "a" else 1.0)
+
+    study.optimize(objective, n_trials=10)
+    steps, moved = [], 0
+    for _ in range(40):
+        front = {t.number for t in study.best_trials}
+        trial = study.ask()
+        values = objective(trial)
+        parent = sampler._parents[trial.number]
+        assert parent.number in front
+        p, q = trial.params, parent.params
+        assert abs(p["n"] - q["n"]) <= 1
+        moved += p["n"] != q["n"] or p["kind"] != q["kind"]
+        key = f"x_k{p['n']}"
+        if key in q:
+            steps.append(abs(p[key] - q[key]))
+        study.tell(trial, values)
+        assert trial.number not in sampler._parents  # forgotten once told
+    sigma = 1.0
+    assert len(steps) >= 20
+    assert np.median(steps) < 1.2 * sigma
+    assert max(steps) < 5 * sigma
+    assert 0 < moved < 40  # a count or kind moves sometimes, not always
+    assert all(0.0 <= v <= 10.0 for t in study.trials for k, v in t.params.items() if k[0] == "x")
+
+
+@pytest.mark.parametrize("n_variants", [1, 3])
+def test_the_hv_figures_title_fits_its_width(bench: Any, n_variants: int) -> None:
+    """The title names the reference point and the clock; on one panel it overflowed the
+    figure's left and right edges."""
+    variants = bench.VARIANTS[:n_variants]
+    history = np.linspace(5.0, 5.9, 20)[None, :].repeat(3, axis=0)
+    result = {
+        "rows": [{"sampler": "tpe", "variant": v, "history": history.tolist()} for v in variants],
+        "union_hv": 6.0,
+        "reference": [3.0, 3.0],
+        "clock": "calibrated",
+    }
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    fig = bench.hv_figure(result)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    box, page = fig._suptitle.get_window_extent(renderer), fig.bbox
+    assert page.x0 <= box.x0 and box.x1 <= page.x1, (box, page)
+    assert "calibrated clock" in fig._suptitle.get_text().replace("\n", " ")
