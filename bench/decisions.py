@@ -32,7 +32,9 @@ subcommands:
              and on the calibrated one (each solve's CPU time over a fixed baseline solve
              run beside it), and how far each spreads over the loops ((max - min) /
              median); the CPU clock both from the calibrated loops themselves and from
-             plain loops alternating with them, and what the calibration costs in wall time
+             plain loops alternating with them, and what the calibration costs in wall time;
+             --every K,...: also the calibration solved at every K-th step only (the steps
+             between hold the last one), a cheaper calibration
   all        every subcommand with its defaults, in this order
 
 Progress goes to stderr; stdout carries the results only (with ``--json``: one JSON object,
@@ -635,6 +637,29 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     from ocptune.tuner.space import Candidate
     from ocptune.tuner.spec import StudySpec
 
+    class Every(Evaluator):
+        """The calibrated clock with the calibration solved at every k-th step only; the
+        steps between hold the last one measured (a cheaper calibration: a burst shorter
+        than k steps is not cancelled)."""
+
+        def __init__(self, spec: Any, every: int) -> None:
+            super().__init__(spec)
+            self.every = every
+
+        def calibration(self, name: str) -> Any:
+            inner = super().calibration(name)
+            if inner is None or self.every == 1:
+                return inner
+            state = {"k": 0, "last": 0.0}
+
+            def run() -> float:
+                if state["k"] % self.every == 0:
+                    state["last"] = inner()
+                state["k"] += 1
+                return state["last"]
+
+            return run
+
     names = ("oos_tracking", "oos_hybrid")
     calibrated = StudySpec(
         scenarios=names,
@@ -642,13 +667,24 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         sim_time=args.sim_time,
         clock="calibrated",
     )
+    # "calibrated" calibrates every step; "calibrated_k<K>" every K-th (--every)
+    kinds = [f"calibrated_k{k}" for k in args.every if k != 1]
     evaluators = {
         "calibrated": Evaluator(calibrated),
         "cpu": Evaluator(dataclasses.replace(calibrated, clock="cpu")),
+        **{kind: Every(calibrated, int(kind.rsplit("_k", 1)[1])) for kind in kinds},
     }
     base = {k: ev.local_baseline() for k, ev in evaluators.items()}
+    order = ["calibrated", "cpu", *kinds]
     rows: dict[str, dict[str, list[float]]] = {
-        label: {"cpu_same_loops": [], "calibrated": [], "cpu": [], "wall_cal": [], "wall_cpu": []}
+        label: {
+            "cpu_same_loops": [],
+            "calibrated": [],
+            "cpu": [],
+            "wall_calibrated": [],
+            "wall_cpu": [],
+            **{k: [] for kind in kinds for k in (kind, f"wall_{kind}")},
+        }
         for label, _, _ in CLOCK_CANDIDATES
     }
 
@@ -667,45 +703,59 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         for label, n_nodes, lengths in CLOCK_CANDIDATES:
             cand = Candidate(n_nodes=n_nodes, lengths=lengths)
             _log(f"clock: loop {loop + 1}/{args.repeat}, {label}")
-            for kind in ("calibrated", "cpu") if loop % 2 == 0 else ("cpu", "calibrated"):
+            for kind in order if loop % 2 == 0 else order[::-1]:
                 t0 = time.perf_counter()
                 ev = evaluators[kind].evaluate(cand, base[kind])
-                rows[label][f"wall_{kind[:3]}"].append(time.perf_counter() - t0)
+                rows[label][f"wall_{kind}"].append(time.perf_counter() - t0)
+                rows[label][kind].append(float(ev.values[0]))
                 if kind == "calibrated":
-                    rows[label]["calibrated"].append(float(ev.values[0]))
                     rows[label]["cpu_same_loops"].append(mean_ratio(ev.results, base[kind]))
-                else:
-                    rows[label]["cpu"].append(float(ev.values[0]))
     figs: dict[str, Any] = {"sim_time_s": args.sim_time, "loops": args.repeat, "candidates": {}}
     lines = [
         f"clock: OOS scenarios ({args.plant} plant, {args.sim_time:g} s), {args.repeat} closed "
         "loops per candidate, calibrated and plain loops alternating; J1 per loop and its "
         "spread (max - min) / median over the loops"
     ]
-    spreads: dict[str, list[float]] = {"calibrated": [], "cpu_same_loops": [], "cpu": []}
-    costs = []
+    spreads: dict[str, list[float]] = {
+        k: [] for k in ("calibrated", "cpu_same_loops", "cpu", *kinds)
+    }
+    costs: dict[str, list[float]] = {k: [] for k in ("calibrated", *kinds)}
     for label, r in rows.items():
         row: dict[str, Any] = dict(r)
         for k in spreads:
             row[f"{k}_spread"] = _spread(r[k])
             spreads[k].append(row[f"{k}_spread"])
-        row["wall_ratio"] = float(np.median(r["wall_cal"]) / np.median(r["wall_cpu"]))
-        costs.append(row["wall_ratio"])
+        for k in costs:
+            ratio = float(np.median(r[f"wall_{k}"]) / np.median(r["wall_cpu"]))
+            row["wall_ratio" if k == "calibrated" else f"wall_ratio_{k}"] = ratio
+            costs[k].append(ratio)
         figs["candidates"][label] = row
+        every = "".join(
+            f"; calibrated every {kind.rsplit('_k', 1)[1]} steps {np.round(r[kind], 3).tolist()} "
+            f"({row[f'{kind}_spread']:.0%}, {row[f'wall_ratio_{kind}']:.2f}x)"
+            for kind in kinds
+        )
         lines.append(
             f"  {label}: J1 calibrated {np.round(r['calibrated'], 3).tolist()} "
             f"({row['calibrated_spread']:.0%}), CPU in the same loops "
             f"{np.round(r['cpu_same_loops'], 3).tolist()} ({row['cpu_same_loops_spread']:.0%}), "
             f"CPU in plain loops {np.round(r['cpu'], 3).tolist()} ({row['cpu_spread']:.0%}); "
             f"a calibrated loop takes {row['wall_ratio']:.2f}x a plain one's wall time"
+            f"{every}"
         )
     figs["median_spread"] = {k: float(np.median(v)) for k, v in spreads.items()}
-    figs["median_wall_ratio"] = float(np.median(costs))
+    figs["median_wall_ratio"] = float(np.median(costs["calibrated"]))
+    figs["median_wall_ratio_every"] = {k: float(np.median(costs[k])) for k in kinds}
     m = figs["median_spread"]
+    every = "".join(
+        f"; calibrated every {kind.rsplit('_k', 1)[1]} steps: spread {m[kind]:.0%}, "
+        f"{figs['median_wall_ratio_every'][kind]:.2f}x the wall time"
+        for kind in kinds
+    )
     lines.append(
         f"  median spread: calibrated {m['calibrated']:.0%}, CPU same loops "
         f"{m['cpu_same_loops']:.0%}, CPU plain loops {m['cpu']:.0%}; calibrated loops cost "
-        f"{figs['median_wall_ratio']:.2f}x the wall time (median)"
+        f"{figs['median_wall_ratio']:.2f}x the wall time (median){every}"
     )
     return figs, lines
 
@@ -782,6 +832,13 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--plant", default="fmu", choices=("rk4", "fmu"), help="OOS plant (fmu)")
     p.add_argument("--sim-time", type=float, default=30.0, help="simulated seconds (30)")
     p.add_argument("--repeat", type=int, default=4, help="closed loops per candidate (4)")
+    p.add_argument(
+        "--every",
+        type=lambda v: [int(k) for k in v.split(",")],
+        default=[1],
+        help="also calibrate at every K-th step only, holding the last calibration between "
+        "(comma-separated K; default 1: every step, as the calibrated clock does)",
+    )
     add("all", "every subcommand with its defaults")
     return ap
 
@@ -793,6 +850,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ap.error(f"`--solves >= 2` must hold, but got {args.solves}.")
     if getattr(args, "repeat", 1) < 1:
         ap.error(f"`--repeat >= 1` must hold, but got {args.repeat}.")
+    if min(getattr(args, "every", [1])) < 1:
+        ap.error(f"`--every` takes step counts >= 1, but got {args.every}.")
     if not getattr(args, "sim_time", 1.0) > 0:
         ap.error(f"`--sim-time > 0` must hold, but got {args.sim_time}.")
     if args.command == "all":
