@@ -21,7 +21,9 @@ trial the hypervolume (HV) of the feasible completed trials so far. The samplers
 * ``random``: ``RandomSampler()``;
 * ``tpe_mv1``: multivariate TPE without ``group`` (with constant liar), and ``tpe_ei``: the
   default with ``n_ei_candidates=96`` instead of 24 — candidates for a default that beats
-  ``TPESampler()``.
+  ``TPESampler()``;
+* ``tpe_ls3``, ``tpe_ls5``: TPE beside a Pareto local search (:func:`_local_tpe`: 30 % /
+  50 % of the trials after the startup a step from a front trial), another such candidate.
 
 Each gets the run's seed. NSGA-II and the GP sampler model only the parameters every trial
 has (Optuna's intersection search space: ``n_nodes``, ``n_intervals``); the conditional
