@@ -194,7 +194,12 @@ class Evaluator:
         (None on the others): one cold-start solve of the baseline controller from the
         scenario's first initial state at t = 0, always the same inputs, returning its CPU
         time [s]. A fixed workload of the same kind as the solves it calibrates (a FATROP
-        solve of the same problem), run beside each of them."""
+        solve of the same problem), run beside each of them.
+
+        Beside every solve, not every k-th: held over 4 steps it cost 1.1-1.2x a plain
+        loop's wall time instead of 2.0-2.3x with the same spread, but moved J1 by candidate
+        (N_l = 2 up 2-12 %, MS* down 5-8 %; ``python bench/decisions.py clock --every
+        1,2,4,8``, bench/README.md "Design decisions")."""
         if self.spec.clock != "calibrated":
             return None
         run = self._calibrations.get(name)
