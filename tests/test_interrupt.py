@@ -34,6 +34,7 @@ pytestmark = [
 N_TRIALS = 30  # enough that neither interrupted run meets the budget first
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
 STOP_BOUND_S = 20.0  # [s] from the signal to `tune`'s exit
+SIGNAL_DELIVERY_S = 1.0  # [s] from sending the signal to a worker's handler, at most
 
 
 def tune_args(name: str, url: str, tmp: Path) -> list[str]:
@@ -126,9 +127,18 @@ def check_interrupted(name: str, url: str, running, sent, signum: int) -> None:
         assert t.state == TrialState.FAIL
         (retry,) = retries_of(trials, t.number)
         assert retry.params == t.params
-    # nothing was claimed after the signal: the only newer trials are the retries, WAITING
+    # nothing was evaluated after the signal: the newer trials are the retries, WAITING, and
+    # a trial a worker claimed while the signal was on its way, FAIL "interrupted" at once.
+    # The handler runs between two bytecodes of the worker's main thread, so a claim in a C
+    # call (a SQLite commit) ends first: CI saw a trial start 9 ms after the signal was sent
     late = [t for t in trials if t.datetime_start and t.datetime_start > sent]
-    assert late == [], [(t.number, t.datetime_start, sent) for t in late]
+    for t in late:
+        assert t.number in {i.number for i in interrupted}, (t.number, t.state, t.user_attrs)
+        assert t.datetime_start - sent < datetime.timedelta(seconds=SIGNAL_DELIVERY_S), (
+            t.number,
+            t.datetime_start,
+            sent,
+        )
 
 
 def test_sigterm_and_ctrl_c_stop_the_workers_and_the_study_resumes(tmp_path: Path) -> None:
