@@ -1263,6 +1263,10 @@ def test_ready_is_503_without_the_password_while_the_storage_is_down(down_api: D
     out, log = "".join(api.out), api.log.read_text()
     assert 'GET /ready HTTP/1.1" 503' in out, out
     assert "***" in api.out[0] and "127.0.0.1:1" in api.out[0]  # the URL shown, masked
+    # and shown alike in the start line and a 503: user kept, password masked
+    shown = "://postgres:***@127.0.0.1:1/test"
+    assert shown in api.out[0], (shown, api.out[0])
+    assert any(shown in detail(r) for r in answers), (shown, [detail(r) for r in answers])
     assert PASSWORD not in out and PASSWORD not in log
 
 

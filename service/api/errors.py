@@ -52,8 +52,9 @@ __all__ = ["ApiError", "ErrorResponse", "install_handlers", "spec_error"]
 
 logger = logging.getLogger("ocptune.service.api")
 
-# anything URL-shaped with credentials, in a message from a driver
-_URL_WITH_PASSWORD = re.compile(r"\b([a-z][a-z0-9+.-]*://)[^\s/@:]*:[^\s/@]*@", re.IGNORECASE)
+# anything URL-shaped with credentials, in a message from a driver: the user is kept, as
+# storage.redact shows it (a message redacted there passes unchanged)
+_URL_WITH_PASSWORD = re.compile(r"\b([a-z][a-z0-9+.-]*://[^\s/@:]*):[^\s/@]*@", re.IGNORECASE)
 
 
 class ErrorResponse(BaseModel):
@@ -137,7 +138,7 @@ def safe_message(exc: BaseException) -> str:
 def redact_text(text: str) -> str:
     """``text`` with the password of any URL in it masked (storage messages are redacted
     at their source; a driver's may not be)."""
-    return _URL_WITH_PASSWORD.sub(lambda m: m.group(1) + "***@", text)
+    return _URL_WITH_PASSWORD.sub(lambda m: m.group(1) + ":***@", text)
 
 
 def _json_safe(value: Any) -> Any:
