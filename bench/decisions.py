@@ -668,11 +668,11 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
         clock="calibrated",
     )
     # "calibrated" calibrates every step; "calibrated_k<K>" every K-th (--every)
-    kinds = [f"calibrated_k{k}" for k in args.every if k != 1]
+    kinds = {f"calibrated_k{k}": k for k in args.every if k != 1}  # label: K
     evaluators = {
         "calibrated": Evaluator(calibrated),
         "cpu": Evaluator(dataclasses.replace(calibrated, clock="cpu")),
-        **{kind: Every(calibrated, int(kind.rsplit("_k", 1)[1])) for kind in kinds},
+        **{kind: Every(calibrated, k) for kind, k in kinds.items()},
     }
     base = {k: ev.local_baseline() for k, ev in evaluators.items()}
     order = ["calibrated", "cpu", *kinds]
@@ -731,9 +731,9 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
             costs[k].append(ratio)
         figs["candidates"][label] = row
         every = "".join(
-            f"; calibrated every {kind.rsplit('_k', 1)[1]} steps {np.round(r[kind], 3).tolist()} "
+            f"; calibrated every {k} steps {np.round(r[kind], 3).tolist()} "
             f"({row[f'{kind}_spread']:.0%}, {row[f'wall_ratio_{kind}']:.2f}x)"
-            for kind in kinds
+            for kind, k in kinds.items()
         )
         lines.append(
             f"  {label}: J1 calibrated {np.round(r['calibrated'], 3).tolist()} "
@@ -748,9 +748,9 @@ def cmd_clock(args: argparse.Namespace) -> tuple[dict[str, Any], list[str]]:
     figs["median_wall_ratio_every"] = {k: float(np.median(costs[k])) for k in kinds}
     m = figs["median_spread"]
     every = "".join(
-        f"; calibrated every {kind.rsplit('_k', 1)[1]} steps: spread {m[kind]:.0%}, "
+        f"; calibrated every {k} steps: spread {m[kind]:.0%}, "
         f"{figs['median_wall_ratio_every'][kind]:.2f}x the wall time"
-        for kind in kinds
+        for kind, k in kinds.items()
     )
     lines.append(
         f"  median spread: calibrated {m['calibrated']:.0%}, CPU same loops "
