@@ -43,7 +43,7 @@ def group_members(pgid: int) -> list[int]:
     return pids
 
 
-def left_in_group(pgid: int, wait: float = 3.0) -> list[int]:
+def left_in_group(pgid: int, wait: float = 10.0) -> list[int]:
     """Members of group ``pgid`` still alive after ``wait`` s (dying ones get that long)."""
     deadline = time.monotonic() + wait
     while True:

@@ -94,3 +94,18 @@ def cartpole_fmus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     from tests._cartpole import build_cartpole_fmus
 
     return build_cartpole_fmus(tmp_path_factory.mktemp("cartpole-fmus"))
+
+
+@pytest.fixture
+def no_evaluation(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Any evaluation process or in-process evaluator raises: a worker that must exit at
+    once is shown to do no work, by count, not by a wall-clock limit a loaded machine can
+    miss (issue 25)."""
+    from ocptune.tuner import _sandbox, objective
+
+    def refuse(*args: Any, **kwargs: Any) -> Any:
+        raise AssertionError("the worker started an evaluation")
+
+    monkeypatch.setattr(_sandbox.Sandbox, "_start", refuse)
+    monkeypatch.setattr(_sandbox.Sandbox, "evaluate", refuse)
+    monkeypatch.setattr(objective.Evaluator, "__init__", refuse)

@@ -374,7 +374,10 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
                 if t["state"] == "running"
             ]
             # a queue worker takes over: it fails the stale trial (after the grace period,
-            # --grace-period) and evaluates its retry
+            # --grace-period) and evaluates its retry. It starts once the last heartbeat
+            # (at most 1 s before the kill) is older than the grace period, so its first
+            # claim must fail the trial
+            time.sleep(max(0.0, 3 + 1.5 - (datetime.now() - killed_at).total_seconds()))
             log = tmp_path / "second.log"
             with started(args, log=log) as second:
                 wait_for(
@@ -388,9 +391,14 @@ def test_a_worker_killed_during_a_trial_is_retried_and_the_counts_never_exceed_t
         trials = {t["number"]: t for t in client.get("/studies/kill/trials").json()["trials"]}
         assert trials[killed["number"]]["state"] == "fail"
         study = optuna.load_study(study_name="kill", storage=make_storage(db))
-        # failed as stale after --grace-period 3, not the storage's default of 20 s
+        # failed as stale after --grace-period 3, not the storage's default of 20 s: at the
+        # second worker's first claim, before it started any trial (with 20 s the stale
+        # trial would still run then). An order, not a wall-clock limit a loaded machine
+        # can miss (it was `< 15 s` after the kill: the worker's start and a trial count)
         failed_at = study.get_trials(deepcopy=False)[killed["number"]].datetime_complete
-        assert failed_at is not None and (failed_at - killed_at).total_seconds() < 15
+        later = [t.datetime_start for t in study.get_trials(deepcopy=False)]
+        first_claim = min(d for d in later if d is not None and d > killed_at)
+        assert failed_at is not None and failed_at <= first_claim, (failed_at, first_claim)
         (retry,) = [
             t
             for t in study.get_trials(deepcopy=False)

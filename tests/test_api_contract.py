@@ -28,7 +28,6 @@ import copy
 import json
 import re
 import socket
-import statistics
 import threading
 import time
 import uuid
@@ -1271,8 +1270,10 @@ def test_ready_is_503_without_the_password_while_the_storage_is_down(down_api: D
 
 
 def test_a_kept_alive_connection_answers_at_once(postgresql_api: Api) -> None:
-    """/health on one kept-alive connection: a few ms each, not the 40 ms of a delayed ACK
-    (the median of 15, so a loaded machine does not decide it)."""
+    """/health on one kept-alive connection: a few ms each, not the 40 ms of a delayed ACK.
+
+    A delayed ACK makes every request take >= 40 ms; load only makes some slow, so the
+    fastest of 15 decides (the median < 20 ms could be missed on a loaded machine)."""
     with httpx.Client(base_url=postgresql_api.base, timeout=60) as client:
         assert client.get("/health").status_code == 200
         times = []
@@ -1280,7 +1281,7 @@ def test_a_kept_alive_connection_answers_at_once(postgresql_api: Api) -> None:
             start = time.perf_counter()
             assert client.get("/health").status_code == 200
             times.append(time.perf_counter() - start)
-    assert statistics.median(times) < 0.02, [round(t * 1000, 1) for t in times]
+    assert min(times) < 0.035, [round(t * 1000, 1) for t in times]
 
 
 def test_ready_is_200_on_a_storage_that_is_up(postgresql_api: Api) -> None:

@@ -12,7 +12,6 @@ import ast
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import optuna
@@ -174,11 +173,12 @@ def test_empty_names_and_paths_are_refused(
 def test_output_paths_are_checked_before_the_run(flag: str) -> None:
     # /proc takes no new files (not even for root): refused before a single solve
     target = "/proc/ocptune-out" if flag == "--plot" else "/proc/ocptune-out.npz"
-    t = time.perf_counter()
     proc = run("simulate", "--scenario", "pendulum3", flag, target)  # 3 runs of 2 s otherwise
     assert proc.returncode == 2
     assert f"`{flag}`" in one_error_line(proc)
-    assert time.perf_counter() - t < 20
+    # before the run: no closed loop reported (a run prints its table on stdout), counted
+    # rather than timed (a wall-clock limit is what a loaded machine misses)
+    assert proc.stdout == ""
 
 
 # ---- check before creating ----------------------------------------------------------------
@@ -282,8 +282,8 @@ def test_an_unwritable_artifact_directory_fails_before_anything_is_created(
 
 
 def test_an_interval_count_without_bound_is_refused_at_once() -> None:
-    t = time.perf_counter()
-    proc = run("tune", "--study", "x", "--intervals", "1,1000000000", timeout=30)
+    # enumerating 10^9 interval counts would hang: run()'s 120 s guard tells that from a
+    # refusal (a `< 15 s` bound failed once at 15.6 s on a loaded machine)
+    proc = run("tune", "--study", "x", "--intervals", "1,1000000000")
     assert proc.returncode == 2
     assert "intervals" in one_error_line(proc)
-    assert time.perf_counter() - t < 15

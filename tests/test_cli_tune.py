@@ -11,7 +11,6 @@ import csv
 import io
 import json
 import shlex
-import time
 import uuid
 from pathlib import Path
 
@@ -109,13 +108,14 @@ def test_tune_json_summary_of_a_new_study(tmp_path: Path, capsys) -> None:
     assert (tmp_path / "ocptune-artifacts").is_dir()  # the default: next to the database
 
 
-def test_worker_on_a_finished_study_exits_at_once(finished: dict, capsys) -> None:
-    t = time.perf_counter()
+def test_worker_on_a_finished_study_exits_at_once(
+    finished: dict, capsys, no_evaluation: None
+) -> None:
+    # "at once": no evaluation process, no baseline (no_evaluation), not a wall-clock limit
     code, out, err = run(
         capsys, "worker", "--study", finished["name"], "--storage", finished["url"], "--json"
     )
     assert code == 0, err
-    assert time.perf_counter() - t < 5
     summary = json.loads(out)
     assert summary["worker"]["evaluated"] == 0 and summary["budget_met"]
 

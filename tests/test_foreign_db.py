@@ -17,6 +17,7 @@ from typing import Any
 import optuna
 import psycopg
 import pytest
+from sqlalchemy import make_url
 
 from ocptune.service.cli import main
 from ocptune.storage import NotAStudyDatabaseError, has_schema, make_storage
@@ -65,9 +66,18 @@ def _sqlite_tables(path: Path) -> list[str]:
     return sorted(r[0] for r in rows)
 
 
+def _pg_url(database: str) -> str:
+    """PG_URL with another database: the server, user and options OCPTUNE_TEST_PG_URL names."""
+    return make_url(PG_URL).set(database=database).render_as_string(hide_password=False)
+
+
+def _libpq(url: str) -> str:
+    """``url`` as psycopg takes it: the same URL without SQLAlchemy's driver name."""
+    return make_url(url).set(drivername="postgresql").render_as_string(hide_password=False)
+
+
 def _admin() -> psycopg.Connection:
-    dsn = PG_URL.replace("postgresql+psycopg2://", "postgresql://", 1)
-    return psycopg.connect(dsn.replace("postgresql+psycopg://", "postgresql://", 1))
+    return psycopg.connect(_libpq(PG_URL))
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -96,7 +106,8 @@ def foreign(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[dict[str
     with _admin() as admin:
         admin.autocommit = True
         admin.execute(f"CREATE DATABASE {name}")
-    dsn = f"host=127.0.0.1 port=5432 user=postgres dbname={name}"
+    url = _pg_url(name)
+    dsn = _libpq(url)
     with psycopg.connect(dsn) as conn:
         conn.execute(create)
         conn.execute(insert)
@@ -114,7 +125,7 @@ def foreign(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[dict[str
 
     try:
         yield {
-            "url": f"postgresql://postgres@127.0.0.1:5432/{name}",
+            "url": url,
             "tables": tables,
             "customers": pg_customers,
         }

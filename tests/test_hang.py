@@ -152,7 +152,7 @@ def test_a_trial_that_never_returns_times_out_and_is_retried_once(tmp_path: Path
     lengths = np.diff(BORDERS)
     study.enqueue_trial(space.params_for(lengths, study.user_attrs["control_period"], n_nodes=2))
 
-    t0 = time.monotonic()
+    # run()'s 120 s is the guard against a hang; the two limits are shown by the reasons
     code, out = run(
         [
             "--log-level",
@@ -173,7 +173,6 @@ def test_a_trial_that_never_returns_times_out_and_is_retried_once(tmp_path: Path
         timeout=120,
         log=tmp_path / "worker.log",
     )
-    elapsed = time.monotonic() - t0
     assert code == 0, (tmp_path / "worker.log").read_text()[-3000:]
     assert json.loads(out)["worker"]["failed"] == 2
 
@@ -185,8 +184,6 @@ def test_a_trial_that_never_returns_times_out_and_is_retried_once(tmp_path: Path
         assert t.params == first.params
     assert retry.system_attrs["failed_trial"] == first.number
     assert retry.system_attrs["ocptune_timeouts"] == 1
-    # two 2 s limits, starting the evaluation processes (each 1-6 s here) and the worker
-    assert elapsed < 60
 
 
 def test_solve_refuses_a_horizon_beyond_a_million_seconds(tmp_path: Path) -> None:

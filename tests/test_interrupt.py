@@ -15,6 +15,7 @@ from __future__ import annotations
 import datetime
 import os
 import signal
+import subprocess
 import time
 import uuid
 from pathlib import Path
@@ -33,8 +34,11 @@ pytestmark = [
 
 N_TRIALS = 30  # enough that neither interrupted run meets the budget first
 DONE = (TrialState.COMPLETE, TrialState.PRUNED)
-STOP_BOUND_S = 20.0  # [s] from the signal to `tune`'s exit
-SIGNAL_DELIVERY_S = 1.0  # [s] from sending the signal to a worker's handler, at most
+# Both bounds only tell a hang (or a worker that goes on claiming) from a stop; what shows the
+# stop is check_interrupted. 10.5 s to exit was seen with the suite's two processes sharing
+# the 2 cores with this test's `tune --workers 2`, so a loaded machine needs far more room
+STOP_BOUND_S = 120.0  # [s] from the signal to `tune`'s exit
+SIGNAL_DELIVERY_S = 5.0  # [s] from sending the signal to a worker's handler, at most
 
 
 def tune_args(name: str, url: str, tmp: Path) -> list[str]:
@@ -95,7 +99,10 @@ def interrupt(name: str, url: str, tmp: Path, signum: int, *, group: bool):
             os.killpg(proc.pid, signum)
         else:
             os.kill(proc.pid, signum)
-        code = proc.wait(timeout=30)
+        try:
+            code = proc.wait(timeout=STOP_BOUND_S)
+        except subprocess.TimeoutExpired:
+            pytest.fail(f"`tune` did not exit within {STOP_BOUND_S:g} s of {signum!r}: a hang")
         seconds = time.monotonic() - t0
         left = left_in_group(proc.pid)
     assert not left, f"processes left behind: {left}"
@@ -148,8 +155,7 @@ def test_sigterm_and_ctrl_c_stop_the_workers_and_the_study_resumes(tmp_path: Pat
     # SIGTERM to `tune` alone: it stops its workers too, and exits 143
     seconds, running, sent = interrupt(name, url, tmp_path, signal.SIGTERM, group=False)
     # a bound against a hang; that nothing was claimed after the signal (check_interrupted)
-    # is what shows the workers stopped. 10.5 s was seen with the suite's two processes
-    # sharing the 2 cores with this test's `tune --workers 2`
+    # is what shows the workers stopped
     assert seconds < STOP_BOUND_S
     check_interrupted(name, url, running, sent, signal.SIGTERM)
 

@@ -189,12 +189,22 @@ def study_name(pg_url: str) -> Iterator[str]:
         pass
 
 
+#: evaluated first, so one trial is COMPLETE whatever the sampler draws for the other (the
+#: worker's sampler seed is its process id): a drawn N_int = 1, a fifth of the first draws,
+#: fails its first solves and is PRUNED, so both trials were in 1 run of 25; this one converged
+#: in all 54 solves, where 1 fallback is tolerated
+KNOWN_GOOD = [{"n_nodes": 1, "borders": [0, 0.5, 1.5, 3.5]}]
+
+
 def test_a_successful_run_stores_and_prints_no_password(tmp_path: Path, study_name: str) -> None:
     out_dir = tmp_path / "report"
+    enqueue = tmp_path / "enqueue.json"
+    enqueue.write_text(json.dumps(KNOWN_GOOD))
     code, out, err = run_cli(
         [
             *("--log-level", "DEBUG", *_argv("tune", WORKING, study_name, out_dir)),
             *("--workers", "1", "--artifacts", str(tmp_path / "art"), "--json"),
+            *("--enqueue", str(enqueue)),
         ],
         tmp_path,
     )
@@ -210,7 +220,7 @@ def test_a_successful_run_stores_and_prints_no_password(tmp_path: Path, study_na
         stored += [t.user_attrs, t.system_attrs, t.params]
     _no_secret(json.dumps(stored, default=str))
     complete = [t.number for t in study.trials if t.state.name == "COMPLETE"]
-    assert complete, "the horizon bounds 3..6 s make pendulum1 trials complete"
+    assert complete, "the enqueued known-good trial must complete"
 
     calls = [
         [*_argv("tune", WORKING, study_name, out_dir), "--workers", "1"],  # resumes; readable

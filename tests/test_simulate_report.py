@@ -2,7 +2,8 @@
 
 One pendulum3 closed loop (FATROP capped at 2 iterations, 1 s, the scenario's 3 runs) has
 every class of solve: converged, stopped at the cap with its iterate applied, failed with
-the previous plan applied and failed with no plan to fall back on. The command is run
+the previous plan applied and failed with no plan to fall back on, the two rare ones made
+certain by relabelling the solves of a few steps (:data:`FORCED`). The command is run
 twice on that one result (the table and ``--json``), so the table, the JSON and the
 result's own counts must agree number for number — timing included, which differs from
 run to run.
@@ -18,6 +19,7 @@ import re
 import numpy as np
 import pytest
 
+from ocptune.mpc import Solver, SolveResult, make_solver, transcribe
 from ocptune.service.cli import main, sim_commands
 from ocptune.sim import runner
 from ocptune.sim.scenario import ControllerConfig
@@ -26,10 +28,52 @@ from ocptune.sim.scenarios import get_scenario
 FLAGS = ("--scenario", "pendulum3", "--solver", "fatrop", "--max-iter", "2", "--sim-time", "1")
 
 
+#: step of each run -> what its solve is made to report. Left alone, the loop has 1
+#: previous-plan and 2 failed solves of 273, which last-bit differences move (another CPU's
+#: BLAS kernels): 1e-11 relative off the initial states makes it 0 failed. Steps 0-4 fail
+#: with no converged plan yet (failed), step 5 converges and 6-10 fail inside its 9-step
+#: horizon (previous plan), whatever the floats; the other steps keep the solver's own
+#: result, 162-167 at the cap and 73-80 converged under three OpenBLAS kernels.
+FORCED = {**dict.fromkeys(range(5), "error"), 5: "ok", **dict.fromkeys(range(6, 11), "error")}
+FORCED_STATUS = {"ok": "SOLVER_RET_SUCCESS", "error": "SOLVER_RET_INFEASIBLE"}
+
+
+class ForcedSolver:
+    """A real solver whose result at the steps of :data:`FORCED` is relabelled."""
+
+    def __init__(self, inner: Solver, dt: float) -> None:
+        self._inner, self._dt = inner, dt
+
+    def __getattr__(self, name: str):
+        return getattr(self._inner, name)
+
+    def solve(self, *args, t0: float, **kwargs) -> SolveResult:
+        res = self._inner.solve(*args, t0=t0, **kwargs)
+        kind = FORCED.get(round(t0 / self._dt))
+        if kind is None:
+            return res
+        return dataclasses.replace(
+            res, success=kind == "ok", status=FORCED_STATUS[kind], iteration_limit=False
+        )
+
+
 @pytest.fixture(scope="module")
 def capped() -> runner.ClosedLoopResult:
+    scenario = get_scenario("pendulum3")
     config = ControllerConfig(method="ms_euler", solver="fatrop", max_iter=2)
-    return runner.simulate(get_scenario("pendulum3"), config, sim_time=1.0)
+    nlp = transcribe(scenario.problem, config.discretization(scenario))
+    inner = make_solver(nlp, config.solver, config.solver_options())
+    solver = ForcedSolver(inner, scenario.control_period)
+    return runner.simulate(scenario, config, sim_time=1.0, solver=solver)
+
+
+def test_the_forced_steps_are_of_their_class(capped) -> None:
+    """The premise of the tests below, by construction rather than by the solver's luck."""
+    for run in capped.runs:
+        assert list(run.outcomes[:11]) == 5 * ["failed"] + ["converged"] + 5 * ["previous_plan"]
+    counts = capped.outcome_counts()
+    assert counts["failed"] >= 15 and counts["previous_plan"] >= 15, counts
+    assert counts["converged"] >= 3 and counts["iteration_limit"] > 0, counts
 
 
 def _run_on(monkeypatch, capsys, result, *extra: str) -> tuple[int, str, str]:

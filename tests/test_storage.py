@@ -142,7 +142,10 @@ def test_in_memory_sqlite_is_refused_before_anything_is_created(
     [
         "postgresql://postgres@127.0.0.1:1/none",  # a closed port
         "postgresql+psycopg2://postgres@127.0.0.1:1/none",
-        "postgresql://postgres@127.0.0.1:5432/ocptune_no_such_database",  # refused
+        # refused: the test server, asked for a database it does not have
+        sqlalchemy.make_url(PG_URL)
+        .set(drivername="postgresql", database="ocptune_no_such_database")
+        .render_as_string(hide_password=False),
     ],
 )
 def test_unreachable_database_is_an_environment_error(url: str) -> None:
@@ -212,7 +215,8 @@ def _held_elsewhere(key: int) -> bool:
     """Whether another session holds advisory lock ``key`` (asked on a connection of its own)."""
     import psycopg
 
-    with psycopg.connect("host=127.0.0.1 port=5432 user=postgres dbname=test") as conn:
+    dsn = sqlalchemy.make_url(PG_URL).set(drivername="postgresql")
+    with psycopg.connect(dsn.render_as_string(hide_password=False)) as conn:
         got = conn.execute("SELECT pg_try_advisory_lock(%s::bigint)", (key,)).fetchone()[0]
         if got:
             conn.execute("SELECT pg_advisory_unlock(%s::bigint)", (key,))

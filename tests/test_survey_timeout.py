@@ -42,7 +42,9 @@ def test_a_job_that_never_returns_is_killed_and_the_others_still_run() -> None:
     assert done == {"four": 2.0, "nine": 3.0}
     assert set(failed) == {"hangs", "crashes"}
     assert failed["hangs"].timed_out and failed["hangs"].reason == "timed out after 2 s"
-    assert 2.0 <= failed["hangs"].seconds < 10.0
+    # killed at its limit, not left to the 120 s guard below (10 s was little room for the
+    # poll loop's latency on a loaded machine)
+    assert 2.0 <= failed["hangs"].seconds < 60.0
     assert not failed["crashes"].timed_out
     assert failed["crashes"].reason == "the survey's worker process died (signal 6)"
     # one worker, three children (the first killed, the second crashed) started in turn

@@ -225,15 +225,15 @@ def test_tune_finishes_the_trial_of_a_worker_that_died_last(
 
 
 def test_a_worker_started_after_the_budget_is_met_exits_at_once(
-    pg_url: str, study_name: str, tmp_path
+    pg_url: str, study_name: str, tmp_path, request: pytest.FixtureRequest
 ) -> None:
     new_study(study_name, pg_url, pendulum_spec(2))
     first = run_worker(study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST)
     assert (first.evaluated, first.stop_reason) == (2, "budget met")
 
-    t = time.perf_counter()
+    request.getfixturevalue("no_evaluation")  # "at once": no evaluation process, no baseline
     late = run_worker(study_name, pg_url, artifact_dir=tmp_path, storage_options=FAST)
-    assert time.perf_counter() - t < 3.0
+    assert late.stop_reason == "budget met"
     assert (late.evaluated, late.completed, late.pruned, late.failed) == (0, 0, 0, 0)
     assert len(trials_of(study_name, pg_url)) == 2
 
