@@ -7,7 +7,8 @@
   trials and create one" so that a study's trial budget is exact.
 * :func:`artifact_store` — where each trial's closed-loop trajectories (``.npz``) go.
 * :func:`redact` — a storage URL for messages: no message, log record or output of ocptune
-  shows a URL's password.
+  shows a URL's password; :func:`redact_text` — the same for any text, parsed or not (an
+  unparseable URL, a libpq string, a driver's message).
 
 Every exception raised here derives from :class:`StorageError`; bad input (the URL, an
 option, a database that is not a study database) also from ``ValueError``.
@@ -46,7 +47,14 @@ from ocptune.storage._rdb import (
     make_storage,
 )
 from ocptune.storage._retry import DEFAULT_RETRY_WINDOW, StorageRetry, is_transient
-from ocptune.storage._url import DEFAULT_URL, SUPPORTED_BACKENDS, parse_url, redact, resolve_url
+from ocptune.storage._url import (
+    DEFAULT_URL,
+    SUPPORTED_BACKENDS,
+    parse_url,
+    redact,
+    redact_text,
+    resolve_url,
+)
 from ocptune.storage.errors import (
     InvalidStorageOptionError,
     InvalidStorageUrlError,
@@ -88,6 +96,7 @@ __all__ = [
     "make_storage",
     "parse_url",
     "redact",
+    "redact_text",
     "resolve_url",
     "study_snapshot",
     "trial_counts",

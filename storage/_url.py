@@ -24,6 +24,7 @@ __all__ = [
     "first_line",
     "parse_url",
     "redact",
+    "redact_text",
     "resolve_url",
     "sqlite_path",
 ]
@@ -47,6 +48,23 @@ _SECRET_PARAM = re.compile(r"([?&][^=&#]*(?:pass|secret|token)[^=&#]*=)[^&#]*", 
 #: a secret shorter than this is not searched for in driver messages: it would mask
 #: ordinary words, and no driver we know echoes passwords anyway
 _MIN_SCRUB = 3
+#: ``user:secret@`` in any text, URL-shaped or not (``postgresql//u:pw@h``, ``postgresql:/``,
+#: ``postgres:pw@h``): a scheme is only taken as one when slashes follow it (so the ``pw``
+#: of ``postgres:pw@h`` is masked), and the secret runs to the *last* ``@`` before a space,
+#: so a password holding ``@ : / % =`` is masked whole
+_USERINFO = re.compile(
+    r"(?<![A-Za-z0-9+.-])"  # at the start of a word: not the tail of a scheme taken as a user
+    r"(?P<scheme>(?>(?:[A-Za-z][A-Za-z0-9+.-]*(?::/{1,2}|/{1,2}))?))"  # once taken, kept
+    r"(?P<user>[^\s'\"<>()@:/]*)"
+    r":(?P<secret>\S*)@"
+)
+#: ``password=...`` (libpq's key/value strings, ``?password=`` queries): the value, quoted
+#: or up to a separator
+_SECRET_VALUE = re.compile(
+    r"(?P<key>[A-Za-z_.-]*(?:pass|pwd|secret|token)[A-Za-z_.-]*\s*=\s*)"
+    r"(?P<value>'(?:[^'\\]|\\.)*'?|\"[^\"]*\"?|[^\s&;#]*)",
+    re.IGNORECASE,
+)
 
 
 def resolve_url(url: str | None) -> str:
@@ -75,19 +93,19 @@ def parse_url(url: str | None) -> URL:
     except (sqlalchemy.exc.ArgumentError, ValueError) as exc:
         reason = _scrub_text(str(exc), text)
         raise InvalidStorageUrlError(
-            f"Cannot parse the storage URL {_redact_text(text)!r} ({reason}); expected a "
+            f"Cannot parse the storage URL {redact_text(text)!r} ({reason}); expected a "
             f"SQLAlchemy URL such as {_EXAMPLES}."
         ) from None
     backend = parsed.get_backend_name()
     if backend not in SUPPORTED_BACKENDS:
         raise InvalidStorageUrlError(
-            f"Storage database {backend!r} (in {redact(parsed)!r}) is not supported; ocptune "
+            f"Storage database {backend!r} (in {redact(text)!r}) is not supported; ocptune "
             f"needs one of {', '.join(SUPPORTED_BACKENDS)} (workers serialise the trial "
             "budget with the database's own locks)."
         )
     if backend == "sqlite" and sqlite_path(parsed) is None:
         raise InvalidStorageUrlError(
-            f"The storage {_redact_text(text)!r} is an in-memory SQLite database, which only the "
+            f"The storage {redact_text(text)!r} is an in-memory SQLite database, which only the "
             "process that opens it sees (ocptune's workers are other processes); name a "
             "file, e.g. sqlite:///ocptune.db."
         )
@@ -97,7 +115,7 @@ def parse_url(url: str | None) -> URL:
         dialect = parsed.get_dialect()
     except sqlalchemy.exc.NoSuchModuleError:
         raise InvalidStorageUrlError(
-            f"SQLAlchemy has no driver {parsed.drivername!r} (in {redact(parsed)!r}); use e.g. "
+            f"SQLAlchemy has no driver {parsed.drivername!r} (in {redact(text)!r}); use e.g. "
             f"{_EXAMPLES}."
         ) from None
     try:
@@ -124,33 +142,27 @@ def _with_installed_pg_driver(url: URL) -> URL:
 
 
 def redact(url: str | URL) -> str:
-    """The URL with its password (and secret query parameters) masked, for messages."""
+    """The URL with its password (and secret query parameters) masked, for messages.
+
+    A string is redacted as written, before it is parsed (:func:`redact_text`): SQLAlchemy
+    ends a password at its first ``@``, and would show the rest of it as the host.
+    """
     if isinstance(url, str):
-        try:
-            parsed = make_url(url)
-        except (sqlalchemy.exc.ArgumentError, ValueError):
-            return _redact_text(url)
-    else:
-        parsed = url
-    return _SECRET_PARAM.sub(rf"\1{_MASK}", parsed.render_as_string(hide_password=True))
+        return redact_text(url)
+    return _SECRET_PARAM.sub(rf"\1{_MASK}", url.render_as_string(hide_password=True))
 
 
-def _split_userinfo(text: str) -> tuple[int, int, str | None]:
-    """Where the userinfo of URL text starts and ends, and its password (None: none)."""
-    start, at = text.find("://"), text.rfind("@")
-    if start < 0 or at <= start:
-        return start, at, None
-    userinfo = text[start + 3 : at]
-    return start + 3, at, userinfo.split(":", 1)[1] if ":" in userinfo else None
+def redact_text(text: str) -> str:
+    """``text`` with whatever may be a secret masked, without parsing it as a URL.
 
-
-def _redact_text(text: str) -> str:
-    """:func:`redact` for a URL that does not parse: mask what may be a password."""
-    start, at, password = _split_userinfo(text)
-    if password is not None:
-        user = text[start:at].split(":", 1)[0]
-        text = f"{text[:start]}{user}:{_MASK}{text[at:]}"
-    return _SECRET_PARAM.sub(rf"\1{_MASK}", text)
+    For any text: a URL that does not parse (``postgresql//user:pw@host``,
+    ``postgres:pw@host/db``), a libpq string (``host=h password=pw``), a driver's message
+    quoting either. ``user:secret@`` keeps the user; ``password=``, ``*pass*=``,
+    ``*secret*=``, ``*token*=`` values are masked, quoted or not. What :func:`redact`
+    returned passes unchanged.
+    """
+    text = _SECRET_VALUE.sub(lambda m: m["key"] + _MASK, text)
+    return _USERINFO.sub(lambda m: f"{m['scheme'] or ''}{m['user']}:{_MASK}@", text)
 
 
 def _secrets(url: str | URL) -> list[str]:
@@ -158,12 +170,17 @@ def _secrets(url: str | URL) -> list[str]:
     values: list[str] = []
     parsed: URL | None = None
     if isinstance(url, str):
+        raw = [m["secret"] for m in _USERINFO.finditer(url)]
+        raw += [m["value"].strip("'\"") for m in _SECRET_VALUE.finditer(url)]
+        for password in raw:
+            # SQLAlchemy ends a password at its first `@` (and a port at `:` or `/`): a
+            # driver or the parser may show the rest as the host or the port, so each piece
+            # is masked too
+            values += [password, urllib.parse.unquote(password), *re.split(r"[@:/]", password)]
         try:
             parsed = make_url(url)
         except (sqlalchemy.exc.ArgumentError, ValueError):
-            password = _split_userinfo(url)[2]
-            if password is not None:
-                values += [password, urllib.parse.unquote(password)]
+            pass
     else:
         parsed = url
     if parsed is not None:

@@ -262,7 +262,7 @@ def test_plain_postgresql_url_takes_the_installed_driver(
     [
         ("postgresql://u:SECRET@h:5432/db", "postgresql://u:***@h:5432/db"),
         ("postgresql://u:SE%40CRET@h/db", "postgresql://u:***@h/db"),
-        ("postgresql://u@h/db?password=SECRET&a=1", "postgresql://u@h/db?a=1&password=***"),
+        ("postgresql://u@h/db?password=SECRET&a=1", "postgresql://u@h/db?password=***&a=1"),
         ("postgresql://u:SECRET@h:notaport/db", "postgresql://u:***@h:notaport/db"),
         ("sqlite:////tmp/a b.db", "sqlite:////tmp/a b.db"),
     ],

@@ -40,6 +40,7 @@ from ocptune.storage import (
     NotAStudyDatabaseError,
     StorageUnavailableError,
 )
+from ocptune.storage import redact_text as storage_redact_text
 from ocptune.tuner.errors import (
     AnalysisError,
     InvalidStudySpecError,
@@ -51,10 +52,6 @@ from ocptune.tuner.errors import (
 __all__ = ["ApiError", "ErrorResponse", "install_handlers", "spec_error"]
 
 logger = logging.getLogger("ocptune.service.api")
-
-# anything URL-shaped with credentials, in a message from a driver: the user is kept, as
-# storage.redact shows it (a message redacted there passes unchanged)
-_URL_WITH_PASSWORD = re.compile(r"\b([a-z][a-z0-9+.-]*://[^\s/@:]*):[^\s/@]*@", re.IGNORECASE)
 
 
 class ErrorResponse(BaseModel):
@@ -136,9 +133,9 @@ def safe_message(exc: BaseException) -> str:
 
 
 def redact_text(text: str) -> str:
-    """``text`` with the password of any URL in it masked (storage messages are redacted
-    at their source; a driver's may not be)."""
-    return _URL_WITH_PASSWORD.sub(lambda m: m.group(1) + ":***@", text)
+    """``text`` with whatever may be a secret masked (storage messages are redacted at
+    their source; a driver's may not be): :func:`storage.redact_text`."""
+    return storage_redact_text(text)
 
 
 def _json_safe(value: Any) -> Any:

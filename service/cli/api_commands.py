@@ -78,7 +78,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
     from ocptune.service.api import Settings, create_app
-    from ocptune.storage import redact, resolve_url
+    from ocptune.storage import parse_url, redact, resolve_url
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"`0 <= --port <= 65535` must hold, but got {args.port}.")
@@ -93,7 +93,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
             f"listens on 127.0.0.1 only. Set {TOKEN_ENV} (writes then need it) or use "
             "--host 127.0.0.1."
         )
-    resolve_url(settings.storage)  # an unusable URL is bad input, before the port is taken
+    # a URL that does not parse is bad input: one line and exit 2, before the port is
+    # taken, rather than an API that answers 503 to every request (a storage that is down
+    # is another matter: the API serves, and recovers when it is back)
+    parse_url(settings.storage)
     host = args.host.strip("[]")
     try:
         # IPPROTO_TCP named: asyncio turns Nagle off (TCP_NODELAY) only on sockets that
