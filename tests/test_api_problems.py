@@ -260,6 +260,20 @@ def _edit_toml(old: str, new: str) -> Any:
     return edit
 
 
+def _xml_bomb(root: Path) -> None:
+    """The FMU's modelDescription.xml made 2,000,000 empty elements (8 MB; the upload's zip
+    stays small): fault testing's 210 KiB upload of such an FMU got 201 and took the API
+    from 239 MB to 1.2 GB."""
+    fmu = root / "cartpole.fmu"
+    with zipfile.ZipFile(fmu) as z:
+        entries = {i.filename: z.read(i) for i in z.infolist()}
+    head = b'<?xml version="1.0"?><fmiModelDescription fmiVersion="2.0" modelName="m" guid="g">'
+    entries["modelDescription.xml"] = head + b"<a/>" * 2_000_000 + b"</fmiModelDescription>"
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_DEFLATED) as z:
+        for name, data in entries.items():
+            z.writestr(name, data)
+
+
 def _zip_slip(_: Path) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:
@@ -290,6 +304,7 @@ INVALID: dict[str, tuple[Any, str, str, str]] = {
     ),
     "not-a-zip": (lambda _: b"ocptune.toml is in here, honest", "the archive", "", "not a zip"),
     "zip-slip": (_zip_slip, "the archive", "", "'../escaped.py' leaves the package"),
+    "xml-bomb": (_xml_bomb, "ocptune.toml", "[plant] fmu", "holds more than 200000 elements"),
 }
 
 
@@ -625,3 +640,28 @@ def test_a_study_on_the_fmi3_package_runs_too(
     check_read_back(server, fmi3, "cartpole-fmi3", n, trials, study)
     assert native_and_user_code_of(server.pid, server.markers, ("CartPole3", ".fmu")) == []
     check_sees_a_loaded_plant(packages["3.0"], tmp_path / "markers", "CartPole3", tmp_path)
+
+
+def test_a_restarted_api_reads_a_packages_view_without_parsing_its_fmu(
+    server: Server, packages: dict[str, Path], db: str, tmp_path: Path
+) -> None:
+    """The FMU's model description is parsed at upload and what the view needs kept: a
+    restarted API answers ``GET /problems`` from it (fault testing: after a restart one
+    unauthenticated read parsed an uploaded FMU again, 161 -> 1,160 MB). Shown by an FMU
+    that is no longer readable when the second server starts."""
+    r = upload(server, archive(packages["3.0"]))
+    assert r.status_code in (200, 201), r.text
+    view = r.json()
+    sha = view["checksum"]
+    fmu = server.cache / sha / view["plant"]["fmu"]
+    fmu.write_bytes(b"no longer a zip")  # any parse of it now fails
+    env = {"OCPTUNE_ARTIFACTS": str(server.artifacts), "OCPTUNE_CACHE": str(server.cache.parent)}
+    with (
+        served(db, tmp_path / "second.log", token=TOKEN, env=env) as base,
+        httpx.Client(base_url=base, timeout=120) as anon,
+    ):
+        again = anon.get(f"/problems/{view['id']}")
+        assert again.status_code == 200, again.text
+        assert again.json()["plant"]["model_name"] == view["plant"]["model_name"]
+        listed = anon.get("/problems")
+        assert listed.status_code == 200, listed.text

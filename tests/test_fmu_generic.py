@@ -221,3 +221,91 @@ def test_an_fmu_that_does_not_instantiate_says_why(tmp_path: Path) -> None:
         InvalidPlantError, match=r"(?s)instantiating Broken2\.fmu failed: .*no licence"
     ):
         FmuMappedPlant(tmp_path / "Broken2.fmu", ["u"], ["y"])
+
+
+# ---- a model description is bounded before it is parsed (issue 26, item 2) ---------------
+
+#: 2,000,000 empty elements: 8 MB of XML in an 8 kB zip (fault testing's upload: 210 KiB)
+_BOMB_ELEMENTS = 2_000_000
+
+
+def _with_description(src: Path, dest: Path, body: bytes, *, declared: int | None = None) -> Path:
+    """A copy of the FMU whose ``modelDescription.xml`` is ``body`` (its size in the zip's
+    directory set to ``declared``, a lie, where given)."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dest, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            if info.filename != "modelDescription.xml":
+                zout.writestr(info, zin.read(info))
+        zout.writestr("modelDescription.xml", body)
+    if declared is not None:  # the central directory's uncompressed size, rewritten
+        data = bytearray(dest.read_bytes())
+        at = data.rfind(b"PK\x01\x02")
+        while data[at + 46 : at + 46 + 20] != b"modelDescription.xml":
+            at = data.rfind(b"PK\x01\x02", 0, at)
+        data[at + 24 : at + 28] = declared.to_bytes(4, "little")
+        dest.write_bytes(bytes(data))
+    return dest
+
+
+def _xml(inner: bytes) -> bytes:
+    return (
+        b'<?xml version="1.0"?><fmiModelDescription fmiVersion="2.0" modelName="m" guid="g">'
+        + inner
+        + b"</fmiModelDescription>"
+    )
+
+
+BOMBS = {
+    "elements": (_xml(b"<a/>" * _BOMB_ELEMENTS), None, "holds more than 200000 elements"),
+    "depth": (_xml(b"<a>" * 5000 + b"</a>" * 5000), None, "nests more than 64 levels deep"),
+    "attribute": (_xml(b'<a b="' + b"x" * 100_000 + b'"/>'), None, "attribute 'b' of <a>"),
+    "entities": (
+        b'<?xml version="1.0"?><!DOCTYPE m [<!ENTITY a "aaaaaaaaaa"><!ENTITY b "&a;&a;&a;">]>'
+        + b'<fmiModelDescription fmiVersion="2.0">&b;</fmiModelDescription>',
+        None,
+        "declares entities",
+    ),
+    "size": (
+        _xml(b" " * (33 * 2**20)),
+        None,
+        f"is {len(_xml(b' ' * (33 * 2**20)))} bytes, more than 33554432",
+    ),
+    # a zip whose directory understates the size: zipfile reads no more than it declares
+    "size, declared small": (_xml(b" " * (33 * 2**20)), 1000, "Bad CRC-32"),
+}
+
+
+@pytest.mark.parametrize("bomb", list(BOMBS))
+def test_a_model_description_over_its_bounds_is_refused_before_it_is_parsed(
+    cartpole_fmus: dict[str, Path], tmp_path: Path, bomb: str
+) -> None:
+    body, declared, words = BOMBS[bomb]
+    fmu = _with_description(cartpole_fmus["2.0"], tmp_path / "bomb.fmu", body, declared=declared)
+    with pytest.raises(InvalidPlantError, match=re.escape(words)) as info:
+        describe_fmu(fmu)
+    assert "bomb.fmu" in str(info.value) and "modelDescription.xml" in str(info.value)
+    # and the real one, rewritten the same way, still reads
+    with zipfile.ZipFile(cartpole_fmus["2.0"]) as z:
+        real = z.read("modelDescription.xml")
+    describe_fmu(_with_description(cartpole_fmus["2.0"], tmp_path / "ok.fmu", real))
+
+
+def test_refusing_a_bomb_takes_little_memory(
+    cartpole_fmus: dict[str, Path], tmp_path: Path
+) -> None:
+    """The peak memory of a process that reads the 2,000,000-element bomb: fault testing saw
+    the API go from 239 MB to 1.2 GB; fmpy alone peaks at 283 MB on it."""
+    fmu = _with_description(cartpole_fmus["2.0"], tmp_path / "bomb.fmu", BOMBS["elements"][0])
+    code = (
+        "import resource, sys\n"
+        "from ocptune.sim.fmu.generic import describe_fmu\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "try:\n    describe_fmu(sys.argv[1])\nexcept ValueError as e:\n    print(e)\n"
+        "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(fmu)], capture_output=True, text=True, timeout=120
+    )
+    message, grown_mb = out.stdout.strip().splitlines()
+    assert "more than 200000 elements" in message, out.stdout + out.stderr
+    assert int(grown_mb) < 50, f"the peak grew by {grown_mb} MB reading the bomb"

@@ -34,10 +34,12 @@ import pathlib
 import shutil
 import tempfile
 import weakref
+import xml.parsers.expat
+import zipfile
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from types import TracebackType
-from typing import Any, NoReturn
+from typing import IO, Any, NoReturn
 
 import fmpy
 import numpy as np
@@ -149,16 +151,111 @@ class FmuInfo:
         return var
 
 
-def describe_fmu(path: str | os.PathLike[str]) -> FmuInfo:
-    """Read an FMU's ``modelDescription.xml`` (fmpy; no native code is loaded).
+#: what an FMU's ``modelDescription.xml`` may hold, checked by a streaming pass that builds
+#: no tree before fmpy parses it (issue 26: 2,000,000 small elements in a 210 KiB upload took
+#: the API to a 1.2 GB peak). fmpy's parse of 100,000 variables (200,000 elements) peaks at
+#: 220 MB (250,000 variables: 489 MB); the servicer's description has 111 elements
+MAX_DESCRIPTION_BYTES = 32 * 2**20  # decompressed
+MAX_DESCRIPTION_ELEMENTS = 200_000
+MAX_DESCRIPTION_DEPTH = 64
+MAX_ATTRIBUTE_CHARS = 1 << 16
+_DESCRIPTION = "modelDescription.xml"
+_CHUNK = 1 << 16
+
+
+class _DescriptionTooLarge(Exception):
+    pass
+
+
+def check_model_description(path: str | os.PathLike[str]) -> None:
+    """Refuse a ``modelDescription.xml`` over the limits above, in constant memory.
+
+    Its size is checked as declared in the zip and as decompressed, streamed (a zip entry
+    can lie about its size); its elements, depth and attribute sizes by expat, counting;
+    a DTD with entity declarations is refused (no FMI exporter writes one).
 
     Raises
     ------
     InvalidPlantError
-        The file is not a readable FMU, is neither FMI 2.0 nor 3.0, or has no Co-Simulation
-        interface.
+        With what was over which limit.
     """
     path = pathlib.Path(path)
+    name = path.name
+    try:
+        with contextlib.ExitStack() as stack:
+            stream: IO[bytes]
+            if path.is_dir():
+                stream = stack.enter_context((path / _DESCRIPTION).open("rb"))
+            else:
+                archive = stack.enter_context(zipfile.ZipFile(path))
+                info = archive.getinfo(_DESCRIPTION)
+                if info.file_size > MAX_DESCRIPTION_BYTES:
+                    raise _DescriptionTooLarge(
+                        f"is {info.file_size} bytes, more than {MAX_DESCRIPTION_BYTES}"
+                    )
+                stream = stack.enter_context(archive.open(info))
+            _scan(stream)
+    except _DescriptionTooLarge as e:
+        raise InvalidPlantError(
+            f"{name}: its {_DESCRIPTION} {e}; an FMU's model description here may hold at "
+            f"most {MAX_DESCRIPTION_BYTES} bytes, {MAX_DESCRIPTION_ELEMENTS} elements, "
+            f"{MAX_DESCRIPTION_DEPTH} levels and {MAX_ATTRIBUTE_CHARS} characters an attribute"
+        ) from None
+    except (OSError, KeyError, zipfile.BadZipFile, xml.parsers.expat.ExpatError) as e:
+        raise InvalidPlantError(f"cannot read {name} as an FMU (its {_DESCRIPTION}): {e}") from e
+
+
+def _scan(stream: Any) -> None:
+    parser = xml.parsers.expat.ParserCreate()
+    parser.SetParamEntityParsing(xml.parsers.expat.XML_PARAM_ENTITY_PARSING_NEVER)
+    count = depth = 0
+
+    def start(tag: str, attrs: dict[str, str]) -> None:
+        nonlocal count, depth
+        count += 1
+        depth += 1
+        if count > MAX_DESCRIPTION_ELEMENTS:
+            raise _DescriptionTooLarge(f"holds more than {MAX_DESCRIPTION_ELEMENTS} elements")
+        if depth > MAX_DESCRIPTION_DEPTH:
+            raise _DescriptionTooLarge(f"nests more than {MAX_DESCRIPTION_DEPTH} levels deep")
+        for key, value in attrs.items():
+            if len(value) > MAX_ATTRIBUTE_CHARS:
+                raise _DescriptionTooLarge(
+                    f"has an attribute {key!r} of <{tag}> longer than {MAX_ATTRIBUTE_CHARS} "
+                    "characters"
+                )
+
+    def end(tag: str) -> None:
+        nonlocal depth
+        depth -= 1
+
+    def entity(*args: Any) -> None:
+        raise _DescriptionTooLarge("declares entities (a DTD), which no FMU needs")
+
+    parser.StartElementHandler = start
+    parser.EndElementHandler = end
+    parser.EntityDeclHandler = entity
+    total = 0
+    while chunk := stream.read(_CHUNK):
+        total += len(chunk)
+        if total > MAX_DESCRIPTION_BYTES:
+            raise _DescriptionTooLarge(f"decompresses to more than {MAX_DESCRIPTION_BYTES} bytes")
+        parser.Parse(chunk, False)
+    parser.Parse(b"", True)
+
+
+def describe_fmu(path: str | os.PathLike[str]) -> FmuInfo:
+    """Read an FMU's ``modelDescription.xml`` (fmpy; no native code is loaded), once it
+    passed :func:`check_model_description`'s bounds.
+
+    Raises
+    ------
+    InvalidPlantError
+        The file is not a readable FMU, its model description is over the bounds, it is
+        neither FMI 2.0 nor 3.0, or it has no Co-Simulation interface.
+    """
+    path = pathlib.Path(path)
+    check_model_description(path)
     try:
         md = fmpy.read_model_description(str(path), validate=False)
     except Exception as e:  # fmpy raises plain Exceptions (and zipfile/XML errors)

@@ -99,6 +99,7 @@ from ocptune.sim.problems._archive import (
     checksum,
     install_archive,
     installed,
+    package_fmu_info,
 )
 from ocptune.sim.problems._package import (
     PLANT_CHOICES,
@@ -124,5 +125,6 @@ __all__ = [
     "install_archive",
     "installed",
     "load_package",
+    "package_fmu_info",
     "validate_static",
 ]

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import hashlib
 import io
+import json
 import os
 import pathlib
 import shutil
@@ -12,8 +15,12 @@ import tempfile
 import zipfile
 import zlib
 from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
 
 from ocptune.sim.errors import PackageError
+
+if TYPE_CHECKING:
+    from ocptune.sim.fmu.generic import FmuInfo
 
 __all__ = [
     "MAX_ARCHIVE_BYTES",
@@ -25,6 +32,7 @@ __all__ = [
     "checksum",
     "install_archive",
     "installed",
+    "package_fmu_info",
 ]
 
 TOML_NAME = "ocptune.toml"
@@ -255,3 +263,64 @@ def install_archive(
         return f"package:{sha}"
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
+
+
+def package_fmu_info(root: pathlib.Path, fmu: str) -> FmuInfo:
+    """The model description of the FMU ``fmu`` (a path in the package) of package ``root``.
+
+    For a package in the cache it is parsed once (bounded: :func:`sim.fmu.generic.
+    check_model_description`) and kept beside the package (``<sha>.fmu.json``): a package
+    never changes under its checksum, and a restarted API or a worker reads it back instead
+    of parsing the FMU again (issue 26: a read after a restart parsed an uploaded FMU again,
+    161 -> 1,160 MB). Elsewhere (a package being written) it is parsed each time.
+    """
+    from ocptune.sim.fmu.generic import describe_fmu
+
+    path = root.joinpath(*fmu.split("/"))
+    try:
+        kept = cache_dir() / f"{root.name}.fmu.json" if _in_cache(root) else None
+    except OSError:
+        kept = None
+    if kept is not None:
+        try:
+            data = json.loads(kept.read_text(encoding="utf-8"))
+            if data["fmu"] == fmu:
+                return _info_from_json(data["info"], path)
+        except (OSError, ValueError, KeyError, TypeError):
+            pass  # not kept yet, or unreadable: parse
+    info = describe_fmu(path)
+    if kept is not None:
+        _write_atomically(kept, json.dumps({"fmu": fmu, "info": _info_to_json(info)}))
+    return info
+
+
+def _in_cache(root: pathlib.Path) -> bool:
+    return _is_sha(root.name) and root.resolve().parent == cache_dir().resolve()
+
+
+def _info_to_json(info: FmuInfo) -> dict[str, Any]:
+    out = dataclasses.asdict(info)
+    del out["path"]
+    return out
+
+
+def _info_from_json(data: dict[str, Any], path: pathlib.Path) -> FmuInfo:
+    from ocptune.sim.fmu.generic import FmuInfo, FmuVariable
+
+    variables = {name: FmuVariable(**v) for name, v in data.pop("variables").items()}
+    return FmuInfo(path=path, variables=variables, **data)
+
+
+def _write_atomically(path: pathlib.Path, text: str) -> None:
+    """``text`` into ``path`` by a rename; nothing (and no temporary file) if that fails."""
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    except OSError:  # a read-only cache: parsed again next time
+        return
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)

@@ -366,9 +366,10 @@ class ProblemPackage:
         assert p.fmu is not None
         params = dict(p.parameters)
         if plant_parameters:
-            from ocptune.sim.fmu.generic import coerce_value, describe_fmu
+            from ocptune.sim.fmu.generic import coerce_value
+            from ocptune.sim.problems._archive import package_fmu_info
 
-            info = describe_fmu(spec.file(p.fmu))
+            info = package_fmu_info(spec.root, p.fmu)
             for key, value in plant_parameters.items():
                 try:
                     params[key] = coerce_value(info.check("parameters", key), value)

@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from ocptune.sim.errors import InvalidPlantError, PackageError
-from ocptune.sim.fmu.generic import FmuInfo, coerce_value, describe_fmu
-from ocptune.sim.problems._archive import TOML_NAME
+from ocptune.sim.fmu.generic import FmuInfo, coerce_value
+from ocptune.sim.problems._archive import TOML_NAME, package_fmu_info
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -569,7 +569,7 @@ def _plant(ctx: _Ctx, doc: dict[str, Any], model: ModelSpec) -> PlantSpec:
             raise ctx.err(f"[plant] {key}", "missing (the mapping of model names to FMU variables)")
     substeps = _integer(ctx, "[plant] substeps", p.get("substeps", 1))
     try:
-        info = describe_fmu(ctx.root.joinpath(*fmu.split("/")))
+        info = package_fmu_info(ctx.root, fmu)
     except InvalidPlantError as e:
         raise ctx.err("[plant] fmu", str(e).rstrip(".")) from None
     ins = _mapping(ctx, "inputs", p["inputs"], model.inputs, info, "inputs", complete=True)

@@ -102,8 +102,7 @@ def _iso_mtime(path: Path) -> str | None:
 def problem_view(name: str, directory: Path) -> dict[str, Any]:
     """The view (:class:`models.ProblemOut`) of stored package ``name``, from its static
     spec in this process's package cache (nothing of it is run)."""
-    from ocptune.sim.fmu.generic import describe_fmu
-    from ocptune.sim.problems import PLANT_CHOICES, installed
+    from ocptune.sim.problems import PLANT_CHOICES, installed, package_fmu_info
 
     sha = sha_of(name)
     with _VIEWS_LOCK:
@@ -129,7 +128,7 @@ def problem_view(name: str, directory: Path) -> dict[str, Any]:
     }
     if p.kind == "fmu" and p.fmu is not None:
         plant.update(
-            model_name=describe_fmu(spec.file(p.fmu)).model_name,
+            model_name=package_fmu_info(root, p.fmu).model_name,
             inputs=dict(zip(m.inputs, p.inputs, strict=True)),
             outputs=dict(zip(m.states, p.outputs, strict=True)),
             initial_state={k: v for k, v in zip(m.states, p.initial_state, strict=True) if v},
