@@ -12,6 +12,7 @@ import scipy.linalg
 
 from ocptune.mpc import OcpProblem, SolverOptions
 from ocptune.mpc.models.registry import get_model
+from tests._proxy import proxied  # noqa: F401 (a fixture: PostgreSQL behind a CutProxy)
 
 # The suite builds hundreds of small NLPs and solves each a few times, so compiling them
 # (jit="auto", the default) would cost more than it saves: CI starts from an empty cache

@@ -27,6 +27,7 @@ import re
 from collections.abc import Iterable
 from typing import Any
 
+import optuna
 import sqlalchemy.exc
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
@@ -177,6 +178,16 @@ def install_handlers(app: FastAPI) -> None:
     for lost in _CONNECTION_ERRORS:
         app.add_exception_handler(lost, _db)
 
+    @app.exception_handler(optuna.exceptions.StorageInternalError)
+    async def _optuna_db(request: Request, exc: Exception) -> JSONResponse:
+        # Optuna's RDB storage wraps every SQLAlchemy error of a session in this, the
+        # database's absence included (fault testing: GET/POST /studies, DELETE, pause, a
+        # trial, report figures answered 500 once the API had its storage open). Lost
+        # connections are 503 like the unwrapped ones; anything else stays a bug
+        if _lost_connection(exc):
+            return await _db(request, exc)
+        return await _bug(request, exc)
+
     @app.exception_handler(Exception)
     async def _bug(request: Request, exc: Exception) -> JSONResponse:
         logger.error(
@@ -221,3 +232,17 @@ _CONNECTION_ERRORS = (
     sqlalchemy.exc.InterfaceError,
     sqlalchemy.exc.TimeoutError,
 )
+
+
+def _lost_connection(exc: BaseException) -> bool:
+    """Whether ``exc`` or one of its causes is one of :data:`_CONNECTION_ERRORS`."""
+    seen: set[int] = set()
+    cause: BaseException | None = exc
+    while cause is not None and id(cause) not in seen:
+        if isinstance(cause, _CONNECTION_ERRORS) or (
+            isinstance(cause, sqlalchemy.exc.DBAPIError) and cause.connection_invalidated
+        ):
+            return True
+        seen.add(id(cause))
+        cause = cause.__cause__ or cause.__context__
+    return False
