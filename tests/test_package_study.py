@@ -90,6 +90,12 @@ def stored_with_baseline(url: str, name: str) -> bool:
     return "baseline" in attrs
 
 
+#: the submitter's budget is far more than it can evaluate before its SIGTERM (a trial here
+#: is 0.1-0.5 s): with 4 it evaluated all of them once on a quiet machine, and the worker
+#: elsewhere had nothing left; that worker evaluates LEFT of them (--max-trials)
+BUDGET, LEFT = 40, 2
+
+
 @pytest.mark.parametrize(("version", "mode"), [("2.0", "study"), ("3.0", "queue")])
 def test_a_package_study_needs_nothing_of_the_submitter(
     own_db: str, tmp_path: Path, cartpole_fmus: dict[str, Path], version: str, mode: str
@@ -111,7 +117,8 @@ def test_a_package_study_needs_nothing_of_the_submitter(
 
     name = f"pkg-{uuid.uuid4().hex[:10]}"
     tune = ["tune", "--study", name, "--storage", own_db, "--scenarios", "cartpole/",
-            "--trials", "4", "--sim-time", SIM_TIME, "--artifacts", str(shared)]  # fmt: skip
+            "--trials", str(BUDGET), "--sim-time", SIM_TIME,
+            "--artifacts", str(shared)]  # fmt: skip
     with started(tune, log=tmp_path / "tune.log", env=env, cwd=submit) as proc:
         # the submitter stores the spec and the baseline, then starts its worker process:
         # stopped then, it leaves the trials to the worker below
@@ -122,7 +129,7 @@ def test_a_package_study_needs_nothing_of_the_submitter(
         assert not left_in_group(proc.pid)
     study = optuna.load_study(study_name=name, storage=own_db)
     done_before = sum(t.state in (TrialState.COMPLETE, TrialState.PRUNED) for t in study.trials)
-    assert done_before < 4, "the submitter evaluated every trial: nothing left to test"
+    assert done_before < BUDGET - LEFT, "the submitter evaluated the budget: nothing left to test"
 
     spec = study.user_attrs["ocptune_spec"]
     (scenario,) = spec["scenarios"]
@@ -136,18 +143,18 @@ def test_a_package_study_needs_nothing_of_the_submitter(
     worker_cache = tmp_path / "worker-cache"
     target = ["--study", name] if mode == "study" else ["--idle-exit", "1"]
     worker = ["--log-level", "INFO", "worker", "--storage", own_db, "--artifacts", str(shared),
-              "--json", *target]  # fmt: skip
+              "--json", "--max-trials", str(LEFT), *target]  # fmt: skip
     done = run(worker, cwd=elsewhere, env={"OCPTUNE_CACHE": str(worker_cache)})
     assert done.returncode == 0, done.stderr[-3000:]
     out = json.loads(done.stdout)["worker"]
     reports = [out] if mode == "study" else out["served"]
     assert [r["study"] for r in reports] == [name], out
-    assert reports[0]["evaluated"] == 4 - done_before, out
+    assert reports[0]["evaluated"] == LEFT, out
     assert not reports[0]["gave_up"], out
 
     trials = optuna.load_study(study_name=name, storage=own_db).trials
     evaluated = [t for t in trials if t.state in (TrialState.COMPLETE, TrialState.PRUNED)]
-    assert len(evaluated) == 4
+    assert len(evaluated) == done_before + LEFT
     complete = [t for t in trials if t.state == TrialState.COMPLETE]
     assert complete, [(t.number, t.state, t.user_attrs.get("prune_reason")) for t in trials]
     assert all(t.user_attrs[scenario]["n_steps"] == 20 for t in complete)  # 2 runs × 0.5 s
