@@ -274,6 +274,19 @@ def _xml_bomb(root: Path) -> None:
             z.writestr(name, data)
 
 
+def _zeros(root: Path) -> bytes:
+    """The package and 65 MiB of zeros, deflated to a small zip: fault testing's 457 KiB zip
+    of 250 MiB of zeros was refused (422) only when published, its files left in the
+    package cache and the API's memory 373 MB higher."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for path in sorted(root.rglob("*")):
+            if path.is_file():
+                z.write(path, path.relative_to(root).as_posix())
+        z.writestr("zeros.bin", bytes(65 * 2**20))
+    return buf.getvalue()
+
+
 def _zip_slip(_: Path) -> bytes:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w") as z:
@@ -304,6 +317,7 @@ INVALID: dict[str, tuple[Any, str, str, str]] = {
     ),
     "not-a-zip": (lambda _: b"ocptune.toml is in here, honest", "the archive", "", "not a zip"),
     "zip-slip": (_zip_slip, "the archive", "", "'../escaped.py' leaves the package"),
+    "zeros": (_zeros, "the archive", "", "more than the limit of 67108864"),
     "xml-bomb": (_xml_bomb, "ocptune.toml", "[plant] fmu", "holds more than 200000 elements"),
 }
 

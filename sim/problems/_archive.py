@@ -38,8 +38,11 @@ __all__ = [
 TOML_NAME = "ocptune.toml"
 #: the largest archive :func:`install_archive` takes [bytes]
 MAX_ARCHIVE_BYTES = 64 * 2**20
-#: the largest unpacked content (sum of the files' sizes) [bytes]
-MAX_UNPACKED_BYTES = 256 * 2**20
+#: the largest unpacked content (sum of the files' sizes) [bytes]: no more than the archive
+#: limit, as the canonical archive stores its files uncompressed. At 256 MiB a zip of 250 MiB
+#: of zeros unpacked into the cache and was only refused when published, its files left
+#: there (issue 26, item 4)
+MAX_UNPACKED_BYTES = MAX_ARCHIVE_BYTES
 #: the most files a package may hold
 MAX_FILES = 2000
 #: folders and files left out of the archive (caches, version control)
@@ -248,7 +251,16 @@ def install_archive(
             max_unpacked=max_unpacked,
             max_files=max_files,
         )
-        sha = hashlib.sha256(archive(root)).hexdigest()
+        canonical = archive(root)
+        if len(canonical) > max_bytes:  # what publish would refuse is not installed
+            raise PackageError(
+                "the archive",
+                "",
+                f"its canonical archive is {len(canonical)} bytes, more than the limit of "
+                f"{max_bytes}",
+            )
+        sha = hashlib.sha256(canonical).hexdigest()
+        del canonical
         final = cache / sha
         if installed(sha) is None:
             try:
