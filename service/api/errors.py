@@ -40,6 +40,7 @@ from ocptune.storage import (
     LockTimeoutError,
     NotAStudyDatabaseError,
     StorageUnavailableError,
+    is_transient,
 )
 from ocptune.storage import redact_text as storage_redact_text
 from ocptune.tuner.errors import (
@@ -184,7 +185,7 @@ def install_handlers(app: FastAPI) -> None:
         # database's absence included (fault testing: GET/POST /studies, DELETE, pause, a
         # trial, report figures answered 500 once the API had its storage open). Lost
         # connections are 503 like the unwrapped ones; anything else stays a bug
-        if _lost_connection(exc):
+        if is_transient(exc):
             return await _db(request, exc)
         return await _bug(request, exc)
 
@@ -232,17 +233,3 @@ _CONNECTION_ERRORS = (
     sqlalchemy.exc.InterfaceError,
     sqlalchemy.exc.TimeoutError,
 )
-
-
-def _lost_connection(exc: BaseException) -> bool:
-    """Whether ``exc`` or one of its causes is one of :data:`_CONNECTION_ERRORS`."""
-    seen: set[int] = set()
-    cause: BaseException | None = exc
-    while cause is not None and id(cause) not in seen:
-        if isinstance(cause, _CONNECTION_ERRORS) or (
-            isinstance(cause, sqlalchemy.exc.DBAPIError) and cause.connection_invalidated
-        ):
-            return True
-        seen.add(id(cause))
-        cause = cause.__cause__ or cause.__context__
-    return False
