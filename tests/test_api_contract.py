@@ -723,6 +723,15 @@ def test_an_unknown_trial_is_404(postgresql_api: Api, with_trials: dict[str, Any
         assert "no trial 3" in detail(r)
     r = api.c.get(f"/studies/{name}/trials/first")
     assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["path", "number"]
+    # numbers no column holds: 404 too, not the database's overflow as a 500 (fault testing)
+    for number in ("-1", "2147483648", "99999999999999999999999"):
+        for url in (
+            f"/studies/{name}/trials/{number}",
+            f"/studies/{name}/trials/{number}/artifacts/pendulum1",
+        ):
+            r = api.c.get(url)
+            assert r.status_code == 404, (url, r.text)
+            assert f"no trial {number}" in detail(r), r.text
 
 
 def test_artifacts_by_scenario(postgresql_api: Api, with_trials: dict[str, Any]) -> None:

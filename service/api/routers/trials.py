@@ -223,7 +223,14 @@ def _page(
     return head + b',"trials":[' + b",".join(views) + b"]}"
 
 
+#: the largest trial number a database column holds (PostgreSQL's INTEGER): a larger one
+#: cannot exist, and asking the database for it failed with 500 (fault testing: 2147483648)
+_MAX_NUMBER = 2**31 - 1
+
+
 def _trial(storage: RDBStorage, sid: int, name: str, number: int) -> FrozenTrial:
+    if not 0 <= number <= _MAX_NUMBER:
+        raise ApiError(404, f"Study {name!r} has no trial {number}.")
     try:
         trial_id = storage.get_trial_id_from_study_id_trial_number(sid, number)
     except KeyError:
