@@ -287,3 +287,23 @@ def test_an_interval_count_without_bound_is_refused_at_once() -> None:
     proc = run("tune", "--study", "x", "--intervals", "1,1000000000")
     assert proc.returncode == 2
     assert "intervals" in one_error_line(proc)
+
+
+@pytest.mark.parametrize(
+    ("variable", "value", "words"),
+    [
+        ("OCPTUNE_MAX_BODY_BYTES", "abc", "valid integer"),
+        ("OCPTUNE_MAX_BODY_BYTES", "-1", "greater than or equal to 1024"),
+        ("OCPTUNE_PROTECT_READS", "maybe", "valid boolean"),
+        ("OCPTUNE_API_TOKEN", "   ", "white space"),
+    ],
+)
+def test_a_bad_api_setting_is_one_line_naming_its_variable(
+    variable: str, value: str, words: str
+) -> None:
+    """Fault testing: a pydantic traceback and exit 1; a blank token made `serve` listen
+    although no request could match it (issue 26, items 11 and 15)."""
+    proc = run("serve", "--port", "0", env={variable: value})
+    assert proc.returncode == 2, (proc.returncode, proc.stderr)
+    line = one_error_line(proc)
+    assert f"`{variable}`" in line and words in line, line

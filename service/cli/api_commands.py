@@ -74,6 +74,28 @@ def register(commands: Any) -> None:
     serve.set_defaults(handler=_cmd_serve)
 
 
+def _settings(cls: Any) -> Any:
+    """The API's settings from the environment; a bad value is one line naming its variable
+    (fault testing: ``OCPTUNE_MAX_BODY_BYTES=abc`` was a pydantic traceback and exit 1)."""
+    import pydantic
+
+    try:
+        settings = cls()
+    except pydantic.ValidationError as exc:
+        err = exc.errors()[0]
+        field = str(err["loc"][0]) if err["loc"] else ""
+        secret = field in ("api_token", "storage")  # never echoed
+        got = "" if secret else f", but got {err.get('input')!r}"
+        raise UsageError(f"`OCPTUNE_{field.upper()}`: {err['msg'].rstrip('.')}{got}.") from None
+    token = settings.api_token
+    if token is not None and token.get_secret_value() != token.get_secret_value().strip():
+        raise UsageError(
+            f"`{TOKEN_ENV}` has leading or trailing white space (or is only white space): no "
+            "request's bearer token could match it; set it without."
+        )
+    return settings
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -82,7 +104,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise UsageError(f"`0 <= --port <= 65535` must hold, but got {args.port}.")
-    settings = Settings()
+    settings = _settings(Settings)
     if args.storage:
         settings = settings.model_copy(update={"storage": args.storage})
     token = settings.api_token.get_secret_value() if settings.api_token else ""
