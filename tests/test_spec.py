@@ -70,6 +70,17 @@ def test_from_dict_refuses_unknown_keys_and_reads_old_specs_literally() -> None:
         StudySpec.from_dict({**d, "colour": "red"})
     old = {k: v for k, v in d.items() if k != "n1_as_shooting"}
     assert StudySpec.from_dict(old).n1_as_shooting is False  # evaluated as LGR-LOC* then
+    # inside `space` too (fault testing: an unknown key there was silently ignored)
+    space = d["space"]
+    with pytest.raises(InvalidStudySpecError, match=r"unknown \['nodez'\]"):
+        StudySpec.from_dict({**d, "space": {**space, "nodez": [1]}})
+    without = {k: v for k, v in space.items() if k != "intervals"}
+    with pytest.raises(InvalidStudySpecError, match=r"missing \['intervals'\]"):
+        StudySpec.from_dict({**d, "space": without})
+    with pytest.raises(InvalidStudySpecError, match="must be a mapping"):
+        StudySpec.from_dict({**d, "space": [1, 2]})
+    no_solvers = {k: v for k, v in space.items() if k != "solvers"}
+    assert StudySpec.from_dict({**d, "space": no_solvers}) == StudySpec()
 
 
 # ---- N_l = 1 as plain multiple shooting (seed 5.3.1) -----------------------------------------

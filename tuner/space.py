@@ -443,6 +443,23 @@ class SearchSpace:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SearchSpace:
+        """The space of :meth:`as_dict`; an unknown or missing key is refused by name (an
+        unknown one was silently ignored in a hand-edited stored spec)."""
+        if not isinstance(d, Mapping):
+            raise InvalidStudySpecError(f"A search space must be a mapping, but got {d!r}.")
+        required = ("nodes", "intervals", "length_bounds", "horizon_bounds")
+        known = (*required, "solvers")
+        unknown = sorted(set(d) - set(known))
+        missing = [k for k in required if k not in d]
+        if unknown or missing:
+            raise InvalidStudySpecError(
+                f"The search space's keys are {list(known)} ('solvers' optional), but got "
+                + "; ".join(
+                    ([f"unknown {unknown}"] if unknown else [])
+                    + ([f"missing {missing}"] if missing else [])
+                )
+                + "."
+            )
         return cls(
             nodes=tuple(d["nodes"]),
             intervals=tuple(d["intervals"]),
