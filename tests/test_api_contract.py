@@ -279,6 +279,9 @@ INVALID: list[Any] = [
     ("scenarios-unknown", {"scenarios": ["nope"]}, ("body", "scenarios")),
     ("scenarios-empty", {"scenarios": []}, ("body", "scenarios")),
     ("scenarios-type", {"scenarios": "pendulum1"}, ("body", "scenarios")),
+    # fault testing: 10,000 copies (130 kB) held a thread 3.7 min and made the study
+    ("scenarios-repeated", {"scenarios": ["pendulum1", "pendulum1"]}, ("body", "scenarios")),
+    ("scenarios-too-many", {"scenarios": ["pendulum1"] * 40}, ("body", "scenarios")),
     (
         "scenario_options-unknown-scenario",
         {"scenario_options": {"pendulum3": {}}},
@@ -340,6 +343,7 @@ INVALID: list[Any] = [
     ("clock-unknown", {"clock": "sun"}, ("body", "clock")),
     ("n_trials-zero", {"n_trials": 0}, ("body", "n_trials")),
     ("n_trials-string", {"n_trials": "3"}, ("body", "n_trials")),
+    ("n_trials-huge", {"n_trials": 10**30}, ("body", "n_trials")),
     ("seed-negative", {"seed": -1}, ("body", "seed")),
     ("seed-too-large", {"seed": 2**32}, ("body", "seed")),
     ("seed-bool", {"seed": True}, ("body", "seed")),

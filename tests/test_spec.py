@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -125,3 +127,18 @@ def test_plain_shooting_and_lgr_loc_star_n1_apply_the_same_inputs_in_closed_loop
     ]
     assert all(r.success.all() for r in runs)
     np.testing.assert_allclose(runs[0].u_requested, runs[1].u_requested, rtol=0, atol=1e-8)
+
+
+def test_a_spec_is_bounded_before_anything_of_it_is_evaluated() -> None:
+    """Fault testing (issue 26, items 6 and 10): 10,000 copies of a scenario made a study
+    after 3.7 min of one thread's CPU; n_trials 10^30 and an infinite sim_time passed."""
+    cases = {
+        "at most 32 scenarios": {"scenarios": ["pendulum1"] * 10_000},
+        "each scenario once": {"scenarios": ["pendulum1", "pendulum3", "pendulum1"]},
+        "n_trials <= 1000000": {"n_trials": 10**30},
+        "finite number > 0": {"sim_time": float("inf")},
+    }
+    for words, fields in cases.items():
+        with pytest.raises(InvalidStudySpecError, match=re.escape(words)):
+            StudySpec(**fields)
+    StudySpec(scenarios=("pendulum1", "pendulum3"), n_trials=1_000_000)  # the bounds hold

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import math
@@ -36,6 +37,11 @@ CLOCK_KEYS = {
     "calibrated": "solve_calibrated_q95",
 }
 _HEX = frozenset("0123456789abcdef")
+#: documented bounds of a spec, checked before anything of it is evaluated (issue 26: a
+#: POST /studies with 10,000 copies of a scenario held a thread at full CPU for 3.7 min and
+#: created the study; n_trials 10^30 was accepted)
+MAX_SCENARIOS = 32
+MAX_TRIALS = 1_000_000
 
 
 _PACKAGE_NAME = re.compile(r"package:([0-9a-f]{12})[0-9a-f]{52}")
@@ -278,17 +284,30 @@ class StudySpec:
                 f"`scenarios` must be non-empty names from {sorted(SCENARIOS)} or problem "
                 "packages (package:<sha256>), but got []."
             )
+        if len(scenarios) > MAX_SCENARIOS:
+            raise InvalidStudySpecError(
+                f"`scenarios` may name at most {MAX_SCENARIOS} scenarios, but got {len(scenarios)}."
+            )
         for name in scenarios:
             _check_scenario_name(name)
+        repeated = sorted({n for n, k in collections.Counter(scenarios).items() if k > 1})
+        if repeated:
+            raise InvalidStudySpecError(
+                f"`scenarios` must name each scenario once, but {repeated} repeat."
+            )
         object.__setattr__(self, "scenarios", scenarios)
         get_method(self.method)
         check_solver(self.solver)
         if self.clock not in CLOCKS:
             raise InvalidStudySpecError(f"`clock` must be one of {CLOCKS}, but got {self.clock!r}.")
-        if not isinstance(self.n_trials, int) or self.n_trials < 1:
-            raise InvalidStudySpecError(f"`n_trials >= 1` must hold, but got {self.n_trials=}.")
-        if self.sim_time is not None and not self.sim_time > 0:
-            raise InvalidStudySpecError(f"`sim_time > 0` must hold, but got {self.sim_time=}.")
+        if not isinstance(self.n_trials, int) or not 1 <= self.n_trials <= MAX_TRIALS:
+            raise InvalidStudySpecError(
+                f"`1 <= n_trials <= {MAX_TRIALS}` must hold, but got {self.n_trials=}."
+            )
+        if self.sim_time is not None and not 0 < self.sim_time < math.inf:
+            raise InvalidStudySpecError(
+                f"`sim_time` must be a finite number > 0, but got {self.sim_time=}."
+            )
         if not 0 <= self.max_failure_share <= 1:
             raise InvalidStudySpecError(
                 f"`0 <= max_failure_share <= 1` must hold, but got {self.max_failure_share=}."
