@@ -464,6 +464,10 @@ CASES = [
      "[scenario] initial_states[0]", "must have 4 entries", True),
     ("x0-outside", _sub("[0.3, 0.2, 0.0, 0.0]", "[3.0, 0.2, 0.0, 0.0]"), "ocptune.toml",
      "[scenario] initial_states[0]", "x = 3 lies outside", True),
+    # fault testing: 100,000 names took 2.5 min (an O(n^2) duplicate check)
+    ("states-too-many", _sub('states = ["x", "theta", "v", "omega"]',
+     "states = [" + ", ".join(f'"s{i}"' for i in range(100_000)) + "]"), "ocptune.toml",
+     "[model] states", "at most 10000 names, but got 100000", True),
     ("x0-none", _sub("initial_states = [[0.3, 0.2, 0.0, 0.0], [-0.2, -0.15, 0.0, 0.0]]",
      "initial_states = []"), "ocptune.toml", "[scenario] initial_states", "non-empty", True),
     ("ref-length", _sub(_REF, "reference = [0.0, 0.0]"), "ocptune.toml",

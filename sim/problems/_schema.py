@@ -7,6 +7,7 @@ no native code is loaded.
 
 from __future__ import annotations
 
+import collections
 import csv
 import difflib
 import math
@@ -244,12 +245,19 @@ def _integer(ctx: _Ctx, fld: str, value: Any, *, minimum: int = 1) -> int:
     return int(value)
 
 
+#: the most names a list of the toml may hold (states, inputs): an MPC model has tens; the
+#: check was O(n^2) and 100,000 names took 2.5 min (issue 26, item 6)
+MAX_NAMES = 10_000
+
+
 def _names(ctx: _Ctx, fld: str, value: Any) -> tuple[str, ...]:
     if not isinstance(value, list) or not value:
         raise ctx.err(fld, f"must be a non-empty list of names, but got {_words(value)}")
+    if len(value) > MAX_NAMES:
+        raise ctx.err(fld, f"may hold at most {MAX_NAMES} names, but got {len(value)}")
     if not all(isinstance(v, str) and v.strip() for v in value):
         raise ctx.err(fld, f"must hold names (non-empty strings), but got {value!r}")
-    dup = sorted({v for v in value if value.count(v) > 1})
+    dup = sorted(v for v, k in collections.Counter(value).items() if k > 1)
     if dup:
         raise ctx.err(fld, f"names must be unique, but {', '.join(map(repr, dup))} repeat")
     return tuple(value)
