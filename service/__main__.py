@@ -1,5 +1,5 @@
 """``python -m ocptune.service`` runs the ``ocptune`` command line."""
 
-from ocptune.service.cli import main
+from ocptune.service._entry import main
 
 raise SystemExit(main())

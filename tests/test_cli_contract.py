@@ -10,8 +10,10 @@ from __future__ import annotations
 
 import ast
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import optuna
@@ -307,3 +309,25 @@ def test_a_bad_api_setting_is_one_line_naming_its_variable(
     assert proc.returncode == 2, (proc.returncode, proc.stderr)
     line = one_error_line(proc)
     assert f"`{variable}`" in line and words in line, line
+
+
+@pytest.mark.parametrize("delay", [0.4, 0.9, 1.6, 3.0])
+def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(delay: float) -> None:
+    """Fault testing: Ctrl-C in the first ~2 s of a command (its imports) printed a
+    KeyboardInterrupt traceback, exit 1 (issue 26, item 12). Whatever the command is doing
+    when the signal comes (importing, building, solving), the answer is the same."""
+    proc = subprocess.Popen(
+        [*OCPTUNE, "simulate", "--scenario", "pendulum3", "--sim-time", "30"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(delay)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    # -SIGINT: CPython ends itself by the signal when the interrupt fell in code a C
+    # extension's import ran (its _Py_UnhandledKeyboardInterrupt), though the command
+    # handled it; a shell reports 130 for both (seen at 0.9 s, SciPy's HiGHS import)
+    assert proc.returncode in (130, -signal.SIGINT), (proc.returncode, err)
+    assert "Traceback" not in err, err
+    assert err.strip().splitlines()[-1] == "interrupted (SIGINT)", err

@@ -20,11 +20,11 @@ import argparse
 import contextlib
 import logging
 import os
-import signal
 import sys
 from collections.abc import Sequence
 
 from ocptune.mpc import MpcError
+from ocptune.service._entry import interrupt_of, interrupted
 from ocptune.service.cli import (
     api_commands,
     dashboard_commands,
@@ -155,6 +155,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         logger.debug("error of the environment", exc_info=True)
         return _env_error(str(exc))
     except KeyboardInterrupt as exc:  # SIGINT; `tune`/`worker` raise it for SIGTERM too
-        signum = int(getattr(exc, "signum", signal.SIGINT))
-        print(f"interrupted ({signal.Signals(signum).name})", file=sys.stderr)
-        return 128 + signum
+        return interrupted(exc)
+    except Exception as exc:  # an interrupt inside a C extension (see interrupt_of)
+        interrupt = interrupt_of(exc)
+        if interrupt is None:
+            raise
+        return interrupted(interrupt)
