@@ -293,6 +293,11 @@ INVALID: list[Any] = [
         ("body", "scenario_options"),
     ),
     (
+        "scenario_options-deep",
+        {"scenario_options": {"pendulum1": {"n_runs": json.loads("[" * 20 + "1" + "]" * 20)}}},
+        ("body", "scenario_options"),
+    ),
+    (
         "scenario_options-type",
         {"scenario_options": {"pendulum1": 3}},
         ("body", "scenario_options", "pendulum1"),
@@ -445,6 +450,18 @@ def test_an_invalid_field_is_a_422_at_that_field_and_creates_nothing(
     assert isinstance(errors, list) and errors, errors
     assert all({"loc", "msg", "type"} <= set(e) for e in errors), errors
     assert list(loc) in [e["loc"] for e in errors], errors
+
+
+def test_options_900_deep_are_a_422_not_a_500(sqlite_api: Api) -> None:
+    """Fault testing: 'Maximum serialization depth exceeded' (500); then the 422's echo of
+    the input was a RecursionError (issue 26, item 8). The default body limit takes it."""
+    deep = json.loads("[" * 900 + "1" + "]" * 900)
+    body = {"name": unique("deep"), **VALID, "scenario_options": {"pendulum1": {"n_runs": deep}}}
+    r = sqlite_api.c.post("/studies", json=body)
+    assert r.status_code == 422, r.text[:500]
+    (error,) = r.json()["detail"]
+    assert error["loc"] == ["body", "scenario_options"] and "levels deep" in error["msg"]
+    assert sqlite_api.c.get(f"/studies/{body['name']}").status_code == 404
 
 
 def test_no_invalid_request_created_a_study(postgresql_api: Api) -> None:

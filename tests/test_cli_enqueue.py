@@ -124,8 +124,18 @@ def test_a_resumed_study_enqueues_only_the_configurations_it_has_no_trial_of(
             "study's search space",
         ),
         ([{"n_nodes": 1, "lengths": [0.5], "bogus": 1}], "unknown keys ['bogus']"),
+        # fault testing: json's RecursionError as a traceback (issue 26, item 8)
+        ("[" * 100_000 + "]" * 100_000, "nests its JSON too deep to read"),
     ],
-    ids=["not-json", "an-object", "empty", "not-an-object", "outside-the-space", "unknown-key"],
+    ids=[
+        "not-json",
+        "an-object",
+        "empty",
+        "not-an-object",
+        "outside-the-space",
+        "unknown-key",
+        "too-deep",
+    ],
 )
 def test_a_bad_enqueue_file_exits_2_and_stores_no_study(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], content: Any, message: str

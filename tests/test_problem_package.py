@@ -464,6 +464,9 @@ CASES = [
      "[scenario] initial_states[0]", "must have 4 entries", True),
     ("x0-outside", _sub("[0.3, 0.2, 0.0, 0.0]", "[3.0, 0.2, 0.0, 0.0]"), "ocptune.toml",
      "[scenario] initial_states[0]", "x = 3 lies outside", True),
+    # fault testing: a traceback (tomllib's RecursionError), a 500 over the API
+    ("toml-deep", _sub("[model]\n", "deep = " + "[" * 5000 + "]" * 5000 + "\n[model]\n"),
+     "ocptune.toml", "", "nests its arrays or tables too deep", True),
     # fault testing: 100,000 names took 2.5 min (an O(n^2) duplicate check)
     ("states-too-many", _sub('states = ["x", "theta", "v", "omega"]',
      "states = [" + ", ".join(f'"s{i}"' for i in range(100_000)) + "]"), "ocptune.toml",

@@ -140,6 +140,16 @@ def redact_text(text: str) -> str:
     return storage_redact_text(text)
 
 
+def _shallow_input(error: dict[str, Any]) -> dict[str, Any]:
+    """A validation error whose echoed ``input`` nests too deep to encode (the 422 of a
+    900-deep ``scenario_options`` was a RecursionError, 500) says so instead."""
+    from ocptune.service.api.models import nesting_depth
+
+    if "input" in error and nesting_depth(error["input"], limit=16) > 16:
+        return {**error, "input": "(not shown: nested more than 16 levels deep)"}
+    return error
+
+
 def _json_safe(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
@@ -161,7 +171,8 @@ def install_handlers(app: FastAPI) -> None:
     async def _invalid(request: Request, exc: RequestValidationError) -> JSONResponse:
         # FastAPI's own handler, but an echoed NaN or infinity (Python's JSON parser reads
         # them) cannot be encoded: say them as strings
-        return JSONResponse({"detail": _json_safe(jsonable_encoder(exc.errors()))}, 422)
+        errors = [_shallow_input(e) for e in exc.errors()]
+        return JSONResponse({"detail": _json_safe(jsonable_encoder(errors))}, 422)
 
     @app.exception_handler(ApiError)
     async def _api(request: Request, exc: ApiError) -> JSONResponse:

@@ -100,6 +100,26 @@ class Configuration(_In):
         return self.model_dump(exclude_none=True)
 
 
+#: the deepest ``scenario_options`` a study may give: scenario -> option -> a list of lists
+_MAX_OPTION_DEPTH = 8
+
+
+def nesting_depth(value: Any, limit: int = _MAX_OPTION_DEPTH + 1) -> int:
+    """How deep ``value`` nests (0: a scalar), counted no further than ``limit``, iteratively
+    (a recursion would itself hit Python's limit on the input it must refuse)."""
+    deepest = 0
+    stack = [(value, 0)]
+    while stack:
+        item, level = stack.pop()
+        if isinstance(item, dict | list | tuple):
+            level += 1
+            deepest = max(deepest, level)
+            if deepest > limit:
+                return deepest
+            stack.extend((v, level) for v in (item.values() if isinstance(item, dict) else item))
+    return deepest
+
+
 class StudyCreate(_In):
     """A study to create: its name and the fields of ``tuner.StudySpec``.
 
@@ -172,6 +192,19 @@ class StudyCreate(_In):
     enqueue: list[Configuration] = Field(
         default_factory=list, description="configurations evaluated first, in this order"
     )
+
+    @field_validator("scenario_options", mode="before")
+    @classmethod
+    def _shallow_options(cls, value: Any) -> Any:
+        # a scenario option is a number, a string or a short list; 900 levels of nesting
+        # failed with "Maximum serialization depth exceeded" as a 500 (issue 26, item 8)
+        if nesting_depth(value) > _MAX_OPTION_DEPTH:
+            raise PydanticCustomError(
+                "too_deep",
+                "nests more than {limit} levels deep (options are numbers, strings or lists)",
+                {"limit": _MAX_OPTION_DEPTH},
+            )
+        return value
 
     @field_validator("jit", mode="before")
     @classmethod

@@ -662,6 +662,8 @@ def _read_enqueue(path: Path | None) -> list[dict[str, Any]]:
         raise UsageError(
             f"`--enqueue {path}` is not JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}."
         ) from None
+    except RecursionError:  # json parses nested lists recursively (issue 26, item 8)
+        raise UsageError(f"`--enqueue {path}` nests its JSON too deep to read.") from None
     example = '[{"n_nodes": 1, "borders": [0, 0.6, 2.1, 4.6]}]'
     if not isinstance(data, list) or not data:
         raise UsageError(

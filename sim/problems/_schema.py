@@ -748,6 +748,8 @@ def parse_package(root: str | os.PathLike[str], *, default_name: str | None = No
             doc = tomllib.load(f)
     except tomllib.TOMLDecodeError as e:
         raise ctx.err("", f"not valid TOML: {e}") from None
+    except RecursionError:  # tomllib parses nested arrays recursively: 5,000 `[` (item 8)
+        raise ctx.err("", "nests its arrays or tables too deep to read") from None
     except (OSError, UnicodeDecodeError) as e:
         raise ctx.err("", f"cannot read it: {e}") from None
     _table(ctx, doc, "")
