@@ -26,6 +26,7 @@ import socket
 import subprocess
 import time
 import urllib.error
+import urllib.parse
 import urllib.request
 import uuid
 from collections.abc import Iterator
@@ -295,3 +296,39 @@ def test_no_password_shown_and_sigterm_ends_it(pg_url: str, tmp_path: Path) -> N
     )
     assert status == 1
     assert SECRET not in out + log.read_text() and "ocptune_no_such_database" in log.read_text()
+
+
+def test_a_request_naming_another_host_is_refused(tmp_path: Path) -> None:
+    """DNS rebinding (issue 26, item 16): a page of evil.example that resolves to 127.0.0.1
+    reached optuna-dashboard's unauthenticated API, DELETE included. Only localhost, IP
+    addresses and --allowed-host names are answered."""
+    url = f"sqlite:///{tmp_path / 'd.db'}"
+    make_storage(url, create_tables=True)
+    log = tmp_path / "dashboard.log"
+    args = ["dashboard", "--storage", url, "--port", "0", "--allowed-host", "dash.example"]
+    with started(args, log=log) as proc:
+        base, _ = _served_url(proc, log)
+        _wait_until_it_answers(base)
+        parts = urllib.parse.urlsplit(base)
+        port, origin = parts.port, f"{parts.scheme}://{parts.netloc}"
+        for host, status in [
+            ("evil.example", 403),
+            (f"evil.example:{port}", 403),
+            (f"localhost:{port}", 200),
+            (f"127.0.0.1:{port}", 200),
+            (f"dash.example:{port}", 200),
+        ]:
+            request = urllib.request.Request(f"{origin}/api/studies", headers={"Host": host})
+            try:
+                with urllib.request.urlopen(request, timeout=10) as response:
+                    got = response.status
+            except urllib.error.HTTPError as exc:
+                got = exc.code
+                assert b"not allowed" in exc.read()
+            assert got == status, (host, got)
+        delete = urllib.request.Request(
+            f"{origin}/api/studies/0", method="DELETE", headers={"Host": "evil.example"}
+        )
+        with pytest.raises(urllib.error.HTTPError) as info:
+            urllib.request.urlopen(delete, timeout=10)
+        assert info.value.code == 403

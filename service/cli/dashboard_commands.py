@@ -14,6 +14,7 @@ import ipaddress
 import os
 import signal
 import socket
+from collections.abc import Sequence
 from pathlib import Path
 from socketserver import ThreadingMixIn
 from typing import Any
@@ -92,6 +93,14 @@ def register(commands: Any) -> None:
         "no authentication and can delete studies",
     )
     dashboard.add_argument(
+        "--allowed-host",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a host name the dashboard answers to besides localhost and IP addresses "
+        "(repeatable; a request naming any other host is refused: DNS rebinding)",
+    )
+    dashboard.add_argument(
         "--artifacts",
         metavar="DIR",
         help="directory of the trials' trajectory files (default: ocptune-artifacts/ next to "
@@ -162,6 +171,50 @@ def _artifact_store(args: argparse.Namespace, url: str | None) -> tuple[Any, str
     return None, f"no artifacts shown ({path} does not exist)"
 
 
+def host_guard(app: Any, allowed: Sequence[str]) -> Any:
+    """``app`` answering only requests whose ``Host`` is an IP address, ``localhost`` or one
+    of ``allowed``; any other host is a 403.
+
+    optuna-dashboard checks no Host header, so a page of another site whose name resolves
+    to 127.0.0.1 (DNS rebinding) could read every study and call its unauthenticated
+    ``DELETE /api/studies/N`` (fault testing, issue 26 item 16). A browser sends the name
+    it resolved in ``Host``; an IP address there is one the user typed.
+    """
+    names = {"localhost", *(h.lower().strip("[]") for h in allowed)}
+
+    def guarded(environ: dict[str, Any], start_response: Any) -> Any:
+        host = _host_name(environ.get("HTTP_HOST") or environ.get("SERVER_NAME", ""))
+        if host in names or _is_ip(host):
+            return app(environ, start_response)
+        body = (
+            f"Host {host!r} is not allowed: the dashboard answers to localhost, IP addresses "
+            "and --allowed-host names.\n"
+        ).encode()
+        start_response(
+            "403 Forbidden",
+            [("Content-Type", "text/plain; charset=utf-8"), ("Content-Length", str(len(body)))],
+        )
+        return [body]
+
+    return guarded
+
+
+def _host_name(header: str) -> str:
+    """The name of a ``Host`` header, without its port (``[::1]:8080`` -> ``::1``)."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1 : header.find("]")] if "]" in header else header
+    return header.rsplit(":", 1)[0] if header.count(":") == 1 else header
+
+
+def _is_ip(name: str) -> bool:
+    try:
+        ipaddress.ip_address(name)
+    except ValueError:
+        return False
+    return True
+
+
 def _server(host: str, port: int, app: Any) -> WSGIServer:
     server_class = _IPv6Server if ":" in host else _ThreadingServer
     return make_server(
@@ -178,7 +231,7 @@ def _cmd_dashboard(args: argparse.Namespace) -> int:
     url = args.storage or os.environ.get(STORAGE_ENV) or None
     storage = make_storage(url)
     store, artifacts_line = _artifact_store(args, url)
-    app = optuna_dashboard.wsgi(storage, artifact_store=store)
+    app = host_guard(optuna_dashboard.wsgi(storage, artifact_store=store), args.allowed_host)
     try:
         server = _server(args.host, args.port, app)
     except OSError as exc:
