@@ -48,6 +48,12 @@ def _function_io(fn: ca.Function) -> tuple[list[str], list[str]]:
     return list(fn.name_in()), list(fn.name_out())
 
 
+#: the most collocation nodes per interval (or of a global method): the nodes are roots
+#: of a Legendre polynomial of that degree, whose dense matrices 10^8 nodes made a
+#: MemoryError traceback (issue 26, item 10); pseudospectral methods use tens
+MAX_NODES = 1000
+
+
 @dataclass(frozen=True, kw_only=True)
 class PathConstraint:
     """An inequality ``g(x, u, p) <= 0`` imposed on chosen nodes of the horizon.
@@ -363,10 +369,10 @@ class Discretization:
                 f"`control_period > 0` must hold, but got control_period={self.control_period}."
             )
         if self.n_nodes is not None and (
-            not isinstance(self.n_nodes, int | np.integer) or self.n_nodes < 1
+            not isinstance(self.n_nodes, int | np.integer) or not 1 <= self.n_nodes <= MAX_NODES
         ):
             raise InvalidDiscretizationError(
-                "`n_nodes >= 1` must hold (N_l = 1 is explicit Euler), but got "
+                f"`1 <= n_nodes <= {MAX_NODES}` must hold (N_l = 1 is explicit Euler), but got "
                 f"n_nodes={self.n_nodes}."
             )
 

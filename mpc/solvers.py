@@ -71,6 +71,12 @@ def check_solver(name: str) -> str:
     return name
 
 
+#: the most solver iterations per solve: the solvers keep the count in a C int, and 2^31
+#: made every solve fail while `simulate` exited 0 (issue 26, item 10); an MPC step that
+#: needs more than this many iterations is not one
+MAX_ITER = 100_000
+
+
 @dataclass(frozen=True, kw_only=True)
 class SolverOptions:
     """Options shared by all adapters.
@@ -124,9 +130,9 @@ class SolverOptions:
     plugin_options: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
+        if not isinstance(self.max_iter, int) or not 1 <= self.max_iter <= MAX_ITER:
             raise InvalidProblemError(
-                f"`max_iter >= 1` must hold, but got max_iter={self.max_iter}."
+                f"`1 <= max_iter <= {MAX_ITER}` must hold, but got max_iter={self.max_iter}."
             )
         if not self.tol > 0:
             raise InvalidProblemError(f"`tol > 0` must hold, but got tol={self.tol}.")

@@ -349,6 +349,7 @@ INVALID: list[Any] = [
     ("n_trials-zero", {"n_trials": 0}, ("body", "n_trials")),
     ("n_trials-string", {"n_trials": "3"}, ("body", "n_trials")),
     ("n_trials-huge", {"n_trials": 10**30}, ("body", "n_trials")),
+    ("max_iter-huge", {"max_iter": 2**31}, ("body", "max_iter")),
     ("seed-negative", {"seed": -1}, ("body", "seed")),
     ("seed-too-large", {"seed": 2**32}, ("body", "seed")),
     ("seed-bool", {"seed": True}, ("body", "seed")),

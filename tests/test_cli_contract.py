@@ -331,3 +331,21 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(delay: float) -> None:
     assert proc.returncode in (130, -signal.SIGINT), (proc.returncode, err)
     assert "Traceback" not in err, err
     assert err.strip().splitlines()[-1] == "interrupted (SIGINT)", err
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["solve", "--model", "pendulum1", "--method", "lgr", "--nodes", "100000000"],
+         "`1 <= n_nodes <= 1000`"),
+        (["simulate", "--scenario", "pendulum1", "--max-iter", "2147483648", "--sim-time", "0.1"],
+         "`1 <= max_iter <= 100000`"),
+    ],
+    ids=["nodes", "max-iter"],
+)  # fmt: skip
+def test_huge_values_are_refused_where_they_are_parsed(argv: list[str], words: str) -> None:
+    """Fault testing (issue 26, item 10): 10^8 nodes was a MemoryError traceback; 2^31
+    solver iterations made every solve fail and `simulate` exit 0."""
+    proc = run(*argv)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert words in one_error_line(proc)

@@ -137,6 +137,7 @@ def test_a_spec_is_bounded_before_anything_of_it_is_evaluated() -> None:
         "each scenario once": {"scenarios": ["pendulum1", "pendulum3", "pendulum1"]},
         "n_trials <= 1000000": {"n_trials": 10**30},
         "finite number > 0": {"sim_time": float("inf")},
+        "max_iter <= 100000": {"max_iter": 2**31},
     }
     for words, fields in cases.items():
         with pytest.raises(InvalidStudySpecError, match=re.escape(words)):

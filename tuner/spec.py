@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ocptune.mpc import check_solver, get_method
+from ocptune.mpc.solvers import MAX_ITER
 from ocptune.sim.errors import InvalidScenarioError
 from ocptune.sim.scenario import ControllerConfig
 from ocptune.sim.scenarios import SCENARIOS, check_options, is_package_name, scenario_options
@@ -317,8 +318,10 @@ class StudySpec:
                 "`max_check_violation >= 0` must hold (a limit on the plant checks' "
                 f"violation), but got {self.max_check_violation=}."
             )
-        if not isinstance(self.max_iter, int) or self.max_iter < 1:
-            raise InvalidStudySpecError(f"`max_iter >= 1` must hold, but got {self.max_iter=}.")
+        if not isinstance(self.max_iter, int) or not 1 <= self.max_iter <= MAX_ITER:
+            raise InvalidStudySpecError(
+                f"`1 <= max_iter <= {MAX_ITER}` must hold, but got {self.max_iter=}."
+            )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise InvalidStudySpecError(f"`seed` must be an integer, but got {self.seed!r}.")
         if not 0 <= self.seed < 2**32:
