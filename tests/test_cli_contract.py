@@ -340,8 +340,10 @@ def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(delay: float) -> None:
          "`1 <= n_nodes <= 1000`"),
         (["simulate", "--scenario", "pendulum1", "--max-iter", "2147483648", "--sim-time", "0.1"],
          "`1 <= max_iter <= 100000`"),
+        (["survey", "--scenario", "pendulum1", "--sim-time", "inf", "--out", "survey-out"],
+         "finite number > 0"),
     ],
-    ids=["nodes", "max-iter"],
+    ids=["nodes", "max-iter", "survey-sim-time"],
 )  # fmt: skip
 def test_huge_values_are_refused_where_they_are_parsed(argv: list[str], words: str) -> None:
     """Fault testing (issue 26, item 10): 10^8 nodes was a MemoryError traceback; 2^31

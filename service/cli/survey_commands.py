@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -179,8 +180,8 @@ def _cmd_survey(args: argparse.Namespace) -> int:
     ):
         if value < low:
             raise UsageError(f"`{flag}` must be at least {low}, but got {value}.")
-    if not args.sim_time > 0:
-        raise UsageError(f"`--sim-time` must be positive, but got {args.sim_time}.")
+    if not 0 < args.sim_time < math.inf:  # inf: 81 tasks stored as failed (issue 26)
+        raise UsageError(f"`--sim-time` must be a finite number > 0, but got {args.sim_time}.")
     if not args.task_timeout > 0:  # nan too
         raise UsageError(f"`--task-timeout` must be positive, but got {args.task_timeout}.")
     scenarios = _names("--scenario", args.scenario)
