@@ -244,8 +244,8 @@ def odd_studies(tmp_path: Path) -> str:
     ("study", "message"),
     [
         ("garbage", "A study spec must be a mapping"),
-        ("no-space-keys", "the key 'intervals' is missing"),
-        ("wrong-type", "string indices must be integers"),
+        ("no-space-keys", "missing ['intervals', 'length_bounds', 'horizon_bounds']"),
+        ("wrong-type", "A search space must be a mapping, but got 'x'"),
     ],
 )
 def test_a_malformed_stored_spec_is_one_clear_error(
