@@ -351,3 +351,33 @@ def test_huge_values_are_refused_where_they_are_parsed(argv: list[str], words: s
     proc = run(*argv)
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert words in one_error_line(proc)
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_serve_exits_as_its_help_says_on_a_signal(signum: int, tmp_path: Path) -> None:
+    """`serve --help` said exit 0 on a signal; 130 and 143 were seen (issue 26, item 15)."""
+    helped = run("serve", "--help").stdout
+    assert "130, 143 stopped by SIGINT (Ctrl-C), SIGTERM" in " ".join(helped.split())
+    proc = subprocess.Popen(
+        [*OCPTUNE, "serve", "--port", "0", "--storage", f"sqlite:///{tmp_path / 's.db'}"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    assert proc.stdout is not None
+    assert "ocptune API on http://" in proc.stdout.readline()  # it listens
+    proc.send_signal(signum)
+    proc.communicate(timeout=60)
+    # uvicorn re-raises the signal once it has shut down: the process ends by it (-signum
+    # here) or by the exit status 128 + signum, which a shell shows alike
+    assert proc.returncode in (128 + signum, -signum), proc.returncode
+
+
+def test_a_storage_out_of_reach_exits_as_the_help_says() -> None:
+    """`worker --help` put a storage that stays unreachable under exit 2; it is an error of
+    the environment, exit 1, as the CLI's contract says (issue 26, item 15)."""
+    assert "the storage is out of reach" in " ".join(run("worker", "--help").stdout.split())
+    refused = "postgresql://postgres@127.0.0.1:1/test"  # nothing listens on port 1
+    proc = run("worker", "--study", "s", "--storage", refused, "--storage-retry", "0")
+    assert proc.returncode == 1, proc.stderr
+    assert "Connection refused" in one_error_line(proc)

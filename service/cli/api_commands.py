@@ -28,9 +28,10 @@ directory, for the trajectory files), OCPTUNE_MAX_BODY_BYTES, OCPTUNE_FIGURE_CAC
 OpenAPI: /docs and /openapi.json.
 
 exit status:
-  0    stopped by SIGINT (Ctrl-C) or SIGTERM (uvicorn finishes the open requests)
   1    the port cannot be taken (in use, not permitted)
-  2    bad input: a non-loopback --host without {TOKEN_ENV}, a port outside 0..65535
+  2    bad input: a non-loopback --host without {TOKEN_ENV}, a port outside 0..65535, a
+       storage URL that does not parse, a bad OCPTUNE_* setting
+  130, 143  stopped by SIGINT (Ctrl-C), SIGTERM (uvicorn finishes the open requests first)
 
 examples:
   ocptune serve --storage sqlite:///ocptune.db

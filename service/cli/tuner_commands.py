@@ -443,10 +443,11 @@ loops go on from there, so a kept candidate costs nothing extra (bench/README.md
 
 exit status:
   0  the budget is met (or the rest runs in workers elsewhere)
-  1  the workers stopped early: trials failed repeatedly (the log has the tracebacks)
+  1  the workers stopped early: trials failed repeatedly (the log has the tracebacks); or
+     the storage is out of reach (down, refusing, no such database; during the study:
+     after --storage-retry seconds of retrying)
   2  bad input: malformed or inconsistent options, unknown scenario, a study of that name
-     with another spec, an unusable storage URL or database (also one that stayed
-     unreachable for --storage-retry seconds), a database of another application (its
+     with another spec, an unusable storage URL, a database of another application (its
      tables but no study schema: see --force); or the FMU plant cannot be provided
      (--plant rk4 runs without it)
   130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: every worker stopped, their running
@@ -488,10 +489,11 @@ exit status:
   0  the budget is met, or --max-trials were evaluated, or the study is paused or
      stopped; without --study: idle for --idle-exit seconds, or --max-trials evaluated
   1  the worker stopped early: trials failed repeatedly, or it could not measure a
-     waiting study's baseline (the log has the tracebacks)
-  2  bad input: unknown study, an unusable storage URL or database (also one that stayed
-     unreachable for --storage-retry seconds), a problem package of the study that is
-     not in --artifacts (without --study such a study is left to other workers)
+     waiting study's baseline (the log has the tracebacks); or the storage is out of
+     reach (down, refusing, no such database; once it had it: after --storage-retry
+     seconds of retrying)
+  2  bad input: unknown study, an unusable storage URL, a problem package of the study
+     that is not in --artifacts (without --study such a study is left to other workers)
   130, 143  interrupted by SIGINT (Ctrl-C), SIGTERM: the running trial is FAIL
      "interrupted" and enqueued again
 
