@@ -24,8 +24,15 @@ OPTS = TIGHT_OPTIONS
 
 
 def test_zero_nodes_is_refused_with_a_hint() -> None:
-    with pytest.raises(InvalidDiscretizationError, match=r"n_nodes >= 1.*N_l = 1 is explicit"):
+    with pytest.raises(InvalidDiscretizationError, match=r"1 <= n_nodes.*N_l = 1 is explicit"):
         Discretization(method="lgr_loc_star", borders=(0, 1), control_period=0.1, n_nodes=0)
+
+
+def test_a_node_count_beyond_the_bound_is_refused() -> None:
+    """10^8 nodes was a MemoryError traceback (issue 26, item 10); 1000 is the bound."""
+    with pytest.raises(InvalidDiscretizationError, match=r"`1 <= n_nodes <= 1000`"):
+        Discretization(method="lgr", borders=(0, 1), control_period=0.1, n_nodes=100_000_000)
+    Discretization(method="lgr", borders=(0, 1), control_period=0.1, n_nodes=1000)
 
 
 @pytest.mark.parametrize("borders", [(0, 0.5, 0.4), (0, 0.5, 0.5), (0.1, 0.5)])
