@@ -311,11 +311,13 @@ def test_a_bad_api_setting_is_one_line_naming_its_variable(
     assert f"`{variable}`" in line and words in line, line
 
 
-@pytest.mark.parametrize("delay", [0.4, 0.9, 1.6, 3.0])
+@pytest.mark.parametrize("delay", [0.8, 1.2, 1.6, 3.0])
 def test_ctrl_c_at_any_moment_is_one_line_and_exit_130(delay: float) -> None:
     """Fault testing: Ctrl-C in the first ~2 s of a command (its imports) printed a
     KeyboardInterrupt traceback, exit 1 (issue 26, item 12). Whatever the command is doing
-    when the signal comes (importing, building, solving), the answer is the same."""
+    when the signal comes (importing, building, solving), the answer is the same. Not
+    before 0.8 s: a signal before the interpreter runs ocptune's code (its start, slow on a
+    loaded machine) is CPython's to handle."""
     proc = subprocess.Popen(
         [*OCPTUNE, "simulate", "--scenario", "pendulum3", "--sim-time", "30"],
         stdout=subprocess.PIPE,
