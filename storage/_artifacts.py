@@ -8,7 +8,7 @@ from pathlib import Path
 from optuna.artifacts import FileSystemArtifactStore
 
 from ocptune.storage._url import parse_url, sqlite_path
-from ocptune.storage.errors import StorageUnavailableError
+from ocptune.storage.errors import InvalidStorageOptionError, StorageUnavailableError
 
 __all__ = ["DEFAULT_ARTIFACT_DIR", "artifact_store", "check_artifact_dir", "default_artifact_dir"]
 
@@ -64,7 +64,15 @@ def artifact_store(
 
 
 def _probe(path: Path) -> None:
-    """Create ``path`` and write a file into it, or raise StorageUnavailableError."""
+    """Create ``path`` and write a file into it, or raise StorageUnavailableError (a path
+    that names a file, or is under one, is bad input: InvalidStorageOptionError, as a
+    report's ``--out FILE`` is; fault testing saw exit 1 for one and 2 for the other)."""
+    for p in (path, *path.parents):
+        if p.exists() and not p.is_dir():
+            raise InvalidStorageOptionError(
+                f"The artifact directory {str(path)!r} cannot be made: {str(p)!r} is a file; "
+                "name a directory."
+            )
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile(dir=path, prefix=".ocptune-probe-"):

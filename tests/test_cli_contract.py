@@ -383,3 +383,18 @@ def test_a_storage_out_of_reach_exits_as_the_help_says() -> None:
     proc = run("worker", "--study", "s", "--storage", refused, "--storage-retry", "0")
     assert proc.returncode == 1, proc.stderr
     assert "Connection refused" in one_error_line(proc)
+
+
+def test_artifacts_naming_a_file_is_bad_input_as_a_reports_out_is(tmp_path: Path) -> None:
+    """`tune --artifacts FILE` exited 1 where `report --out FILE` exits 2 (issue 26, item
+    15): a path that names a file is the user's to change, not the environment's."""
+    file = tmp_path / "afile"
+    file.write_text("")
+    db = tmp_path / "s.db"
+    for artifacts in (file, file / "sub"):
+        proc = run("tune", "--study", "s", "--storage", f"sqlite:///{db}", "--scenarios",
+                   "pendulum1", "--sim-time", "0.2", "--trials", "1",
+                   "--artifacts", str(artifacts))  # fmt: skip
+        assert proc.returncode == 2, proc.stderr
+        assert f"{str(file)!r} is a file" in one_error_line(proc)
+        assert not db.exists()
