@@ -36,6 +36,7 @@ from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
 from ocptune.storage import (
+    InvalidStorageOptionError,
     InvalidStorageUrlError,
     LockTimeoutError,
     NotAStudyDatabaseError,
@@ -228,6 +229,8 @@ _MAPPED: dict[type[Exception], tuple[int, str, dict[str, str] | None]] = {
     StorageUnavailableError: (503, "The study storage is unavailable: ", _RETRY),
     NotAStudyDatabaseError: (503, "The server's study storage is not usable: ", None),
     InvalidStorageUrlError: (503, "The server's storage URL is not usable: ", None),
+    # the server's own settings (OCPTUNE_ARTIFACTS naming a file): not the client's request
+    InvalidStorageOptionError: (503, "The server's storage settings are not usable: ", None),
 }
 
 
