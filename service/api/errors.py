@@ -35,6 +35,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 
+from ocptune.service.api.models import nesting_depth
 from ocptune.storage import (
     InvalidStorageOptionError,
     InvalidStorageUrlError,
@@ -144,8 +145,6 @@ def redact_text(text: str) -> str:
 def _shallow_input(error: dict[str, Any]) -> dict[str, Any]:
     """A validation error whose echoed ``input`` nests too deep to encode (the 422 of a
     900-deep ``scenario_options`` was a RecursionError, 500) says so instead."""
-    from ocptune.service.api.models import nesting_depth
-
     if "input" in error and nesting_depth(error["input"], limit=16) > 16:
         return {**error, "input": "(not shown: nested more than 16 levels deep)"}
     return error

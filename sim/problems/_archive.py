@@ -293,17 +293,22 @@ def package_fmu_info(root: pathlib.Path, fmu: str) -> FmuInfo:
         kept = cache_dir() / f"{root.name}.fmu.json" if _in_cache(root) else None
     except OSError:
         kept = None
-    if kept is not None:
-        try:
-            data = json.loads(kept.read_text(encoding="utf-8"))
-            if data["fmu"] == fmu:
-                return _info_from_json(data["info"], path)
-        except (OSError, ValueError, KeyError, TypeError):
-            pass  # not kept yet, or unreadable: parse
+    if kept is not None and (found := _read_kept(kept, fmu, path)) is not None:
+        return found
     info = describe_fmu(path)
     if kept is not None:
         _write_atomically(kept, json.dumps({"fmu": fmu, "info": _info_to_json(info)}))
     return info
+
+
+def _read_kept(kept: pathlib.Path, fmu: str, path: pathlib.Path) -> FmuInfo | None:
+    """The description kept for ``fmu``; None if there is none yet, it is of another FMU
+    file, or it does not read (then the FMU is parsed and the file written anew)."""
+    try:
+        data = json.loads(kept.read_text(encoding="utf-8"))
+        return _info_from_json(data["info"], path) if data["fmu"] == fmu else None
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
 
 
 def _in_cache(root: pathlib.Path) -> bool:
